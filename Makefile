@@ -1,0 +1,22 @@
+# The two commands of the README: `make demo` (the main job) and `make test` (the suite, what CI runs).
+# Both install what they need first (`make setup`): the ONNX Runtime library and the converted models,
+# cached under .cache/ so that a second run does nothing.
+
+CACHE_DIR ?= $(CURDIR)/.cache
+export SA6D_CACHE_DIR := $(CACHE_DIR)
+
+.PHONY: setup demo test lint
+
+setup:
+	@bash models/setup.sh
+
+demo: setup
+	cargo build --release --workspace
+	./target/release/sa6d demo
+
+test: setup
+	cargo fmt --all -- --check
+	cargo test --workspace
+
+lint:
+	cargo clippy --workspace --all-targets -- -D warnings

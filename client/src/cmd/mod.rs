@@ -1,0 +1,11 @@
+//! One module per subcommand; each owns its `Args` and `run`.
+pub mod align;
+pub mod bench;
+pub mod demo;
+pub mod estimate;
+pub mod eval;
+pub mod eval_seg;
+pub mod load;
+pub mod objects;
+pub mod register;
+pub mod synth;

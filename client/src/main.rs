@@ -1,0 +1,59 @@
+//! `sa6d`: the command-line tool — demo, dataset synthesis, evaluation, registration benchmarks,
+//! and the service client (register, estimate, objects, load).
+
+use clap::{Parser, Subcommand};
+
+mod cmd;
+
+/// Few-shot 6D pose estimation of novel objects: tools and service client.
+#[derive(Parser)]
+#[command(name = "sa6d", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The main job on a built-in default: generate scenes, register an object, estimate, report.
+    Demo(cmd::demo::Args),
+    /// Generate a deterministic BOP dataset of cluttered tabletop scenes.
+    Synth(cmd::synth::Args),
+    /// Evaluate poses (in-process pipeline or a predictions CSV) against BOP ground truth.
+    Eval(cmd::eval::Args),
+    /// Evaluate the segmentor and the self-adaptation (target identification).
+    EvalSeg(cmd::eval_seg::Args),
+    /// Register two point clouds (global + ICP) and print target_from_source.
+    Align(cmd::align::Args),
+    /// Micro- and macro-benchmarks (inference, registration vs Open3D).
+    Bench(cmd::bench::Args),
+    /// Register an object on a running server from a BOP dataset.
+    Register(cmd::register::Args),
+    /// Estimate poses of registered objects in frames, through a running server.
+    Estimate(cmd::estimate::Args),
+    /// List or remove objects on a running server.
+    Objects(cmd::objects::Args),
+    /// Load-test a running server.
+    Load(cmd::load::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::EvalSeg(a) => cmd::eval_seg::run(a),
+        Command::Align(a) => cmd::align::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+        Command::Register(a) => cmd::register::run(a),
+        Command::Estimate(a) => cmd::estimate::run(a),
+        Command::Objects(a) => cmd::objects::run(a),
+        Command::Load(a) => cmd::load::run(a),
+    }
+}

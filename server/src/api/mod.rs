@@ -1,0 +1,1 @@
+//! Thin protocol edges (gRPC, HTTP/JSON): decode, call the engine, encode. Nothing below uses these types.

@@ -1,0 +1,1 @@
+//! BOP datasets: reading and writing scenes, cameras, ground truth and result CSVs.

@@ -1,0 +1,1 @@
+//! Object sessions, registration and query: the only place that knows the pipeline order.

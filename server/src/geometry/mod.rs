@@ -1,0 +1,1 @@
+//! Clouds, kd-tree, normals, FPFH, RANSAC, FGR, ICP and fusion; synchronous, no async or protocol types.

@@ -1,0 +1,1 @@
+//! The inference `Backend` trait and the ONNX Runtime backend on its own thread.

@@ -1,0 +1,1 @@
+//! Durable object sessions: atomic, checksummed, versioned files in the data directory.

@@ -1,0 +1,1 @@
+//! The deterministic software renderer of cluttered tabletop scenes and its object generators.

@@ -1,0 +1,1 @@
+//! Segmentation, online self-adaptation, crops and embeddings.

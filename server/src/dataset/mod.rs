@@ -1,1 +1,25 @@
 //! BOP datasets: reading and writing scenes, cameras, ground truth and result CSVs.
+
+use std::path::PathBuf;
+
+/// Where the shared data folder is (`../shared` beside the checkout), so tests and tools find
+/// `shared/data/...` without machine paths: `SA6D_SHARED_DIR` if set, else the checkout's sibling.
+pub fn shared_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("SA6D_SHARED_DIR") {
+        return PathBuf::from(dir);
+    }
+    // server/ → workspace root → its parent, which holds shared/.
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
+}
+
+/// The real YCB-Video development frames, or `None` (with a message on stderr saying so) when the
+/// folder is missing, so that tests needing real data skip instead of failing.
+pub fn ycbv_real_dev() -> Option<PathBuf> {
+    let dir = shared_dir().join("data/ycbv-real-dev");
+    if dir.join("test").is_dir() {
+        Some(dir)
+    } else {
+        eprintln!("skipping: real data not found at {} (set SA6D_SHARED_DIR)", dir.display());
+        None
+    }
+}

@@ -1,6 +1,8 @@
 //! One module per subcommand; each owns its `Args` and `run`.
 pub mod align;
 pub mod bench;
+pub mod bench_inference;
+pub mod bench_registration;
 pub mod demo;
 pub mod estimate;
 pub mod eval;

@@ -19,7 +19,10 @@ pub fn ycbv_real_dev() -> Option<PathBuf> {
     if dir.join("test").is_dir() {
         Some(dir)
     } else {
-        eprintln!("skipping: real data not found at {} (set SA6D_SHARED_DIR)", dir.display());
+        eprintln!(
+            "skipping: real data not found at {} (set SA6D_SHARED_DIR)",
+            dir.display()
+        );
         None
     }
 }

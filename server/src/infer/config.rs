@@ -16,7 +16,7 @@ pub struct InferConfig {
     #[arg(long = "cache-dir", env = "SA6D_CACHE_DIR", default_value_os_t = default_cache_dir())]
     pub cache_dir: PathBuf,
     /// The model manifest (relative paths and sha256) checked at start.
-    #[arg(long = "models-manifest", env = "SA6D_MODELS_MANIFEST", default_value_os_t = default_manifest_path())]
+    #[arg(long = "models-manifest", default_value_os_t = default_manifest_path())]
     pub manifest_path: PathBuf,
     /// ONNX Runtime intra-op threads per session (default: the number of cores).
     #[arg(long = "infer-threads", env = "SA6D_INFER_THREADS", default_value_t = default_intra_threads())]
@@ -78,11 +78,17 @@ pub fn default_cache_dir() -> PathBuf {
         .unwrap_or_else(|| workspace_root().join(".cache"))
 }
 
-/// `$SA6D_MODELS_MANIFEST`, else `models/manifest.json` in the workspace.
-pub fn default_manifest_path() -> PathBuf {
-    std::env::var_os("SA6D_MODELS_MANIFEST")
+/// The committed models/ folder (manifest, goldens): `$SA6D_MODELS_DIR`, else `models` in the
+/// workspace.
+pub fn models_dir() -> PathBuf {
+    std::env::var_os("SA6D_MODELS_DIR")
         .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("models").join("manifest.json"))
+        .unwrap_or_else(|| workspace_root().join("models"))
+}
+
+/// `manifest.json` in [`models_dir`].
+pub fn default_manifest_path() -> PathBuf {
+    models_dir().join("manifest.json")
 }
 
 /// One intra-op thread per core.

@@ -9,7 +9,7 @@ use image::RgbImage;
 use super::backend::{
     Tensor, XfeatOutput, DESCRIPTOR_DIM, KEYPOINT_CHANNELS, XFEAT_MULTIPLE, XFEAT_STRIDE,
 };
-use super::service::Inference;
+use super::service::{Inference, Pending};
 use crate::{Error, Result};
 
 /// XFeat's detection threshold on the keypoint heatmap.
@@ -307,5 +307,30 @@ impl Inference {
         let out = self.run_xfeat(input.tensor)?;
         out.check_against(shape)?;
         FeatureMap::from_xfeat(&out, 0, input.width, input.height)
+    }
+
+    /// Dense features of several images (any sizes), in order. The next image is prepared
+    /// while the previous one runs; at most two are queued at a time.
+    pub fn dense_features_all(&self, images: &[RgbImage]) -> Result<Vec<FeatureMap>> {
+        let finish = |(pending, shape, w, h): (Pending<XfeatOutput>, [usize; 4], usize, usize)| {
+            let out = pending.wait()?;
+            out.check_against(shape)?;
+            FeatureMap::from_xfeat(&out, 0, w, h)
+        };
+        let mut out = Vec::with_capacity(images.len());
+        let mut in_flight = std::collections::VecDeque::new();
+        for rgb in images {
+            let input = xfeat_input(rgb)?;
+            let shape = input.tensor.nchw("image")?;
+            let pending = self.submit_xfeat(input.tensor)?;
+            in_flight.push_back((pending, shape, input.width, input.height));
+            if in_flight.len() == 2 {
+                out.push(finish(in_flight.pop_front().expect("two in flight"))?);
+            }
+        }
+        for item in in_flight {
+            out.push(finish(item)?);
+        }
+        Ok(out)
     }
 }

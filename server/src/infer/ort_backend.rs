@@ -2,7 +2,7 @@
 //! (`load-dynamic`), one session per model, checked against the manifest before loading.
 
 use std::path::Path;
-use std::sync::OnceLock;
+use std::sync::Mutex;
 
 use ort::environment::Environment;
 use ort::session::builder::GraphOptimizationLevel;
@@ -15,8 +15,9 @@ use super::manifest::ModelManifest;
 use super::service::{Inference, WarmUp};
 use crate::{Error, Result};
 
-/// ONNX Runtime allows one environment per process, ever; every backend shares this one.
-static ENVIRONMENT: OnceLock<std::result::Result<Environment, String>> = OnceLock::new();
+/// ONNX Runtime allows one environment per process, ever; every backend shares this one. A
+/// failed load is not remembered, so a start after `make setup` can succeed.
+static ENVIRONMENT: Mutex<Option<Environment>> = Mutex::new(None);
 
 /// The XFeat and EfficientNet-Lite0 sessions, owned by the inference thread.
 pub struct OrtBackend {
@@ -31,21 +32,29 @@ fn ort_error(what: &str, e: impl std::fmt::Display) -> Error {
 
 /// Loads the shared library once per process and returns the environment.
 fn environment(library: &Path) -> Result<Environment> {
-    let env = ENVIRONMENT.get_or_init(|| {
-        if !library.is_file() {
-            return Err(format!("library {} is missing", library.display()));
-        }
-        ort::init_from(library)
-            .map_err(|e| e.to_string())?
-            .with_name("sa6d")
-            .build()
-            .map_err(|e| e.to_string())
-    });
-    env.clone().map_err(|reason| {
+    let mut slot = ENVIRONMENT
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some(env) = slot.as_ref() {
+        return Ok(env.clone());
+    }
+    let not_ready = |reason: String| {
         Error::NotReady(format!(
-            "ONNX Runtime not available: {reason}; run `{SETUP_COMMAND}`"
+            "ONNX Runtime library {}: {reason}; run `{SETUP_COMMAND}`",
+            library.display()
         ))
-    })
+    };
+    if !library.is_file() {
+        return Err(not_ready("missing".into()));
+    }
+    let env = ort::init_from(library)
+        .map_err(|e| not_ready(e.to_string()))?
+        .with_name("sa6d")
+        .build()
+        .map_err(|e| not_ready(e.to_string()))?;
+    tracing::info!(library = %library.display(), "onnx runtime loaded");
+    *slot = Some(env.clone());
+    Ok(env)
 }
 
 impl OrtBackend {

@@ -96,8 +96,9 @@ impl Inference {
                 match started {
                     Ok((backend, shared)) => {
                         let _ = started_tx.send(Ok(shared.clone()));
+                        // Not ready any more once the loop ends, even by a panic in the backend.
+                        let _not_ready_on_exit = NotReadyOnDrop(&shared);
                         serve(backend, commands, &shared);
-                        shared.ready.store(false, Ordering::Release);
                         tracing::info!("inference thread stopped");
                     }
                     Err(e) => {
@@ -180,6 +181,15 @@ impl Inference {
     fn retry_after_ms(&self) -> u64 {
         let us = self.shared.service_us.load(Ordering::Relaxed);
         (us * self.shared.capacity as u64).div_ceil(1000).max(1)
+    }
+}
+
+/// Clears the ready flag when dropped.
+struct NotReadyOnDrop<'a>(&'a Shared);
+
+impl Drop for NotReadyOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.ready.store(false, Ordering::Release);
     }
 }
 

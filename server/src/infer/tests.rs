@@ -140,6 +140,15 @@ fn padding_replicates_edges_and_outputs_are_cropped_back() {
         let norm: f32 = cell.iter().map(|v| v * v).sum::<f32>().sqrt();
         assert!((norm - 1.0).abs() < 1e-5);
     }
+    // Several images of different sizes come back in order, each cropped to its own size.
+    let images = [gradient(64, 32), gradient(100, 70), gradient(9, 17)];
+    let maps = inference.dense_features_all(&images).unwrap();
+    let sizes: Vec<_> = maps
+        .iter()
+        .map(|m| (m.width, m.height, m.width8, m.height8))
+        .collect();
+    assert_eq!(sizes, [(64, 32, 8, 4), (100, 70, 13, 9), (9, 17, 2, 3)]);
+    assert_eq!(maps[1].descriptors, map.descriptors);
     // Exact multiples of 32 are not padded.
     assert_eq!(
         xfeat_input(&gradient(64, 32)).unwrap().tensor.shape(),
@@ -360,5 +369,37 @@ fn malformed_tensors_and_outputs_are_errors_not_panics() {
     assert!(matches!(
         embeddings_from(&wrong, 3),
         Err(Error::Internal(_))
+    ));
+}
+
+/// Panics on every XFeat run, to show a crashed thread turns into errors, not hangs.
+struct Panicky;
+
+impl Backend for Panicky {
+    fn xfeat(&mut self, _: &Tensor) -> crate::Result<XfeatOutput> {
+        panic!("backend bug (expected by the test)")
+    }
+    fn efficientnet(&mut self, batch: &Tensor) -> crate::Result<Tensor> {
+        FakeBackend::default().efficientnet(batch)
+    }
+    fn describe(&self) -> String {
+        "panicky".into()
+    }
+}
+
+#[test]
+fn a_crashed_backend_answers_not_ready_instead_of_hanging() {
+    let inference = Inference::spawn(|| Ok(Panicky), Box::new(|_| Ok(())), 2).unwrap();
+    assert!(inference.is_ready());
+    let err = inference.dense_features(&gradient(32, 32)).unwrap_err();
+    assert!(matches!(err, Error::NotReady(_)), "{err}");
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while inference.is_ready() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(!inference.is_ready());
+    assert!(matches!(
+        inference.embed_crops(&[gradient(8, 8)]),
+        Err(Error::NotReady(_))
     ));
 }

@@ -1,6 +1,21 @@
 //! BOP datasets: reading and writing scenes, cameras, ground truth and result CSVs.
+//!
+//! - [`bop`]: [`bop::Dataset`] → [`bop::Scene`] → [`bop::View`] (frame + [`bop::GtInstance`]s), masks,
+//!   [`bop::ModelInfo`] (diameter, symmetries), meshes.
+//! - [`json`]: the BOP JSON files, parsed and validated (rotations, scales, sizes).
+//! - [`ply`]: PLY meshes ([`ply::ModelMesh`]), read and write.
+//! - [`csv`]: BOP result CSV ([`csv::PoseEstimate`]).
 
 use std::path::PathBuf;
+
+pub mod bop;
+pub mod csv;
+pub mod json;
+pub mod ply;
+
+pub use bop::{Dataset, GtInfo, GtInstance, ModelInfo, Scene, SceneCamera, View};
+pub use csv::PoseEstimate;
+pub use ply::ModelMesh;
 
 /// Where the shared data folder is (`../shared` beside the checkout), so tests and tools find
 /// `shared/data/...` without machine paths: `SA6D_SHARED_DIR` if set, else the checkout's sibling.

@@ -21,6 +21,9 @@ pub enum Error {
     /// The operation needs a precondition that does not hold (e.g. estimate before register).
     #[error("failed precondition: {0}")]
     FailedPrecondition(String),
+    /// The caller went away or its deadline passed, so the work stopped (see `engine::contract::CancelFlag`).
+    #[error("cancelled: {0}")]
+    Cancelled(String),
     /// A bug or an unexpected I/O failure; the message is for operators.
     #[error("internal: {0}")]
     Internal(String),

@@ -12,7 +12,7 @@ Every ``BasicLayer`` is Conv(no bias) -> BatchNorm(affine=False) -> ReLU; the ba
 folded into the conv.  The fine-matcher MLP is not part of the forward pass and is not exported.
 
 Contract (models/README.md): input ``image`` f32 [N,3,H,W], RGB in [0,1], H and W multiples of
-32; outputs ``descriptors`` [N,64,H/8,W/8] (raw), ``keypoint_logits`` [N,65,H/8,W/8],
+32 (multiples of 8 also work, e.g. 320x240, exactly as in the reference); outputs ``descriptors`` [N,64,H/8,W/8] (raw), ``keypoint_logits`` [N,65,H/8,W/8],
 ``reliability`` [N,1,H/8,W/8].
 
 Usage: python export_xfeat.py WEIGHTS.pt OUT.onnx
@@ -24,6 +24,7 @@ import os
 import sys
 
 import numpy as np
+from onnx import TensorProto
 
 from onnx_graph import GraphBuilder, fold_batch_norm, save, tensor_info
 from statedict import load_state_dict
@@ -45,11 +46,22 @@ BLOCKS = {
 
 
 def grey_instance_norm(g: GraphBuilder, image: str) -> str:
-    """Average RGB to one channel, then instance-normalise it (per image, no affine)."""
+    """Average RGB to one channel, then instance-normalise it (per image, no affine).
+
+    The statistics are computed in float64 (two passes: mean, then mean of squared deviations):
+    ONNX Runtime's float32 reductions (ReduceMean, InstanceNormalization) lose ~3e-5 over a
+    640x480 image, and the keypoint head, fed directly by these pixels, amplifies that past the
+    1e-4 parity target.  The cost is negligible next to the convolutions.
+    """
     grey = g.op("ReduceMean", [image], hint="grey", axes=[1], keepdims=1)
-    scale = g.const("norm.scale", np.ones(1, np.float32))
-    bias = g.const("norm.bias", np.zeros(1, np.float32))
-    return g.op("InstanceNormalization", [grey, scale, bias], hint="norm", epsilon=INSTANCE_NORM_EPS)
+    grey64 = g.op("Cast", [grey], hint="norm.to_f64", to=TensorProto.DOUBLE)
+    mean = g.op("ReduceMean", [grey64], hint="norm.mean", axes=[2, 3], keepdims=1)
+    centred = g.op("Sub", [grey64, mean], hint="norm.centred")
+    var = g.op("ReduceMean", [g.op("Mul", [centred, centred], hint="norm.sq")], hint="norm.var", axes=[2, 3], keepdims=1)
+    eps = g.const("norm.eps", np.array(INSTANCE_NORM_EPS, np.float64))
+    std = g.op("Sqrt", [g.op("Add", [var, eps], hint="norm.var_eps")], hint="norm.std")
+    normalised = g.op("Div", [centred, std], hint="norm.div")
+    return g.op("Cast", [normalised], hint="norm", to=TensorProto.FLOAT)
 
 
 def basic_layer(g: GraphBuilder, sd, x: str, prefix: str, spec: tuple) -> str:
@@ -82,14 +94,17 @@ def skip1(g: GraphBuilder, sd, x: str) -> str:
     return plain_conv(g, sd, pooled, "skip1.1")
 
 
-def upsample(g: GraphBuilder, x: str, factor: int, hint: str) -> str:
-    """Bilinear resize by an integer factor, as F.interpolate(mode='bilinear') with
-    align_corners=False (inputs are multiples of 32, so the factors are exact)."""
-    roi = g.const(f"{hint}.roi", np.zeros(0, np.float32))
-    scales = g.const(f"{hint}.scales", np.array([1, 1, factor, factor], np.float32))
+def upsample_to(g: GraphBuilder, x: str, like: str, hint: str) -> str:
+    """Bilinear resize of ``x`` to the spatial size of ``like``, as
+    F.interpolate(x, like.shape[-2:], mode='bilinear') (align_corners=False) does.  Taking the
+    size from the tensor, not a fixed factor, keeps inputs that are multiples of 8 but not of 32
+    (e.g. 320x240) working exactly as in the reference."""
+    batch_channels = g.op("Shape", [x], hint=f"{hint}.nc", start=0, end=2)
+    spatial = g.op("Shape", [like], hint=f"{hint}.hw", start=2, end=4)
+    sizes = g.op("Concat", [batch_channels, spatial], hint=f"{hint}.sizes", axis=0)
     return g.op(
         "Resize",
-        [x, roi, scales],
+        [x, "", "", sizes],
         hint=hint,
         mode="linear",
         coordinate_transformation_mode="pytorch_half_pixel",
@@ -120,8 +135,8 @@ def build(sd) -> "onnx.ModelProto":
     x3 = basic_stack(g, sd, x2, "block3")
     x4 = basic_stack(g, sd, x3, "block4")
     x5 = basic_stack(g, sd, x4, "block5")
-    pyramid = g.op("Add", [x3, upsample(g, x4, 2, "up_x4")], hint="fuse_add")
-    pyramid = g.op("Add", [pyramid, upsample(g, x5, 4, "up_x5")], hint="fuse_add")
+    pyramid = g.op("Add", [x3, upsample_to(g, x4, x3, "up_x4")], hint="fuse_add")
+    pyramid = g.op("Add", [pyramid, upsample_to(g, x5, x3, "up_x5")], hint="fuse_add")
     fused = basic_stack(g, sd, pyramid, "block_fusion")
     plain_conv(g, sd, fused, "block_fusion.2", output="descriptors")
     heatmap_head(g, sd, "descriptors")

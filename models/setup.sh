@@ -40,7 +40,7 @@ mkdir -p "$CACHE"
 CACHE="$(cd "$CACHE" && pwd)"
 
 # Quick path: everything in the manifest present and intact.
-if "${UTIL[@]}" verify "$MANIFEST" "$CACHE" --quiet; then
+if "${UTIL[@]}" verify "$MANIFEST" "$CACHE" --quiet && [[ -e "$CACHE/onnxruntime/libonnxruntime.so" ]]; then
     say "up to date ($CACHE)"
     exit 0
 fi

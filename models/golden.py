@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 
@@ -79,9 +80,17 @@ def write(model: str, outputs: dict[str, np.ndarray], reference: str) -> str:
     os.makedirs(GOLDEN_DIR, exist_ok=True)
     path = os.path.join(GOLDEN_DIR, f"{model}.json")
     with open(path, "w") as f:
-        json.dump(doc, f, indent=1)
-        f.write("\n")
+        f.write(_dumps_compact_samples(doc) + "\n")
     return path
+
+
+def _dumps_compact_samples(doc: dict) -> str:
+    """JSON with one line per sample and per shape, readable in a diff."""
+    text = json.dumps(doc, indent=1)
+    # Collapse every innermost list and every sample object onto one line.
+    text = re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text)
+    text = re.sub(r"\{\s+(\"index\"[^{}]*?)\s+\}", lambda m: "{" + re.sub(r"\s+", " ", m.group(1)) + "}", text)
+    return text
 
 
 def read(model: str) -> dict:

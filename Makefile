@@ -2,7 +2,7 @@
 # Both install what they need first (`make setup`): the ONNX Runtime library and the converted models,
 # cached under .cache/ so that a second run does nothing.
 
-CACHE_DIR ?= $(CURDIR)/.cache
+CACHE_DIR ?= $(if $(SA6D_CACHE_DIR),$(SA6D_CACHE_DIR),$(CURDIR)/.cache)
 export SA6D_CACHE_DIR := $(CACHE_DIR)
 
 .PHONY: setup demo test lint

@@ -66,10 +66,10 @@ def check_entry(entry: dict, cache: str, setup_command: str) -> str | None:
         return None  # the recorded digest is for another platform's wheel; nothing to compare
     size = os.path.getsize(path)
     if size != entry["size"]:
-        return f"{path} has {size} bytes, the manifest says {entry['size']}; delete it and run `{setup_command}`"
+        return f"{path} has {size} bytes, the manifest says {entry['size']}; run `{setup_command}` to rebuild it"
     digest = sha256_of(path)
     if digest != entry["sha256"]:
-        return f"{path} has sha256 {digest}, the manifest says {entry['sha256']}; delete it and run `{setup_command}`"
+        return f"{path} has sha256 {digest}, the manifest says {entry['sha256']}; run `{setup_command}` to rebuild it"
     return None
 
 

@@ -17,6 +17,23 @@ pub struct ManifestEntry {
     pub path: String,
     /// Lower-case hex digest.
     pub sha256: String,
+    /// `os-arch` the digest holds on (e.g. `linux-x86_64` for a native library); `None` when
+    /// it holds everywhere.
+    pub platform: Option<String>,
+}
+
+impl ManifestEntry {
+    /// Whether this entry's digest is comparable on the running platform.
+    pub fn applies_here(&self) -> bool {
+        self.platform
+            .as_deref()
+            .is_none_or(|p| p == current_platform())
+    }
+}
+
+/// The running platform in the manifest's `os-arch` spelling.
+pub fn current_platform() -> String {
+    format!("{}-{}", std::env::consts::OS, std::env::consts::ARCH)
 }
 
 /// What models/manifest.json promises.
@@ -63,8 +80,13 @@ impl ModelManifest {
                 for item in items {
                     let path = item.get("path").and_then(|v| v.as_str());
                     let sha = item.get("sha256").and_then(|v| v.as_str());
+                    let platform = item.get("platform").and_then(|v| v.as_str());
                     match (path, sha) {
-                        (Some(p), Some(s)) => entries.push(entry(p, s)?),
+                        (Some(p), Some(s)) => {
+                            let mut e = entry(p, s)?;
+                            e.platform = platform.map(str::to_string);
+                            entries.push(e);
+                        }
                         _ => return Err(format!("entry without path/sha256: {item}")),
                     }
                 }
@@ -89,9 +111,10 @@ impl ModelManifest {
         })
     }
 
-    /// Hashes every listed file under `cache_dir`; the first missing or altered one is the error.
+    /// Hashes every listed file under `cache_dir` (skipping digests of other platforms); the
+    /// first missing or altered one is the error.
     pub fn verify(&self, cache_dir: &Path) -> Result<()> {
-        for e in &self.entries {
+        for e in self.entries.iter().filter(|e| e.applies_here()) {
             let file = cache_dir.join(&e.path);
             let actual = sha256_file(&file).map_err(|err| {
                 Error::NotReady(format!(
@@ -129,6 +152,7 @@ fn entry(path: &str, sha: &str) -> std::result::Result<ManifestEntry, String> {
     Ok(ManifestEntry {
         path: path.to_string(),
         sha256: sha,
+        platform: None,
     })
 }
 
@@ -179,6 +203,24 @@ mod tests {
     }
 
     #[test]
+    fn reads_the_committed_manifest() {
+        let path = crate::infer::default_manifest_path();
+        if !path.is_file() {
+            eprintln!("skipping: {} not found", path.display());
+            return;
+        }
+        let m = ModelManifest::load(&path).unwrap();
+        assert!(m.lists("xfeat.onnx") && m.lists("efficientnet_lite0.onnx"));
+        assert_eq!(m.setup_command, SETUP_COMMAND);
+        let lib = m
+            .entries
+            .iter()
+            .find(|e| e.path.contains("libonnxruntime"))
+            .unwrap();
+        assert_eq!(lib.platform.as_deref(), Some("linux-x86_64"));
+    }
+
+    #[test]
     fn verify_names_missing_and_altered_files() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("empty.bin"), b"").unwrap();
@@ -193,6 +235,15 @@ mod tests {
             "{err}"
         );
         assert!(err.contains(SETUP_COMMAND), "{err}");
+
+        // A digest for another platform is not compared.
+        let other = format!(
+            r#"{{"files":[{{"path":"empty.bin","sha256":"{EMPTY_SHA}","platform":"plan9-mips"}}]}}"#
+        );
+        ModelManifest::parse(&other)
+            .unwrap()
+            .verify(dir.path())
+            .unwrap();
 
         std::fs::remove_file(dir.path().join("empty.bin")).unwrap();
         let err = m.verify(dir.path()).unwrap_err();

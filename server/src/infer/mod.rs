@@ -28,6 +28,6 @@ pub use config::{
 };
 pub use embed::{embed_input, embeddings_from, Embedding};
 pub use features::{keypoints, xfeat_input, FeatureMap, Keypoint, XfeatInput, HEATMAP_THRESHOLD};
-pub use manifest::{sha256_file, ManifestEntry, ModelManifest};
+pub use manifest::{current_platform, sha256_file, ManifestEntry, ModelManifest};
 pub use ort_backend::{warm_up, OrtBackend};
 pub use service::{Inference, Pending, WarmUp};

@@ -118,14 +118,14 @@ impl ModelManifest {
             let file = cache_dir.join(&e.path);
             let actual = sha256_file(&file).map_err(|err| {
                 Error::NotReady(format!(
-                    "model file {} is missing ({err}); run `{}`",
+                    "set-up file {} is missing ({err}); run `{}`",
                     file.display(),
                     self.setup_command
                 ))
             })?;
             if actual != e.sha256 {
                 return Err(Error::NotReady(format!(
-                    "model file {} is altered (sha256 {actual}, manifest says {}); run `{}`",
+                    "set-up file {} is altered (sha256 {actual}, manifest says {}); run `{}`",
                     file.display(),
                     e.sha256,
                     self.setup_command

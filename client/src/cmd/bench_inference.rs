@@ -24,21 +24,47 @@ pub struct Args {
     spin: bool,
 }
 
-/// Median, 90th percentile and mean of a set of durations, in milliseconds.
+/// Median, 90th percentile and mean wall time, and mean CPU time of the whole process (all
+/// threads), in milliseconds. CPU time hardly depends on other load on the machine; wall time
+/// does.
 struct Summary {
     median_ms: f64,
     p90_ms: f64,
     mean_ms: f64,
+    cpu_ms: Option<f64>,
 }
 
-fn summarise(mut ms: Vec<f64>) -> Summary {
+impl Summary {
+    fn per(&self, n: usize) -> Summary {
+        let n = n as f64;
+        Summary {
+            median_ms: self.median_ms / n,
+            p90_ms: self.p90_ms / n,
+            mean_ms: self.mean_ms / n,
+            cpu_ms: self.cpu_ms.map(|c| c / n),
+        }
+    }
+}
+
+fn summarise(mut ms: Vec<f64>, cpu_ms: Option<f64>) -> Summary {
     ms.sort_by(f64::total_cmp);
     let at = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
     Summary {
         median_ms: at(0.5),
         p90_ms: at(0.9),
         mean_ms: ms.iter().sum::<f64>() / ms.len() as f64,
+        cpu_ms,
     }
+}
+
+/// Time on CPU of every thread of this process so far, in nanoseconds (Linux schedstat).
+fn process_cpu_ns() -> Option<u64> {
+    let mut total = 0u64;
+    for task in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
+        let stat = std::fs::read_to_string(task.path().join("schedstat")).ok()?;
+        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(total)
 }
 
 fn time(
@@ -50,12 +76,16 @@ fn time(
         f()?;
     }
     let mut ms = Vec::with_capacity(iters);
+    let cpu0 = process_cpu_ns();
     for _ in 0..iters {
         let t0 = Instant::now();
         f()?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(summarise(ms))
+    let cpu_ms = cpu0
+        .zip(process_cpu_ns())
+        .map(|(a, b)| b.saturating_sub(a) as f64 / 1e6 / iters as f64);
+    Ok(summarise(ms, cpu_ms))
 }
 
 /// A deterministic textured test image (no files needed).
@@ -100,12 +130,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.warmup
     );
     println!(
-        "{:<34} {:>9} {:>9} {:>9}",
-        "case", "median ms", "p90 ms", "mean ms"
+        "{:<34} {:>9} {:>9} {:>9} {:>9}",
+        "case", "median ms", "p90 ms", "mean ms", "cpu ms"
     );
     let row = |name: &str, s: &Summary| {
+        let cpu = s.cpu_ms.map_or("n/a".to_string(), |c| format!("{c:.2}"));
         println!(
-            "{name:<34} {:>9.2} {:>9.2} {:>9.2}",
+            "{name:<34} {:>9.2} {:>9.2} {:>9.2} {cpu:>9}",
             s.median_ms, s.p90_ms, s.mean_ms
         )
     };
@@ -133,14 +164,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             inference.run_embed(tensor.clone()).map(drop)
         })?;
         row(&format!("efficientnet batch {batch:>2} (per batch)"), &s);
-        let per_crop = Summary {
-            median_ms: s.median_ms / batch as f64,
-            p90_ms: s.p90_ms / batch as f64,
-            mean_ms: s.mean_ms / batch as f64,
-        };
         row(
             &format!("efficientnet batch {batch:>2} (per crop)"),
-            &per_crop,
+            &s.per(batch),
         );
     }
     let crops: Vec<RgbImage> = (0..32).map(|i| test_image(160 + 4 * i, 200)).collect();
@@ -149,5 +175,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     row("embed_crops 32 resized (per call)", &s);
     println!("load average after {}", load_average());
+    println!("(cpu ms: time on CPU of all threads per run; with N threads an idle machine's");
+    println!(" wall time is about cpu / N or more, whatever the load was here)");
     Ok(())
 }

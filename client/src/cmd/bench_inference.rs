@@ -179,3 +179,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(" wall time is about cpu / N or more, whatever the load was here)");
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_takes_median_p90_and_mean() {
+        let s = summarise((1..=11).rev().map(f64::from).collect(), Some(22.0));
+        assert_eq!((s.median_ms, s.p90_ms, s.mean_ms), (6.0, 10.0, 6.0));
+        let per = s.per(2);
+        assert_eq!((per.median_ms, per.cpu_ms), (3.0, Some(11.0)));
+    }
+
+    #[test]
+    fn cpu_time_is_readable_and_grows() {
+        let Some(a) = process_cpu_ns() else { return };
+        let mut x = 0u64;
+        for i in 0..5_000_000u64 {
+            x = x.wrapping_mul(31).wrapping_add(i);
+        }
+        std::hint::black_box(x);
+        assert!(process_cpu_ns().unwrap() > a);
+    }
+}

@@ -48,6 +48,17 @@ pub struct Inference {
     embed_batch: usize,
 }
 
+impl std::fmt::Debug for Inference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Inference")
+            .field("backend", &self.shared.description)
+            .field("ready", &self.is_ready())
+            .field("queue_capacity", &self.shared.capacity)
+            .field("embed_batch", &self.embed_batch)
+            .finish()
+    }
+}
+
 /// A submitted command whose answer has not been collected yet.
 pub struct Pending<T> {
     reply: Receiver<Result<T>>,

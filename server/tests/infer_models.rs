@@ -231,9 +231,7 @@ fn an_altered_or_missing_model_is_refused_by_name() {
         bytes[mid] ^= 0x01;
         std::fs::write(&path, bytes).unwrap();
     });
-    let err = Inference::start(&flipped)
-        .err()
-        .expect("altered model refused");
+    let err = Inference::start(&flipped).expect_err("altered model refused");
     let Error::NotReady(msg) = &err else {
         panic!("expected NotReady, got {err}")
     };
@@ -246,9 +244,7 @@ fn an_altered_or_missing_model_is_refused_by_name() {
     let (_dir, missing) = scratch_cache(&config, |models| {
         std::fs::remove_file(models.join("efficientnet_lite0.onnx")).unwrap();
     });
-    let err = Inference::start(&missing)
-        .err()
-        .expect("missing model refused");
+    let err = Inference::start(&missing).expect_err("missing model refused");
     assert!(
         matches!(&err, Error::NotReady(m) if m.contains("efficientnet_lite0.onnx") && m.contains("missing")),
         "{err}"

@@ -147,7 +147,7 @@ def main(argv: list[str]) -> int:
         return 2
     model = build(load_state_dict(argv[1]))
     digest = save(model, argv[2])
-    print(f"export: wrote {os.path.basename(argv[2])} (sha256 {digest})", file=sys.stderr)
+    print(f"export: wrote {os.path.basename(argv[2]).removesuffix('.partial')} (sha256 {digest})", file=sys.stderr)
     return 0
 
 

@@ -27,7 +27,10 @@ impl KdTree {
         }
         let coords: Vec<[f32; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
         if coords.iter().flatten().any(|c| !c.is_finite()) {
-            return Err(Error::invalid("points", "contains NaN or infinite coordinates"));
+            return Err(Error::invalid(
+                "points",
+                "contains NaN or infinite coordinates",
+            ));
         }
         let tree = ImmutableKdTree::new_from_slice(&coords)
             .map_err(|e| Error::Internal(format!("kd-tree construction: {e:?}")))?;

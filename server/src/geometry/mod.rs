@@ -6,9 +6,13 @@
 pub mod cloud;
 pub mod fgr;
 pub mod fpfh;
+pub mod fusion;
 pub mod icp;
 pub mod kabsch;
 pub mod kdtree;
 pub mod matching;
 pub mod normals;
+pub mod pipeline;
+pub mod ply;
 pub mod ransac;
+pub mod synthetic;

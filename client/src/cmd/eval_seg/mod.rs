@@ -1,0 +1,323 @@
+//! `sa6d eval-seg`: segmentation best-IoU, target identification with and without adaptation
+//! (and with deliberately wrong positives), adaptation cost and segmentation latency, on any BOP
+//! dataset with visible masks.
+
+mod load;
+mod report;
+
+use anyhow::{bail, Context, Result};
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use sa6d::vision::adapt::{self, AdaptConfig, AdaptedState, Reference};
+use sa6d::vision::features::{colour_geometry_features, FeatureGrid};
+use sa6d::vision::identify::identify;
+use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Options of `sa6d eval-seg`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// BOP dataset folder (with `<split>/<scene>/{rgb,depth,mask_visib}` and `scene_*.json`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Split the references come from; when missing (or equal to the test split), references
+    /// come from the first half of each test scene's frames and queries from the second half.
+    #[arg(long, default_value = "ref")]
+    pub ref_split: String,
+    /// Split of the evaluated frames (segmentation) and the queries (identification).
+    #[arg(long, default_value = "test")]
+    pub test_split: String,
+    /// References per object.
+    #[arg(long, default_value_t = 20)]
+    pub refs: usize,
+    /// Share of reference positives replaced by a wrong segment in the robustness run.
+    #[arg(long, default_value_t = 0.2)]
+    pub wrong_positives: f64,
+    /// GT instances below this visible fraction are not scored (segmentation and queries).
+    #[arg(long, default_value_t = 0.3)]
+    pub min_visib: f64,
+    /// Use at most this many test frames (evenly spread); 0 = all.
+    #[arg(long, default_value_t = 0)]
+    pub max_frames: usize,
+    /// Adaptation iteration cap.
+    #[arg(long, default_value_t = 100)]
+    pub max_iterations: u32,
+    /// Seed of reference sampling, wrong positives and the head.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Only measure segmentation.
+    #[arg(long)]
+    pub seg_only: bool,
+    /// Write colour-coded label images here (for looking at the segments).
+    #[arg(long)]
+    pub dump: Option<PathBuf>,
+}
+
+/// What is kept per frame after segmentation.
+pub(crate) struct Processed {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub seg: Segmentation,
+    pub features: FeatureGrid,
+    pub gt: Vec<load::GtInstance>,
+    pub intrinsics: sa6d::math::Intrinsics,
+}
+
+impl Processed {
+    fn visible(&self, k: usize, min_visib: f64) -> bool {
+        let g = &self.gt[k];
+        // Datasets without visib_fract (ycbv-real-dev): every instance with a visible mask.
+        g.visib_fract.is_none_or(|v| v >= min_visib) && g.mask_visib.iter().any(|&m| m)
+    }
+}
+
+fn spread(v: Vec<(u32, u32)>, max: usize) -> Vec<(u32, u32)> {
+    if max == 0 || v.len() <= max {
+        return v;
+    }
+    (0..max).map(|i| v[i * v.len() / max]).collect()
+}
+
+/// Runs the subcommand.
+pub fn run(args: Args) -> Result<()> {
+    if !(0.0..=1.0).contains(&args.wrong_positives) {
+        bail!(
+            "--wrong-positives must be within [0, 1], got {}",
+            args.wrong_positives
+        );
+    }
+    let test_dir = args.dataset.join(&args.test_split);
+    if !test_dir.is_dir() {
+        bail!("test split {} not found", test_dir.display());
+    }
+    let ref_dir = args.dataset.join(&args.ref_split);
+    let single_split = args.ref_split == args.test_split || !ref_dir.is_dir();
+    let segmentor = GeometricSegmentor::default();
+    let mut seg_ms = Vec::new();
+    let mut feat_ms = Vec::new();
+    let mut process = |dir: &PathBuf, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
+        let mut out = Vec::new();
+        for &(scene_id, im_id) in ids {
+            let f = load::load_frame(dir, scene_id, im_id)
+                .with_context(|| format!("frame {scene_id}/{im_id}"))?;
+            let t0 = Instant::now();
+            let features = colour_geometry_features(&f.frame, 8)?;
+            let t1 = Instant::now();
+            let seg = segmentor.segment(&f.frame, None)?;
+            let t2 = Instant::now();
+            feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
+            seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
+            if let Some(d) = &args.dump {
+                report::dump_labels(d, &f, &seg)?;
+            }
+            out.push(Processed {
+                scene_id,
+                im_id,
+                seg,
+                features,
+                gt: f.gt,
+                intrinsics: f.frame.intrinsics,
+            });
+        }
+        Ok(out)
+    };
+    let test_ids = spread(load::list_frames(&test_dir)?, args.max_frames);
+    let test = process(&test_dir, &test_ids)?;
+    let refs_pool_frames = if single_split || args.seg_only {
+        Vec::new()
+    } else {
+        process(&ref_dir, &load::list_frames(&ref_dir)?)?
+    };
+
+    // Segmentation: best IoU of every scored GT instance of the test frames.
+    let mut ious = Vec::new();
+    let mut per_obj: std::collections::BTreeMap<u32, Vec<f64>> = Default::default();
+    for p in &test {
+        for (k, g) in p.gt.iter().enumerate() {
+            if p.visible(k, args.min_visib) {
+                let iou = p.seg.best_iou(&g.mask_visib)?.1;
+                ious.push(iou);
+                per_obj.entry(g.obj_id).or_default().push(iou);
+            }
+        }
+    }
+    let seg_mean = mean(&ious);
+    let share07 = ious.iter().filter(|&&v| v >= 0.7).count() as f64 / ious.len().max(1) as f64;
+    println!(
+        "dataset: {} (test split `{}`, {} frames)",
+        args.dataset.display(),
+        args.test_split,
+        test.len()
+    );
+    if test
+        .iter()
+        .flat_map(|p| &p.gt)
+        .any(|g| g.visib_fract.is_none())
+    {
+        println!("  (no visib_fract in scene_gt_info.json: every instance with a visible mask is scored)");
+    }
+    println!(
+        "segmentation: {} GT instances (visib >= {}), best-IoU mean {:.3}, share >= 0.7: {:.3}",
+        ious.len(),
+        args.min_visib,
+        seg_mean,
+        share07
+    );
+    let per: Vec<String> = per_obj
+        .iter()
+        .map(|(o, v)| format!("{o}:{:.2}", mean(v)))
+        .collect();
+    println!("  best-IoU per object id: {}", per.join(" "));
+    println!(
+        "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features {:.1} ms mean; {} threads{})",
+        mean(&seg_ms),
+        pct(&seg_ms, 0.5),
+        pct(&seg_ms, 0.95),
+        mean(&feat_ms),
+        rayon::current_num_threads(),
+        if cfg!(debug_assertions) { ", debug build" } else { "" }
+    );
+    if args.seg_only {
+        println!("seg_best_iou_mean={seg_mean:.4} ident_adapted=nan ident_frozen=nan ident_wrong_pos=nan");
+        return Ok(());
+    }
+
+    // Identification.
+    let (ref_pool, query_pool): (Vec<&Processed>, Vec<&Processed>) = if single_split {
+        println!(
+            "identification: one split only; references = the first half of each scene's frames (by image id), queries = the second half"
+        );
+        let mut r = Vec::new();
+        let mut q = Vec::new();
+        let mut scenes: Vec<u32> = test.iter().map(|p| p.scene_id).collect();
+        scenes.dedup();
+        for s in scenes {
+            let frames: Vec<&Processed> = test.iter().filter(|p| p.scene_id == s).collect();
+            let half = frames.len() / 2;
+            r.extend(&frames[..half]);
+            q.extend(&frames[half..]);
+        }
+        (r, q)
+    } else {
+        println!(
+            "identification: references from split `{}` ({} frames), queries from `{}`",
+            args.ref_split,
+            refs_pool_frames.len(),
+            args.test_split
+        );
+        (refs_pool_frames.iter().collect(), test.iter().collect())
+    };
+    let ident = report::identification(&args, &ref_pool, &query_pool)?;
+    report::print_identification(&ident);
+    println!(
+        "seg_best_iou_mean={seg_mean:.4} ident_adapted={:.4} ident_frozen={:.4} ident_wrong_pos={:.4}",
+        ident.adapted.rate(),
+        ident.frozen.rate(),
+        ident.wrong.rate()
+    );
+    Ok(())
+}
+
+pub(crate) fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+pub(crate) fn pct(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// References of one object: up to `n` random frames of the pool that show it.
+pub(crate) fn pick_references<'a>(
+    pool: &[&'a Processed],
+    obj_id: u32,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(&'a Processed, usize)> {
+    let mut cands: Vec<(&Processed, usize)> = pool
+        .iter()
+        .flat_map(|p| {
+            p.gt.iter()
+                .enumerate()
+                .filter(|(k, g)| g.obj_id == obj_id && p.visible(*k, 0.1))
+                .map(move |(k, _)| (*p, k))
+        })
+        .collect();
+    cands.shuffle(rng);
+    cands.truncate(n);
+    cands
+}
+
+/// Builds the adaptation references; `wrong` lists reference indices whose positive is replaced
+/// by the nearest other segment to the projected centre (what an occluded centre does).
+pub(crate) fn build_references(
+    chosen: &[(&Processed, usize)],
+    wrong: &[usize],
+) -> Result<Vec<Reference>> {
+    let mut out = Vec::new();
+    for (i, (p, k)) in chosen.iter().enumerate() {
+        let g = &p.gt[*k];
+        let mut r = Reference::from_segmentation(
+            &p.seg,
+            p.features.clone(),
+            &g.camera_from_object,
+            &p.intrinsics,
+            12,
+        )?;
+        if wrong.contains(&i) {
+            let t = g.camera_from_object.translation.vector;
+            let (u, v) = p
+                .intrinsics
+                .project(&sa6d::math::Point3::from(t))
+                .unwrap_or((0.0, 0.0));
+            let other = p
+                .seg
+                .segments
+                .iter()
+                .filter(|s| Some(s.id as usize - 1) != r.positive)
+                .min_by(|a, b| {
+                    let d = |s: &sa6d::vision::segment::SegmentStats| {
+                        (s.centroid_px[0] as f64 - u).powi(2)
+                            + (s.centroid_px[1] as f64 - v).powi(2)
+                    };
+                    d(a).total_cmp(&d(b))
+                });
+            if let Some(o) = other {
+                r.positive = Some(o.id as usize - 1);
+            }
+        }
+        out.push(r);
+    }
+    Ok(out)
+}
+
+/// Outcome of one query under one state: chosen segment's IoU with the target and presence.
+pub(crate) fn query_outcome(
+    state: &AdaptedState,
+    p: &Processed,
+    k: usize,
+) -> Result<(f64, bool, f32)> {
+    let id = identify(state, &p.seg, &p.features, None)?;
+    let iou = match id.segment_id {
+        Some(s) => p.seg.iou_with(s, &p.gt[k].mask_visib)?,
+        None => 0.0,
+    };
+    Ok((iou, id.present, id.conf))
+}
+
+/// Convenience for tests and the report: the adapted and frozen states of one reference set.
+pub(crate) fn states(
+    refs: &[Reference],
+    cfg: &AdaptConfig,
+) -> Result<(AdaptedState, AdaptedState)> {
+    Ok((adapt::adapt(refs, cfg)?, adapt::frozen(refs)?))
+}

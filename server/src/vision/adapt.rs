@@ -1,0 +1,636 @@
+//! Online self-adaptation (SA6D registration step 3): a small head over frozen per-cell features,
+//! adapted per object with InfoNCE so that the reference positives (the segment containing the
+//! reprojected object centre) pull together and away from every other segment.
+//!
+//! Loss, as in the paper: for every ordered pair (i, j) of positives,
+//! `l_ij = −log( exp(s_ij/τ) / Σ_{r' ∈ N ∪ {r_j}} exp(s_ir'/τ) )` with cosine similarity `s` and
+//! τ = 0.07; the reported loss is the sum over pairs divided by their number, so that the stop
+//! threshold (0.01) does not depend on how many references there are. Segment representations
+//! (normalised weighted means of head outputs over the segment's cells) are recomputed each step.
+//! Gradients are written by hand (checked against finite differences in the tests); Adam.
+
+use crate::error::{Error, Result};
+use crate::math::{Intrinsics, Iso3, Point3};
+use crate::vision::features::{segment_cells, FeatureGrid, SegmentCells};
+use crate::vision::segment::Segmentation;
+use nalgebra::{DMatrix, DVector};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr_normal::standard_normal;
+use serde::{Deserialize, Serialize};
+
+mod head;
+mod loss;
+
+pub use head::Head;
+pub use loss::info_nce;
+
+/// Version of the serialised [`AdaptedState`]; bump when its meaning changes.
+pub const STATE_VERSION: u32 = 1;
+
+/// One posed reference frame, prepared for adaptation.
+#[derive(Debug, Clone)]
+pub struct Reference {
+    /// Frozen per-cell features of the frame.
+    pub features: FeatureGrid,
+    /// Cell weights of each segment of the frame.
+    pub segments: Vec<SegmentCells>,
+    /// Index into `segments` of the positive; `None` when the centre fell on no segment.
+    pub positive: Option<usize>,
+}
+
+impl Reference {
+    /// Builds a reference from its segmentation: the positive is the segment containing the
+    /// projection of the object centre (translation of `camera_from_object`), or the nearest
+    /// segment within `radius_px` when the centre lands on a hole.
+    pub fn from_segmentation(
+        seg: &Segmentation,
+        features: FeatureGrid,
+        camera_from_object: &Iso3,
+        intrinsics: &Intrinsics,
+        radius_px: u32,
+    ) -> Result<Self> {
+        let t = camera_from_object.translation.vector;
+        if !t.iter().all(|v| v.is_finite()) {
+            return Err(Error::invalid(
+                "camera_from_object",
+                "translation is not finite",
+            ));
+        }
+        let segments = segment_cells(seg, &features)?;
+        let positive = intrinsics
+            .project(&Point3::from(t))
+            .and_then(|(u, v)| seg.segment_near(u, v, radius_px))
+            .map(|id| id as usize - 1);
+        Ok(Self {
+            features,
+            segments,
+            positive,
+        })
+    }
+}
+
+/// Knobs of the adaptation; defaults follow the paper where it says (τ, stop loss).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AdaptConfig {
+    /// Hidden width of the head.
+    pub hidden: usize,
+    /// Output (representation) width.
+    pub out_dim: usize,
+    /// InfoNCE temperature.
+    pub tau: f32,
+    /// Adam step size.
+    pub learning_rate: f32,
+    /// Iteration cap.
+    pub max_iterations: u32,
+    /// Stop once the mean pair loss falls below this.
+    pub stop_loss: f32,
+    /// Cells kept per segment during adaptation (evenly strided), bounding the cost.
+    pub max_cells_per_segment: usize,
+    /// Re-check positives with the adapted representation, drop outliers and adapt again once.
+    pub reject_outliers: bool,
+    /// A positive is an outlier when its cosine to the others' mean is this far below the median.
+    pub outlier_margin: f32,
+    /// Seed of the head's initial weights.
+    pub seed: u64,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 64,
+            out_dim: 32,
+            tau: 0.07,
+            learning_rate: 0.01,
+            max_iterations: 100,
+            stop_loss: 0.01,
+            max_cells_per_segment: 48,
+            reject_outliers: true,
+            outlier_margin: 0.2,
+            seed: 0,
+        }
+    }
+}
+
+/// How segment representations are computed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Representation {
+    /// No adaptation: standardised frozen features, averaged (the "without adaptation" baseline).
+    Frozen {
+        /// Per-channel mean subtracted before averaging.
+        mean: Vec<f32>,
+        /// Per-channel 1/std.
+        inv_std: Vec<f32>,
+    },
+    /// The adapted head.
+    Head(Head),
+}
+
+/// Figures of one adaptation run, kept with the state for reporting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdaptStats {
+    /// Adam steps taken (both rounds together).
+    pub iterations: u32,
+    /// Loss before the first step.
+    pub initial_loss: f32,
+    /// Loss after the last step.
+    pub final_loss: f32,
+    /// Positives used in the final round.
+    pub positives: usize,
+    /// Negatives used in the final round.
+    pub negatives: usize,
+    /// Reference indices whose positive was dropped as an outlier.
+    pub dropped_references: Vec<usize>,
+    /// Wall time of the whole adaptation, ms.
+    pub elapsed_ms: f64,
+    /// Lowest cosine of a kept positive to the target.
+    pub positive_similarity_min: f32,
+    /// 95th percentile of the negatives' cosine to the target.
+    pub negative_similarity_p95: f32,
+}
+
+/// Everything the query stage needs to find the object again; plain data, serialisable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdaptedState {
+    /// [`STATE_VERSION`] at creation.
+    pub version: u32,
+    /// Channels of the frozen features this state expects.
+    pub feature_dim: usize,
+    /// Frozen or adapted representation.
+    pub representation: Representation,
+    /// r*: the normalised mean of the positive representations.
+    pub target: Vec<f32>,
+    /// Cosine to `target` below which the object is reported as not present.
+    pub present_threshold: f32,
+    /// Statistics of the run.
+    pub stats: AdaptStats,
+}
+
+/// Private normal sampler (Box–Muller), so no extra crate is needed.
+mod rand_distr_normal {
+    use rand::Rng;
+    /// One N(0, 1) sample.
+    pub fn standard_normal(rng: &mut impl Rng) -> f32 {
+        let u1: f64 = rng.gen_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.gen();
+        ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+    }
+}
+
+/// The cells of every segment of every reference as one batch: a column per kept cell.
+struct Batch {
+    /// Raw features, `dim × cells`.
+    x: DMatrix<f32>,
+    /// Per kept cell: weight within its segment (renormalised).
+    weight: Vec<f32>,
+    /// Per segment: `(reference, segment index, first column, end column)`.
+    segments: Vec<(usize, usize, usize, usize)>,
+}
+
+fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
+    let dim = refs[0].features.dim;
+    let mut cols: Vec<f32> = Vec::new();
+    let mut weight = Vec::new();
+    let mut segments = Vec::new();
+    for (r, re) in refs.iter().enumerate() {
+        for (s, sc) in re.segments.iter().enumerate() {
+            if sc.cells.is_empty() {
+                continue;
+            }
+            let start = weight.len();
+            let stride = sc.cells.len().div_ceil(max_cells.max(1));
+            let kept: Vec<(u32, f32)> = sc.cells.iter().step_by(stride).copied().collect();
+            let total: f32 = kept.iter().map(|c| c.1).sum();
+            for (cell, w) in kept {
+                cols.extend_from_slice(re.features.descriptor(cell as usize));
+                weight.push(w / total.max(1e-12));
+            }
+            segments.push((r, s, start, weight.len()));
+        }
+    }
+    let n = weight.len();
+    Batch {
+        x: DMatrix::from_vec(dim, n, cols),
+        weight,
+        segments,
+    }
+}
+
+fn standardisation(x: &DMatrix<f32>) -> (Vec<f32>, Vec<f32>) {
+    let n = x.ncols().max(1) as f64;
+    let mut mean = vec![0f32; x.nrows()];
+    let mut inv_std = vec![1f32; x.nrows()];
+    for k in 0..x.nrows() {
+        let row = x.row(k);
+        let m = row.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let var = row.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / n;
+        mean[k] = m as f32;
+        inv_std[k] = 1.0 / (var.sqrt() as f32).max(1e-3);
+    }
+    (mean, inv_std)
+}
+
+fn standardise(x: &mut DMatrix<f32>, mean: &[f32], inv_std: &[f32]) {
+    for mut col in x.column_iter_mut() {
+        for k in 0..col.len() {
+            col[k] = (col[k] - mean[k]) * inv_std[k];
+        }
+    }
+}
+
+/// Weighted per-segment means of `y` (`out × cells`) → `out × segments`.
+fn segment_means(y: &DMatrix<f32>, batch: &Batch) -> DMatrix<f32> {
+    let mut m = DMatrix::zeros(y.nrows(), batch.segments.len());
+    for (s, &(_, _, a, b)) in batch.segments.iter().enumerate() {
+        let mut col = m.column_mut(s);
+        for c in a..b {
+            col.axpy(batch.weight[c], &y.column(c), 1.0);
+        }
+    }
+    m
+}
+
+fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
+    let mut r = m.clone();
+    let mut norms = Vec::with_capacity(m.ncols());
+    for mut col in r.column_iter_mut() {
+        let n = col.norm().max(1e-12);
+        col /= n;
+        norms.push(n);
+    }
+    (r, norms)
+}
+
+/// Positive and negative segment indices (into `batch.segments`), skipping dropped references.
+fn split(refs: &[Reference], batch: &Batch, dropped: &[usize]) -> (Vec<usize>, Vec<usize>) {
+    let (mut pos, mut neg) = (Vec::new(), Vec::new());
+    for (k, &(r, s, _, _)) in batch.segments.iter().enumerate() {
+        if refs[r].positive.is_none() {
+            continue; // the object is somewhere in this frame, unknown where: not a clean negative
+        }
+        if refs[r].positive == Some(s) {
+            if !dropped.contains(&r) {
+                pos.push(k);
+            }
+        } else {
+            neg.push(k);
+        }
+    }
+    (pos, neg)
+}
+
+fn check_refs(refs: &[Reference]) -> Result<usize> {
+    let Some(first) = refs.first() else {
+        return Err(Error::invalid(
+            "references",
+            "at least one reference is needed",
+        ));
+    };
+    let dim = first.features.dim;
+    for (i, r) in refs.iter().enumerate() {
+        if r.features.dim != dim {
+            return Err(Error::invalid(
+                format!("references[{i}].features"),
+                format!(
+                    "has {} channels, the first reference has {dim}",
+                    r.features.dim
+                ),
+            ));
+        }
+        if let Some(p) = r.positive {
+            if p >= r.segments.len() {
+                return Err(Error::invalid(
+                    format!("references[{i}].positive"),
+                    format!("index {p} but the frame has {} segments", r.segments.len()),
+                ));
+            }
+        }
+    }
+    if refs.iter().all(|r| r.positive.is_none()) {
+        return Err(Error::FailedPrecondition(
+            "no reference has a positive segment (object centre projects onto no segment)".into(),
+        ));
+    }
+    Ok(dim)
+}
+
+fn mean_direction(r: &DMatrix<f32>, cols: &[usize]) -> Vec<f32> {
+    let mut t = DVector::<f32>::zeros(r.nrows());
+    for &c in cols {
+        t += r.column(c);
+    }
+    let n = t.norm().max(1e-12);
+    (t / n).iter().copied().collect()
+}
+
+fn percentile(mut v: Vec<f32>, q: f32) -> f32 {
+    if v.is_empty() {
+        return -1.0;
+    }
+    v.sort_by(f32::total_cmp);
+    let k = ((v.len() - 1) as f32 * q).round() as usize;
+    v[k]
+}
+
+/// Threshold between what the references say a present object and an absent one look like:
+/// a quarter of the way from the negatives' 95th percentile to the weakest positive, leaning
+/// towards "present" because queries come from other viewpoints than the references.
+fn threshold_from(pos_sims: &[f32], neg_sims: &[f32]) -> (f32, f32, f32) {
+    let lo = percentile(neg_sims.to_vec(), 0.95);
+    let hi = pos_sims.iter().copied().fold(f32::INFINITY, f32::min);
+    let thr = if hi > lo {
+        lo + 0.25 * (hi - lo)
+    } else {
+        hi - 0.05
+    };
+    (thr, hi, lo)
+}
+
+fn finish(
+    representation: Representation,
+    r: &DMatrix<f32>,
+    pos: &[usize],
+    neg: &[usize],
+    dim: usize,
+    mut stats: AdaptStats,
+) -> AdaptedState {
+    let target = mean_direction(r, pos);
+    let t = DVector::from_vec(target.clone());
+    let sims = |cols: &[usize]| {
+        cols.iter()
+            .map(|&c| r.column(c).dot(&t))
+            .collect::<Vec<_>>()
+    };
+    let (thr, hi, lo) = threshold_from(&sims(pos), &sims(neg));
+    stats.positives = pos.len();
+    stats.negatives = neg.len();
+    stats.positive_similarity_min = hi;
+    stats.negative_similarity_p95 = lo;
+    AdaptedState {
+        version: STATE_VERSION,
+        feature_dim: dim,
+        representation,
+        target,
+        present_threshold: thr,
+        stats,
+    }
+}
+
+/// The "without adaptation" state: r* = normalised mean of the standardised frozen features of
+/// the positives.
+pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
+    let started = std::time::Instant::now();
+    let dim = check_refs(refs)?;
+    let mut batch = build_batch(refs, usize::MAX);
+    let (mean, inv_std) = standardisation(&batch.x);
+    standardise(&mut batch.x, &mean, &inv_std);
+    let (r, _) = normalise_columns(&segment_means(&batch.x, &batch));
+    let (pos, neg) = split(refs, &batch, &[]);
+    let stats = AdaptStats {
+        iterations: 0,
+        initial_loss: f32::NAN,
+        final_loss: f32::NAN,
+        positives: 0,
+        negatives: 0,
+        dropped_references: vec![],
+        elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+        positive_similarity_min: 0.0,
+        negative_similarity_p95: 0.0,
+    };
+    let mut state = finish(
+        Representation::Frozen { mean, inv_std },
+        &r,
+        &pos,
+        &neg,
+        dim,
+        stats,
+    );
+    // NaN does not survive JSON; the frozen state has no loss.
+    state.stats.initial_loss = 0.0;
+    state.stats.final_loss = 0.0;
+    Ok(state)
+}
+
+/// Adapts a fresh head (seeded) to the references; see the module docs.
+pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
+    let started = std::time::Instant::now();
+    let dim = check_refs(refs)?;
+    if cfg.hidden == 0 || cfg.out_dim == 0 {
+        return Err(Error::invalid("adapt.hidden/out_dim", "must be > 0"));
+    }
+    if !(cfg.tau > 0.0 && cfg.tau.is_finite()) {
+        return Err(Error::invalid("adapt.tau", "must be finite and > 0"));
+    }
+    if !(cfg.learning_rate > 0.0 && cfg.learning_rate.is_finite()) {
+        return Err(Error::invalid(
+            "adapt.learning_rate",
+            "must be finite and > 0",
+        ));
+    }
+    let mut batch = build_batch(refs, cfg.max_cells_per_segment);
+    let (mean, inv_std) = standardisation(&batch.x);
+    standardise(&mut batch.x, &mean, &inv_std);
+
+    let mut dropped: Vec<usize> = Vec::new();
+    let mut total_iters = 0;
+    let mut initial_loss = f32::NAN;
+    loop {
+        let (pos, neg) = split(refs, &batch, &dropped);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut head = Head::init(
+            dim,
+            cfg.hidden,
+            cfg.out_dim,
+            mean.clone(),
+            inv_std.clone(),
+            &mut || standard_normal(&mut rng),
+        );
+        let mut adam = head::Adam::new(&head, cfg.learning_rate);
+        let mut loss_now = f32::NAN;
+        for it in 0..=cfg.max_iterations {
+            let fw = head.forward_standardised(&batch.x);
+            let m = segment_means(&fw.y, &batch);
+            let (r, norms) = normalise_columns(&m);
+            let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
+            if initial_loss.is_nan() {
+                initial_loss = loss;
+            }
+            loss_now = loss;
+            tracing::trace!(it, loss, "adaptation step");
+            if loss < cfg.stop_loss || it == cfg.max_iterations {
+                break;
+            }
+            let grads = head.backward(&batch.x, &fw, &d_m_from_d_r(&r, &norms, &d_r), &|c| {
+                let s = batch.segments.partition_point(|seg| seg.3 <= c);
+                (s, batch.weight[c])
+            });
+            adam.step(&mut head, &grads);
+            total_iters += 1;
+        }
+        let fw = head.forward_standardised(&batch.x);
+        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch));
+        if cfg.reject_outliers && dropped.is_empty() && pos.len() >= 4 {
+            let outliers = find_outliers(&r, &pos, cfg.outlier_margin);
+            if !outliers.is_empty() && pos.len() - outliers.len() >= 2 {
+                dropped = outliers.iter().map(|&k| batch.segments[k].0).collect();
+                tracing::debug!(?dropped, "re-adapting without outlier positives");
+                continue;
+            }
+        }
+        let stats = AdaptStats {
+            iterations: total_iters,
+            initial_loss,
+            final_loss: loss_now,
+            positives: 0,
+            negatives: 0,
+            dropped_references: dropped.clone(),
+            elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+            positive_similarity_min: 0.0,
+            negative_similarity_p95: 0.0,
+        };
+        tracing::debug!(iterations = total_iters, loss = loss_now, "adapted head");
+        return Ok(finish(
+            Representation::Head(head),
+            &r,
+            &pos,
+            &neg,
+            dim,
+            stats,
+        ));
+    }
+}
+
+/// Back through the column normalisation: dm = (I − r rᵀ) dr / |m|.
+fn d_m_from_d_r(r: &DMatrix<f32>, norms: &[f32], d_r: &DMatrix<f32>) -> DMatrix<f32> {
+    let mut d_m = d_r.clone();
+    for (s, mut col) in d_m.column_iter_mut().enumerate() {
+        let rc = r.column(s);
+        let dot = rc.dot(&col);
+        col.axpy(-dot, &rc, 1.0);
+        col /= norms[s];
+    }
+    d_m
+}
+
+/// Positives whose cosine to the normalised mean of the other positives is more than `margin`
+/// below the median of those cosines.
+fn find_outliers(r: &DMatrix<f32>, pos: &[usize], margin: f32) -> Vec<usize> {
+    let mut sum = DVector::<f32>::zeros(r.nrows());
+    for &p in pos {
+        sum += r.column(p);
+    }
+    let cos: Vec<f32> = pos
+        .iter()
+        .map(|&p| {
+            let others = &sum - r.column(p);
+            r.column(p).dot(&others) / others.norm().max(1e-12)
+        })
+        .collect();
+    let med = percentile(cos.clone(), 0.5);
+    pos.iter()
+        .zip(&cos)
+        .filter(|(_, &c)| c < med - margin)
+        .map(|(&p, _)| p)
+        .collect()
+}
+
+impl AdaptedState {
+    /// Normalised representations of the given segments of one frame.
+    pub fn represent(
+        &self,
+        grid: &FeatureGrid,
+        segments: &[SegmentCells],
+    ) -> Result<Vec<Vec<f32>>> {
+        if grid.dim != self.feature_dim {
+            return Err(Error::invalid(
+                "features",
+                format!(
+                    "have {} channels, the adapted state expects {}",
+                    grid.dim, self.feature_dim
+                ),
+            ));
+        }
+        if self.version != STATE_VERSION {
+            return Err(Error::FailedPrecondition(format!(
+                "adapted state version {} is not the supported {STATE_VERSION}",
+                self.version
+            )));
+        }
+        // Only the cells some segment covers go through the head.
+        let mut used = vec![u32::MAX; grid.cells()];
+        let mut order = Vec::new();
+        for s in segments {
+            for &(c, _) in &s.cells {
+                if used[c as usize] == u32::MAX {
+                    used[c as usize] = order.len() as u32;
+                    order.push(c);
+                }
+            }
+        }
+        let mut x = DMatrix::zeros(grid.dim, order.len());
+        for (k, &c) in order.iter().enumerate() {
+            x.column_mut(k).copy_from_slice(grid.descriptor(c as usize));
+        }
+        let y = match &self.representation {
+            Representation::Frozen { mean, inv_std } => {
+                standardise(&mut x, mean, inv_std);
+                x
+            }
+            Representation::Head(h) => h.forward(&x),
+        };
+        Ok(segments
+            .iter()
+            .map(|s| {
+                let mut m = DVector::<f32>::zeros(y.nrows());
+                for &(c, w) in &s.cells {
+                    m.axpy(w, &y.column(used[c as usize] as usize), 1.0);
+                }
+                let n = m.norm().max(1e-12);
+                (m / n).iter().copied().collect()
+            })
+            .collect())
+    }
+
+    /// JSON text of the state (for persistence by object sessions).
+    pub fn to_json(&self) -> Result<String> {
+        serde_json::to_string(self).map_err(|e| Error::Internal(format!("serialise state: {e}")))
+    }
+
+    /// Parses a state, rejecting other versions and inconsistent sizes.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let s: AdaptedState = serde_json::from_str(text)
+            .map_err(|e| Error::invalid("adapted_state", format!("not a valid state: {e}")))?;
+        if s.version != STATE_VERSION {
+            return Err(Error::invalid(
+                "adapted_state.version",
+                format!("{} is not the supported {STATE_VERSION}", s.version),
+            ));
+        }
+        let out = match &s.representation {
+            Representation::Frozen { mean, inv_std } => {
+                if mean.len() != s.feature_dim || inv_std.len() != s.feature_dim {
+                    return Err(Error::invalid(
+                        "adapted_state",
+                        "standardisation size mismatch",
+                    ));
+                }
+                s.feature_dim
+            }
+            Representation::Head(h) => {
+                h.validate(s.feature_dim)?;
+                h.d_out
+            }
+        };
+        if s.target.len() != out {
+            return Err(Error::invalid(
+                "adapted_state.target",
+                format!("has {} values, expected {out}", s.target.len()),
+            ));
+        }
+        Ok(s)
+    }
+}
+
+#[cfg(test)]
+mod tests;

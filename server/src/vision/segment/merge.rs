@@ -1,0 +1,198 @@
+//! After growing: small and flying segments merged into a depth-compatible neighbour or dropped,
+//! crease and hole pixels given to a neighbouring segment, labels upsampled to full resolution.
+
+use super::grow::{HalfRes, Role, UnionFind};
+use super::SegmentorConfig;
+use crate::frame::RgbdFrame;
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// Renumbers labels densely `1..=n` (0 stays 0); returns n.
+fn compact(labels: &mut [u32]) -> usize {
+    let mut map: HashMap<u32, u32> = HashMap::new();
+    for l in labels.iter_mut() {
+        if *l != 0 {
+            let next = map.len() as u32 + 1;
+            *l = *map.entry(*l).or_insert(next);
+        }
+    }
+    map.len()
+}
+
+/// Merges segments below `min_segment_px` into the neighbour they share the longest
+/// depth-continuous border with; drops those that stay small. Labels end dense `1..=n`.
+pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorConfig) {
+    let (w, h) = (half.w, half.h);
+    let n = compact(labels);
+    if n == 0 {
+        return;
+    }
+    let mut size = vec![0u32; n + 1];
+    for &l in labels.iter() {
+        size[l as usize] += 1;
+    }
+    let mut adjacency: Vec<HashMap<u32, u32>> = vec![HashMap::new(); n + 1];
+    let near = |i: usize, j: usize| {
+        let (a, b) = (half.z[i], half.z[j]);
+        (a - b).abs() < 2.0 * cfg.depth_step_rel * a.min(b)
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
+                .into_iter()
+                .flatten()
+            {
+                let (a, b) = (labels[i], labels[j]);
+                if a != 0 && b != 0 && a != b && near(i, j) {
+                    *adjacency[a as usize].entry(b).or_insert(0) += 1;
+                    *adjacency[b as usize].entry(a).or_insert(0) += 1;
+                }
+            }
+        }
+    }
+    let min_half = (cfg.min_segment_px / 4).max(1);
+    let mut order: Vec<u32> = (1..=n as u32)
+        .filter(|&s| size[s as usize] < min_half)
+        .collect();
+    order.sort_by_key(|&s| (size[s as usize], s));
+    let mut uf = UnionFind::new(n + 1);
+    let mut comp_size = size.clone();
+    for s in order {
+        let root = uf.find(s);
+        if comp_size[root as usize] >= min_half {
+            continue;
+        }
+        let mut nbs: Vec<(u32, u32)> = adjacency[s as usize]
+            .iter()
+            .map(|(&b, &c)| (b, c))
+            .collect();
+        nbs.sort_by_key(|&(b, c)| (std::cmp::Reverse(c), b));
+        if let Some(&(b, _)) = nbs.iter().find(|&&(b, _)| uf.find(b) != root) {
+            let rb = uf.find(b);
+            let total = comp_size[root as usize] + comp_size[rb as usize];
+            let r = uf.union(root, rb);
+            comp_size[r as usize] = total;
+        }
+    }
+    for l in labels.iter_mut() {
+        if *l != 0 {
+            let r = uf.find(*l);
+            *l = if comp_size[r as usize] >= min_half {
+                r
+            } else {
+                0
+            };
+        }
+    }
+    compact(labels);
+}
+
+/// Gives crease pixels to the depth-closest neighbouring segment and hole pixels to the
+/// colour-closest one, a few rings deep.
+pub(super) fn fill_holes(
+    half: &HalfRes,
+    labels: &mut Vec<u32>,
+    role: &[Role],
+    cfg: &SegmentorConfig,
+) {
+    let (w, h) = (half.w, half.h);
+    let de = |a: [f32; 3], b: [f32; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    for _ in 0..6 {
+        let prev = labels.clone();
+        let mut changed = 0usize;
+        labels.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for x in 0..w {
+                let i = y * w + x;
+                if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
+                    continue;
+                }
+                let mut best: Option<(f32, u32)> = None;
+                let cand = [
+                    (x > 0).then(|| i - 1),
+                    (x + 1 < w).then(|| i + 1),
+                    (y > 0).then(|| i - w),
+                    (y + 1 < h).then(|| i + w),
+                ];
+                for j in cand.into_iter().flatten() {
+                    if prev[j] == 0 {
+                        continue;
+                    }
+                    let cost = if role[i] == Role::Crease {
+                        let (zi, zj) = (half.z[i], half.z[j]);
+                        if zj <= 0.0 || (zi - zj).abs() > 2.0 * cfg.depth_step_rel * zi {
+                            continue;
+                        }
+                        (zi - zj).abs()
+                    } else {
+                        let d = de(half.lab[i], half.lab[j]);
+                        if d > 25.0 {
+                            continue;
+                        }
+                        d
+                    };
+                    if best.is_none_or(|(c, _)| cost < c) {
+                        best = Some((cost, prev[j]));
+                    }
+                }
+                if let Some((_, l)) = best {
+                    row[x] = l;
+                }
+            }
+        });
+        for (a, b) in labels.iter().zip(&prev) {
+            changed += (a != b) as usize;
+        }
+        if changed == 0 {
+            break;
+        }
+    }
+}
+
+/// Full-resolution labels: each pixel takes, among the four nearest half-resolution pixels, the
+/// label of the one whose depth is closest to its own (nearest one where its depth is missing).
+pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -> Vec<u32> {
+    let (fw, fh) = (half.full_w, half.full_h);
+    let (w, h) = (half.w, half.h);
+    let depth = &frame.depth_mm.data;
+    let mut out = vec![0u32; fw * fh];
+    out.par_chunks_mut(fw).enumerate().for_each(|(v, row)| {
+        let hy = v / 2;
+        let oy = if v % 2 == 0 {
+            hy.checked_sub(1)
+        } else {
+            (hy + 1 < h).then_some(hy + 1)
+        };
+        for (u, slot) in row.iter_mut().enumerate() {
+            let hx = u / 2;
+            let i0 = hy * w + hx;
+            let z = depth[v * fw + u];
+            if z <= 0.0 {
+                *slot = labels_half[i0];
+                continue;
+            }
+            let ox = if u % 2 == 0 {
+                hx.checked_sub(1)
+            } else {
+                (hx + 1 < w).then_some(hx + 1)
+            };
+            let mut best = (f32::INFINITY, labels_half[i0]);
+            for yy in [Some(hy), oy].into_iter().flatten() {
+                for xx in [Some(hx), ox].into_iter().flatten() {
+                    let j = yy * w + xx;
+                    let zj = half.z[j];
+                    if zj > 0.0 {
+                        let d = (zj - z).abs();
+                        if d < best.0 {
+                            best = (d, labels_half[j]);
+                        }
+                    }
+                }
+            }
+            *slot = best.1;
+        }
+    });
+    out
+}

@@ -87,10 +87,14 @@ pub struct AdaptConfig {
     pub stop_loss: f32,
     /// Cells kept per segment during adaptation (evenly strided), bounding the cost.
     pub max_cells_per_segment: usize,
-    /// Re-check positives with the adapted representation, drop outliers and adapt again once.
+    /// Check positives (frozen features before, the adapted head after) and set aside those
+    /// another segment of their frame contradicts; adapt again once without them.
     pub reject_outliers: bool,
-    /// A positive is an outlier when its cosine to the others' mean is this far below the median.
+    /// A positive is also an outlier when its cosine to the others' mean is this far below the
+    /// median.
     pub outlier_margin: f32,
+    /// Iteration whose representations the adapted check uses (before memorisation).
+    pub check_iteration: u32,
     /// Seed of the head's initial weights.
     pub seed: u64,
 }
@@ -107,6 +111,7 @@ impl Default for AdaptConfig {
             max_cells_per_segment: 48,
             reject_outliers: true,
             outlier_margin: 0.2,
+            check_iteration: 5,
             seed: 0,
         }
     }
@@ -144,10 +149,10 @@ pub struct AdaptStats {
     pub dropped_references: Vec<usize>,
     /// Wall time of the whole adaptation, ms.
     pub elapsed_ms: f64,
-    /// Lowest cosine of a kept positive to the target.
-    pub positive_similarity_min: f32,
-    /// 95th percentile of the negatives' cosine to the target.
-    pub negative_similarity_p95: f32,
+    /// 10th percentile of the kept positives' cosine to the target.
+    pub positive_similarity_p10: f32,
+    /// 99th percentile of the negatives' cosine to the target.
+    pub negative_similarity_p99: f32,
 }
 
 /// Everything the query stage needs to find the object again; plain data, serialisable.
@@ -251,11 +256,13 @@ fn segment_means(y: &DMatrix<f32>, batch: &Batch) -> DMatrix<f32> {
     m
 }
 
+/// Columns divided by `sqrt(|m|² + ε²)` (ε = 1e-3): unit length in practice, but a segment whose
+/// head outputs average to zero gets a bounded gradient instead of an infinite one.
 fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
     let mut r = m.clone();
     let mut norms = Vec::with_capacity(m.ncols());
     for mut col in r.column_iter_mut() {
-        let n = col.norm().max(1e-12);
+        let n = (col.norm_squared() + 1e-6).sqrt();
         col /= n;
         norms.push(n);
     }
@@ -266,13 +273,12 @@ fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
 fn split(refs: &[Reference], batch: &Batch, dropped: &[usize]) -> (Vec<usize>, Vec<usize>) {
     let (mut pos, mut neg) = (Vec::new(), Vec::new());
     for (k, &(r, s, _, _)) in batch.segments.iter().enumerate() {
-        if refs[r].positive.is_none() {
-            continue; // the object is somewhere in this frame, unknown where: not a clean negative
+        if refs[r].positive.is_none() || dropped.contains(&r) {
+            // The object is somewhere in this frame, unknown where: not a clean negative either.
+            continue;
         }
         if refs[r].positive == Some(s) {
-            if !dropped.contains(&r) {
-                pos.push(k);
-            }
+            pos.push(k);
         } else {
             neg.push(k);
         }
@@ -365,8 +371,8 @@ fn finish(
     let (thr, hi, lo) = threshold_from(&sims(pos), &sims(neg));
     stats.positives = pos.len();
     stats.negatives = neg.len();
-    stats.positive_similarity_min = hi;
-    stats.negative_similarity_p95 = lo;
+    stats.positive_similarity_p10 = hi;
+    stats.negative_similarity_p99 = lo;
     AdaptedState {
         version: STATE_VERSION,
         feature_dim: dim,
@@ -395,8 +401,8 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
         negatives: 0,
         dropped_references: vec![],
         elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
-        positive_similarity_min: 0.0,
-        negative_similarity_p95: 0.0,
+        positive_similarity_p10: 0.0,
+        negative_similarity_p99: 0.0,
     };
     let mut state = finish(
         Representation::Frozen { mean, inv_std },
@@ -432,10 +438,24 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
 
+    // Positives that the frozen features already contradict (another segment of the same frame
+    // matches the other references' consensus better) are set aside before adapting.
     let mut dropped: Vec<usize> = Vec::new();
+    if cfg.reject_outliers {
+        let (r0, _) = normalise_columns(&segment_means(&batch.x, &batch));
+        let (pos0, _) = split(refs, &batch, &[]);
+        if pos0.len() >= 3 {
+            dropped = suspects(&r0, &batch, &pos0, cfg.outlier_margin);
+        }
+        // Frozen features that contradict many positives say more about the features than about
+        // the positives: trust the check only when it agrees with most of them.
+        if pos0.len() - dropped.len() < 2 || dropped.len() as f32 > 0.3 * pos0.len() as f32 {
+            dropped.clear();
+        }
+    }
     let mut total_iters = 0;
     let mut initial_loss = f32::NAN;
-    loop {
+    for round in 0..2 {
         let (pos, neg) = split(refs, &batch, &dropped);
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let mut head = Head::init(
@@ -448,10 +468,14 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
         );
         let mut adam = head::Adam::new(&head, cfg.learning_rate);
         let mut loss_now = f32::NAN;
+        let mut early: Option<DMatrix<f32>> = None;
         for it in 0..=cfg.max_iterations {
             let fw = head.forward_standardised(&batch.x);
             let m = segment_means(&fw.y, &batch);
             let (r, norms) = normalise_columns(&m);
+            if it == cfg.check_iteration {
+                early = Some(r.clone());
+            }
             let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
             if initial_loss.is_nan() {
                 initial_loss = loss;
@@ -461,7 +485,8 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             if loss < cfg.stop_loss || it == cfg.max_iterations {
                 break;
             }
-            let grads = head.backward(&batch.x, &fw, &d_m_from_d_r(&r, &norms, &d_r), &|c| {
+            let d_m = d_m_from_d_r(&r, &norms, &d_r);
+            let grads = head.backward(&batch.x, &fw, &d_m, &|c| {
                 let s = batch.segments.partition_point(|seg| seg.3 <= c);
                 (s, batch.weight[c])
             });
@@ -470,11 +495,18 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
         }
         let fw = head.forward_standardised(&batch.x);
         let (r, _) = normalise_columns(&segment_means(&fw.y, &batch));
-        if cfg.reject_outliers && dropped.is_empty() && pos.len() >= 4 {
-            let outliers = find_outliers(&r, &pos, cfg.outlier_margin);
-            if !outliers.is_empty() && pos.len() - outliers.len() >= 2 {
-                dropped = outliers.iter().map(|&k| batch.segments[k].0).collect();
-                tracing::debug!(?dropped, "re-adapting without outlier positives");
+        if cfg.reject_outliers && round == 0 && pos.len() >= 3 {
+            // Checked on the early representation: a head learns what the positives share before
+            // it memorises the odd ones out.
+            let more = suspects(
+                early.as_ref().unwrap_or(&r),
+                &batch,
+                &pos,
+                cfg.outlier_margin,
+            );
+            if !more.is_empty() && more.len() as f32 <= 0.3 * pos.len() as f32 {
+                tracing::debug!(?more, "re-adapting without outlier positives");
+                dropped.extend(more);
                 continue;
             }
         }
@@ -484,10 +516,14 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             final_loss: loss_now,
             positives: 0,
             negatives: 0,
-            dropped_references: dropped.clone(),
+            dropped_references: {
+                let mut d = dropped.clone();
+                d.sort_unstable();
+                d
+            },
             elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
-            positive_similarity_min: 0.0,
-            negative_similarity_p95: 0.0,
+            positive_similarity_p10: 0.0,
+            negative_similarity_p99: 0.0,
         };
         tracing::debug!(iterations = total_iters, loss = loss_now, "adapted head");
         return Ok(finish(
@@ -499,6 +535,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             stats,
         ));
     }
+    unreachable!("the second round always returns")
 }
 
 /// Back through the column normalisation: dm = (I − r rᵀ) dr / |m|.
@@ -513,25 +550,49 @@ fn d_m_from_d_r(r: &DMatrix<f32>, norms: &[f32], d_r: &DMatrix<f32>) -> DMatrix<
     d_m
 }
 
-/// Positives whose cosine to the normalised mean of the other positives is more than `margin`
-/// below the median of those cosines.
-fn find_outliers(r: &DMatrix<f32>, pos: &[usize], margin: f32) -> Vec<usize> {
+/// References (indices) whose positive looks wrong under representations `r`: with t the
+/// normalised mean of the *other* positives, another segment of the same frame scores higher
+/// against t, or the positive's score is `margin` below the median positive score.
+fn suspects(r: &DMatrix<f32>, batch: &Batch, pos: &[usize], margin: f32) -> Vec<usize> {
+    // Centred first: early in training all segments share one dominant direction.
+    let mut centre = DVector::<f32>::zeros(r.nrows());
+    for c in r.column_iter() {
+        centre += c;
+    }
+    centre /= r.ncols().max(1) as f32;
+    let mut rc = r.clone();
+    for mut c in rc.column_iter_mut() {
+        c -= &centre;
+        let n = c.norm().max(1e-12);
+        c /= n;
+    }
+    let r = &rc;
     let mut sum = DVector::<f32>::zeros(r.nrows());
     for &p in pos {
         sum += r.column(p);
     }
-    let cos: Vec<f32> = pos
+    let scored: Vec<(usize, f32, f32)> = pos
         .iter()
         .map(|&p| {
             let others = &sum - r.column(p);
-            r.column(p).dot(&others) / others.norm().max(1e-12)
+            let t = &others / others.norm().max(1e-12);
+            let own = r.column(p).dot(&t);
+            let frame = batch.segments[p].0;
+            let rival = batch
+                .segments
+                .iter()
+                .enumerate()
+                .filter(|(k, s)| s.0 == frame && *k != p)
+                .map(|(k, _)| r.column(k).dot(&t))
+                .fold(f32::NEG_INFINITY, f32::max);
+            (frame, own, rival)
         })
         .collect();
-    let med = percentile(cos.clone(), 0.5);
-    pos.iter()
-        .zip(&cos)
-        .filter(|(_, &c)| c < med - margin)
-        .map(|(&p, _)| p)
+    let med = percentile(scored.iter().map(|s| s.1).collect(), 0.5);
+    scored
+        .iter()
+        .filter(|(_, own, rival)| rival > own || *own < med - margin)
+        .map(|(frame, _, _)| *frame)
         .collect()
 }
 

@@ -43,7 +43,8 @@ pub(crate) struct Grads {
 }
 
 impl Head {
-    /// He-initialised weights from `normal` (a seeded N(0,1) sampler), zero biases.
+    /// He-initialised weights from `normal` (a seeded N(0,1) sampler); small positive hidden
+    /// biases so few units start dead, zero output biases.
     pub(crate) fn init(
         d_in: usize,
         hidden: usize,
@@ -61,7 +62,7 @@ impl Head {
             mean,
             inv_std,
             w1: (0..hidden * d_in).map(|_| normal() * s1).collect(),
-            b1: vec![0.0; hidden],
+            b1: vec![0.05; hidden],
             w2: (0..d_out * hidden).map(|_| normal() * s2).collect(),
             b2: vec![0.0; d_out],
         }

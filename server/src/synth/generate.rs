@@ -224,7 +224,7 @@ impl World {
         let n_others = rng.gen_range(3..=6).min(pool.len());
         for &m in &pool[..n_others] {
             try_place(&mut rng, m, &self.rests[m], 0.6, &mut placed, 60, |r, _| {
-                ring_point(r, (120.0, 320.0))
+                ring_point(r, (100.0, 260.0))
             });
         }
         Layout {
@@ -235,11 +235,71 @@ impl World {
     }
 
     /// Test frame `im` of target `t`: own layout and camera; 1–3 occluders between camera and
-    /// target, 2–6 more objects around.
+    /// target, 2–6 more objects around. The frame draws a wanted visible share of its target
+    /// (mostly 0.2–0.7, i.e. 30–80 % hidden) and keeps the first of up to 10 candidate layouts
+    /// whose quarter-resolution preview lands in it (else the closest one).
     pub fn test_frame(&self, seed: u64, t: usize, im: usize) -> (Layout, Iso3) {
         let mut rng = rng_for(seed, &[TAG_TEST, t as u64, im as u64]);
+        let band = match rng.gen_range(0..10) {
+            0 => (0.1, 0.25),
+            1 | 2 => (0.7, 1.0),
+            _ => (0.2, 0.7),
+        };
+        let mut best: Option<(f64, Layout, Iso3)> = None;
+        for attempt in 0..10u64 {
+            let (layout, cam) = self.test_candidate(seed, t, im, attempt);
+            let v = self.preview_visib(&layout, &cam);
+            let miss = if v < band.0 {
+                band.0 - v
+            } else if v > band.1 {
+                v - band.1
+            } else {
+                0.0
+            };
+            if best.as_ref().is_none_or(|b| miss < b.0) {
+                best = Some((miss, layout, cam));
+            }
+            if miss == 0.0 {
+                break;
+            }
+        }
+        let (_, layout, cam) = best.expect("at least one attempt");
+        (layout, cam)
+    }
+
+    /// Target visib_fract of a layout rendered at quarter resolution.
+    fn preview_visib(&self, layout: &Layout, cam: &Iso3) -> f64 {
+        let k = &self.intrinsics;
+        let small = Intrinsics {
+            fx: k.fx / 4.0,
+            fy: k.fy / 4.0,
+            cx: k.cx / 4.0,
+            cy: k.cy / 4.0,
+        };
+        let view = render_clean(
+            &self.models,
+            &self.tables[layout.table],
+            layout,
+            cam,
+            &small,
+            WIDTH / 4,
+            HEIGHT / 4,
+        );
+        let i = &view.instances[0];
+        if i.px_count_all == 0 {
+            0.0
+        } else {
+            i.px_count_visib as f64 / i.px_count_all as f64
+        }
+    }
+
+    fn test_candidate(&self, seed: u64, t: usize, im: usize, attempt: u64) -> (Layout, Iso3) {
+        let mut rng = rng_for(seed, &[TAG_TEST, t as u64, im as u64, attempt + 1]);
         let mut vp = random_viewpoint(&mut rng);
-        vp.distance_mm = vp.distance_mm.min(1100.0).max(450.0);
+        // Low views hide more: bias elevation towards 20°.
+        let u: f32 = rng.gen_range(0.0..1.0);
+        vp.elevation = (20.0 + 50.0 * u.powf(1.6)).to_radians();
+        vp.distance_mm = vp.distance_mm.clamp(450.0, 1100.0);
         let mut placed = Vec::new();
         try_place(&mut rng, t, &self.rests[t], 0.6, &mut placed, 1, |_, _| {
             [0.0, 0.0]
@@ -248,6 +308,13 @@ impl World {
         let (dx, dy) = (vp.azimuth.cos(), vp.azimuth.sin());
         let mut pool: Vec<usize> = (0..self.models.len()).filter(|&m| m != t).collect();
         pool.shuffle(&mut rng);
+        // Prefer tall occluders: of each pair of candidates, the taller goes first.
+        let tall = |m: usize| -self.rests[m][0].min_z;
+        for k in 0..pool.len() / 2 {
+            if tall(pool[2 * k + 1]) > tall(pool[2 * k]) {
+                pool.swap(2 * k, 2 * k + 1);
+            }
+        }
         let n_occ = rng.gen_range(1..=3).min(pool.len());
         let n_more = rng.gen_range(2..=6).min(pool.len() - n_occ);
         for &m in &pool[..n_occ] {
@@ -255,13 +322,13 @@ impl World {
                 &mut rng,
                 m,
                 &self.rests[m],
-                0.5,
+                0.7,
                 &mut placed,
                 40,
                 |r, rest| {
-                    let r_o = (rest.half[0].powi(2) + rest.half[1].powi(2)).sqrt() * 0.8;
-                    let along = r.gen_range(0.75..1.2) * (r_t + r_o) + r.gen_range(0.0..60.0);
-                    let side = r.gen_range(-0.9f32..0.9) * (r_t + r_o) * 0.8;
+                    let r_o = (rest.half[0].powi(2) + rest.half[1].powi(2)).sqrt();
+                    let along = r.gen_range(0.55..1.0) * (r_t + r_o) + r.gen_range(0.0..40.0);
+                    let side = r.gen_range(-0.6f32..0.6) * (r_t + r_o) * 0.7;
                     [dx * along - dy * side, dy * along + dx * side]
                 },
             );

@@ -8,6 +8,7 @@
 //!   [`external`] (OBJ/PLY files), [`writer`] (BOP files).
 
 pub mod camera;
+pub mod contact;
 pub mod external;
 pub mod generate;
 pub mod mesh;
@@ -19,5 +20,8 @@ pub mod scene;
 pub mod shapes;
 pub mod textures;
 pub mod writer;
+
+#[cfg(test)]
+mod tests;
 
 pub use generate::{generate, SynthConfig, SynthSummary, World};

@@ -16,7 +16,7 @@ demo: setup
 
 test: setup
 	cargo fmt --all -- --check
-	cargo test --workspace
+	SA6D_REQUIRE_MODELS=1 cargo test --workspace
 
 lint:
 	cargo clippy --workspace --all-targets -- -D warnings

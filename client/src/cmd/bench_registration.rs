@@ -293,6 +293,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     &params,
                 )
             })?;
+            if std::env::var_os("SA6D_BENCH_DEBUG").is_some() {
+                debug_trial(&model, view, &params);
+                for (name, g) in [("ransac", &r.ransac), ("fgr", &r.fgr)] {
+                    if let Some(g) = g {
+                        let (d, m) = pose_error(&g.target_from_source, &view.camera_from_object);
+                        eprintln!(
+                            "  {name}: {d:.1} deg {:.1} mm inl {} fit {:.3}",
+                            m * 1e3,
+                            g.inlier_correspondences,
+                            g.fitness.fitness
+                        );
+                    }
+                }
+                let (d, m) = pose_error(&r.target_from_source, &view.camera_from_object);
+                eprintln!(
+                    "  final {}: {d:.1} deg {:.1} mm fit {:.3}",
+                    r.global_method,
+                    m * 1e3,
+                    r.fitness
+                );
+            }
             ours.outcomes.push(outcome(
                 &model.points,
                 &r.target_from_source,
@@ -454,7 +475,11 @@ fn run_open3d(
         label: "open3d query->model".into(),
         outcomes: Vec::new(),
     };
-    for line in String::from_utf8_lossy(&o.stdout).lines() {
+    // Open3D prints its warnings on stdout too; results are the JSON lines.
+    for line in String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .filter(|l| l.starts_with('{'))
+    {
         let v: serde_json::Value = serde_json::from_str(line)
             .with_context(|| format!("Open3D output line is not JSON: {line}"))?;
         let trial = v["trial"].as_u64().context("trial")? as usize;
@@ -482,4 +507,42 @@ fn run_open3d(
         }
     }
     Ok(vec![m2q, q2m])
+}
+
+fn debug_trial(
+    model: &PointCloud,
+    view: &sa6d::geometry::synthetic::SyntheticView,
+    p: &PipelineParams,
+) {
+    use sa6d::geometry::pipeline::prepare;
+    let s = prepare(model, NormalHint::Existing, p, "s").unwrap();
+    let t = prepare(
+        &view.cloud_in_camera,
+        NormalHint::Viewpoint(Point3::origin()),
+        p,
+        "t",
+    )
+    .unwrap();
+    let m = sa6d::geometry::matching::match_features(&s.features, &t.features).unwrap();
+    let gt = view.camera_from_object;
+    let ok = |c: &[(u32, u32)]| {
+        c.iter()
+            .filter(|&&(i, j)| {
+                (gt * s.cloud.points[i as usize] - t.cloud.points[j as usize]).norm() < 0.0075
+            })
+            .count()
+    };
+    let (mu, fw) = (m.mutual(), m.forward());
+    let best = m.forward_by_ratio();
+    eprintln!(
+        "trial: src {} tgt {} mutual {} ok {} forward {} ok {} top100 ok {} top300 ok {}",
+        s.cloud.len(),
+        t.cloud.len(),
+        mu.len(),
+        ok(&mu),
+        fw.len(),
+        ok(&fw),
+        ok(&best[..100]),
+        ok(&best[..300])
+    );
 }

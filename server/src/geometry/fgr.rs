@@ -263,6 +263,7 @@ mod tests {
             }
         }
         let m = FeatureMatches {
+            source_ratio: vec![1.0; s2t.len()],
             source_to_target: s2t,
             target_to_source: t2s,
         };

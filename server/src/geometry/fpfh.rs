@@ -89,7 +89,7 @@ pub(crate) fn neighbourhoods(
         .map_init(
             || Vec::with_capacity(max_nn * 4),
             |buf, (i, p)| {
-                tree.hybrid_into(p, radius, max_nn + 1, buf);
+                tree.hybrid_unsorted_into(p, radius, max_nn + 1, buf);
                 buf.iter()
                     .filter(|&&(j, _)| j != i)
                     .take(max_nn)

@@ -81,6 +81,22 @@ impl KdTree {
             .visit(|r| out.push((r.item as usize, r.distance)));
     }
 
+    /// Up to `max_nn` nearest points within `radius`, in no particular order (neighbourhood
+    /// statistics need no sorting).
+    pub fn hybrid_unsorted_into(
+        &self,
+        query: &Point3,
+        radius: f32,
+        max_nn: usize,
+        out: &mut Vec<(usize, f32)>,
+    ) {
+        self.radius_into(query, radius, out);
+        if out.len() > max_nn {
+            out.select_nth_unstable_by(max_nn, |a, b| a.1.total_cmp(&b.1));
+            out.truncate(max_nn);
+        }
+    }
+
     /// Up to `max_nn` nearest points within `radius` (Open3D's "hybrid" search), nearest first.
     pub fn hybrid_into(
         &self,

@@ -14,6 +14,9 @@ pub struct FeatureMatches {
     pub source_to_target: Vec<u32>,
     /// For each target descriptor, the index of its nearest source descriptor.
     pub target_to_source: Vec<u32>,
+    /// For each source descriptor, nearest / second-nearest target distance (Lowe's ratio):
+    /// low means a distinctive match.
+    pub source_ratio: Vec<f32>,
 }
 
 impl FeatureMatches {
@@ -36,6 +39,18 @@ impl FeatureMatches {
             .collect()
     }
 
+    /// Forward pairs ordered by distinctiveness (ascending ratio, ties by index): RANSAC samples
+    /// from the head of this list and scores on all of it.
+    pub fn forward_by_ratio(&self) -> Vec<(u32, u32)> {
+        let mut v = self.forward();
+        v.sort_by(|a, b| {
+            self.source_ratio[a.0 as usize]
+                .total_cmp(&self.source_ratio[b.0 as usize])
+                .then(a.0.cmp(&b.0))
+        });
+        v
+    }
+
     /// Union of both directions, deduplicated and sorted (what FGR starts from before its tests).
     pub fn union(&self) -> Vec<(u32, u32)> {
         let mut v = self.forward();
@@ -53,16 +68,24 @@ impl FeatureMatches {
 
 type FeatureTree = ImmutableKdTree<f32, FPFH_DIM>;
 
-fn nearest_all(index_of: &[Fpfh], queries: &[Fpfh]) -> Result<Vec<u32>> {
+/// Nearest index and nearest/second-nearest distance ratio for every query.
+fn nearest_all(index_of: &[Fpfh], queries: &[Fpfh]) -> Result<Vec<(u32, f32)>> {
     let tree = FeatureTree::new_from_slice(index_of)
         .map_err(|e| Error::Internal(format!("feature kd-tree: {e:?}")))?;
+    let two = std::num::NonZeroUsize::new(2.min(index_of.len())).expect("non-empty");
     Ok(queries
         .par_iter()
         .map(|q| {
-            tree.query(q)
-                .nearest_one::<SquaredEuclidean<f32>>()
-                .execute()
-                .item
+            let r = tree
+                .query(q)
+                .nearest_n::<SquaredEuclidean<f32>>(two)
+                .execute();
+            let ratio = if r.len() > 1 && r[1].distance > 0.0 {
+                (r[0].distance / r[1].distance).sqrt()
+            } else {
+                1.0
+            };
+            (r[0].item, ratio)
         })
         .collect())
 }
@@ -86,9 +109,11 @@ pub fn match_features(source: &[Fpfh], target: &[Fpfh]) -> Result<FeatureMatches
         || nearest_all(target, source),
         || nearest_all(source, target),
     );
+    let (s2t, t2s) = (s2t?, t2s?);
     Ok(FeatureMatches {
-        source_to_target: s2t?,
-        target_to_source: t2s?,
+        source_to_target: s2t.iter().map(|m| m.0).collect(),
+        target_to_source: t2s.iter().map(|m| m.0).collect(),
+        source_ratio: s2t.iter().map(|m| m.1).collect(),
     })
 }
 

@@ -7,6 +7,7 @@ pub mod cloud;
 pub mod fgr;
 pub mod fpfh;
 pub mod fusion;
+pub mod grid;
 pub mod icp;
 pub mod kabsch;
 pub mod kdtree;

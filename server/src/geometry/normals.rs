@@ -70,7 +70,7 @@ pub fn estimate_normals(
         .map_init(
             || Vec::with_capacity(params.max_nn * 4),
             |buf, (i, p)| {
-                tree.hybrid_into(p, params.radius_m, params.max_nn, buf);
+                tree.hybrid_unsorted_into(p, params.radius_m, params.max_nn, buf);
                 let reference = match orientation {
                     Orientation::TowardViewpoint(v) => v - p,
                     Orientation::LikePrior(prior) => prior[i],

@@ -7,12 +7,13 @@ use std::time::Instant;
 use super::cloud::{check_registrable, voxel_downsample, PointCloud};
 use super::fgr::{fgr, FgrParams};
 use super::fpfh::{compute_fpfh, Fpfh, FpfhParams};
+use super::grid::OccupancyGrid;
 use super::icp::{icp_point_to_plane, IcpParams, IcpResult, RobustKernel};
 use super::kabsch::evaluate;
 use super::kdtree::KdTree;
 use super::matching::match_features;
 use super::normals::{estimate_normals, NormalParams, Orientation};
-use super::ransac::{ransac, GlobalResult, RansacParams};
+use super::ransac::{ransac, GlobalResult, RansacParams, Scoring};
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3};
 
@@ -242,11 +243,16 @@ pub fn register_prepared(
     let t2 = Instant::now();
     let matches = match_features(&src.features, &tgt.features)?;
     let ransac_res = if params.use_ransac {
-        let mut corr = matches.mutual();
-        if corr.len() < 30 {
-            corr = matches.forward();
-        }
-        let mut r = ransac(sp, tp, &corr, &params.ransac)?;
+        let corr = matches.forward_by_ratio();
+        let grid = OccupancyGrid::new(tp, params.ransac.max_correspondence_m)?;
+        // Whole-cloud fitness on at most ~1500 evenly strided source points.
+        let step = sp.len().div_ceil(1500).max(1);
+        let eval: Vec<Point3> = sp.iter().step_by(step).copied().collect();
+        let scoring = Scoring::Fitness {
+            source_points: &eval,
+            target_grid: &grid,
+        };
+        let mut r = ransac(sp, tp, &corr, scoring, &params.ransac)?;
         r.fitness = evaluate(
             sp,
             &tgt.tree,

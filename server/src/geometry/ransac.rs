@@ -6,6 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use super::grid::OccupancyGrid;
 use super::kabsch::{kabsch, kabsch_weighted, Fitness};
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3};
@@ -21,6 +22,9 @@ pub struct RansacParams {
     pub confidence: f64,
     /// Edge-length similarity a sample's three pairs must reach (0..1); default 0.9.
     pub edge_length_ratio: f32,
+    /// Samples are drawn from the first this-many correspondences (callers pass them best first,
+    /// e.g. by descriptor ratio) while scoring uses all; 0 = all. Default 0.
+    pub sample_from_best: usize,
     /// Hypotheses per independently seeded batch; default 512.
     pub batch_size: usize,
     /// Seed of every batch's RNG (batch b uses stream b); default 0.
@@ -34,6 +38,7 @@ impl Default for RansacParams {
             max_iterations: 100_000,
             confidence: 0.999,
             edge_length_ratio: 0.9,
+            sample_from_best: 0,
             batch_size: 512,
             seed: 0,
         }
@@ -53,13 +58,91 @@ pub struct GlobalResult {
     pub fitness: Fitness,
 }
 
+/// How hypotheses are ranked.
+#[derive(Clone, Copy)]
+pub enum Scoring<'a> {
+    /// Truncated quadratic over the correspondences (cheap; fine when many are correct).
+    Correspondences,
+    /// Share of `source_points` landing near the target (Open3D's fitness, via an occupancy
+    /// grid built at the inlier distance): robust when few correspondences are exactly right.
+    Fitness {
+        /// Source points to test (a subsample is enough).
+        source_points: &'a [Point3],
+        /// Grid over the target at `max_correspondence_m`.
+        target_grid: &'a OccupancyGrid,
+    },
+}
+
+impl Scoring<'_> {
+    /// Like `score`, but gives up (returning 0) once the first eighth of the fitness points
+    /// shows the hypothesis cannot get near `to_beat` (a bail-out test).
+    #[inline]
+    fn score_bounded(
+        &self,
+        t: &Iso3,
+        src: &[Point3],
+        dst: &[Point3],
+        thr2: f32,
+        to_beat: f32,
+    ) -> f32 {
+        if let Scoring::Fitness {
+            source_points,
+            target_grid,
+        } = self
+        {
+            let n = source_points.len();
+            let head = n / 8;
+            if head >= 32 && to_beat > 0.0 {
+                let m = t.to_homogeneous();
+                let near = |s: &Point3| {
+                    target_grid.near(&Point3::new(
+                        m[(0, 0)] * s.x + m[(0, 1)] * s.y + m[(0, 2)] * s.z + m[(0, 3)],
+                        m[(1, 0)] * s.x + m[(1, 1)] * s.y + m[(1, 2)] * s.z + m[(1, 3)],
+                        m[(2, 0)] * s.x + m[(2, 1)] * s.y + m[(2, 2)] * s.z + m[(2, 3)],
+                    ))
+                };
+                let first = source_points[..head].iter().filter(|s| near(s)).count() as f32;
+                // Half the rate the current best needs: loose enough to rarely reject a winner.
+                if first < 0.5 * to_beat * head as f32 / n as f32 {
+                    return 0.0;
+                }
+                return first + source_points[head..].iter().filter(|s| near(s)).count() as f32;
+            }
+        }
+        self.score(t, src, dst, thr2)
+    }
+
+    #[inline]
+    fn score(&self, t: &Iso3, src: &[Point3], dst: &[Point3], thr2: f32) -> f32 {
+        match self {
+            Scoring::Correspondences => score_transform(t, src, dst, thr2).0,
+            Scoring::Fitness {
+                source_points,
+                target_grid,
+            } => {
+                let m = t.to_homogeneous();
+                source_points
+                    .iter()
+                    .filter(|s| {
+                        let p = Point3::new(
+                            m[(0, 0)] * s.x + m[(0, 1)] * s.y + m[(0, 2)] * s.z + m[(0, 3)],
+                            m[(1, 0)] * s.x + m[(1, 1)] * s.y + m[(1, 2)] * s.z + m[(1, 3)],
+                            m[(2, 0)] * s.x + m[(2, 1)] * s.y + m[(2, 2)] * s.z + m[(2, 3)],
+                        );
+                        target_grid.near(&p)
+                    })
+                    .count() as f32
+            }
+        }
+    }
+}
+
 /// Batches run per round; fixed so that early exit happens at the same point on any machine.
 const ROUND_BATCHES: usize = 16;
 
 #[derive(Clone, Copy)]
 struct Best {
     score: f32,
-    inliers: usize,
     batch: usize,
     transform: Iso3,
 }
@@ -69,6 +152,7 @@ pub fn ransac(
     source: &[Point3],
     target: &[Point3],
     correspondences: &[(u32, u32)],
+    scoring: Scoring<'_>,
     params: &RansacParams,
 ) -> Result<GlobalResult> {
     validate(source, target, correspondences, params)?;
@@ -76,9 +160,14 @@ pub fn ransac(
         .iter()
         .map(|&(i, j)| (source[i as usize], target[j as usize]))
         .collect();
+    let src: Vec<Point3> = corr.iter().map(|c| c.0).collect();
+    let dst: Vec<Point3> = corr.iter().map(|c| c.1).collect();
+    let pool = match params.sample_from_best {
+        0 => corr.len(),
+        k => k.clamp(3, corr.len()),
+    };
     let thr2 = params.max_correspondence_m * params.max_correspondence_m;
     let sim = params.edge_length_ratio;
-    let n = corr.len();
     let batch_size = params.batch_size.max(1);
     let total_batches = params.max_iterations.div_ceil(batch_size);
 
@@ -91,7 +180,7 @@ pub fn ransac(
             .into_par_iter()
             .filter_map(|b| {
                 let iters = batch_size.min(params.max_iterations - b * batch_size);
-                run_batch(&corr, thr2, sim, iters, params.seed, b)
+                run_batch(&src, &dst, pool, &scoring, thr2, sim, iters, params.seed, b)
             })
             .reduce_with(better);
         done += (batch0..round_end)
@@ -103,7 +192,13 @@ pub fn ransac(
             (a, b) => a.or(b),
         };
         if let Some(b) = &best {
-            if done >= needed_iterations(b.inliers as f64 / n as f64, params.confidence) {
+            // The inlier ratio of the sampled head bounds how many draws are needed.
+            let head_inliers = src[..pool]
+                .iter()
+                .zip(&dst[..pool])
+                .filter(|(s, d)| (b.transform * *s - *d).norm_squared() <= thr2)
+                .count();
+            if done >= needed_iterations(head_inliers as f64 / pool as f64, params.confidence) {
                 break;
             }
         }
@@ -114,9 +209,9 @@ pub fn ransac(
             "no sample passed the edge-length and distance checks",
         )
     })?;
-    // Polish on the consensus set: least squares over inliers, twice (the set grows as T improves).
+    // Polish on the consensus set: least squares over inliers while the score does not drop.
     let mut t = best.transform;
-    let mut inliers = best.inliers;
+    let mut score = best.score;
     for _ in 0..3 {
         let set: Vec<(Point3, Point3, f64)> = corr
             .iter()
@@ -128,20 +223,18 @@ pub fn ransac(
         }
         match kabsch_weighted(set.iter().copied()) {
             Some(t2) => {
-                let count = corr
-                    .iter()
-                    .filter(|(s, d)| (t2 * s - d).norm_squared() <= thr2)
-                    .count();
-                if count < inliers {
+                let s2 = scoring.score(&t2, &src, &dst, thr2);
+                if s2 < score {
                     break;
                 }
                 t = t2;
-                inliers = count;
+                score = s2;
             }
             None => break,
         }
     }
-    tracing::trace!(iterations = done, inliers, "ransac done");
+    let inliers = score_transform(&t, &src, &dst, thr2).1;
+    tracing::trace!(iterations = done, inliers, score, "ransac done");
     Ok(GlobalResult {
         target_from_source: t,
         inlier_correspondences: inliers,
@@ -210,8 +303,12 @@ fn edges_similar(a: f32, b: f32, sim: f32) -> bool {
     lo >= hi * sim
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run_batch(
-    corr: &[(Point3, Point3)],
+    src: &[Point3],
+    dst: &[Point3],
+    pool: usize,
+    scoring: &Scoring<'_>,
     thr2: f32,
     sim: f32,
     iters: usize,
@@ -220,10 +317,8 @@ fn run_batch(
 ) -> Option<Best> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(batch as u64);
-    let n = corr.len();
+    let n = pool;
     let mut best: Option<Best> = None;
-    let src: Vec<Point3> = corr.iter().map(|c| c.0).collect();
-    let dst: Vec<Point3> = corr.iter().map(|c| c.1).collect();
     for _ in 0..iters {
         let a = rng.gen_range(0..n);
         let b = rng.gen_range(0..n);
@@ -243,7 +338,7 @@ fn run_batch(
             (b as u32, b as u32),
             (c as u32, c as u32),
         ];
-        let Some(t) = kabsch(&src, &dst, &sample) else {
+        let Some(t) = kabsch(src, dst, &sample) else {
             continue;
         };
         // Distance checker on the sample itself.
@@ -253,10 +348,10 @@ fn run_batch(
         {
             continue;
         }
-        let (score, inliers) = score_transform(&t, &src, &dst, thr2);
+        let to_beat = best.map_or(0.0, |b| b.score);
+        let score = scoring.score_bounded(&t, src, dst, thr2, to_beat);
         let cand = Best {
             score,
-            inliers,
             batch,
             transform: t,
         };
@@ -333,7 +428,14 @@ mod tests {
     #[test]
     fn recovers_transform_with_90_percent_outliers() {
         let (s, d, c, t) = scene(0.9, 3);
-        let r = ransac(&s, &d, &c, &RansacParams::default()).unwrap();
+        let r = ransac(
+            &s,
+            &d,
+            &c,
+            Scoring::Correspondences,
+            &RansacParams::default(),
+        )
+        .unwrap();
         let (deg, m) = pose_error(&r.target_from_source, &t);
         assert!(deg < 1.0 && m < 0.002, "{deg} deg {m} m");
     }
@@ -350,8 +452,8 @@ mod tests {
             .num_threads(3)
             .build()
             .unwrap();
-        let a = one.install(|| ransac(&s, &d, &c, &p).unwrap());
-        let b = three.install(|| ransac(&s, &d, &c, &p).unwrap());
+        let a = one.install(|| ransac(&s, &d, &c, Scoring::Correspondences, &p).unwrap());
+        let b = three.install(|| ransac(&s, &d, &c, Scoring::Correspondences, &p).unwrap());
         assert_eq!(a, b);
     }
 
@@ -359,9 +461,23 @@ mod tests {
     fn degenerate_inputs_are_errors() {
         let p = RansacParams::default();
         let pts = vec![Point3::origin(); 3];
-        assert!(ransac(&pts, &pts, &[(0, 0), (1, 1)], &p).is_err());
-        assert!(ransac(&pts, &pts, &[(0, 0), (1, 1), (5, 2)], &p).is_err());
+        assert!(ransac(&pts, &pts, &[(0, 0), (1, 1)], Scoring::Correspondences, &p).is_err());
+        assert!(ransac(
+            &pts,
+            &pts,
+            &[(0, 0), (1, 1), (5, 2)],
+            Scoring::Correspondences,
+            &p
+        )
+        .is_err());
         // Coincident points never pass Kabsch: a clear error, not a panic.
-        assert!(ransac(&pts, &pts, &[(0, 0), (1, 1), (2, 2)], &p).is_err());
+        assert!(ransac(
+            &pts,
+            &pts,
+            &[(0, 0), (1, 1), (2, 2)],
+            Scoring::Correspondences,
+            &p
+        )
+        .is_err());
     }
 }

@@ -184,7 +184,7 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
                     continue;
                 }
                 let z_obs = v.depth_mm.at(u as u32, vv as u32) * 1e-3;
-                if !(z_obs > 0.0) {
+                if z_obs.is_nan() || z_obs <= 0.0 {
                     continue;
                 }
                 if (pc.z - z_obs).abs() <= tol {

@@ -10,6 +10,9 @@ use super::kdtree::KdTree;
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3, Vec3};
 
+/// One chunk's normal equations, pair count, inlier count and sum of squared distances.
+type Partial = (Matrix6<f64>, Vector6<f64>, usize, usize, f64);
+
 /// Down-weighting of large plane residuals.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RobustKernel {
@@ -117,7 +120,7 @@ pub fn icp_point_to_plane(
         iterations += 1;
         let m = t;
         // Fixed-size chunks, summed in order: identical results for any thread count.
-        let partial: Vec<(Matrix6<f64>, Vector6<f64>, usize, usize, f64)> = source
+        let partial: Vec<Partial> = source
             .par_chunks(256)
             .map(|chunk| {
                 let mut a = Matrix6::<f64>::zeros();

@@ -19,7 +19,7 @@ pub fn kabsch_weighted(pairs: impl Iterator<Item = (Point3, Point3, f64)> + Clon
         cs += w * s.coords.cast::<f64>();
         ct += w * t.coords.cast::<f64>();
     }
-    if !(wsum > 0.0) {
+    if wsum.is_nan() || wsum <= 0.0 {
         return None;
     }
     cs /= wsum;

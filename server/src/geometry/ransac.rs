@@ -389,7 +389,9 @@ mod tests {
     use crate::geometry::kabsch::pose_error;
     use crate::math::Vec3;
 
-    fn scene(outlier_ratio: f64, seed: u64) -> (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3) {
+    type Scene = (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3);
+
+    fn scene(outlier_ratio: f64, seed: u64) -> Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let t = Iso3::new(Vec3::new(0.05, -0.02, 0.4), Vec3::new(0.4, -1.1, 2.0));
         let n = 600;

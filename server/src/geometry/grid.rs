@@ -114,7 +114,8 @@ mod tests {
             .map(|i| Point3::new(i as f32 * 0.01, 0.0, 0.3))
             .collect();
         let g = OccupancyGrid::new(&pts, 0.004).unwrap();
-        assert!(g.near(&Point3::new(0.105, 0.0, 0.3)));
+        assert!(g.near(&Point3::new(0.102, 0.0, 0.3)));
+        assert!(!g.near(&Point3::new(0.105, 0.0, 0.3)));
         assert!(g.near(&Point3::new(0.2, 0.002, 0.3)));
         assert!(!g.near(&Point3::new(0.2, 0.009, 0.3)));
         assert!(!g.near(&Point3::new(5.0, 0.0, 0.3)));

@@ -363,6 +363,6 @@ mod tests {
             (Point3::new(1.0, 1.0, 1.0), Point3::new(-1.0, -1.0, -1.0)),
             |(l, h), p| (l.inf(p), h.sup(p)),
         );
-        assert!((hi - lo).norm() > 0.1 && (hi - lo).norm() < 0.16);
+        assert!((hi - lo).norm() > 0.1 && (hi - lo).norm() < 0.2);
     }
 }

@@ -294,7 +294,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 )
             })?;
             if std::env::var_os("SA6D_BENCH_DEBUG").is_some() {
-                debug_trial(&model, view, &params);
+                debug_trial(&model, view, &params)?;
                 for (name, g) in [("ransac", &r.ransac), ("fgr", &r.fgr)] {
                     if let Some(g) = g {
                         let (d, m) = pose_error(&g.target_from_source, &view.camera_from_object);
@@ -509,13 +509,14 @@ fn run_open3d(
     Ok(vec![m2q, q2m])
 }
 
+/// Diagnostics behind SA6D_BENCH_DEBUG: how many descriptor matches are right under the truth.
 fn debug_trial(
     model: &PointCloud,
     view: &sa6d::geometry::synthetic::SyntheticView,
     p: &PipelineParams,
-) {
+) -> anyhow::Result<()> {
     use sa6d::geometry::pipeline::prepare;
-    let s = prepare(model, NormalHint::Existing, p, "s").unwrap();
+    let s = prepare(model, NormalHint::Existing, p, "s")?;
     let t = prepare(
         &view.cloud_in_camera,
         NormalHint::Viewpoint(Point3::origin()),
@@ -523,7 +524,7 @@ fn debug_trial(
         "t",
     )
     .unwrap();
-    let m = sa6d::geometry::matching::match_features(&s.features, &t.features).unwrap();
+    let m = sa6d::geometry::matching::match_features(&s.features, &t.features)?;
     let gt = view.camera_from_object;
     let ok = |c: &[(u32, u32)]| {
         c.iter()
@@ -545,4 +546,5 @@ fn debug_trial(
         ok(&best[..100]),
         ok(&best[..300])
     );
+    Ok(())
 }

@@ -52,12 +52,26 @@ pub struct Args {
     /// Write colour-coded label images here (for looking at the segments).
     #[arg(long)]
     pub dump: Option<PathBuf>,
+    /// Only these test scenes (comma-separated ids); default all.
+    #[arg(long, value_delimiter = ',')]
+    pub scenes: Vec<u32>,
+    /// Segmentor crease threshold (concavity), overriding the default.
+    #[arg(long)]
+    pub concavity: Option<f32>,
+    /// Segmentor depth-step threshold (relative to z), overriding the default.
+    #[arg(long)]
+    pub depth_step: Option<f32>,
+    /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
+    #[arg(long)]
+    pub xfeat: bool,
+    /// Where the models are (used with --xfeat).
+    #[command(flatten)]
+    pub infer: sa6d::infer::InferConfig,
 }
 
 /// What is kept per frame after segmentation.
 pub(crate) struct Processed {
     pub scene_id: u32,
-    pub im_id: u32,
     pub seg: Segmentation,
     pub features: FeatureGrid,
     pub gt: Vec<load::GtInstance>,
@@ -87,22 +101,45 @@ pub fn run(args: Args) -> Result<()> {
             args.wrong_positives
         );
     }
-    let test_dir = args.dataset.join(&args.test_split);
-    if !test_dir.is_dir() {
-        bail!("test split {} not found", test_dir.display());
+    let ds = sa6d::dataset::Dataset::open(&args.dataset)?;
+    let test_split = load::Split::open(&ds, &args.test_split)
+        .with_context(|| format!("test split `{}`", args.test_split))?;
+    let single_split =
+        args.ref_split == args.test_split || !args.dataset.join(&args.ref_split).is_dir();
+    let mut seg_cfg = sa6d::vision::SegmentorConfig::default();
+    if let Some(c) = args.concavity {
+        seg_cfg.concavity = c;
     }
-    let ref_dir = args.dataset.join(&args.ref_split);
-    let single_split = args.ref_split == args.test_split || !ref_dir.is_dir();
-    let segmentor = GeometricSegmentor::default();
+    if let Some(d) = args.depth_step {
+        seg_cfg.depth_step_rel = d;
+    }
+    let segmentor = GeometricSegmentor::new(seg_cfg);
+    let xfeat = if args.xfeat {
+        Some(sa6d::infer::Inference::start(&args.infer)?)
+    } else {
+        None
+    };
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
-    let mut process = |dir: &PathBuf, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
+    let mut process = |split: &load::Split, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
         let mut out = Vec::new();
         for &(scene_id, im_id) in ids {
-            let f = load::load_frame(dir, scene_id, im_id)
+            let f = split
+                .load(scene_id, im_id)
                 .with_context(|| format!("frame {scene_id}/{im_id}"))?;
             let t0 = Instant::now();
-            let features = colour_geometry_features(&f.frame, 8)?;
+            let mut features = colour_geometry_features(&f.frame, 8)?;
+            if let Some(inf) = &xfeat {
+                let map = inf.dense_features(&f.frame.rgb)?;
+                let grid = FeatureGrid::new(
+                    map.width8 as u32,
+                    map.height8 as u32,
+                    8,
+                    sa6d::infer::DESCRIPTOR_DIM,
+                    map.descriptors,
+                )?;
+                features = features.concat(&grid)?;
+            }
             let t1 = Instant::now();
             let seg = segmentor.segment(&f.frame, None)?;
             let t2 = Instant::now();
@@ -113,7 +150,6 @@ pub fn run(args: Args) -> Result<()> {
             }
             out.push(Processed {
                 scene_id,
-                im_id,
                 seg,
                 features,
                 gt: f.gt,
@@ -122,12 +158,18 @@ pub fn run(args: Args) -> Result<()> {
         }
         Ok(out)
     };
-    let test_ids = spread(load::list_frames(&test_dir)?, args.max_frames);
-    let test = process(&test_dir, &test_ids)?;
+    let mut test_ids = test_split.frames();
+    if !args.scenes.is_empty() {
+        test_ids.retain(|(s, _)| args.scenes.contains(s));
+    }
+    let test_ids = spread(test_ids, args.max_frames);
+    let test = process(&test_split, &test_ids)?;
     let refs_pool_frames = if single_split || args.seg_only {
         Vec::new()
     } else {
-        process(&ref_dir, &load::list_frames(&ref_dir)?)?
+        let ref_split = load::Split::open(&ds, &args.ref_split)?;
+        let ids = ref_split.frames();
+        process(&ref_split, &ids)?
     };
 
     // Segmentation: best IoU of every scored GT instance of the test frames.
@@ -170,10 +212,11 @@ pub fn run(args: Args) -> Result<()> {
         .collect();
     println!("  best-IoU per object id: {}", per.join(" "));
     println!(
-        "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features {:.1} ms mean; {} threads{})",
+        "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features{} {:.1} ms mean; {} threads{})",
         mean(&seg_ms),
         pct(&seg_ms, 0.5),
         pct(&seg_ms, 0.95),
+        if args.xfeat { " incl. XFeat" } else { "" },
         mean(&feat_ms),
         rayon::current_num_threads(),
         if cfg!(debug_assertions) { ", debug build" } else { "" }

@@ -40,6 +40,7 @@ pub struct IdentReport {
     pub dropped_wrong: usize,
     pub planted_wrong: usize,
     pub per_object: Vec<(u32, usize, f64, f64, f64)>,
+    pub targets_file: bool,
 }
 
 pub fn identification(
@@ -48,10 +49,28 @@ pub fn identification(
     query_pool: &[&Processed],
 ) -> Result<IdentReport> {
     let mut rep = IdentReport::default();
-    let objects: BTreeSet<u32> = query_pool
+    let mut objects: BTreeSet<u32> = query_pool
         .iter()
         .flat_map(|p| p.gt.iter().map(|g| g.obj_id))
         .collect();
+    // A dataset that names its targets (BOP `test_targets_bop19.json`) is scored on those only;
+    // the rest are clutter.
+    let targets_path = args.dataset.join("test_targets_bop19.json");
+    if targets_path.is_file() {
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&targets_path)?)?;
+        let named: BTreeSet<u32> = v
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .filter_map(|t| t.get("obj_id").and_then(|o| o.as_u64()).map(|o| o as u32))
+                    .collect()
+            })
+            .unwrap_or_default();
+        if !named.is_empty() {
+            objects.retain(|o| named.contains(o));
+            rep.targets_file = true;
+        }
+    }
     let cfg = AdaptConfig {
         max_iterations: args.max_iterations,
         seed: args.seed,
@@ -150,6 +169,9 @@ pub fn print_identification(rep: &IdentReport) {
         "identification: {} objects, {:.1} references each on average, {} queries (chosen segment IoU >= 0.5 with the visible mask)",
         rep.objects, refs, rep.adapted.queries
     );
+    if rep.targets_file {
+        println!("  objects: the targets named in test_targets_bop19.json");
+    }
     println!(
         "  reference positives (projected centre) with IoU >= 0.5: {}/{}",
         rep.positive_ok, rep.positive_total

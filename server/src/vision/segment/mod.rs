@@ -261,7 +261,7 @@ pub trait Segmentor: Send + Sync {
 }
 
 /// Tunables of [`GeometricSegmentor`]; the defaults were chosen on ycbv-real-dev scene 000000
-/// only and on synthetic unit scenes (see the README section).
+/// and a generated set with seed 1 only (the README reports other scenes and seeds).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SegmentorConfig {
     /// RANSAC iterations for the support plane.

@@ -102,7 +102,7 @@ fn wedge(concave: bool) -> impl Fn(u32, u32) -> f32 {
         if (40..152).contains(&u) && (24..116).contains(&v) {
             let dx = (u as f32 - 96.0).abs();
             if concave {
-                760.0 - dx * 2.0
+                800.0 - dx * 4.0
             } else {
                 650.0 + dx * 2.0
             }

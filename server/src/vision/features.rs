@@ -59,6 +59,17 @@ impl FeatureGrid {
         })
     }
 
+    /// XFeat's 64-D descriptors (1/8 resolution) as a grid.
+    pub fn from_xfeat(map: &crate::infer::FeatureMap) -> Result<Self> {
+        Self::new(
+            map.width8 as u32,
+            map.height8 as u32,
+            8,
+            crate::infer::DESCRIPTOR_DIM,
+            map.descriptors.clone(),
+        )
+    }
+
     /// Errors unless the grid covers an image of `w`×`h` pixels (last cells may overhang).
     pub fn check_covers(&self, w: u32, h: u32) -> Result<()> {
         if self.width != w.div_ceil(self.cell_px) || self.height != h.div_ceil(self.cell_px) {
@@ -172,6 +183,19 @@ pub fn rgb_to_lab(rgb: [f32; 3]) -> [f32; 3] {
         }
     };
     linear_to_lab(lin(rgb[0]), lin(rgb[1]), lin(rgb[2]))
+}
+
+/// The frozen features the adaptation uses: colour/geometry statistics, plus XFeat descriptors
+/// when a feature map is given (8-pixel cells either way).
+pub fn frozen_features(
+    frame: &RgbdFrame,
+    xfeat: Option<&crate::infer::FeatureMap>,
+) -> Result<FeatureGrid> {
+    let colour = colour_geometry_features(frame, 8)?;
+    match xfeat {
+        Some(map) => colour.concat(&FeatureGrid::from_xfeat(map)?),
+        None => Ok(colour),
+    }
 }
 
 /// Channels of [`colour_geometry_features`].

@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use sa6d::vision::adapt::{self, AdaptConfig, AdaptedState, Reference};
-use sa6d::vision::features::{colour_geometry_features, FeatureGrid};
+use sa6d::vision::features::{frozen_features, FeatureGrid};
 use sa6d::vision::identify::identify;
 use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
 use std::path::PathBuf;
@@ -128,18 +128,11 @@ pub fn run(args: Args) -> Result<()> {
                 .load(scene_id, im_id)
                 .with_context(|| format!("frame {scene_id}/{im_id}"))?;
             let t0 = Instant::now();
-            let mut features = colour_geometry_features(&f.frame, 8)?;
-            if let Some(inf) = &xfeat {
-                let map = inf.dense_features(&f.frame.rgb)?;
-                let grid = FeatureGrid::new(
-                    map.width8 as u32,
-                    map.height8 as u32,
-                    8,
-                    sa6d::infer::DESCRIPTOR_DIM,
-                    map.descriptors,
-                )?;
-                features = features.concat(&grid)?;
-            }
+            let map = match &xfeat {
+                Some(inf) => Some(inf.dense_features(&f.frame.rgb)?),
+                None => None,
+            };
+            let features = frozen_features(&f.frame, map.as_ref())?;
             let t1 = Instant::now();
             let seg = segmentor.segment(&f.frame, None)?;
             let t2 = Instant::now();

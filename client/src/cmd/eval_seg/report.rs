@@ -221,8 +221,8 @@ pub fn dump_labels(
         } else {
             let h = l.wrapping_mul(2_654_435_761);
             let col = [(h >> 24) as u8, (h >> 16) as u8, (h >> 8) as u8];
-            for k in 0..3 {
-                px.0[k] = ((px.0[k] as u16 + col[k] as u16 * 2) / 3) as u8;
+            for (c, k) in px.0.iter_mut().zip(col) {
+                *c = ((*c as u16 + k as u16 * 2) / 3) as u8;
             }
         }
     }

@@ -92,7 +92,7 @@ pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorCon
 /// colour-closest one, a few rings deep.
 pub(super) fn fill_holes(
     half: &HalfRes,
-    labels: &mut Vec<u32>,
+    labels: &mut [u32],
     role: &[Role],
     cfg: &SegmentorConfig,
 ) {
@@ -101,10 +101,10 @@ pub(super) fn fill_holes(
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
     for _ in 0..6 {
-        let prev = labels.clone();
+        let prev = labels.to_vec();
         let mut changed = 0usize;
         labels.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for x in 0..w {
+            for (x, slot) in row.iter_mut().enumerate() {
                 let i = y * w + x;
                 if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
                     continue;
@@ -138,7 +138,7 @@ pub(super) fn fill_holes(
                     }
                 }
                 if let Some((_, l)) = best {
-                    row[x] = l;
+                    *slot = l;
                 }
             }
         });

@@ -141,7 +141,7 @@ fn fills_depth_holes_and_drops_flying_pixels() {
             } else {
                 820.0
             }
-        } else if (u * 7 + v * 13) % 97 == 0 {
+        } else if (u * 7 + v * 13).is_multiple_of(97) {
             400.0 // isolated flying pixel far in front of everything
         } else {
             table_z(u, v)

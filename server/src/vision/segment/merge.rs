@@ -90,12 +90,7 @@ pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorCon
 
 /// Gives crease pixels to the depth-closest neighbouring segment and hole pixels to the
 /// colour-closest one, a few rings deep.
-pub(super) fn fill_holes(
-    half: &HalfRes,
-    labels: &mut [u32],
-    role: &[Role],
-    cfg: &SegmentorConfig,
-) {
+pub(super) fn fill_holes(half: &HalfRes, labels: &mut [u32], role: &[Role], cfg: &SegmentorConfig) {
     let (w, h) = (half.w, half.h);
     let de = |a: [f32; 3], b: [f32; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()

@@ -3,7 +3,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use indicatif::{ProgressBar, ProgressStyle};
+use sa6d::synth::contact::contact_sheet;
 use sa6d::synth::{generate, SynthConfig};
 
 /// Options of `sa6d synth`.
@@ -39,6 +41,9 @@ pub struct Args {
     /// Write noise-free depth and colour.
     #[arg(long)]
     no_noise: bool,
+    /// Also write a contact sheet PNG (two reference and two test frames: RGB, depth, masks).
+    #[arg(long)]
+    contact_sheet: Option<PathBuf>,
 }
 
 /// Runs the subcommand.
@@ -85,6 +90,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             continue;
         }
         println!("{}", histogram(name, v));
+    }
+    if let Some(path) = &args.contact_sheet {
+        let t = s.targets as u32;
+        let mut picks = Vec::new();
+        if cfg.refs > 0 {
+            picks.push(("ref", 1, 0));
+            picks.push((
+                "ref",
+                t.min(2),
+                (cfg.refs as u32 / 2).min(cfg.refs as u32 - 1),
+            ));
+        }
+        if cfg.tests > 0 {
+            picks.push(("test", t.min(3), 0));
+            picks.push(("test", t.min(4), (cfg.tests as u32 - 1).min(1)));
+        }
+        let sheet = contact_sheet(&args.out, &picks)?;
+        let f = std::io::BufWriter::new(std::fs::File::create(path)?);
+        let enc = PngEncoder::new_with_quality(f, CompressionType::Best, FilterType::Adaptive);
+        sheet.write_with_encoder(enc)?;
+        println!("contact sheet: {}", path.display());
     }
     Ok(())
 }

@@ -60,8 +60,8 @@ pub fn tint_mask(img: &mut RgbImage, mask: &image::GrayImage, colour: [u8; 3], a
     }
     for (p, m) in img.pixels_mut().zip(mask.pixels()) {
         if m.0[0] > 0 {
-            for c in 0..3 {
-                p.0[c] = (p.0[c] as f32 * (1.0 - alpha) + colour[c] as f32 * alpha).round() as u8;
+            for (v, c) in p.0.iter_mut().zip(colour) {
+                *v = (*v as f32 * (1.0 - alpha) + c as f32 * alpha).round() as u8;
             }
         }
     }

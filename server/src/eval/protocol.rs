@@ -152,9 +152,9 @@ pub fn evaluate(
                 }
                 let info = ds.model_info(obj_id)?;
                 let symmetric = info.is_symmetric() || opts.force_symmetric.contains(&obj_id);
-                if !points.contains_key(&obj_id) {
+                if let std::collections::btree_map::Entry::Vacant(slot) = points.entry(obj_id) {
                     let mesh = ds.load_model(obj_id)?;
-                    points.insert(obj_id, subsample(mesh.vertices_mm, opts.max_model_points));
+                    slot.insert(subsample(mesh.vertices_mm, opts.max_model_points));
                 }
                 let pts = &points[&obj_id];
                 let mut ests: Vec<&PoseEstimate> = by_image

@@ -174,6 +174,9 @@ fn material_of(
     Ok(m)
 }
 
+/// A part under construction: material name, mesh, (v, vt, vn) → vertex index, normals missing.
+type ObjPart = (String, Mesh, HashMap<(usize, usize, usize), u32>, bool);
+
 /// Parses an OBJ file (v, vt, vn, f with any of v, v/vt, v//vn, v/vt/vn, negative indices,
 /// polygons; mtllib/usemtl) into one part per material.
 fn load_obj(path: &Path) -> Result<Vec<Mesh>> {
@@ -188,7 +191,7 @@ fn load_obj(path: &Path) -> Result<Vec<Mesh>> {
     let mut mtls: HashMap<String, MtlEntry> = HashMap::new();
     let mut tex_cache = HashMap::new();
     // Per material name: mesh under construction and its (v, vt, vn) → index map.
-    let mut parts: Vec<(String, Mesh, HashMap<(usize, usize, usize), u32>, bool)> = Vec::new();
+    let mut parts: Vec<ObjPart> = Vec::new();
     let mut current = String::new();
     let err = |ln: usize, what: &str| {
         Error::invalid(format!("{}:{ln}", path.display()), what.to_string())

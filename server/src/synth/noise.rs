@@ -2,7 +2,7 @@
 //! holes, quantisation to the raw u16 unit; mild Gaussian RGB noise. All from a seeded RNG.
 
 use image::RgbImage;
-use rand::Rng;
+use rand::{Rng, RngCore};
 use rand_chacha::ChaCha8Rng;
 
 /// Parameters of the simulated RGB-D sensor.
@@ -35,11 +35,14 @@ impl Default for SensorNoise {
     }
 }
 
-/// A standard normal sample (Box–Muller).
+/// An approximately standard normal sample: the sum of four 16-bit uniforms (Irwin–Hall),
+/// rescaled to unit variance. Tails end at ±3.46 σ, which is fine for sensor noise and several
+/// times cheaper than Box–Muller (no log or cosine).
 pub fn gauss(rng: &mut ChaCha8Rng) -> f32 {
-    let u1: f32 = rng.gen_range(f32::EPSILON..1.0);
-    let u2: f32 = rng.gen_range(0.0..1.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    let r = rng.next_u64();
+    let sum = (r & 0xFFFF) + ((r >> 16) & 0xFFFF) + ((r >> 32) & 0xFFFF) + (r >> 48);
+    // Each term is uniform on 0..65535 (mean 32767.5, variance 65536²/12).
+    (sum as f32 - 4.0 * 32767.5) * (3.0f32.sqrt() / 65536.0)
 }
 
 /// Noisy depth (mm, 0 = missing) from clean depth.
@@ -116,7 +119,7 @@ pub fn quantise(depth_mm: &[f32], depth_scale_mm: f64) -> Vec<u16> {
 pub fn noisy_rgb(img: &mut RgbImage, sigma: f32, rng: &mut ChaCha8Rng) {
     for px in img.pixels_mut() {
         for c in px.0.iter_mut() {
-            *c = (*c as f32 + sigma * gauss(rng)).round().clamp(0.0, 255.0) as u8;
+            *c = (*c as f32 + sigma * gauss(rng) + 0.5).clamp(0.0, 255.0) as u8;
         }
     }
 }

@@ -297,6 +297,6 @@ mod tests {
         Rasterizer::new(k(), &mut gb2).triangle(back, 1, 0, true);
         assert!(gb2.id.iter().all(|&i| i == 0));
         Rasterizer::new(k(), &mut gb2).triangle(front, 1, 0, true);
-        assert!(gb2.id.iter().any(|&i| i == 1));
+        assert!(gb2.id.contains(&1));
     }
 }

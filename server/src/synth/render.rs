@@ -242,13 +242,13 @@ fn shade(
             let diffuse = n.dot(&l_cam).max(0.0) * light.diffuse;
             let half = (l_cam + view).try_normalize(1e-9).unwrap_or(n);
             let spec = if diffuse > 0.0 {
-                m.material.specular * n.dot(&half).max(0.0).powf(m.material.shininess)
+                m.material.specular * n.dot(&half).max(0.0).powi(m.material.shininess as i32)
             } else {
                 0.0
             };
             let px: [u8; 3] = std::array::from_fn(|c| {
                 let v = (albedo[c] * (light.ambient + diffuse) + spec) * light.tint[c];
-                (v.clamp(0.0, 1.0) * 255.0).round() as u8
+                (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
             });
             img.put_pixel(x, y, Rgb(px));
         }

@@ -56,6 +56,10 @@ pub struct Args {
     /// At most this many overlays.
     #[arg(long, default_value_t = 12)]
     max_overlays: usize,
+    /// Write the split's ground truth as a result CSV (score 1) to this path, then evaluate it
+    /// when no --predictions is given (a self-check: it must score 1.0).
+    #[arg(long)]
+    export_gt: Option<PathBuf>,
 }
 
 impl Args {
@@ -88,7 +92,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let rows = per_object(&ds, &evaluate(&ds, &est, &opts)?);
         curve.push((n, mean_add_01d(&rows).0));
     }
-    let Some(pred_path) = &args.predictions else {
+    if let Some(path) = &args.export_gt {
+        let mut gt = Vec::new();
+        for scene_id in ds.scene_ids(&args.split)? {
+            let scene = ds.scene(&args.split, scene_id)?;
+            for (&im_id, list) in &scene.gt {
+                for g in list {
+                    gt.push(PoseEstimate {
+                        scene_id,
+                        im_id,
+                        obj_id: g.obj_id,
+                        score: 1.0,
+                        camera_from_object: g.camera_from_object,
+                        time_s: -1.0,
+                    });
+                }
+            }
+        }
+        sa6d::dataset::csv::write_results(path, &gt)?;
+        println!("wrote {} ground-truth rows to {}", gt.len(), path.display());
+    }
+    let pred_path = args.predictions.as_ref().or(args.export_gt.as_ref());
+    let Some(pred_path) = pred_path else {
         bail!("give --predictions CSV (the in-process pipeline mode is not built yet)");
     };
     let estimates = read_results(pred_path)?;

@@ -87,7 +87,8 @@ pub fn overlay(rgb: &RgbImage, k: &Intrinsics, spec: &OverlaySpec) -> RgbImage {
     if let Some(m) = spec.mask {
         tint_mask(&mut img, m, [255, 210, 0], 0.45);
     }
-    for (pose, colour) in [(spec.gt, GREEN), (spec.before, BLUE), (spec.after, RED)] {
+    // Ground truth last, so it stays visible where an estimate coincides with it.
+    for (pose, colour) in [(spec.before, BLUE), (spec.after, RED), (spec.gt, GREEN)] {
         if let Some(p) = pose {
             draw_box(&mut img, k, &p, &spec.corners, colour);
         }

@@ -2,7 +2,7 @@
 # Both install what they need first (`make setup`): the ONNX Runtime library and the converted models,
 # cached under .cache/ so that a second run does nothing.
 
-CACHE_DIR ?= $(CURDIR)/.cache
+CACHE_DIR ?= $(if $(SA6D_CACHE_DIR),$(SA6D_CACHE_DIR),$(CURDIR)/.cache)
 export SA6D_CACHE_DIR := $(CACHE_DIR)
 
 .PHONY: setup demo test lint
@@ -16,7 +16,7 @@ demo: setup
 
 test: setup
 	cargo fmt --all -- --check
-	cargo test --workspace
+	SA6D_REQUIRE_MODELS=1 cargo test --workspace
 
 lint:
 	cargo clippy --workspace --all-targets -- -D warnings

@@ -1,1 +1,229 @@
-//! Typed client of the sa6d service (gRPC and HTTP/JSON), shared by the `sa6d` CLI and the tests.
+//! Typed client of the sa6d service (gRPC), shared by the `sa6d` CLI and the tests.
+//!
+//! [`Client`] wraps the generated `PoseServiceClient` with the API key, TLS and deadlines;
+//! [`wire`] builds the wire messages from files or engine types.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+pub use sa6d_proto::v1 as pb;
+use tonic::metadata::MetadataValue;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+use tonic::{Request, Status};
+
+pub mod wire;
+
+/// How to reach a server.
+#[derive(Debug, Clone)]
+pub struct ConnectOptions {
+    /// `http://host:port` or `https://host:port` of the gRPC listener.
+    pub url: String,
+    /// Sent as `authorization: Bearer <key>` when set.
+    pub api_key: Option<String>,
+    /// PEM CA certificate to trust for `https` (e.g. a self-signed server certificate).
+    pub ca_cert: Option<PathBuf>,
+    /// Deadline of every call (sent as `grpc-timeout`).
+    pub timeout: Option<Duration>,
+}
+
+impl ConnectOptions {
+    /// Plain options for `url`.
+    pub fn new(url: impl Into<String>) -> Self {
+        Self {
+            url: url.into(),
+            api_key: None,
+            ca_cert: None,
+            timeout: None,
+        }
+    }
+}
+
+/// Adds the bearer key to every call.
+#[derive(Clone)]
+pub struct Auth(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The generated client with the interceptor in front.
+pub type Raw = pb::pose_service_client::PoseServiceClient<InterceptedService<Channel, Auth>>;
+
+/// A connected client; cheap to clone (one HTTP/2 connection, multiplexed).
+#[derive(Clone)]
+pub struct Client {
+    raw: Raw,
+}
+
+impl Client {
+    /// Connects (lazily verifying TLS) to the server's gRPC listener.
+    pub async fn connect(opts: ConnectOptions) -> anyhow::Result<Self> {
+        let mut endpoint = Endpoint::from_shared(opts.url.clone()).with_context(|| format!("bad server URL {}", opts.url))?;
+        if let Some(t) = opts.timeout {
+            endpoint = endpoint.timeout(t);
+        }
+        if opts.url.starts_with("https://") {
+            let mut tls = ClientTlsConfig::new();
+            if let Some(ca) = &opts.ca_cert {
+                let pem = std::fs::read(ca).with_context(|| format!("reading {}", ca.display()))?;
+                tls = tls.ca_certificate(Certificate::from_pem(pem));
+            }
+            endpoint = endpoint.tls_config(tls)?;
+        }
+        let channel = endpoint.connect().await.with_context(|| format!("connecting to {}", opts.url))?;
+        let key = match opts.api_key.as_deref().filter(|k| !k.is_empty()) {
+            Some(k) => Some(format!("Bearer {k}").parse().context("API key is not valid header text")?),
+            None => None,
+        };
+        let raw = pb::pose_service_client::PoseServiceClient::with_interceptor(channel, Auth(key))
+            .max_decoding_message_size(256 * 1024 * 1024)
+            .max_encoding_message_size(256 * 1024 * 1024);
+        Ok(Self { raw })
+    }
+
+    /// The generated client, for calls this wrapper does not cover.
+    pub fn raw(&mut self) -> &mut Raw {
+        &mut self.raw
+    }
+
+    /// Creates an empty object.
+    pub async fn create_object(&mut self, object_id: &str, display_name: &str) -> Result<pb::Object, Status> {
+        let req = pb::CreateObjectRequest {
+            object_id: object_id.into(),
+            display_name: display_name.into(),
+        };
+        Ok(self.raw.create_object(req).await?.into_inner())
+    }
+
+    /// Streams references to an object (all or nothing on the server).
+    pub async fn add_references(
+        &mut self,
+        object_id: &str,
+        references: Vec<pb::ReferenceFrame>,
+    ) -> Result<pb::AddReferencesResponse, Status> {
+        let id = object_id.to_owned();
+        let stream = tokio_stream::iter(references.into_iter().map(move |r| pb::AddReferencesRequest {
+            object_id: id.clone(),
+            reference: Some(r),
+        }));
+        Ok(self.raw.add_references(stream).await?.into_inner())
+    }
+
+    /// Registers the object with default options.
+    pub async fn register(&mut self, object_id: &str) -> Result<pb::Object, Status> {
+        self.register_with(pb::RegisterRequest {
+            object_id: object_id.into(),
+            ..Default::default()
+        })
+        .await
+    }
+
+    /// Registers with explicit options.
+    pub async fn register_with(&mut self, req: pb::RegisterRequest) -> Result<pb::Object, Status> {
+        let r = self.raw.register(req).await?.into_inner();
+        r.object.ok_or_else(|| Status::internal("server sent no object"))
+    }
+
+    /// Estimates objects in one frame.
+    pub async fn estimate(&mut self, object_ids: &[&str], frame: pb::Frame) -> Result<pb::EstimateResponse, Status> {
+        let req = pb::EstimateRequest {
+            object_ids: object_ids.iter().map(|s| s.to_string()).collect(),
+            frame: Some(frame),
+            ..Default::default()
+        };
+        self.estimate_with(req).await
+    }
+
+    /// Estimates with a full request (priors, threshold).
+    pub async fn estimate_with(&mut self, req: pb::EstimateRequest) -> Result<pb::EstimateResponse, Status> {
+        Ok(self.raw.estimate(req).await?.into_inner())
+    }
+
+    /// Runs frames through `EstimateStream` and collects the answers in order.
+    pub async fn estimate_stream(&mut self, requests: Vec<pb::EstimateRequest>) -> Result<Vec<pb::EstimateResponse>, Status> {
+        let mut out = self.raw.estimate_stream(tokio_stream::iter(requests)).await?.into_inner();
+        let mut responses = Vec::new();
+        while let Some(r) = out.message().await? {
+            responses.push(r);
+        }
+        Ok(responses)
+    }
+
+    /// One object.
+    pub async fn get_object(&mut self, object_id: &str) -> Result<pb::Object, Status> {
+        let req = pb::GetObjectRequest { object_id: object_id.into() };
+        Ok(self.raw.get_object(req).await?.into_inner())
+    }
+
+    /// Every object.
+    pub async fn list_objects(&mut self) -> Result<Vec<pb::Object>, Status> {
+        Ok(self.raw.list_objects(pb::ListObjectsRequest {}).await?.into_inner().objects)
+    }
+
+    /// Deletes an object.
+    pub async fn delete_object(&mut self, object_id: &str) -> Result<(), Status> {
+        let req = pb::DeleteObjectRequest { object_id: object_id.into() };
+        self.raw.delete_object(req).await?;
+        Ok(())
+    }
+}
+
+/// The field violations of an `INVALID_ARGUMENT` status, as `(field, reason)`.
+pub fn bad_request_fields(status: &Status) -> Vec<(String, String)> {
+    use tonic_types::StatusExt;
+    status
+        .get_error_details()
+        .bad_request()
+        .map(|b| {
+            b.field_violations
+                .iter()
+                .map(|v| (v.field.clone(), v.description.clone()))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The connection flags every service subcommand takes.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServerArgs {
+    /// gRPC address of the server.
+    #[arg(long, env = "SA6D_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// API key, sent as `authorization: Bearer <key>`.
+    #[arg(long, env = "SA6D_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// PEM CA certificate to trust for an `https://` server.
+    #[arg(long, env = "SA6D_CA_CERT")]
+    pub ca_cert: Option<PathBuf>,
+    /// Deadline of each call, ms.
+    #[arg(long, default_value_t = 120_000)]
+    pub timeout_ms: u64,
+}
+
+impl ServerArgs {
+    /// Connects with these flags.
+    pub async fn connect(&self) -> anyhow::Result<Client> {
+        Client::connect(ConnectOptions {
+            url: self.server.clone(),
+            api_key: self.api_key.clone(),
+            ca_cert: self.ca_cert.clone(),
+            timeout: Some(Duration::from_millis(self.timeout_ms)),
+        })
+        .await
+    }
+}
+
+/// The runtime of one CLI command (two workers: the machine has few cores).
+pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?)
+}

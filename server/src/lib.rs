@@ -2,10 +2,12 @@
 //!
 //! Layers, bottom up: `math` and `frame` (shared value types), `geometry` (clouds, registration),
 //! `infer` (ONNX models on their own thread), `vision` (segmentation, adaptation, crops),
-//! `engine` (the pipeline order), `store` (persistence), `api` (gRPC and HTTP edges).
+//! `engine` (the pipeline order), `store` (persistence), `service` (sessions, limits, the server),
+//! `api` (gRPC and HTTP edges), `config` (the server's flags).
 //! `dataset`, `synth` and `eval` serve benchmarking: BOP I/O, the scene renderer and the metrics.
 
 pub mod api;
+pub mod config;
 pub mod dataset;
 pub mod engine;
 pub mod error;
@@ -14,6 +16,7 @@ pub mod frame;
 pub mod geometry;
 pub mod infer;
 pub mod math;
+pub mod service;
 pub mod store;
 pub mod synth;
 pub mod vision;

@@ -1,1 +1,6 @@
 //! Thin protocol edges (gRPC, HTTP/JSON): decode, call the engine, encode. Nothing below uses these types.
+
+pub mod auth;
+pub mod convert;
+pub mod grpc;
+pub mod http;

@@ -1,0 +1,365 @@
+//! The HTTP/JSON edge: the same operations as gRPC under `/v1`, bodies in proto3 JSON (the
+//! generated messages' serde impls), errors as `application/problem+json` naming the field.
+//! `/health`, `/ready`, `/metrics` and `/docs` are open; `/v1` needs the API key when one is set.
+
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{Path, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use sa6d_proto::v1 as pb;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use super::auth::ApiKey;
+use super::convert;
+use crate::engine::contract::PoseEngine;
+use crate::error::Error;
+use crate::service::Service;
+
+/// The OpenAPI document served at `/docs`.
+pub const OPENAPI_JSON: &str = include_str!("openapi.json");
+
+/// An RFC 9457 problem response.
+#[derive(Debug, Serialize)]
+pub struct Problem {
+    #[serde(skip)]
+    status: StatusCode,
+    #[serde(rename = "type")]
+    kind: &'static str,
+    title: &'static str,
+    /// HTTP status, repeated in the body.
+    #[serde(rename = "status")]
+    status_code: u16,
+    /// The gRPC code name of the same error, so both edges can be compared.
+    code: &'static str,
+    detail: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    field: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reason: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    retry_after_ms: Option<u64>,
+}
+
+impl Problem {
+    fn new(status: StatusCode, code: &'static str, detail: String) -> Self {
+        Self {
+            status,
+            kind: "about:blank",
+            title: status.canonical_reason().unwrap_or("Error"),
+            status_code: status.as_u16(),
+            code,
+            detail,
+            field: None,
+            reason: None,
+            retry_after_ms: None,
+        }
+    }
+}
+
+impl From<Error> for Problem {
+    fn from(e: Error) -> Self {
+        let detail = e.to_string();
+        match e {
+            Error::InvalidInput { field, reason } => Problem {
+                field: Some(field),
+                reason: Some(reason),
+                ..Problem::new(StatusCode::BAD_REQUEST, "INVALID_ARGUMENT", detail)
+            },
+            Error::NotFound(_) => Problem::new(StatusCode::NOT_FOUND, "NOT_FOUND", detail),
+            Error::AlreadyExists(_) => Problem::new(StatusCode::CONFLICT, "ALREADY_EXISTS", detail),
+            Error::Overloaded { retry_after_ms } => Problem {
+                retry_after_ms: Some(retry_after_ms),
+                ..Problem::new(StatusCode::TOO_MANY_REQUESTS, "RESOURCE_EXHAUSTED", detail)
+            },
+            Error::NotReady(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, "UNAVAILABLE", detail),
+            Error::FailedPrecondition(_) => Problem::new(StatusCode::BAD_REQUEST, "FAILED_PRECONDITION", detail),
+            Error::Cancelled(_) => Problem::new(StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", detail),
+            Error::Internal(m) => {
+                tracing::error!(error = %m, "internal error");
+                Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "INTERNAL", detail)
+            }
+        }
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let body = serde_json::to_vec(&self).unwrap_or_default();
+        let mut r = (self.status, body).into_response();
+        let h = r.headers_mut();
+        h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        if let Some(ms) = self.retry_after_ms {
+            // Retry-After is in whole seconds; round up so clients never come back too early.
+            h.insert(header::RETRY_AFTER, HeaderValue::from(ms.div_ceil(1000).max(1)));
+        }
+        if self.status == StatusCode::UNAUTHORIZED {
+            h.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        r
+    }
+}
+
+type HttpResult<T> = Result<(StatusCode, T), Problem>;
+
+/// Serializes a proto message as proto3 JSON.
+fn json<T: Serialize>(status: StatusCode, value: &T) -> Response {
+    match serde_json::to_vec(value) {
+        Ok(body) => (status, [(header::CONTENT_TYPE, "application/json")], body).into_response(),
+        Err(e) => Problem::from(Error::Internal(format!("json encode: {e}"))).into_response(),
+    }
+}
+
+/// Parses a JSON body; an empty body reads as `{}` where `empty_ok`.
+fn parse<T: DeserializeOwned + Default>(body: Result<Bytes, BytesRejection>, empty_ok: bool) -> Result<T, Problem> {
+    let body = body.map_err(|r| {
+        let status = r.status();
+        let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "RESOURCE_EXHAUSTED" } else { "INVALID_ARGUMENT" };
+        Problem {
+            field: Some("body".into()),
+            ..Problem::new(status, code, r.body_text())
+        }
+    })?;
+    if body.is_empty() && empty_ok {
+        return Ok(T::default());
+    }
+    serde_json::from_slice(&body).map_err(|e| Error::invalid("body", format!("not a valid JSON message: {e}")).into())
+}
+
+/// Counts and times one request, then encodes it.
+fn finish<E: PoseEngine, T: Serialize>(s: &Service<E>, method: &'static str, started: Instant, r: HttpResult<T>) -> Response {
+    let (code, response) = match r {
+        Ok((status, body)) => ("OK", json(status, &body)),
+        Err(p) => (p.code, p.into_response()),
+    };
+    s.metrics().record_request("http", method, code, started.elapsed().as_secs_f64());
+    tracing::debug!(method, code, ms = started.elapsed().as_millis() as u64, "http request");
+    response
+}
+
+fn path_id(id: &str, body_id: &str) -> Result<String, Problem> {
+    let id = convert::object_id("object_id", id)?;
+    if !body_id.is_empty() && body_id != id {
+        return Err(Error::invalid("object_id", format!("body names {body_id}, path names {id}")).into());
+    }
+    Ok(id)
+}
+
+async fn create_object<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
+    let started = Instant::now();
+    let r = async {
+        let req: pb::CreateObjectRequest = parse(body, false)?;
+        let info = s.create_object(req.object_id, req.display_name).await?;
+        Ok((StatusCode::CREATED, convert::object_to_pb(&info)))
+    }
+    .await;
+    finish(&s, "CreateObject", started, r)
+}
+
+async fn list_objects<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
+    let started = Instant::now();
+    let objects = s.list_objects().iter().map(convert::object_to_pb).collect();
+    finish(&s, "ListObjects", started, Ok((StatusCode::OK, pb::ListObjectsResponse { objects })))
+}
+
+async fn get_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
+    let started = Instant::now();
+    let r = (|| {
+        let id = convert::object_id("object_id", &id)?;
+        Ok((StatusCode::OK, convert::object_to_pb(&s.get_object(&id)?)))
+    })();
+    finish(&s, "GetObject", started, r)
+}
+
+async fn delete_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
+    let started = Instant::now();
+    let r = async {
+        let id = convert::object_id("object_id", &id)?;
+        s.delete_object(&id).await?;
+        Ok((StatusCode::OK, pb::DeleteObjectResponse {}))
+    }
+    .await;
+    finish(&s, "DeleteObject", started, r)
+}
+
+/// Body of `POST /v1/objects/{id}/references`: the references of one call, in order.
+#[derive(Debug, Default, Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct AddReferencesBody {
+    #[serde(default, alias = "object_id")]
+    object_id: String,
+    #[serde(default)]
+    references: Vec<pb::ReferenceFrame>,
+}
+
+async fn add_references<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    Path(id): Path<String>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
+    let started = Instant::now();
+    let r = async {
+        let req: AddReferencesBody = parse(body, false)?;
+        let id = path_id(&id, &req.object_id)?;
+        let max = s.limits().max_references;
+        if req.references.len() > max {
+            return Err(Error::invalid("references", format!("more than {max} references in one call")).into());
+        }
+        let inputs = req
+            .references
+            .into_iter()
+            .enumerate()
+            .map(|(n, r)| convert::reference(n, r))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (added, total) = s.add_references(&id, inputs).await?;
+        Ok((
+            StatusCode::OK,
+            pb::AddReferencesResponse {
+                object_id: id,
+                added: added as u32,
+                reference_count: total as u32,
+            },
+        ))
+    }
+    .await;
+    finish(&s, "AddReferences", started, r)
+}
+
+async fn register<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    Path(id): Path<String>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
+    let started = Instant::now();
+    let r = async {
+        let req: pb::RegisterRequest = parse(body, true)?;
+        let id = path_id(&id, &req.object_id)?;
+        let options = convert::register_options(&req)?;
+        let info = s.register(&id, options).await?;
+        Ok((
+            StatusCode::OK,
+            pb::RegisterResponse {
+                object: Some(convert::object_to_pb(&info)),
+            },
+        ))
+    }
+    .await;
+    finish(&s, "Register", started, r)
+}
+
+async fn estimate<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
+    let started = Instant::now();
+    let r = async {
+        let req: pb::EstimateRequest = parse(body, false)?;
+        let input = convert::estimate_request(req, &[], &Default::default())?;
+        let deadline = s.limits().request_timeout;
+        let out = s.estimate(input.object_ids, input.frame, input.options, deadline).await?;
+        Ok((
+            StatusCode::OK,
+            pb::EstimateResponse {
+                estimates: out.iter().map(|(id, e)| convert::estimate_to_pb(id, e)).collect(),
+                total_ms: started.elapsed().as_secs_f64() * 1000.0,
+                frame_index: 0,
+            },
+        ))
+    }
+    .await;
+    finish(&s, "Estimate", started, r)
+}
+
+async fn health() -> Response {
+    (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], r#"{"status":"ok"}"#).into_response()
+}
+
+async fn ready<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
+    match s.readiness() {
+        Ok(()) => (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], r#"{"status":"ready"}"#).into_response(),
+        Err(e) => Problem::from(e).into_response(),
+    }
+}
+
+async fn metrics<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")],
+        s.metrics().encode(),
+    )
+        .into_response()
+}
+
+async fn docs() -> Response {
+    (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], OPENAPI_JSON).into_response()
+}
+
+async fn require_key(State(key): State<ApiKey>, req: Request, next: Next) -> Response {
+    let header = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
+    if key.allows(header) {
+        next.run(req).await
+    } else {
+        Problem::new(
+            StatusCode::UNAUTHORIZED,
+            "UNAUTHENTICATED",
+            "missing or wrong API key (authorization: Bearer <key>)".into(),
+        )
+        .into_response()
+    }
+}
+
+/// The whole HTTP application.
+pub fn router<E: PoseEngine>(service: Service<E>, key: ApiKey, max_body_bytes: usize) -> Router {
+    let v1 = Router::new()
+        .route("/v1/objects", post(create_object::<E>).get(list_objects::<E>))
+        .route("/v1/objects/{object_id}", get(get_object::<E>).delete(delete_object::<E>))
+        .route("/v1/objects/{object_id}/references", post(add_references::<E>))
+        .route("/v1/objects/{object_id}/register", post(register::<E>))
+        .route("/v1/estimate", post(estimate::<E>))
+        .route_layer(middleware::from_fn_with_state(key, require_key));
+    let open = Router::new()
+        .route("/health", get(health))
+        .route("/ready", get(ready::<E>))
+        .route("/metrics", get(metrics::<E>))
+        .route("/docs", get(docs))
+        .route("/docs/openapi.json", get(docs));
+    v1.merge(open)
+        .layer(axum::extract::DefaultBodyLimit::max(max_body_bytes))
+        .with_state(service)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn openapi_document_parses_and_lists_every_route() {
+        let doc: serde_json::Value = serde_json::from_str(OPENAPI_JSON).unwrap();
+        let paths = doc["paths"].as_object().unwrap();
+        for p in [
+            "/v1/objects",
+            "/v1/objects/{object_id}",
+            "/v1/objects/{object_id}/references",
+            "/v1/objects/{object_id}/register",
+            "/v1/estimate",
+            "/health",
+            "/ready",
+            "/metrics",
+        ] {
+            assert!(paths.contains_key(p), "{p} missing from openapi.json");
+        }
+    }
+
+    #[test]
+    fn problems_carry_field_and_retry_after() {
+        let r = Problem::from(Error::Overloaded { retry_after_ms: 1500 }).into_response();
+        assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(r.headers()[header::RETRY_AFTER], "2");
+        let p = Problem::from(Error::invalid("frame.depth", "bad"));
+        assert_eq!(p.field.as_deref(), Some("frame.depth"));
+        assert_eq!(p.status, StatusCode::BAD_REQUEST);
+    }
+}

@@ -1,0 +1,151 @@
+//! Configuration of `sa6d-server`: one typed struct, every flag with an environment equivalent.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+
+use crate::service::Limits;
+
+/// The sa6d pose service: gRPC and HTTP/JSON over one engine.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "sa6d-server", version, about)]
+pub struct Config {
+    /// Directory holding registered objects (created if missing).
+    #[arg(long, env = "SA6D_DATA_DIR", default_value = "sa6d-data")]
+    pub data_dir: PathBuf,
+
+    /// gRPC listen address (port 0 picks a free port).
+    #[arg(long, env = "SA6D_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: SocketAddr,
+
+    /// HTTP/JSON listen address (`/v1/...`, `/docs`, `/health`, `/ready`, `/metrics`).
+    #[arg(long, env = "SA6D_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    pub http_addr: SocketAddr,
+
+    /// API key; when set, every PoseService call and `/v1` request needs
+    /// `authorization: Bearer <key>`. Health, readiness, metrics and docs stay open.
+    #[arg(long, env = "SA6D_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+
+    /// PEM certificate chain; with `--tls-key`, both servers speak TLS only.
+    #[arg(long, env = "SA6D_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, env = "SA6D_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+
+    /// Estimates running at once; each holds one blocking-pool thread.
+    #[arg(long, env = "SA6D_MAX_CONCURRENT_ESTIMATES", default_value_t = 2)]
+    pub max_concurrent_estimates: usize,
+
+    /// Estimates waiting for a worker; past this, requests get RESOURCE_EXHAUSTED / 429 at once.
+    #[arg(long, env = "SA6D_MAX_QUEUED_ESTIMATES", default_value_t = 16)]
+    pub max_queued_estimates: usize,
+
+    /// Registrations running at once.
+    #[arg(long, env = "SA6D_MAX_CONCURRENT_REGISTRATIONS", default_value_t = 1)]
+    pub max_concurrent_registrations: usize,
+
+    /// Objects held at most.
+    #[arg(long, env = "SA6D_MAX_OBJECTS", default_value_t = 1000)]
+    pub max_objects: usize,
+
+    /// References per object at most.
+    #[arg(long, env = "SA6D_MAX_REFERENCES", default_value_t = 64)]
+    pub max_references: usize,
+
+    /// Objects one estimate request may name.
+    #[arg(long, env = "SA6D_MAX_OBJECTS_PER_ESTIMATE", default_value_t = 16)]
+    pub max_objects_per_estimate: usize,
+
+    /// Largest request or response message, MiB (gRPC messages and HTTP bodies).
+    #[arg(long, env = "SA6D_MAX_MESSAGE_MB", default_value_t = 64)]
+    pub max_message_mb: usize,
+
+    /// Deadline of an estimate, ms (queueing included); a shorter client deadline wins.
+    #[arg(long, env = "SA6D_REQUEST_TIMEOUT_MS", default_value_t = 10_000)]
+    pub request_timeout_ms: u64,
+
+    /// Deadline of a registration, ms.
+    #[arg(long, env = "SA6D_REGISTER_TIMEOUT_MS", default_value_t = 120_000)]
+    pub register_timeout_ms: u64,
+
+    /// Seconds to wait for in-flight requests at shutdown.
+    #[arg(long, env = "SA6D_DRAIN_TIMEOUT_S", default_value_t = 30)]
+    pub drain_timeout_s: u64,
+
+    /// Knobs of the pose engine.
+    #[command(flatten)]
+    pub engine: EngineConfig,
+}
+
+/// What the pose engine needs to start; read by the engine's constructor, not by the service.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EngineConfig {
+    /// Threads of the engine's own compute pool (inference, geometry).
+    #[arg(long, env = "SA6D_INFERENCE_THREADS", default_value_t = 2)]
+    pub inference_threads: usize,
+
+    /// Set-up cache with the ONNX Runtime library and converted models (default `<repo>/.cache`).
+    #[arg(long, env = "SA6D_CACHE_DIR")]
+    pub cache_dir: Option<PathBuf>,
+}
+
+impl Config {
+    /// Defaults with both servers on free loopback ports, for tests and tools.
+    pub fn for_loopback(data_dir: PathBuf) -> Self {
+        let mut c = Self::parse_from(["sa6d-server"]);
+        c.data_dir = data_dir;
+        c.grpc_addr = "127.0.0.1:0".parse().expect("literal address");
+        c.http_addr = "127.0.0.1:0".parse().expect("literal address");
+        c.api_key = None;
+        c.tls_cert = None;
+        c.tls_key = None;
+        c
+    }
+
+    /// The service limits these flags describe.
+    pub fn limits(&self) -> Limits {
+        Limits {
+            max_objects: self.max_objects,
+            max_references: self.max_references,
+            max_concurrent_estimates: self.max_concurrent_estimates.max(1),
+            max_queued_estimates: self.max_queued_estimates,
+            max_concurrent_registrations: self.max_concurrent_registrations.max(1),
+            max_objects_per_estimate: self.max_objects_per_estimate.max(1),
+            request_timeout: Duration::from_millis(self.request_timeout_ms),
+            register_timeout: Duration::from_millis(self.register_timeout_ms),
+        }
+    }
+
+    /// Largest message in bytes.
+    pub fn max_message_bytes(&self) -> usize {
+        self.max_message_mb.saturating_mul(1024 * 1024)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_parse_and_help_shows_defaults() {
+        let c = Config::try_parse_from([
+            "sa6d-server",
+            "--data-dir",
+            "d",
+            "--max-concurrent-estimates",
+            "4",
+        ])
+        .unwrap();
+        assert_eq!(c.max_concurrent_estimates, 4);
+        assert_eq!(c.limits().request_timeout, Duration::from_millis(10_000));
+        let help = <Config as clap::CommandFactory>::command().render_long_help().to_string();
+        assert!(help.contains("[default: 127.0.0.1:50051]"), "{help}");
+        assert!(help.contains("SA6D_API_KEY"));
+        assert!(Config::try_parse_from(["sa6d-server", "--tls-cert", "c.pem"]).is_err());
+    }
+}

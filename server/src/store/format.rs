@@ -1,0 +1,238 @@
+//! The on-disk layout of one object file: a fixed header, then a postcard payload.
+//!
+//! ```text
+//! offset  size  field
+//!      0     8  magic  b"SA6DOBJ\0"
+//!      8     4  format version (u32 LE) — this layout; bump on any change
+//!     12     4  engine model version (u32 LE) — `PoseEngine::model_version` of the model inside
+//!     16     8  payload length in bytes (u64 LE)
+//!     24     4  CRC-32 (IEEE) of the payload (u32 LE)
+//!     28     …  payload: postcard(`StoredObject`)
+//! ```
+
+use serde::{Deserialize, Serialize};
+
+use crate::engine::contract::RegisterReport;
+use crate::math::{Intrinsics, Iso3, Real};
+
+/// First bytes of every object file.
+pub const MAGIC: &[u8; 8] = b"SA6DOBJ\0";
+/// Version of the layout described in the module docs.
+pub const FORMAT_VERSION: u32 = 1;
+/// Bytes before the payload.
+pub const HEADER_LEN: usize = 28;
+
+/// Identity and bookkeeping of an object.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ObjectMeta {
+    /// Validated id (also the file stem).
+    pub object_id: String,
+    /// Free text from the client.
+    pub display_name: String,
+    /// Creation time, ms since the Unix epoch.
+    pub created_unix_ms: u64,
+}
+
+/// One reference as persisted: the compressed images the client sent (or PNG-encoded raw
+/// pixels), so that a stored object can be registered again from exactly the same input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceRecord {
+    /// PNG or JPEG bytes of the colour image.
+    pub rgb_encoded: Vec<u8>,
+    /// 16-bit greyscale PNG of raw depth values.
+    pub depth_png16: Vec<u8>,
+    /// Millimetres per raw depth unit.
+    pub depth_scale_mm: f64,
+    /// Intrinsics of the frame.
+    pub intrinsics: Intrinsics,
+    /// Rotation of `camera_from_object` as a unit quaternion (i, j, k, w).
+    pub rotation_ijkw: [Real; 4],
+    /// Translation of `camera_from_object`, mm.
+    pub translation_mm: [Real; 3],
+}
+
+impl ReferenceRecord {
+    /// The stored pose as a transform.
+    pub fn camera_from_object(&self) -> Iso3 {
+        let [i, j, k, w] = self.rotation_ijkw;
+        let q = nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(w, i, j, k));
+        let [x, y, z] = self.translation_mm;
+        Iso3::from_parts(nalgebra::Translation3::new(x, y, z), q)
+    }
+
+    /// Splits a transform into the stored fields.
+    pub fn pose_fields(camera_from_object: &Iso3) -> ([Real; 4], [Real; 3]) {
+        let q = camera_from_object.rotation.quaternion();
+        let t = camera_from_object.translation.vector;
+        ([q.i, q.j, q.k, q.w], [t.x, t.y, t.z])
+    }
+}
+
+/// A registration result: the report and the engine's serialized model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Registration {
+    /// What registration reported.
+    pub report: RegisterReport,
+    /// postcard(`PoseEngine::Model`), written under the header's engine model version.
+    pub model: Vec<u8>,
+}
+
+/// Everything stored about one object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredObject {
+    /// Identity.
+    pub meta: ObjectMeta,
+    /// References in the order they were added.
+    pub references: Vec<ReferenceRecord>,
+    /// Present once registered.
+    pub registration: Option<Registration>,
+}
+
+/// Why a file could not be read back; each names what was wrong, for the warning log.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    /// Shorter than a header or than the header says.
+    #[error("truncated: {0}")]
+    Truncated(String),
+    /// Not an object file.
+    #[error("bad magic bytes")]
+    BadMagic,
+    /// Written by another layout version.
+    #[error("format version {found}, this build reads {FORMAT_VERSION}")]
+    UnsupportedVersion {
+        /// Version in the file.
+        found: u32,
+    },
+    /// The payload does not match its checksum.
+    #[error("checksum mismatch (stored {stored:08x}, computed {computed:08x})")]
+    Checksum {
+        /// CRC in the header.
+        stored: u32,
+        /// CRC of the bytes read.
+        computed: u32,
+    },
+    /// The payload passed the checksum but does not decode (a bug, or a foreign writer).
+    #[error("payload does not decode: {0}")]
+    Payload(String),
+}
+
+/// Serializes an object into the full file contents.
+pub fn encode(object: &StoredObject, engine_model_version: u32) -> Vec<u8> {
+    // postcard into a Vec cannot fail for these plain types.
+    let payload = postcard::to_stdvec(object).expect("postcard encodes plain data");
+    let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&engine_model_version.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+    out.extend_from_slice(&payload);
+    out
+}
+
+/// Parses and verifies file contents; returns the object and the engine model version.
+pub fn decode(bytes: &[u8]) -> Result<(StoredObject, u32), DecodeError> {
+    if bytes.len() < HEADER_LEN {
+        return Err(DecodeError::Truncated(format!(
+            "{} bytes, header needs {HEADER_LEN}",
+            bytes.len()
+        )));
+    }
+    if &bytes[0..8] != MAGIC {
+        return Err(DecodeError::BadMagic);
+    }
+    let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().expect("4 bytes"));
+    let version = u32_at(8);
+    if version != FORMAT_VERSION {
+        return Err(DecodeError::UnsupportedVersion { found: version });
+    }
+    let engine_model_version = u32_at(12);
+    let len = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
+    let stored = u32_at(24);
+    let payload = &bytes[HEADER_LEN..];
+    if payload.len() as u64 != len {
+        return Err(DecodeError::Truncated(format!(
+            "payload has {} bytes, header says {len}",
+            payload.len()
+        )));
+    }
+    let computed = crc32fast::hash(payload);
+    if computed != stored {
+        return Err(DecodeError::Checksum { stored, computed });
+    }
+    let object = postcard::from_bytes(payload).map_err(|e| DecodeError::Payload(e.to_string()))?;
+    Ok((object, engine_model_version))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> StoredObject {
+        let pose = Iso3::translation(1.0, 2.0, 300.0);
+        let (rotation_ijkw, translation_mm) = ReferenceRecord::pose_fields(&pose);
+        StoredObject {
+            meta: ObjectMeta {
+                object_id: "mug".into(),
+                display_name: "a mug".into(),
+                created_unix_ms: 42,
+            },
+            references: vec![ReferenceRecord {
+                rgb_encoded: vec![1, 2, 3],
+                depth_png16: vec![4, 5],
+                depth_scale_mm: 0.1,
+                intrinsics: Intrinsics {
+                    fx: 500.0,
+                    fy: 500.0,
+                    cx: 320.0,
+                    cy: 240.0,
+                },
+                rotation_ijkw,
+                translation_mm,
+            }],
+            registration: Some(Registration {
+                report: RegisterReport {
+                    loss: 0.005,
+                    iterations: 12,
+                    canonical_points: 1000,
+                    diameter_mm: 120.0,
+                    time_ms: 900.0,
+                },
+                model: vec![9; 10],
+            }),
+        }
+    }
+
+    #[test]
+    fn round_trips() {
+        let obj = sample();
+        let bytes = encode(&obj, 7);
+        let (back, v) = decode(&bytes).unwrap();
+        assert_eq!(back, obj);
+        assert_eq!(v, 7);
+        assert_eq!(back.references[0].camera_from_object(), Iso3::translation(1.0, 2.0, 300.0));
+    }
+
+    #[test]
+    fn every_damage_is_detected() {
+        let bytes = encode(&sample(), 1);
+        assert!(matches!(decode(&bytes[..10]), Err(DecodeError::Truncated(_))));
+        assert!(matches!(
+            decode(&bytes[..bytes.len() - 1]),
+            Err(DecodeError::Truncated(_))
+        ));
+        let mut flipped = bytes.clone();
+        let last = flipped.len() - 3;
+        flipped[last] ^= 0x40;
+        assert!(matches!(decode(&flipped), Err(DecodeError::Checksum { .. })));
+        let mut magic = bytes.clone();
+        magic[0] = b'X';
+        assert_eq!(decode(&magic), Err(DecodeError::BadMagic));
+        let mut version = bytes;
+        version[8] = 99;
+        assert_eq!(
+            decode(&version),
+            Err(DecodeError::UnsupportedVersion { found: 99 })
+        );
+    }
+}

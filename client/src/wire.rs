@@ -19,7 +19,8 @@ pub fn intrinsics(k: &Intrinsics) -> pb::Intrinsics {
 
 /// A transform on the wire (row-major rotation, translation in mm).
 pub fn pose(p: &Iso3) -> pb::Pose {
-    let m = p.rotation.to_rotation_matrix();
+    let r = p.rotation.to_rotation_matrix();
+    let m = r.matrix();
     let t = p.translation.vector;
     pb::Pose {
         rotation: (0..3).flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64)).collect(),

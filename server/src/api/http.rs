@@ -153,7 +153,7 @@ fn path_id(id: &str, body_id: &str) -> Result<String, Problem> {
 
 async fn create_object<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
     let started = Instant::now();
-    let r = async {
+    let r: HttpResult<_> = async {
         let req: pb::CreateObjectRequest = parse(body, false)?;
         let info = s.create_object(req.object_id, req.display_name).await?;
         Ok((StatusCode::CREATED, convert::object_to_pb(&info)))
@@ -170,7 +170,7 @@ async fn list_objects<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
 
 async fn get_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
     let started = Instant::now();
-    let r = (|| {
+    let r: HttpResult<_> = (|| {
         let id = convert::object_id("object_id", &id)?;
         Ok((StatusCode::OK, convert::object_to_pb(&s.get_object(&id)?)))
     })();
@@ -179,7 +179,7 @@ async fn get_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<S
 
 async fn delete_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
     let started = Instant::now();
-    let r = async {
+    let r: HttpResult<_> = async {
         let id = convert::object_id("object_id", &id)?;
         s.delete_object(&id).await?;
         Ok((StatusCode::OK, pb::DeleteObjectResponse {}))
@@ -204,7 +204,7 @@ async fn add_references<E: PoseEngine>(
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let started = Instant::now();
-    let r = async {
+    let r: HttpResult<_> = async {
         let req: AddReferencesBody = parse(body, false)?;
         let id = path_id(&id, &req.object_id)?;
         let max = s.limits().max_references;
@@ -237,7 +237,7 @@ async fn register<E: PoseEngine>(
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let started = Instant::now();
-    let r = async {
+    let r: HttpResult<_> = async {
         let req: pb::RegisterRequest = parse(body, true)?;
         let id = path_id(&id, &req.object_id)?;
         let options = convert::register_options(&req)?;
@@ -255,7 +255,7 @@ async fn register<E: PoseEngine>(
 
 async fn estimate<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
     let started = Instant::now();
-    let r = async {
+    let r: HttpResult<_> = async {
         let req: pb::EstimateRequest = parse(body, false)?;
         let input = convert::estimate_request(req, &[], &Default::default())?;
         let deadline = s.limits().request_timeout;

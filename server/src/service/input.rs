@@ -88,8 +88,13 @@ impl ReferenceInput {
     pub fn into_record(self, prefix: &str) -> Result<ReferenceRecord> {
         let frame = self.frame.decode(&format!("{prefix}.frame"))?;
         // Validates the pose against the frame (object in front of the camera).
-        let reference = ReferenceFrame::new(frame, self.camera_from_object)
-            .map_err(|e| prefixed(e, prefix))?;
+        let reference = ReferenceFrame::new(frame, self.camera_from_object).map_err(|e| match e {
+            // The wire names the translation field `translation_mm`.
+            Error::InvalidInput { field, reason } if field.ends_with(".translation") => {
+                Error::invalid(format!("{prefix}.{field}_mm"), reason)
+            }
+            other => prefixed(other, prefix),
+        })?;
         let rgb_encoded = match self.frame.rgb {
             ColorInput::Encoded(bytes) => bytes,
             ColorInput::Raw { .. } => encode_png_rgb(&reference.frame.rgb)?,
@@ -138,7 +143,7 @@ pub fn prefixed(e: Error, prefix: &str) -> Error {
     }
 }
 
-fn reader(bytes: &[u8], field: &str) -> Result<ImageReader<Cursor<&[u8]>>> {
+fn reader<'a>(bytes: &'a [u8], field: &str) -> Result<ImageReader<Cursor<&'a [u8]>>> {
     let mut r = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| Error::invalid(field, format!("unreadable: {e}")))?;

@@ -440,7 +440,7 @@ impl<E: PoseEngine> Service<E> {
         }
         self.refresh_object_gauges();
         let info = session.info();
-        tracing::debug!(object_id, ?info.report, "object registered");
+        tracing::debug!(object_id, report = ?info.report, "object registered");
         Ok(info)
     }
 

@@ -90,7 +90,9 @@ async fn shutdown_signal() {
 
 /// Loads the store, binds both listeners and starts serving.
 pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<ServerHandle<E>> {
-    // Pure-Rust crypto for TLS; ignore "already installed" when started twice in one process.
+    // ring builds with a plain C compiler (aws-lc needs cmake); its lack of post-quantum key
+    // exchange is why rustls deprecates it. Ignore "already installed" (second start in a process).
+    #[allow(deprecated)]
     let _ = rustls::crypto::ring::default_provider().install_default();
     let limits = config.limits();
     let data_dir = config.data_dir.clone();
@@ -178,10 +180,18 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
     let task = tokio::spawn(async move {
         let mut grpc = tokio::spawn(grpc_server);
         let mut http = tokio::spawn(http_server);
+        // Which server (if any) stopped by itself; a finished JoinHandle must not be polled again.
+        let (mut grpc_done, mut http_done) = (false, false);
         let stopped_early = tokio::select! {
             _ = stop_rx => None,
-            r = &mut grpc => Some(format!("gRPC server stopped: {r:?}")),
-            r = &mut http => Some(format!("HTTP server stopped: {r:?}")),
+            r = &mut grpc => {
+                grpc_done = true;
+                Some(format!("gRPC server stopped: {r:?}"))
+            }
+            r = &mut http => {
+                http_done = true;
+                Some(format!("HTTP server stopped: {r:?}"))
+            }
         };
         // Readiness off first, so balancers stop sending before the listeners close.
         core.stop_accepting();
@@ -189,11 +199,12 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         health_reporter.set_service_status("", ServingStatus::NotServing).await;
         let _ = grpc_stop_tx.send(());
         http_handle.graceful_shutdown(Some(drain));
-        let grpc_result = tokio::time::timeout(drain, &mut grpc).await;
-        if grpc_result.is_err() {
+        if !grpc_done && tokio::time::timeout(drain, &mut grpc).await.is_err() {
             grpc.abort();
         }
-        let _ = tokio::time::timeout(drain, &mut http).await;
+        if !http_done && tokio::time::timeout(drain, &mut http).await.is_err() {
+            http.abort();
+        }
         let flushed = core.drain(drain).await;
         tracing::info!(flushed, "sa6d-server stopped; store flushed");
         match stopped_early {

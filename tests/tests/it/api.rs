@@ -1,0 +1,122 @@
+//! Both edges over one core: the same pose through gRPC and HTTP, streams, health and docs.
+
+use sa6d_client::pb;
+use sa6d_tests::engine::CentroidTestEngine;
+use sa6d_tests::fixtures::{self, QUERY_CENTRE_MM};
+use sa6d_tests::harness::{boot, client, config, http_url};
+
+use super::{distance, post_json, register_sphere, translation};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
+    let mut c = client(&h, None).await;
+    let base = http_url(&h);
+
+    // gRPC registration from PNG-encoded references.
+    let obj = register_sphere(&mut c, "sphere", 8, 1).await;
+    assert_eq!(obj.state, pb::ObjectState::Registered as i32);
+    assert_eq!(obj.reference_count, 8);
+    let report = obj.report.unwrap();
+    assert!((report.diameter_mm - 80.0).abs() < 6.0, "diameter {}", report.diameter_mm);
+
+    // HTTP registration of the same views, sent as raw buffers.
+    let (s, body) = post_json(&format!("{base}/v1/objects"), &serde_json::json!({"objectId": "sphere_http"}), None).await;
+    assert_eq!(s, 201, "{body}");
+    let refs = serde_json::to_value(fixtures::references(8, 1, false)).unwrap();
+    let (s, body) = post_json(&format!("{base}/v1/objects/sphere_http/references"), &serde_json::json!({"references": refs}), None).await;
+    assert_eq!((s, body["referenceCount"].as_u64()), (200, Some(8)), "{body}");
+    let (s, body) = post_json(&format!("{base}/v1/objects/sphere_http/register"), &serde_json::json!({}), None).await;
+    assert_eq!(s, 200, "{body}");
+    assert_eq!(body["object"]["state"], "OBJECT_STATE_REGISTERED");
+
+    // The same frame through both edges and both models.
+    let grpc = c.estimate(&["sphere", "sphere_http"], fixtures::query_frame()).await.unwrap();
+    let req = serde_json::json!({"objectIds": ["sphere", "sphere_http"], "frame": fixtures::query_frame()});
+    let (s, body) = post_json(&format!("{base}/v1/estimate"), &req, None).await;
+    assert_eq!(s, 200, "{body}");
+    let http: pb::EstimateResponse = serde_json::from_value(body).unwrap();
+    assert_eq!(grpc.estimates.len(), 2);
+    for (g, w) in grpc.estimates.iter().zip(&http.estimates) {
+        assert_eq!(g.object_id, w.object_id);
+        assert_eq!(g.camera_from_object, w.camera_from_object, "gRPC and HTTP poses differ");
+        assert_eq!(g.mask, w.mask);
+        let err = distance(translation(g), QUERY_CENTRE_MM);
+        assert!(err < 5.0, "translation error {err:.2} mm");
+        assert!(g.mask.as_ref().unwrap().runs.len() > 2);
+        let roi = g.roi.unwrap();
+        let k = fixtures::intrinsics();
+        let u = k.fx * QUERY_CENTRE_MM[0] / QUERY_CENTRE_MM[2] + k.cx;
+        assert!((roi.center_u_px as f64 - u).abs() < 2.0);
+        assert_eq!(g.stage_timings.len(), 2);
+    }
+    // PNG and raw encodings of the same views decode to the same frames, hence the same model.
+    assert_eq!(grpc.estimates[0].camera_from_object, grpc.estimates[1].camera_from_object);
+
+    // A frame without the object is a normal answer, not an error.
+    let empty = fixtures::raw_frame(&fixtures::render(QUERY_CENTRE_MM, false));
+    let r = c.estimate(&["sphere"], empty).await.unwrap();
+    assert_eq!(r.estimates[0].status, pb::Presence::NotPresent as i32);
+    assert!(r.estimates[0].camera_from_object.is_none());
+
+    // List / get agree across edges.
+    let list = c.list_objects().await.unwrap();
+    assert_eq!(list.iter().map(|o| o.object_id.as_str()).collect::<Vec<_>>(), ["sphere", "sphere_http"]);
+    let got: pb::Object = reqwest::get(format!("{base}/v1/objects/sphere")).await.unwrap().json().await.unwrap();
+    assert_eq!(got, c.get_object("sphere").await.unwrap());
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estimate_stream_follows_a_moving_object_with_priors() {
+    let dir = tempfile::tempdir().unwrap();
+    let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
+    let mut c = client(&h, None).await;
+    register_sphere(&mut c, "sphere", 6, 2).await;
+    let centres = [[0.0, 0.0, 600.0], [10.0, 5.0, 610.0], [20.0, 10.0, 620.0]];
+    let requests = centres
+        .iter()
+        .enumerate()
+        .map(|(i, t)| pb::EstimateRequest {
+            // Later messages leave the ids empty: "the same as before".
+            object_ids: if i == 0 { vec!["sphere".into()] } else { vec![] },
+            frame: Some(fixtures::raw_frame(&fixtures::render(*t, true))),
+            ..Default::default()
+        })
+        .collect();
+    let out = c.estimate_stream(requests).await.unwrap();
+    assert_eq!(out.iter().map(|r| r.frame_index).collect::<Vec<_>>(), [0, 1, 2]);
+    for (r, t) in out.iter().zip(centres) {
+        let err = distance(translation(&r.estimates[0]), t);
+        assert!(err < 5.0, "frame {} error {err:.2} mm", r.frame_index);
+    }
+    // The test engine returns the prior's rotation: frame 1 carries frame 0's pose forward.
+    let rot = |i: usize| out[i].estimates[0].camera_from_object.as_ref().unwrap().rotation.clone();
+    assert_eq!(rot(1), rot(0));
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_ready_metrics_docs_and_reflection_answer() {
+    let dir = tempfile::tempdir().unwrap();
+    let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
+    let base = http_url(&h);
+    for path in ["/health", "/ready", "/docs"] {
+        let r = reqwest::get(format!("{base}{path}")).await.unwrap();
+        assert_eq!(r.status(), 200, "{path}");
+    }
+    let mut c = client(&h, None).await;
+    c.list_objects().await.unwrap();
+    let metrics = reqwest::get(format!("{base}/metrics")).await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("sa6d_requests_total{protocol=\"grpc\",method=\"ListObjects\",code=\"OK\"} 1"), "{metrics}");
+    assert!(metrics.contains("sa6d_ready 1"));
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr)).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let r = health
+        .check(tonic_health::pb::HealthCheckRequest { service: "sa6d.v1.PoseService".into() })
+        .await
+        .unwrap();
+    assert_eq!(r.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    h.shutdown().await.unwrap();
+}

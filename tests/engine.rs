@@ -145,11 +145,10 @@ impl PoseEngine for CentroidTestEngine {
                 tracing::debug!(reference = n, "centre pixel not on the object; reference skipped");
                 continue;
             }
-            for (i, m) in mask.iter().enumerate() {
+            for (px, m) in r.frame.rgb.pixels().zip(&mask) {
                 if *m {
-                    let px = r.frame.rgb.as_raw();
-                    for c in 0..3 {
-                        colour[c] += px[i * 3 + c] as f64;
+                    for (sum, v) in colour.iter_mut().zip(px.0) {
+                        *sum += v as f64;
                     }
                     n_colour += 1;
                 }

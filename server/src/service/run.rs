@@ -9,7 +9,6 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 
@@ -147,9 +146,13 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         .add_service(health_service)
         .add_service(InterceptedService::new(reflection, auth_interceptor(key.clone())))
         .add_service(InterceptedService::new(pose, auth_interceptor(key.clone())))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async {
-            let _ = grpc_stop_rx.await;
-        });
+        .serve_with_incoming_shutdown(
+            // No Nagle: small HTTP/2 frames must not wait for delayed ACKs.
+            tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+            async {
+                let _ = grpc_stop_rx.await;
+            },
+        );
 
     let app = http::router(service.clone(), key.clone(), max_message);
     let http_handle = axum_server::Handle::new();

@@ -75,6 +75,9 @@ async fn estimate_stream_follows_a_moving_object_with_priors() {
     let mut c = client(&h, None).await;
     register_sphere(&mut c, "sphere", 6, 2).await;
     let centres = [[0.0, 0.0, 600.0], [10.0, 5.0, 610.0], [20.0, 10.0, 620.0]];
+    // Frame 0 carries an explicit prior (a quarter turn about z); later frames carry none, so
+    // the server must feed each frame's pose forward as the next prior.
+    let quarter_turn = vec![0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
     let requests = centres
         .iter()
         .enumerate()
@@ -82,6 +85,11 @@ async fn estimate_stream_follows_a_moving_object_with_priors() {
             // Later messages leave the ids empty: "the same as before".
             object_ids: if i == 0 { vec!["sphere".into()] } else { vec![] },
             frame: Some(fixtures::raw_frame(&fixtures::render(*t, true))),
+            priors: if i == 0 {
+                [("sphere".to_string(), pb::Pose { rotation: quarter_turn.clone(), translation_mm: t.to_vec() })].into()
+            } else {
+                Default::default()
+            },
             ..Default::default()
         })
         .collect();
@@ -90,10 +98,15 @@ async fn estimate_stream_follows_a_moving_object_with_priors() {
     for (r, t) in out.iter().zip(centres) {
         let err = distance(translation(&r.estimates[0]), t);
         assert!(err < 5.0, "frame {} error {err:.2} mm", r.frame_index);
+        // The test engine answers with its prior's rotation: every frame keeps the quarter turn.
+        let rotation = &r.estimates[0].camera_from_object.as_ref().unwrap().rotation;
+        let off = rotation.iter().zip(&quarter_turn).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(off < 1e-5, "frame {} rotation {rotation:?}", r.frame_index);
     }
-    // The test engine returns the prior's rotation: frame 1 carries frame 0's pose forward.
-    let rot = |i: usize| out[i].estimates[0].camera_from_object.as_ref().unwrap().rotation.clone();
-    assert_eq!(rot(1), rot(0));
+    // Without the stream's memory, a unary call falls back to the model's rotation.
+    let unary = c.estimate(&["sphere"], fixtures::raw_frame(&fixtures::render(centres[1], true))).await.unwrap();
+    let rotation = &unary.estimates[0].camera_from_object.as_ref().unwrap().rotation;
+    assert!(rotation.iter().zip(&quarter_turn).any(|(a, b)| (a - b).abs() > 1e-3));
     h.shutdown().await.unwrap();
 }
 

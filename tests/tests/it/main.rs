@@ -2,6 +2,7 @@
 //! data directory and is driven through the typed gRPC client and plain HTTP/JSON.
 
 mod api;
+mod bench;
 mod limits;
 mod persistence;
 mod validation;

@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use sa6d::engine::contract::{
-    CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame, RegisterOptions,
-    RegisterReport, Roi, StageTiming,
+    CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
+    RegisterOptions, RegisterReport, Roi, StageTiming,
 };
 use sa6d::error::{Error, Result};
 use sa6d::frame::RgbdFrame;
@@ -75,7 +75,12 @@ fn grow_region(frame: &RgbdFrame, seed: (u32, u32)) -> Vec<bool> {
     inside[(seed.1 * w + seed.0) as usize] = true;
     while let Some((u, v)) = stack.pop() {
         let here = d.at(u, v);
-        let neighbours = [(u.wrapping_sub(1), v), (u + 1, v), (u, v.wrapping_sub(1)), (u, v + 1)];
+        let neighbours = [
+            (u.wrapping_sub(1), v),
+            (u + 1, v),
+            (u, v.wrapping_sub(1)),
+            (u, v + 1),
+        ];
         for (nu, nv) in neighbours {
             if nu >= w || nv >= h {
                 continue;
@@ -134,7 +139,9 @@ impl PoseEngine for CentroidTestEngine {
         for (n, r) in references.iter().enumerate() {
             cancel.check("reference segmentation")?;
             let centre = Point3::from(r.camera_from_object.translation.vector);
-            let Some((u, v)) = r.frame.intrinsics.project(&centre) else { continue };
+            let Some((u, v)) = r.frame.intrinsics.project(&centre) else {
+                continue;
+            };
             let (u, v) = (u.round() as i64, v.round() as i64);
             if u < 0 || v < 0 || u >= r.frame.width() as i64 || v >= r.frame.height() as i64 {
                 continue;
@@ -142,7 +149,10 @@ impl PoseEngine for CentroidTestEngine {
             let mask = grow_region(&r.frame, (u as u32, v as u32));
             let ps = points(&r.frame, &mask);
             if ps.len() < MIN_PIXELS {
-                tracing::debug!(reference = n, "centre pixel not on the object; reference skipped");
+                tracing::debug!(
+                    reference = n,
+                    "centre pixel not on the object; reference skipped"
+                );
                 continue;
             }
             for (px, m) in r.frame.rgb.pixels().zip(&mask) {
@@ -154,7 +164,10 @@ impl PoseEngine for CentroidTestEngine {
                 }
             }
             offsets.push((centroid(&ps) - centre).norm());
-            radius = ps.iter().map(|p| (p - centre).norm()).fold(radius, f32::max);
+            radius = ps
+                .iter()
+                .map(|p| (p - centre).norm())
+                .fold(radius, f32::max);
             total_points += ps.len();
         }
         if offsets.is_empty() {
@@ -224,8 +237,14 @@ impl PoseEngine for CentroidTestEngine {
         let threshold = options.min_confidence.unwrap_or(0.3);
         let timings = |centroid_ms| {
             vec![
-                StageTiming { stage: "segment", ms: segment_ms },
-                StageTiming { stage: "centroid", ms: centroid_ms },
+                StageTiming {
+                    stage: "segment",
+                    ms: segment_ms,
+                },
+                StageTiming {
+                    stage: "centroid",
+                    ms: centroid_ms,
+                },
             ]
         };
         if ps.len() < MIN_PIXELS || confidence < threshold {

@@ -97,13 +97,23 @@ pub fn raw_frame(s: &Scene) -> pb::Frame {
 pub fn png_frame(s: &Scene) -> pb::Frame {
     let mut rgb_png = Vec::new();
     s.rgb
-        .write_to(&mut std::io::Cursor::new(&mut rgb_png), image::ImageFormat::Png)
+        .write_to(
+            &mut std::io::Cursor::new(&mut rgb_png),
+            image::ImageFormat::Png,
+        )
         .expect("png encode");
-    let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(WIDTH, HEIGHT, s.depth_raw.clone())
-        .expect("size");
+    let depth = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+        WIDTH,
+        HEIGHT,
+        s.depth_raw.clone(),
+    )
+    .expect("size");
     let mut depth_png = Vec::new();
     depth
-        .write_to(&mut std::io::Cursor::new(&mut depth_png), image::ImageFormat::Png)
+        .write_to(
+            &mut std::io::Cursor::new(&mut depth_png),
+            image::ImageFormat::Png,
+        )
         .expect("png16 encode");
     pb::Frame {
         rgb: Some(pb::ColorImage {
@@ -119,9 +129,14 @@ pub fn png_frame(s: &Scene) -> pb::Frame {
 
 /// A rotation about an axis, row-major.
 fn rotation(axis: [f64; 3], angle: f64) -> Vec<f64> {
-    let r = nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis)), angle);
+    let r = nalgebra::Rotation3::from_axis_angle(
+        &nalgebra::Unit::new_normalize(nalgebra::Vector3::from(axis)),
+        angle,
+    );
     let m = r.matrix();
-    (0..3).flat_map(|i| (0..3).map(move |j| m[(i, j)])).collect()
+    (0..3)
+        .flat_map(|i| (0..3).map(move |j| m[(i, j)]))
+        .collect()
 }
 
 /// `n` posed references of the sphere at seeded positions, PNG-encoded when `png`.
@@ -129,11 +144,19 @@ pub fn references(n: usize, seed: u64, png: bool) -> Vec<pb::ReferenceFrame> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|_| {
-            let t = [rng.gen_range(-60.0..60.0), rng.gen_range(-40.0..40.0), rng.gen_range(500.0..700.0)];
+            let t = [
+                rng.gen_range(-60.0..60.0),
+                rng.gen_range(-40.0..40.0),
+                rng.gen_range(500.0..700.0),
+            ];
             let axis = [rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0), 1.0];
             let scene = render(t, true);
             pb::ReferenceFrame {
-                frame: Some(if png { png_frame(&scene) } else { raw_frame(&scene) }),
+                frame: Some(if png {
+                    png_frame(&scene)
+                } else {
+                    raw_frame(&scene)
+                }),
                 camera_from_object: Some(pb::Pose {
                     rotation: rotation(axis, rng.gen_range(-3.0..3.0)),
                     translation_mm: t.to_vec(),

@@ -65,7 +65,8 @@ pub struct Client {
 impl Client {
     /// Connects (lazily verifying TLS) to the server's gRPC listener.
     pub async fn connect(opts: ConnectOptions) -> anyhow::Result<Self> {
-        let mut endpoint = Endpoint::from_shared(opts.url.clone()).with_context(|| format!("bad server URL {}", opts.url))?;
+        let mut endpoint = Endpoint::from_shared(opts.url.clone())
+            .with_context(|| format!("bad server URL {}", opts.url))?;
         if let Some(t) = opts.timeout {
             endpoint = endpoint.timeout(t);
         }
@@ -77,9 +78,16 @@ impl Client {
             }
             endpoint = endpoint.tls_config(tls)?;
         }
-        let channel = endpoint.connect().await.with_context(|| format!("connecting to {}", opts.url))?;
+        let channel = endpoint
+            .connect()
+            .await
+            .with_context(|| format!("connecting to {}", opts.url))?;
         let key = match opts.api_key.as_deref().filter(|k| !k.is_empty()) {
-            Some(k) => Some(format!("Bearer {k}").parse().context("API key is not valid header text")?),
+            Some(k) => Some(
+                format!("Bearer {k}")
+                    .parse()
+                    .context("API key is not valid header text")?,
+            ),
             None => None,
         };
         let raw = pb::pose_service_client::PoseServiceClient::with_interceptor(channel, Auth(key))
@@ -94,7 +102,11 @@ impl Client {
     }
 
     /// Creates an empty object.
-    pub async fn create_object(&mut self, object_id: &str, display_name: &str) -> Result<pb::Object, Status> {
+    pub async fn create_object(
+        &mut self,
+        object_id: &str,
+        display_name: &str,
+    ) -> Result<pb::Object, Status> {
         let req = pb::CreateObjectRequest {
             object_id: object_id.into(),
             display_name: display_name.into(),
@@ -109,10 +121,15 @@ impl Client {
         references: Vec<pb::ReferenceFrame>,
     ) -> Result<pb::AddReferencesResponse, Status> {
         let id = object_id.to_owned();
-        let stream = tokio_stream::iter(references.into_iter().map(move |r| pb::AddReferencesRequest {
-            object_id: id.clone(),
-            reference: Some(r),
-        }));
+        let stream =
+            tokio_stream::iter(
+                references
+                    .into_iter()
+                    .map(move |r| pb::AddReferencesRequest {
+                        object_id: id.clone(),
+                        reference: Some(r),
+                    }),
+            );
         Ok(self.raw.add_references(stream).await?.into_inner())
     }
 
@@ -128,11 +145,16 @@ impl Client {
     /// Registers with explicit options.
     pub async fn register_with(&mut self, req: pb::RegisterRequest) -> Result<pb::Object, Status> {
         let r = self.raw.register(req).await?.into_inner();
-        r.object.ok_or_else(|| Status::internal("server sent no object"))
+        r.object
+            .ok_or_else(|| Status::internal("server sent no object"))
     }
 
     /// Estimates objects in one frame.
-    pub async fn estimate(&mut self, object_ids: &[&str], frame: pb::Frame) -> Result<pb::EstimateResponse, Status> {
+    pub async fn estimate(
+        &mut self,
+        object_ids: &[&str],
+        frame: pb::Frame,
+    ) -> Result<pb::EstimateResponse, Status> {
         let req = pb::EstimateRequest {
             object_ids: object_ids.iter().map(|s| s.to_string()).collect(),
             frame: Some(frame),
@@ -142,13 +164,23 @@ impl Client {
     }
 
     /// Estimates with a full request (priors, threshold).
-    pub async fn estimate_with(&mut self, req: pb::EstimateRequest) -> Result<pb::EstimateResponse, Status> {
+    pub async fn estimate_with(
+        &mut self,
+        req: pb::EstimateRequest,
+    ) -> Result<pb::EstimateResponse, Status> {
         Ok(self.raw.estimate(req).await?.into_inner())
     }
 
     /// Runs frames through `EstimateStream` and collects the answers in order.
-    pub async fn estimate_stream(&mut self, requests: Vec<pb::EstimateRequest>) -> Result<Vec<pb::EstimateResponse>, Status> {
-        let mut out = self.raw.estimate_stream(tokio_stream::iter(requests)).await?.into_inner();
+    pub async fn estimate_stream(
+        &mut self,
+        requests: Vec<pb::EstimateRequest>,
+    ) -> Result<Vec<pb::EstimateResponse>, Status> {
+        let mut out = self
+            .raw
+            .estimate_stream(tokio_stream::iter(requests))
+            .await?
+            .into_inner();
         let mut responses = Vec::new();
         while let Some(r) = out.message().await? {
             responses.push(r);
@@ -158,18 +190,27 @@ impl Client {
 
     /// One object.
     pub async fn get_object(&mut self, object_id: &str) -> Result<pb::Object, Status> {
-        let req = pb::GetObjectRequest { object_id: object_id.into() };
+        let req = pb::GetObjectRequest {
+            object_id: object_id.into(),
+        };
         Ok(self.raw.get_object(req).await?.into_inner())
     }
 
     /// Every object.
     pub async fn list_objects(&mut self) -> Result<Vec<pb::Object>, Status> {
-        Ok(self.raw.list_objects(pb::ListObjectsRequest {}).await?.into_inner().objects)
+        Ok(self
+            .raw
+            .list_objects(pb::ListObjectsRequest {})
+            .await?
+            .into_inner()
+            .objects)
     }
 
     /// Deletes an object.
     pub async fn delete_object(&mut self, object_id: &str) -> Result<(), Status> {
-        let req = pb::DeleteObjectRequest { object_id: object_id.into() };
+        let req = pb::DeleteObjectRequest {
+            object_id: object_id.into(),
+        };
         self.raw.delete_object(req).await?;
         Ok(())
     }

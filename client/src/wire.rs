@@ -23,7 +23,9 @@ pub fn pose(p: &Iso3) -> pb::Pose {
     let m = r.matrix();
     let t = p.translation.vector;
     pb::Pose {
-        rotation: (0..3).flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64)).collect(),
+        rotation: (0..3)
+            .flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64))
+            .collect(),
         translation_mm: vec![t.x as f64, t.y as f64, t.z as f64],
     }
 }
@@ -44,9 +46,15 @@ pub fn pose_from_pb(p: &pb::Pose) -> Option<Iso3> {
 }
 
 /// A frame from image files as they are (PNG/JPEG colour, 16-bit PNG depth): no re-encoding.
-pub fn frame_from_files(rgb: &Path, depth: &Path, depth_scale_mm: f64, k: &Intrinsics) -> anyhow::Result<pb::Frame> {
+pub fn frame_from_files(
+    rgb: &Path,
+    depth: &Path,
+    depth_scale_mm: f64,
+    k: &Intrinsics,
+) -> anyhow::Result<pb::Frame> {
     let rgb_bytes = std::fs::read(rgb).with_context(|| format!("reading {}", rgb.display()))?;
-    let depth_bytes = std::fs::read(depth).with_context(|| format!("reading {}", depth.display()))?;
+    let depth_bytes =
+        std::fs::read(depth).with_context(|| format!("reading {}", depth.display()))?;
     Ok(pb::Frame {
         rgb: Some(pb::ColorImage {
             data: Some(pb::color_image::Data::Encoded(rgb_bytes)),
@@ -95,7 +103,10 @@ mod tests {
 
     #[test]
     fn pose_round_trips() {
-        let p = Iso3::new(sa6d::math::Vec3::new(1.0, 2.0, 300.0), sa6d::math::Vec3::new(0.1, -0.2, 0.3));
+        let p = Iso3::new(
+            sa6d::math::Vec3::new(1.0, 2.0, 300.0),
+            sa6d::math::Vec3::new(0.1, -0.2, 0.3),
+        );
         let back = pose_from_pb(&pose(&p)).unwrap();
         assert!((back.translation.vector - p.translation.vector).norm() < 1e-4);
         assert!(back.rotation.angle_to(&p.rotation) < 1e-5);

@@ -143,7 +143,9 @@ mod tests {
         .unwrap();
         assert_eq!(c.max_concurrent_estimates, 4);
         assert_eq!(c.limits().request_timeout, Duration::from_millis(10_000));
-        let help = <Config as clap::CommandFactory>::command().render_long_help().to_string();
+        let help = <Config as clap::CommandFactory>::command()
+            .render_long_help()
+            .to_string();
         assert!(help.contains("[default: 127.0.0.1:50051]"), "{help}");
         assert!(help.contains("SA6D_API_KEY"));
         assert!(Config::try_parse_from(["sa6d-server", "--tls-cert", "c.pem"]).is_err());

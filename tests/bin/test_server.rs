@@ -9,9 +9,14 @@ use sa6d_tests::engine::CentroidTestEngine;
 fn main() -> anyhow::Result<()> {
     let config = Config::parse();
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     tracing::warn!("serving the CentroidTestEngine test double, not the SA6D engine");
-    tokio::runtime::Runtime::new()?.block_on(sa6d::service::run::run(config, CentroidTestEngine::default()))
+    tokio::runtime::Runtime::new()?.block_on(sa6d::service::run::run(
+        config,
+        CentroidTestEngine::default(),
+    ))
 }

@@ -64,25 +64,49 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut gt: Option<Iso3> = None;
     let frame = match (&args.dataset, &args.rgb) {
         (Some(root), _) => {
-            let (scene_id, im_id) = (args.scene.expect("clap requires it"), args.image.expect("clap requires it"));
+            let (scene_id, im_id) = (
+                args.scene.expect("clap requires it"),
+                args.image.expect("clap requires it"),
+            );
             let scene = Dataset::open(root)?.scene(&args.split, scene_id)?;
             let cam = scene.camera(im_id)?;
             if let Some(obj) = args.gt_obj {
-                gt = scene.gt_of(im_id).iter().find(|g| g.obj_id == obj).map(|g| g.camera_from_object);
+                gt = scene
+                    .gt_of(im_id)
+                    .iter()
+                    .find(|g| g.obj_id == obj)
+                    .map(|g| g.camera_from_object);
             }
             let rgb = ["png", "jpg", "jpeg"]
                 .iter()
                 .map(|e| scene.dir.join(format!("rgb/{im_id:06}.{e}")))
                 .find(|p| p.is_file())
                 .with_context(|| format!("no rgb/{im_id:06}.png|jpg"))?;
-            wire::frame_from_files(&rgb, &scene.dir.join(format!("depth/{im_id:06}.png")), cam.depth_scale_mm, &cam.intrinsics)?
+            wire::frame_from_files(
+                &rgb,
+                &scene.dir.join(format!("depth/{im_id:06}.png")),
+                cam.depth_scale_mm,
+                &cam.intrinsics,
+            )?
         }
         (None, Some(rgb)) => {
             let k = args.intrinsics.as_deref().expect("clap requires it");
-            let k = Intrinsics { fx: k[0], fy: k[1], cx: k[2], cy: k[3] };
-            wire::frame_from_files(rgb, args.depth.as_deref().expect("clap requires it"), args.depth_scale, &k)?
+            let k = Intrinsics {
+                fx: k[0],
+                fy: k[1],
+                cx: k[2],
+                cy: k[3],
+            };
+            wire::frame_from_files(
+                rgb,
+                args.depth.as_deref().expect("clap requires it"),
+                args.depth_scale,
+                &k,
+            )?
         }
-        (None, None) => bail!("give a frame: --dataset/--scene/--image or --rgb/--depth/--intrinsics"),
+        (None, None) => {
+            bail!("give a frame: --dataset/--scene/--image or --rgb/--depth/--intrinsics")
+        }
     };
     let req = pb::EstimateRequest {
         object_ids: args.objects.clone(),
@@ -99,15 +123,34 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     for e in &response.estimates {
-        let timings: Vec<String> = e.stage_timings.iter().map(|t| format!("{}={:.1}ms", t.stage, t.ms)).collect();
-        println!("{} {} confidence={:.3} conf_seg={:.3} {}", e.object_id, status(e), e.confidence, e.conf_seg, timings.join(" "));
+        let timings: Vec<String> = e
+            .stage_timings
+            .iter()
+            .map(|t| format!("{}={:.1}ms", t.stage, t.ms))
+            .collect();
+        println!(
+            "{} {} confidence={:.3} conf_seg={:.3} {}",
+            e.object_id,
+            status(e),
+            e.confidence,
+            e.conf_seg,
+            timings.join(" ")
+        );
         if let Some(p) = e.camera_from_object.as_ref().and_then(wire::pose_from_pb) {
             let t = p.translation.vector;
-            println!("  t_mm=[{:.1}, {:.1}, {:.1}] R={:?}", t.x, t.y, t.z, e.camera_from_object.as_ref().map(|p| &p.rotation));
+            println!(
+                "  t_mm=[{:.1}, {:.1}, {:.1}] R={:?}",
+                t.x,
+                t.y,
+                t.z,
+                e.camera_from_object.as_ref().map(|p| &p.rotation)
+            );
             if let Some(g) = gt {
                 let dt = (g.translation.vector - t).norm();
                 let dr = g.rotation.angle_to(&p.rotation).to_degrees();
-                println!("  vs ground truth: translation error {dt:.1} mm, rotation error {dr:.1}°");
+                println!(
+                    "  vs ground truth: translation error {dt:.1} mm, rotation error {dr:.1}°"
+                );
             }
         }
     }

@@ -52,7 +52,10 @@ fn dataset_frames(root: &PathBuf, args: &Args) -> anyhow::Result<Vec<pb::Frame>>
     let ds = Dataset::open(root)?;
     let scene_id = match args.scene {
         Some(s) => s,
-        None => *ds.scene_ids(&args.split)?.first().context("split has no scenes")?,
+        None => *ds
+            .scene_ids(&args.split)?
+            .first()
+            .context("split has no scenes")?,
     };
     let scene = ds.scene(&args.split, scene_id)?;
     let mut out = Vec::new();
@@ -63,7 +66,12 @@ fn dataset_frames(root: &PathBuf, args: &Args) -> anyhow::Result<Vec<pb::Frame>>
             .map(|e| scene.dir.join(format!("rgb/{im_id:06}.{e}")))
             .find(|p| p.is_file())
             .with_context(|| format!("no rgb/{im_id:06}.png|jpg"))?;
-        out.push(wire::frame_from_files(&rgb, &scene.dir.join(format!("depth/{im_id:06}.png")), cam.depth_scale_mm, &cam.intrinsics)?);
+        out.push(wire::frame_from_files(
+            &rgb,
+            &scene.dir.join(format!("depth/{im_id:06}.png")),
+            cam.depth_scale_mm,
+            &cam.intrinsics,
+        )?);
     }
     Ok(out)
 }
@@ -72,10 +80,21 @@ fn dataset_frames(root: &PathBuf, args: &Args) -> anyhow::Result<Vec<pb::Frame>>
 fn synthetic_frame(size: &str) -> anyhow::Result<pb::Frame> {
     let (w, h) = size.split_once('x').context("--synthetic-size is WxH")?;
     let (w, h): (u32, u32) = (w.parse()?, h.parse()?);
-    let rgb = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, 128]));
+    let rgb = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 255 / w) as u8, (y * 255 / h) as u8, 128])
+    });
     let depth: Vec<f32> = (0..w * h).map(|i| 800.0 + (i % w) as f32 * 0.2).collect();
-    let depth_mm = sa6d::frame::DepthMm { width: w, height: h, data: depth };
-    let k = Intrinsics { fx: w as f64, fy: w as f64, cx: w as f64 / 2.0, cy: h as f64 / 2.0 };
+    let depth_mm = sa6d::frame::DepthMm {
+        width: w,
+        height: h,
+        data: depth,
+    };
+    let k = Intrinsics {
+        fx: w as f64,
+        fy: w as f64,
+        cx: w as f64 / 2.0,
+        cy: h as f64 / 2.0,
+    };
     let frame = sa6d::frame::RgbdFrame::new(rgb, depth_mm, k)?;
     Ok(wire::frame_from_rgbd(&frame))
 }
@@ -106,11 +125,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let until = started + duration;
         let mut tasks = Vec::new();
         for c in 0..concurrency {
-            let (mut client, frames, objects) = (client.clone(), frames.clone(), args.objects.clone());
+            let (mut client, frames, objects) =
+                (client.clone(), frames.clone(), args.objects.clone());
             let (done, failed) = (done.clone(), failed.clone());
             tasks.push(tokio::spawn(async move {
                 let mut tally = Tally {
-                    latency_us: Histogram::new_with_bounds(1, 600_000_000, 3).expect("static bounds"),
+                    latency_us: Histogram::new_with_bounds(1, 600_000_000, 3)
+                        .expect("static bounds"),
                     errors: BTreeMap::new(),
                 };
                 let mut i = c;
@@ -124,7 +145,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     let t0 = Instant::now();
                     match client.estimate_with(req).await {
                         Ok(_) => {
-                            tally.latency_us.saturating_record(t0.elapsed().as_micros() as u64);
+                            tally
+                                .latency_us
+                                .saturating_record(t0.elapsed().as_micros() as u64);
                             done.fetch_add(1, Ordering::Relaxed);
                         }
                         Err(s) => {
@@ -140,7 +163,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 tally
             }));
         }
-        let bar = if args.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(duration.as_millis() as u64) };
+        let bar = if args.quiet {
+            indicatif::ProgressBar::hidden()
+        } else {
+            indicatif::ProgressBar::new(duration.as_millis() as u64)
+        };
         bar.set_style(
             indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {msg}")
                 .expect("static template")
@@ -151,9 +178,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let elapsed = started.elapsed().as_secs_f64();
             let n = done.load(Ordering::Relaxed);
             bar.set_position((elapsed * 1000.0) as u64);
-            bar.set_message(format!("ok={n} errors={} {:.1}/s", failed.load(Ordering::Relaxed), n as f64 / elapsed));
+            bar.set_message(format!(
+                "ok={n} errors={} {:.1}/s",
+                failed.load(Ordering::Relaxed),
+                n as f64 / elapsed
+            ));
         }
-        let mut latency = Histogram::<u64>::new_with_bounds(1, 600_000_000, 3).expect("static bounds");
+        let mut latency =
+            Histogram::<u64>::new_with_bounds(1, 600_000_000, 3).expect("static bounds");
         let mut errors: BTreeMap<String, u64> = BTreeMap::new();
         for t in tasks {
             let tally = t.await.context("load task")?;
@@ -166,7 +198,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.finish_and_clear();
         let ok = latency.len();
         let n_errors: u64 = errors.values().sum();
-        println!("concurrency={concurrency} duration_s={elapsed:.1} frames={} objects={}", frames.len(), args.objects.len());
+        println!(
+            "concurrency={concurrency} duration_s={elapsed:.1} frames={} objects={}",
+            frames.len(),
+            args.objects.len()
+        );
         println!("requests ok={ok} errors={n_errors}");
         for (code, n) in &errors {
             println!("  error {code}: {n}");

@@ -64,10 +64,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 }
                 eprintln!("{} objects", objects.len());
             }
-            Action::Get { id } => println!("{}", line(&client.get_object(&id).await.context("get")?)),
+            Action::Get { id } => {
+                println!("{}", line(&client.get_object(&id).await.context("get")?))
+            }
             Action::Rm { ids } => {
                 for id in ids {
-                    client.delete_object(&id).await.with_context(|| format!("delete {id}"))?;
+                    client
+                        .delete_object(&id)
+                        .await
+                        .with_context(|| format!("delete {id}"))?;
                     println!("deleted {id}");
                 }
             }

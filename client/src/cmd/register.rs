@@ -79,7 +79,10 @@ fn view_direction(camera_from_object: &Iso3) -> Vec3 {
 
 /// Farthest point sampling over viewing directions, starting from the first candidate.
 fn farthest_views(cands: &[Candidate], n: usize) -> Vec<usize> {
-    let dirs: Vec<Vec3> = cands.iter().map(|c| view_direction(&c.camera_from_object)).collect();
+    let dirs: Vec<Vec3> = cands
+        .iter()
+        .map(|c| view_direction(&c.camera_from_object))
+        .collect();
     let mut chosen = vec![0usize];
     let mut nearest: Vec<f32> = dirs.iter().map(|d| (d - dirs[0]).norm()).collect();
     while chosen.len() < n.min(cands.len()) {
@@ -141,7 +144,12 @@ fn collect(dataset: &Path, args: &Args) -> anyhow::Result<(Vec<Scene>, Vec<Candi
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (scenes, cands) = collect(&args.dataset, &args)?;
     if cands.is_empty() {
-        bail!("object {} is not visible (≥ {}) in any view of {}", args.object, args.min_visib, args.dataset.display());
+        bail!(
+            "object {} is not visible (≥ {}) in any view of {}",
+            args.object,
+            args.min_visib,
+            args.dataset.display()
+        );
     }
     let chosen = pick(&args, &cands);
     let mut references = Vec::with_capacity(chosen.len());
@@ -160,8 +168,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             camera_from_object: Some(wire::pose(&c.camera_from_object)),
         });
     }
-    let id = args.id.clone().unwrap_or_else(|| format!("obj_{:06}", args.object));
-    eprintln!("{} of {} candidate views chosen ({:?})", references.len(), cands.len(), args.ref_select);
+    let id = args
+        .id
+        .clone()
+        .unwrap_or_else(|| format!("obj_{:06}", args.object));
+    eprintln!(
+        "{} of {} candidate views chosen ({:?})",
+        references.len(),
+        cands.len(),
+        args.ref_select
+    );
     sa6d_client::runtime()?.block_on(async {
         let mut client = args.server.connect().await?;
         if args.replace {
@@ -202,7 +218,12 @@ mod tests {
             camera_from_object: Iso3::translation(x, 0.0, z),
         };
         // Three near-duplicates in front and one from the side.
-        let cands = vec![at(0.0, 500.0), at(1.0, 500.0), at(2.0, 500.0), at(500.0, 10.0)];
+        let cands = vec![
+            at(0.0, 500.0),
+            at(1.0, 500.0),
+            at(2.0, 500.0),
+            at(500.0, 10.0),
+        ];
         assert_eq!(farthest_views(&cands, 2), vec![0, 3]);
     }
 }

@@ -11,14 +11,21 @@ pub struct ApiKey(Option<Arc<[u8]>>);
 impl std::fmt::Debug for ApiKey {
     // Never print the key itself.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(if self.0.is_some() { "ApiKey(set)" } else { "ApiKey(none)" })
+        f.write_str(if self.0.is_some() {
+            "ApiKey(set)"
+        } else {
+            "ApiKey(none)"
+        })
     }
 }
 
 impl ApiKey {
     /// `None` or an empty string leaves the service open.
     pub fn new(key: Option<&str>) -> Self {
-        Self(key.filter(|k| !k.is_empty()).map(|k| Arc::from(k.as_bytes())))
+        Self(
+            key.filter(|k| !k.is_empty())
+                .map(|k| Arc::from(k.as_bytes())),
+        )
     }
 
     /// Whether a key is required.

@@ -6,11 +6,16 @@ use std::collections::{HashMap, HashSet};
 
 use sa6d_proto::v1 as pb;
 
-use crate::engine::contract::{pose_from_rotation_matrix, Estimate, EstimateOptions, MaskRle, Presence, RegisterOptions, RegisterReport};
+use crate::engine::contract::{
+    pose_from_rotation_matrix, Estimate, EstimateOptions, MaskRle, Presence, RegisterOptions,
+    RegisterReport,
+};
 use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3};
 use crate::service::input::{prefixed, MAX_IMAGE_SIDE};
-use crate::service::{validate_object_id, ColorInput, DepthInput, FrameInput, ObjectInfo, ObjectState, ReferenceInput};
+use crate::service::{
+    validate_object_id, ColorInput, DepthInput, FrameInput, ObjectInfo, ObjectState, ReferenceInput,
+};
 
 fn check_size(field: &str, width: u32, height: u32) -> Result<()> {
     if width == 0 || height == 0 || width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
@@ -28,12 +33,18 @@ impl TryFrom<pb::Intrinsics> for Intrinsics {
     fn try_from(k: pb::Intrinsics) -> Result<Self> {
         for (name, v) in [("fx", k.fx), ("fy", k.fy), ("cx", k.cx), ("cy", k.cy)] {
             if !v.is_finite() {
-                return Err(Error::invalid(format!("intrinsics.{name}"), "must be finite"));
+                return Err(Error::invalid(
+                    format!("intrinsics.{name}"),
+                    "must be finite",
+                ));
             }
         }
         for (name, v) in [("fx", k.fx), ("fy", k.fy)] {
             if v <= 0.0 {
-                return Err(Error::invalid(format!("intrinsics.{name}"), format!("must be > 0, got {v}")));
+                return Err(Error::invalid(
+                    format!("intrinsics.{name}"),
+                    format!("must be > 0, got {v}"),
+                ));
             }
         }
         Ok(Intrinsics {
@@ -61,7 +72,12 @@ impl TryFrom<pb::Frame> for FrameInput {
                 if r.rgb8.len() != expected {
                     return Err(Error::invalid(
                         "rgb.raw.rgb8",
-                        format!("{} bytes, expected {}×{}×3 = {expected}", r.rgb8.len(), r.width, r.height),
+                        format!(
+                            "{} bytes, expected {}×{}×3 = {expected}",
+                            r.rgb8.len(),
+                            r.width,
+                            r.height
+                        ),
                     ));
                 }
                 ColorInput::Raw {
@@ -91,17 +107,34 @@ impl TryFrom<pb::Frame> for FrameInput {
                 if r.u16_le.len() != expected {
                     return Err(Error::invalid(
                         "depth.raw.u16_le",
-                        format!("{} bytes, expected {}×{}×2 = {expected}", r.u16_le.len(), r.width, r.height),
+                        format!(
+                            "{} bytes, expected {}×{}×2 = {expected}",
+                            r.u16_le.len(),
+                            r.width,
+                            r.height
+                        ),
                     ));
                 }
                 DepthInput::Raw {
                     width: r.width,
                     height: r.height,
-                    values: r.u16_le.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect(),
+                    values: r
+                        .u16_le
+                        .chunks_exact(2)
+                        .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                        .collect(),
                 }
             }
         };
-        if let (ColorInput::Raw { width, height, .. }, DepthInput::Raw { width: dw, height: dh, .. }) = (&rgb, &depth) {
+        if let (
+            ColorInput::Raw { width, height, .. },
+            DepthInput::Raw {
+                width: dw,
+                height: dh,
+                ..
+            },
+        ) = (&rgb, &depth)
+        {
             if (width, height) != (dw, dh) {
                 return Err(Error::invalid(
                     "depth.raw",
@@ -132,25 +165,36 @@ pub fn frame(field: &str, f: Option<pb::Frame>) -> Result<FrameInput> {
 pub fn pose(field: &str, p: Option<&pb::Pose>) -> Result<Iso3> {
     let p = p.ok_or_else(|| Error::invalid(field, "missing"))?;
     let rotation: [f64; 9] = p.rotation.as_slice().try_into().map_err(|_| {
-        Error::invalid(format!("{field}.rotation"), format!("needs 9 values (row-major 3×3), got {}", p.rotation.len()))
+        Error::invalid(
+            format!("{field}.rotation"),
+            format!("needs 9 values (row-major 3×3), got {}", p.rotation.len()),
+        )
     })?;
     let translation: [f64; 3] = p.translation_mm.as_slice().try_into().map_err(|_| {
-        Error::invalid(format!("{field}.translation_mm"), format!("needs 3 values, got {}", p.translation_mm.len()))
+        Error::invalid(
+            format!("{field}.translation_mm"),
+            format!("needs 3 values, got {}", p.translation_mm.len()),
+        )
     })?;
-    pose_from_rotation_matrix(field, &rotation, &translation)
-        .map_err(|e| match e {
-            // The contract names the translation `translation`; the wire calls it `translation_mm`.
-            Error::InvalidInput { field: f, reason } if f.ends_with(".translation") => {
-                Error::InvalidInput { field: format!("{f}_mm"), reason }
+    pose_from_rotation_matrix(field, &rotation, &translation).map_err(|e| match e {
+        // The contract names the translation `translation`; the wire calls it `translation_mm`.
+        Error::InvalidInput { field: f, reason } if f.ends_with(".translation") => {
+            Error::InvalidInput {
+                field: format!("{f}_mm"),
+                reason,
             }
-            other => other,
-        })
+        }
+        other => other,
+    })
 }
 
 /// One reference; `index` is its position in the request or stream.
 pub fn reference(index: usize, r: pb::ReferenceFrame) -> Result<ReferenceInput> {
     let prefix = format!("references[{index}]");
-    let camera_from_object = pose(&format!("{prefix}.camera_from_object"), r.camera_from_object.as_ref())?;
+    let camera_from_object = pose(
+        &format!("{prefix}.camera_from_object"),
+        r.camera_from_object.as_ref(),
+    )?;
     let frame = frame(&format!("{prefix}.frame"), r.frame)?;
     Ok(ReferenceInput {
         frame,
@@ -169,13 +213,19 @@ pub fn register_options(r: &pb::RegisterRequest) -> Result<RegisterOptions> {
     let mut o = RegisterOptions::default();
     if let Some(n) = r.max_adaptation_iterations {
         if n > 10_000 {
-            return Err(Error::invalid("max_adaptation_iterations", format!("{n} exceeds 10000")));
+            return Err(Error::invalid(
+                "max_adaptation_iterations",
+                format!("{n} exceeds 10000"),
+            ));
         }
         o.max_adaptation_iterations = n;
     }
     if let Some(l) = r.loss_stop {
         if !l.is_finite() || l < 0.0 {
-            return Err(Error::invalid("loss_stop", format!("must be finite and >= 0, got {l}")));
+            return Err(Error::invalid(
+                "loss_stop",
+                format!("must be finite and >= 0, got {l}"),
+            ));
         }
         o.loss_stop = l;
     }
@@ -221,7 +271,10 @@ pub fn estimate_request(
     };
     let min_confidence = match r.min_confidence {
         Some(c) if !c.is_finite() => {
-            return Err(Error::invalid("min_confidence", format!("must be finite, got {c}")))
+            return Err(Error::invalid(
+                "min_confidence",
+                format!("must be finite, got {c}"),
+            ))
         }
         other => other,
     };
@@ -229,7 +282,10 @@ pub fn estimate_request(
     for (id, p) in &r.priors {
         let field = format!("priors[{id}]");
         if !ids.contains(id) {
-            return Err(Error::invalid(field, "names an object that is not in object_ids"));
+            return Err(Error::invalid(
+                field,
+                "names an object that is not in object_ids",
+            ));
         }
         priors.insert(id.clone(), pose(&field, Some(p))?);
     }
@@ -254,7 +310,9 @@ pub fn pose_to_pb(p: &Iso3) -> pb::Pose {
     let m = r.matrix();
     let t = p.translation.vector;
     pb::Pose {
-        rotation: (0..3).flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64)).collect(),
+        rotation: (0..3)
+            .flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64))
+            .collect(),
         translation_mm: vec![t.x as f64, t.y as f64, t.z as f64],
     }
 }
@@ -376,7 +434,10 @@ mod tests {
         assert_eq!(field_of(pose("p", Some(&short)).unwrap_err()), "p.rotation");
         let mut nan = identity();
         nan.translation_mm[1] = f64::NAN;
-        assert_eq!(field_of(pose("p", Some(&nan)).unwrap_err()), "p.translation_mm");
+        assert_eq!(
+            field_of(pose("p", Some(&nan)).unwrap_err()),
+            "p.translation_mm"
+        );
         assert_eq!(field_of(pose("p", None).unwrap_err()), "p");
     }
 
@@ -385,18 +446,30 @@ mod tests {
         assert!(frame("frame", Some(raw_frame(4, 4))).is_ok());
         let mut f = raw_frame(4, 4);
         f.depth.as_mut().unwrap().depth_scale_mm = 0.0;
-        assert_eq!(field_of(frame("frame", Some(f)).unwrap_err()), "frame.depth.depth_scale_mm");
+        assert_eq!(
+            field_of(frame("frame", Some(f)).unwrap_err()),
+            "frame.depth.depth_scale_mm"
+        );
         let mut f = raw_frame(4, 4);
         if let Some(pb::color_image::Data::Raw(r)) = &mut f.rgb.as_mut().unwrap().data {
             r.rgb8.pop();
         }
-        assert_eq!(field_of(frame("frame", Some(f)).unwrap_err()), "frame.rgb.raw.rgb8");
+        assert_eq!(
+            field_of(frame("frame", Some(f)).unwrap_err()),
+            "frame.rgb.raw.rgb8"
+        );
         let mut f = raw_frame(4, 4);
         f.intrinsics.as_mut().unwrap().fx = f64::NAN;
-        assert_eq!(field_of(frame("frame", Some(f)).unwrap_err()), "frame.intrinsics.fx");
+        assert_eq!(
+            field_of(frame("frame", Some(f)).unwrap_err()),
+            "frame.intrinsics.fx"
+        );
         let mut f = raw_frame(4, 4);
         f.depth = raw_frame(4, 3).depth;
-        assert_eq!(field_of(frame("frame", Some(f)).unwrap_err()), "frame.depth.raw");
+        assert_eq!(
+            field_of(frame("frame", Some(f)).unwrap_err()),
+            "frame.depth.raw"
+        );
     }
 
     #[test]
@@ -406,14 +479,34 @@ mod tests {
             frame: Some(raw_frame(4, 4)),
             ..Default::default()
         };
-        assert_eq!(field_of(estimate_request(req(&["a", "a"]), &[], &HashMap::new()).err().unwrap()), "object_ids[1]");
-        assert_eq!(field_of(estimate_request(req(&["../x"]), &[], &HashMap::new()).err().unwrap()), "object_ids[0]");
+        assert_eq!(
+            field_of(
+                estimate_request(req(&["a", "a"]), &[], &HashMap::new())
+                    .err()
+                    .unwrap()
+            ),
+            "object_ids[1]"
+        );
+        assert_eq!(
+            field_of(
+                estimate_request(req(&["../x"]), &[], &HashMap::new())
+                    .err()
+                    .unwrap()
+            ),
+            "object_ids[0]"
+        );
         let mut r = req(&["a"]);
         r.priors.insert("b".into(), identity());
-        assert_eq!(field_of(estimate_request(r, &[], &HashMap::new()).err().unwrap()), "priors[b]");
+        assert_eq!(
+            field_of(estimate_request(r, &[], &HashMap::new()).err().unwrap()),
+            "priors[b]"
+        );
         let prev = HashMap::from([("a".to_string(), Iso3::identity())]);
         let ok = estimate_request(req(&[]), &["a".to_string()], &prev).unwrap();
         assert_eq!(ok.object_ids, vec!["a"]);
-        assert_eq!(ok.options[0].prior_camera_from_object, Some(Iso3::identity()));
+        assert_eq!(
+            ok.options[0].prior_camera_from_object,
+            Some(Iso3::identity())
+        );
     }
 }

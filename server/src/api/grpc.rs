@@ -89,13 +89,17 @@ fn client_timeout(metadata: &MetadataMap) -> Option<Duration> {
 }
 
 /// Interceptor that requires the API key (when one is configured).
-pub fn auth_interceptor(key: ApiKey) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
+pub fn auth_interceptor(
+    key: ApiKey,
+) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
     move |req: Request<()>| {
         let header = req.metadata().get("authorization").map(|v| v.as_bytes());
         if key.allows(header) {
             Ok(req)
         } else {
-            Err(Status::unauthenticated("missing or wrong API key (authorization: Bearer <key>)"))
+            Err(Status::unauthenticated(
+                "missing or wrong API key (authorization: Bearer <key>)",
+            ))
         }
     }
 }
@@ -112,17 +116,29 @@ impl<E: PoseEngine> GrpcApi<E> {
     }
 
     /// Runs one call, counting its outcome and wall time.
-    async fn observe<T>(&self, method: &'static str, call: impl Future<Output = Result<T, Status>>) -> Result<Response<T>, Status> {
+    async fn observe<T>(
+        &self,
+        method: &'static str,
+        call: impl Future<Output = Result<T, Status>>,
+    ) -> Result<Response<T>, Status> {
         let started = Instant::now();
         let result = call.await;
         let code = match &result {
             Ok(_) => Code::Ok,
             Err(s) => s.code(),
         };
-        self.service
-            .metrics()
-            .record_request("grpc", method, code_label(code), started.elapsed().as_secs_f64());
-        tracing::debug!(method, code = code_label(code), ms = started.elapsed().as_millis() as u64, "grpc request");
+        self.service.metrics().record_request(
+            "grpc",
+            method,
+            code_label(code),
+            started.elapsed().as_secs_f64(),
+        );
+        tracing::debug!(
+            method,
+            code = code_label(code),
+            ms = started.elapsed().as_millis() as u64,
+            "grpc request"
+        );
         result.map(Response::new)
     }
 }
@@ -131,7 +147,10 @@ type EstimateStreamOut = Pin<Box<dyn Stream<Item = Result<pb::EstimateResponse, 
 
 #[tonic::async_trait]
 impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
-    async fn create_object(&self, req: Request<pb::CreateObjectRequest>) -> Result<Response<pb::Object>, Status> {
+    async fn create_object(
+        &self,
+        req: Request<pb::CreateObjectRequest>,
+    ) -> Result<Response<pb::Object>, Status> {
         self.observe("CreateObject", async {
             let r = req.into_inner();
             let info = self
@@ -156,7 +175,9 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
             while let Some(msg) = stream.message().await? {
                 let n = inputs.len();
                 match (&object_id, msg.object_id.as_str()) {
-                    (None, id) => object_id = Some(convert::object_id("object_id", id).map_err(to_status)?),
+                    (None, id) => {
+                        object_id = Some(convert::object_id("object_id", id).map_err(to_status)?)
+                    }
                     (Some(_), "") => {}
                     (Some(first), id) if id == first => {}
                     (Some(first), id) => {
@@ -167,7 +188,10 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                     }
                 }
                 if n >= max {
-                    return Err(to_status(Error::invalid("references", format!("more than {max} references in one call"))));
+                    return Err(to_status(Error::invalid(
+                        "references",
+                        format!("more than {max} references in one call"),
+                    )));
                 }
                 let reference = msg
                     .reference
@@ -176,7 +200,9 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                     .map_err(to_status)?;
                 inputs.push(reference);
             }
-            let object_id = object_id.ok_or_else(|| to_status(Error::invalid("references", "the stream held no message")))?;
+            let object_id = object_id.ok_or_else(|| {
+                to_status(Error::invalid("references", "the stream held no message"))
+            })?;
             let (added, total) = self
                 .service
                 .add_references(&object_id, inputs)
@@ -191,12 +217,19 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
         .await
     }
 
-    async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterResponse>, Status> {
+    async fn register(
+        &self,
+        req: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterResponse>, Status> {
         self.observe("Register", async {
             let r = req.into_inner();
             let id = convert::object_id("object_id", &r.object_id).map_err(to_status)?;
             let options = convert::register_options(&r).map_err(to_status)?;
-            let info = self.service.register(&id, options).await.map_err(to_status)?;
+            let info = self
+                .service
+                .register(&id, options)
+                .await
+                .map_err(to_status)?;
             Ok(pb::RegisterResponse {
                 object: Some(convert::object_to_pb(&info)),
             })
@@ -204,19 +237,26 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
         .await
     }
 
-    async fn estimate(&self, req: Request<pb::EstimateRequest>) -> Result<Response<pb::EstimateResponse>, Status> {
+    async fn estimate(
+        &self,
+        req: Request<pb::EstimateRequest>,
+    ) -> Result<Response<pb::EstimateResponse>, Status> {
         let limit = self.service.limits().request_timeout;
         let deadline = client_timeout(req.metadata()).map_or(limit, |t| t.min(limit));
         self.observe("Estimate", async {
             let started = Instant::now();
-            let input = convert::estimate_request(req.into_inner(), &[], &HashMap::new()).map_err(to_status)?;
+            let input = convert::estimate_request(req.into_inner(), &[], &HashMap::new())
+                .map_err(to_status)?;
             let out = self
                 .service
                 .estimate(input.object_ids, input.frame, input.options, deadline)
                 .await
                 .map_err(to_status)?;
             Ok(pb::EstimateResponse {
-                estimates: out.iter().map(|(id, e)| convert::estimate_to_pb(id, e)).collect(),
+                estimates: out
+                    .iter()
+                    .map(|(id, e)| convert::estimate_to_pb(id, e))
+                    .collect(),
                 total_ms: started.elapsed().as_secs_f64() * 1000.0,
                 frame_index: 0,
             })
@@ -276,7 +316,10 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                             }
                         }
                         let response = pb::EstimateResponse {
-                            estimates: out.iter().map(|(id, e)| convert::estimate_to_pb(id, e)).collect(),
+                            estimates: out
+                                .iter()
+                                .map(|(id, e)| convert::estimate_to_pb(id, e))
+                                .collect(),
                             total_ms: started.elapsed().as_secs_f64() * 1000.0,
                             frame_index,
                         };
@@ -287,9 +330,12 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                         (s.code(), Err(s))
                     }
                 };
-                service
-                    .metrics()
-                    .record_request("grpc", "EstimateStream", code_label(code), started.elapsed().as_secs_f64());
+                service.metrics().record_request(
+                    "grpc",
+                    "EstimateStream",
+                    code_label(code),
+                    started.elapsed().as_secs_f64(),
+                );
                 let failed = reply.is_err();
                 if tx.send(reply).await.is_err() || failed {
                     break;
@@ -299,27 +345,43 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn get_object(&self, req: Request<pb::GetObjectRequest>) -> Result<Response<pb::Object>, Status> {
+    async fn get_object(
+        &self,
+        req: Request<pb::GetObjectRequest>,
+    ) -> Result<Response<pb::Object>, Status> {
         self.observe("GetObject", async {
-            let id = convert::object_id("object_id", &req.get_ref().object_id).map_err(to_status)?;
+            let id =
+                convert::object_id("object_id", &req.get_ref().object_id).map_err(to_status)?;
             let info = self.service.get_object(&id).map_err(to_status)?;
             Ok(convert::object_to_pb(&info))
         })
         .await
     }
 
-    async fn list_objects(&self, _req: Request<pb::ListObjectsRequest>) -> Result<Response<pb::ListObjectsResponse>, Status> {
+    async fn list_objects(
+        &self,
+        _req: Request<pb::ListObjectsRequest>,
+    ) -> Result<Response<pb::ListObjectsResponse>, Status> {
         self.observe("ListObjects", async {
             Ok(pb::ListObjectsResponse {
-                objects: self.service.list_objects().iter().map(convert::object_to_pb).collect(),
+                objects: self
+                    .service
+                    .list_objects()
+                    .iter()
+                    .map(convert::object_to_pb)
+                    .collect(),
             })
         })
         .await
     }
 
-    async fn delete_object(&self, req: Request<pb::DeleteObjectRequest>) -> Result<Response<pb::DeleteObjectResponse>, Status> {
+    async fn delete_object(
+        &self,
+        req: Request<pb::DeleteObjectRequest>,
+    ) -> Result<Response<pb::DeleteObjectResponse>, Status> {
         self.observe("DeleteObject", async {
-            let id = convert::object_id("object_id", &req.get_ref().object_id).map_err(to_status)?;
+            let id =
+                convert::object_id("object_id", &req.get_ref().object_id).map_err(to_status)?;
             self.service.delete_object(&id).await.map_err(to_status)?;
             Ok(pb::DeleteObjectResponse {})
         })
@@ -350,8 +412,13 @@ mod tests {
         let details = s.get_error_details();
         let v = &details.bad_request().unwrap().field_violations[0];
         assert_eq!(v.field, "frame.depth.depth_scale_mm");
-        let s = to_status(Error::Overloaded { retry_after_ms: 120 });
+        let s = to_status(Error::Overloaded {
+            retry_after_ms: 120,
+        });
         assert_eq!(s.code(), Code::ResourceExhausted);
-        assert_eq!(s.get_error_details().retry_info().unwrap().retry_delay, Some(Duration::from_millis(120)));
+        assert_eq!(
+            s.get_error_details().retry_info().unwrap().retry_delay,
+            Some(Duration::from_millis(120))
+        );
     }
 }

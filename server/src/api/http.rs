@@ -78,9 +78,15 @@ impl From<Error> for Problem {
                 retry_after_ms: Some(retry_after_ms),
                 ..Problem::new(StatusCode::TOO_MANY_REQUESTS, "RESOURCE_EXHAUSTED", detail)
             },
-            Error::NotReady(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, "UNAVAILABLE", detail),
-            Error::FailedPrecondition(_) => Problem::new(StatusCode::BAD_REQUEST, "FAILED_PRECONDITION", detail),
-            Error::Cancelled(_) => Problem::new(StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", detail),
+            Error::NotReady(_) => {
+                Problem::new(StatusCode::SERVICE_UNAVAILABLE, "UNAVAILABLE", detail)
+            }
+            Error::FailedPrecondition(_) => {
+                Problem::new(StatusCode::BAD_REQUEST, "FAILED_PRECONDITION", detail)
+            }
+            Error::Cancelled(_) => {
+                Problem::new(StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", detail)
+            }
             Error::Internal(m) => {
                 tracing::error!(error = %m, "internal error");
                 Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "INTERNAL", detail)
@@ -94,10 +100,16 @@ impl IntoResponse for Problem {
         let body = serde_json::to_vec(&self).unwrap_or_default();
         let mut r = (self.status, body).into_response();
         let h = r.headers_mut();
-        h.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        h.insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
         if let Some(ms) = self.retry_after_ms {
             // Retry-After is in whole seconds; round up so clients never come back too early.
-            h.insert(header::RETRY_AFTER, HeaderValue::from(ms.div_ceil(1000).max(1)));
+            h.insert(
+                header::RETRY_AFTER,
+                HeaderValue::from(ms.div_ceil(1000).max(1)),
+            );
         }
         if self.status == StatusCode::UNAUTHORIZED {
             h.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
@@ -117,10 +129,17 @@ fn json<T: Serialize>(status: StatusCode, value: &T) -> Response {
 }
 
 /// Parses a JSON body; an empty body reads as `{}` where `empty_ok`.
-fn parse<T: DeserializeOwned + Default>(body: Result<Bytes, BytesRejection>, empty_ok: bool) -> Result<T, Problem> {
+fn parse<T: DeserializeOwned + Default>(
+    body: Result<Bytes, BytesRejection>,
+    empty_ok: bool,
+) -> Result<T, Problem> {
     let body = body.map_err(|r| {
         let status = r.status();
-        let code = if status == StatusCode::PAYLOAD_TOO_LARGE { "RESOURCE_EXHAUSTED" } else { "INVALID_ARGUMENT" };
+        let code = if status == StatusCode::PAYLOAD_TOO_LARGE {
+            "RESOURCE_EXHAUSTED"
+        } else {
+            "INVALID_ARGUMENT"
+        };
         Problem {
             field: Some("body".into()),
             ..Problem::new(status, code, r.body_text())
@@ -129,29 +148,48 @@ fn parse<T: DeserializeOwned + Default>(body: Result<Bytes, BytesRejection>, emp
     if body.is_empty() && empty_ok {
         return Ok(T::default());
     }
-    serde_json::from_slice(&body).map_err(|e| Error::invalid("body", format!("not a valid JSON message: {e}")).into())
+    serde_json::from_slice(&body)
+        .map_err(|e| Error::invalid("body", format!("not a valid JSON message: {e}")).into())
 }
 
 /// Counts and times one request, then encodes it.
-fn finish<E: PoseEngine, T: Serialize>(s: &Service<E>, method: &'static str, started: Instant, r: HttpResult<T>) -> Response {
+fn finish<E: PoseEngine, T: Serialize>(
+    s: &Service<E>,
+    method: &'static str,
+    started: Instant,
+    r: HttpResult<T>,
+) -> Response {
     let (code, response) = match r {
         Ok((status, body)) => ("OK", json(status, &body)),
         Err(p) => (p.code, p.into_response()),
     };
-    s.metrics().record_request("http", method, code, started.elapsed().as_secs_f64());
-    tracing::debug!(method, code, ms = started.elapsed().as_millis() as u64, "http request");
+    s.metrics()
+        .record_request("http", method, code, started.elapsed().as_secs_f64());
+    tracing::debug!(
+        method,
+        code,
+        ms = started.elapsed().as_millis() as u64,
+        "http request"
+    );
     response
 }
 
 fn path_id(id: &str, body_id: &str) -> Result<String, Problem> {
     let id = convert::object_id("object_id", id)?;
     if !body_id.is_empty() && body_id != id {
-        return Err(Error::invalid("object_id", format!("body names {body_id}, path names {id}")).into());
+        return Err(Error::invalid(
+            "object_id",
+            format!("body names {body_id}, path names {id}"),
+        )
+        .into());
     }
     Ok(id)
 }
 
-async fn create_object<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
+async fn create_object<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
     let started = Instant::now();
     let r: HttpResult<_> = async {
         let req: pb::CreateObjectRequest = parse(body, false)?;
@@ -165,10 +203,18 @@ async fn create_object<E: PoseEngine>(State(s): State<Service<E>>, body: Result<
 async fn list_objects<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
     let started = Instant::now();
     let objects = s.list_objects().iter().map(convert::object_to_pb).collect();
-    finish(&s, "ListObjects", started, Ok((StatusCode::OK, pb::ListObjectsResponse { objects })))
+    finish(
+        &s,
+        "ListObjects",
+        started,
+        Ok((StatusCode::OK, pb::ListObjectsResponse { objects })),
+    )
 }
 
-async fn get_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
+async fn get_object<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    Path(id): Path<String>,
+) -> Response {
     let started = Instant::now();
     let r: HttpResult<_> = (|| {
         let id = convert::object_id("object_id", &id)?;
@@ -177,7 +223,10 @@ async fn get_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<S
     finish(&s, "GetObject", started, r)
 }
 
-async fn delete_object<E: PoseEngine>(State(s): State<Service<E>>, Path(id): Path<String>) -> Response {
+async fn delete_object<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    Path(id): Path<String>,
+) -> Response {
     let started = Instant::now();
     let r: HttpResult<_> = async {
         let id = convert::object_id("object_id", &id)?;
@@ -209,7 +258,11 @@ async fn add_references<E: PoseEngine>(
         let id = path_id(&id, &req.object_id)?;
         let max = s.limits().max_references;
         if req.references.len() > max {
-            return Err(Error::invalid("references", format!("more than {max} references in one call")).into());
+            return Err(Error::invalid(
+                "references",
+                format!("more than {max} references in one call"),
+            )
+            .into());
         }
         let inputs = req
             .references
@@ -253,17 +306,25 @@ async fn register<E: PoseEngine>(
     finish(&s, "Register", started, r)
 }
 
-async fn estimate<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes, BytesRejection>) -> Response {
+async fn estimate<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
     let started = Instant::now();
     let r: HttpResult<_> = async {
         let req: pb::EstimateRequest = parse(body, false)?;
         let input = convert::estimate_request(req, &[], &Default::default())?;
         let deadline = s.limits().request_timeout;
-        let out = s.estimate(input.object_ids, input.frame, input.options, deadline).await?;
+        let out = s
+            .estimate(input.object_ids, input.frame, input.options, deadline)
+            .await?;
         Ok((
             StatusCode::OK,
             pb::EstimateResponse {
-                estimates: out.iter().map(|(id, e)| convert::estimate_to_pb(id, e)).collect(),
+                estimates: out
+                    .iter()
+                    .map(|(id, e)| convert::estimate_to_pb(id, e))
+                    .collect(),
                 total_ms: started.elapsed().as_secs_f64() * 1000.0,
                 frame_index: 0,
             },
@@ -274,12 +335,22 @@ async fn estimate<E: PoseEngine>(State(s): State<Service<E>>, body: Result<Bytes
 }
 
 async fn health() -> Response {
-    (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], r#"{"status":"ok"}"#).into_response()
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        r#"{"status":"ok"}"#,
+    )
+        .into_response()
 }
 
 async fn ready<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
     match s.readiness() {
-        Ok(()) => (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], r#"{"status":"ready"}"#).into_response(),
+        Ok(()) => (
+            StatusCode::OK,
+            [(header::CONTENT_TYPE, "application/json")],
+            r#"{"status":"ready"}"#,
+        )
+            .into_response(),
         Err(e) => Problem::from(e).into_response(),
     }
 }
@@ -287,18 +358,29 @@ async fn ready<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
 async fn metrics<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
     (
         StatusCode::OK,
-        [(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")],
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
         s.metrics().encode(),
     )
         .into_response()
 }
 
 async fn docs() -> Response {
-    (StatusCode::OK, [(header::CONTENT_TYPE, "application/json")], OPENAPI_JSON).into_response()
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        OPENAPI_JSON,
+    )
+        .into_response()
 }
 
 async fn require_key(State(key): State<ApiKey>, req: Request, next: Next) -> Response {
-    let header = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
+    let header = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .map(|v| v.as_bytes());
     if key.allows(header) {
         next.run(req).await
     } else {
@@ -314,9 +396,18 @@ async fn require_key(State(key): State<ApiKey>, req: Request, next: Next) -> Res
 /// The whole HTTP application.
 pub fn router<E: PoseEngine>(service: Service<E>, key: ApiKey, max_body_bytes: usize) -> Router {
     let v1 = Router::new()
-        .route("/v1/objects", post(create_object::<E>).get(list_objects::<E>))
-        .route("/v1/objects/{object_id}", get(get_object::<E>).delete(delete_object::<E>))
-        .route("/v1/objects/{object_id}/references", post(add_references::<E>))
+        .route(
+            "/v1/objects",
+            post(create_object::<E>).get(list_objects::<E>),
+        )
+        .route(
+            "/v1/objects/{object_id}",
+            get(get_object::<E>).delete(delete_object::<E>),
+        )
+        .route(
+            "/v1/objects/{object_id}/references",
+            post(add_references::<E>),
+        )
         .route("/v1/objects/{object_id}/register", post(register::<E>))
         .route("/v1/estimate", post(estimate::<E>))
         .route_layer(middleware::from_fn_with_state(key, require_key));
@@ -355,7 +446,10 @@ mod tests {
 
     #[test]
     fn problems_carry_field_and_retry_after() {
-        let r = Problem::from(Error::Overloaded { retry_after_ms: 1500 }).into_response();
+        let r = Problem::from(Error::Overloaded {
+            retry_after_ms: 1500,
+        })
+        .into_response();
         assert_eq!(r.status(), StatusCode::TOO_MANY_REQUESTS);
         assert_eq!(r.headers()[header::RETRY_AFTER], "2");
         let p = Problem::from(Error::invalid("frame.depth", "bad"));

@@ -88,13 +88,14 @@ impl ReferenceInput {
     pub fn into_record(self, prefix: &str) -> Result<ReferenceRecord> {
         let frame = self.frame.decode(&format!("{prefix}.frame"))?;
         // Validates the pose against the frame (object in front of the camera).
-        let reference = ReferenceFrame::new(frame, self.camera_from_object).map_err(|e| match e {
-            // The wire names the translation field `translation_mm`.
-            Error::InvalidInput { field, reason } if field.ends_with(".translation") => {
-                Error::invalid(format!("{prefix}.{field}_mm"), reason)
-            }
-            other => prefixed(other, prefix),
-        })?;
+        let reference =
+            ReferenceFrame::new(frame, self.camera_from_object).map_err(|e| match e {
+                // The wire names the translation field `translation_mm`.
+                Error::InvalidInput { field, reason } if field.ends_with(".translation") => {
+                    Error::invalid(format!("{prefix}.{field}_mm"), reason)
+                }
+                other => prefixed(other, prefix),
+            })?;
         let rgb_encoded = match self.frame.rgb {
             ColorInput::Encoded(bytes) => bytes,
             ColorInput::Raw { .. } => encode_png_rgb(&reference.frame.rgb)?,
@@ -178,7 +179,10 @@ fn decode_rgb(input: &ColorInput, prefix: &str) -> Result<RgbImage> {
             height,
             rgb8,
         } => RgbImage::from_raw(*width, *height, rgb8.clone()).ok_or_else(|| {
-            Error::invalid(join(prefix, "rgb.raw.rgb8"), "length is not width × height × 3")
+            Error::invalid(
+                join(prefix, "rgb.raw.rgb8"),
+                "length is not width × height × 3",
+            )
         }),
     }
 }
@@ -201,10 +205,7 @@ fn decode_depth_raw(input: &DepthInput, prefix: &str) -> Result<(u32, u32, Vec<u
                 }
                 other => Err(Error::invalid(
                     field,
-                    format!(
-                        "must be 16-bit greyscale, got {:?}",
-                        other.color()
-                    ),
+                    format!("must be 16-bit greyscale, got {:?}", other.color()),
                 )),
             }
         }
@@ -245,8 +246,9 @@ pub fn encode_png_rgb(img: &RgbImage) -> Result<Vec<u8>> {
 
 /// PNG-encodes raw 16-bit depth.
 pub fn encode_png16(width: u32, height: u32, values: &[u16]) -> Result<Vec<u8>> {
-    let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, values.to_vec())
-        .ok_or_else(|| Error::Internal("depth buffer size".into()))?;
+    let img =
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, values.to_vec())
+            .ok_or_else(|| Error::Internal("depth buffer size".into()))?;
     let mut out = Vec::new();
     img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
         .map_err(|e| Error::Internal(format!("png16 encode: {e}")))?;
@@ -313,12 +315,18 @@ mod tests {
             intrinsics: k(),
         };
         let e = frame.decode("frame").unwrap_err();
-        assert!(matches!(e, Error::InvalidInput { ref field, .. } if field == "frame.depth"), "{e}");
+        assert!(
+            matches!(e, Error::InvalidInput { ref field, .. } if field == "frame.depth"),
+            "{e}"
+        );
         let garbage = FrameInput {
             rgb: ColorInput::Encoded(b"GIF89a........".to_vec()),
             ..frame
         };
         let e = garbage.decode("frame").unwrap_err();
-        assert!(matches!(e, Error::InvalidInput { ref field, .. } if field == "frame.rgb.encoded"), "{e}");
+        assert!(
+            matches!(e, Error::InvalidInput { ref field, .. } if field == "frame.rgb.encoded"),
+            "{e}"
+        );
     }
 }

@@ -107,7 +107,11 @@ impl Metrics {
             "Engine stage wall time",
             m.stage_duration.clone(),
         );
-        registry.register("estimates", "Per-object estimate outcomes", m.estimates.clone());
+        registry.register(
+            "estimates",
+            "Per-object estimate outcomes",
+            m.estimates.clone(),
+        );
         registry.register(
             "estimate_queue_depth",
             "Estimates admitted and waiting for a worker",
@@ -182,10 +186,12 @@ mod tests {
             .observe(0.01);
         m.queue_depth.set(3);
         let text = m.encode();
-        assert!(text.contains(
-            "sa6d_requests_total{protocol=\"grpc\",method=\"Estimate\",code=\"OK\"} 1"
-        ));
-        assert!(text.contains("sa6d_stage_duration_seconds_bucket{le=\"0.016\",stage=\"segment\"} 1") || text.contains("sa6d_stage_duration_seconds_count{stage=\"segment\"} 1"));
+        assert!(text
+            .contains("sa6d_requests_total{protocol=\"grpc\",method=\"Estimate\",code=\"OK\"} 1"));
+        assert!(
+            text.contains("sa6d_stage_duration_seconds_bucket{le=\"0.016\",stage=\"segment\"} 1")
+                || text.contains("sa6d_stage_duration_seconds_count{stage=\"segment\"} 1")
+        );
         assert!(text.contains("sa6d_estimate_queue_depth 3"));
     }
 }

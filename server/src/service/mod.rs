@@ -22,7 +22,9 @@ pub use input::{ColorInput, DepthInput, FrameInput, ReferenceInput};
 pub use metrics::Metrics;
 pub use session::{ObjectInfo, ObjectState};
 
-use crate::engine::contract::{CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence, RegisterOptions};
+use crate::engine::contract::{
+    CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence, RegisterOptions,
+};
 use crate::error::{Error, Result};
 use crate::store::{ObjectMeta, Registration, Store, StoredObject};
 use metrics::{PresenceLabels, StageLabels, StateLabels};
@@ -169,10 +171,19 @@ impl<E: PoseEngine> Service<E> {
         }
         let n = sessions.len();
         if n > limits.max_objects {
-            tracing::warn!(objects = n, max = limits.max_objects, "more objects stored than the limit; creating new ones is refused");
+            tracing::warn!(
+                objects = n,
+                max = limits.max_objects,
+                "more objects stored than the limit; creating new ones is refused"
+            );
         }
-        tracing::info!(objects = n, corrupt = report.corrupt.len(), removed_temp_files = report.removed_temp_files,
-            ms = started.elapsed().as_millis() as u64, "store loaded");
+        tracing::info!(
+            objects = n,
+            corrupt = report.corrupt.len(),
+            removed_temp_files = report.removed_temp_files,
+            ms = started.elapsed().as_millis() as u64,
+            "store loaded"
+        );
         let workers = limits.max_concurrent_estimates.max(1);
         let service = Self {
             inner: Arc::new(Inner {
@@ -251,13 +262,22 @@ impl<E: PoseEngine> Service<E> {
 
     fn session(&self, object_id: &str) -> Result<Arc<Session<E::Model>>> {
         // Clone the Arc out so no map guard outlives this line.
-        let session = self.inner.sessions.get(object_id).map(|e| e.value().clone());
+        let session = self
+            .inner
+            .sessions
+            .get(object_id)
+            .map(|e| e.value().clone());
         session.ok_or_else(|| Error::NotFound(format!("object {object_id}")))
     }
 
     fn refresh_object_gauges(&self) {
         let (mut collecting, mut registered, mut bytes) = (0i64, 0i64, 0i64);
-        let sessions: Vec<_> = self.inner.sessions.iter().map(|e| e.value().clone()).collect();
+        let sessions: Vec<_> = self
+            .inner
+            .sessions
+            .iter()
+            .map(|e| e.value().clone())
+            .collect();
         for s in sessions {
             let st = s.read();
             match &st.registered {
@@ -269,20 +289,38 @@ impl<E: PoseEngine> Service<E> {
             }
         }
         let m = &self.inner.metrics;
-        m.objects.get_or_create(&StateLabels { state: "collecting" }).set(collecting);
-        m.objects.get_or_create(&StateLabels { state: "registered" }).set(registered);
+        m.objects
+            .get_or_create(&StateLabels {
+                state: "collecting",
+            })
+            .set(collecting);
+        m.objects
+            .get_or_create(&StateLabels {
+                state: "registered",
+            })
+            .set(registered);
         m.model_bytes.set(bytes);
     }
 
     /// Creates an empty object and persists it.
-    pub async fn create_object(&self, object_id: String, display_name: String) -> Result<ObjectInfo> {
+    pub async fn create_object(
+        &self,
+        object_id: String,
+        display_name: String,
+    ) -> Result<ObjectInfo> {
         self.check_accepting()?;
         validate_object_id("object_id", &object_id)?;
         let i = self.inner.clone();
         let max = i.limits.max_objects;
         i.object_count
-            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
-            .map_err(|_| Error::FailedPrecondition(format!("object limit of {max} reached; delete objects first")))?;
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                (n < max).then_some(n + 1)
+            })
+            .map_err(|_| {
+                Error::FailedPrecondition(format!(
+                    "object limit of {max} reached; delete objects first"
+                ))
+            })?;
         let meta = ObjectMeta {
             object_id: object_id.clone(),
             display_name,
@@ -294,7 +332,11 @@ impl<E: PoseEngine> Service<E> {
             registered: None,
             deleted: false,
         }));
-        let guard = session.op_lock.clone().try_lock_owned().expect("a new lock is free");
+        let guard = session
+            .op_lock
+            .clone()
+            .try_lock_owned()
+            .expect("a new lock is free");
         match i.sessions.entry(object_id.clone()) {
             Entry::Occupied(_) => {
                 i.object_count.fetch_sub(1, Ordering::SeqCst);
@@ -316,7 +358,9 @@ impl<E: PoseEngine> Service<E> {
             };
             if let Err(e) = inner.store.save(&stored, version) {
                 s.write().deleted = true;
-                inner.sessions.remove_if(&object_id, |_, v| Arc::ptr_eq(v, &s));
+                inner
+                    .sessions
+                    .remove_if(&object_id, |_, v| Arc::ptr_eq(v, &s));
                 inner.object_count.fetch_sub(1, Ordering::SeqCst);
                 return Err(e);
             }
@@ -330,10 +374,17 @@ impl<E: PoseEngine> Service<E> {
 
     /// Appends references, all or nothing: every one is decoded and validated before the file
     /// is rewritten. Returns (added, total).
-    pub async fn add_references(&self, object_id: &str, references: Vec<ReferenceInput>) -> Result<(usize, usize)> {
+    pub async fn add_references(
+        &self,
+        object_id: &str,
+        references: Vec<ReferenceInput>,
+    ) -> Result<(usize, usize)> {
         self.check_accepting()?;
         if references.is_empty() {
-            return Err(Error::invalid("references", "at least one reference is needed"));
+            return Err(Error::invalid(
+                "references",
+                "at least one reference is needed",
+            ));
         }
         let session = self.session(object_id)?;
         let guard = session.op_lock.clone().lock_owned().await;
@@ -393,7 +444,9 @@ impl<E: PoseEngine> Service<E> {
                 return Err(Error::NotFound(format!("object {object_id}")));
             }
             if st.reference_count == 0 {
-                return Err(Error::FailedPrecondition(format!("object {object_id} has no references")));
+                return Err(Error::FailedPrecondition(format!(
+                    "object {object_id} has no references"
+                )));
             }
         }
         let permit = self
@@ -401,7 +454,9 @@ impl<E: PoseEngine> Service<E> {
             .registrations
             .clone()
             .try_acquire_owned()
-            .map_err(|_| Error::Overloaded { retry_after_ms: 1000 })?;
+            .map_err(|_| Error::Overloaded {
+                retry_after_ms: 1000,
+            })?;
         let cancel = CancelFlag::new();
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
         let i = self.inner.clone();
@@ -420,8 +475,12 @@ impl<E: PoseEngine> Service<E> {
             cancel.check("registration")?;
             let (model, report) = i.engine.register(&references, &options, &cancel)?;
             cancel.check("saving the model")?;
-            let bytes = postcard::to_stdvec(&model).map_err(|e| Error::Internal(format!("model does not serialize: {e}")))?;
-            stored.registration = Some(Registration { report, model: bytes });
+            let bytes = postcard::to_stdvec(&model)
+                .map_err(|e| Error::Internal(format!("model does not serialize: {e}")))?;
+            stored.registration = Some(Registration {
+                report,
+                model: bytes,
+            });
             i.store.save(&stored, i.engine.model_version())?;
             let model_size_bytes = i.engine.model_size_bytes(&model);
             s.write().registered = Some(Registered {
@@ -435,7 +494,10 @@ impl<E: PoseEngine> Service<E> {
         match tokio::time::timeout(limit, work).await {
             Ok(r) => r?,
             Err(_) => {
-                return Err(Error::Cancelled(format!("registration deadline of {} ms passed", limit.as_millis())))
+                return Err(Error::Cancelled(format!(
+                    "registration deadline of {} ms passed",
+                    limit.as_millis()
+                )))
             }
         }
         self.refresh_object_gauges();
@@ -461,7 +523,11 @@ impl<E: PoseEngine> Service<E> {
         if object_ids.len() > i.limits.max_objects_per_estimate {
             return Err(Error::invalid(
                 "object_ids",
-                format!("{} objects named, limit {}", object_ids.len(), i.limits.max_objects_per_estimate),
+                format!(
+                    "{} objects named, limit {}",
+                    object_ids.len(),
+                    i.limits.max_objects_per_estimate
+                ),
             ));
         }
         if options.len() != object_ids.len() {
@@ -473,14 +539,20 @@ impl<E: PoseEngine> Service<E> {
             let model = session.read().registered.as_ref().map(|r| r.model.clone());
             match model {
                 Some(m) => targets.push((id, m)),
-                None => return Err(Error::FailedPrecondition(format!("object {id} is not registered"))),
+                None => {
+                    return Err(Error::FailedPrecondition(format!(
+                        "object {id} is not registered"
+                    )))
+                }
             }
         }
         let slot = i
             .admission
             .clone()
             .try_acquire_owned()
-            .map_err(|_| Error::Overloaded { retry_after_ms: self.retry_after_ms() })?;
+            .map_err(|_| Error::Overloaded {
+                retry_after_ms: self.retry_after_ms(),
+            })?;
         let queued = GaugeGuard::new(&i.metrics.queue_depth);
         let cancel = CancelFlag::new();
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
@@ -503,7 +575,9 @@ impl<E: PoseEngine> Service<E> {
                 let mut out = Vec::with_capacity(targets.len());
                 for ((id, model), opts) in targets.into_iter().zip(options) {
                     cancel.check("estimation")?;
-                    let estimate = engine_side.engine.estimate(&model, &frame, &opts, &cancel)?;
+                    let estimate = engine_side
+                        .engine
+                        .estimate(&model, &frame, &opts, &cancel)?;
                     out.push((id, estimate));
                 }
                 Ok(out)
@@ -548,7 +622,8 @@ impl<E: PoseEngine> Service<E> {
     fn retry_after_ms(&self) -> u64 {
         let i = &self.inner;
         let per_estimate_ms = i.estimate_ewma_us.load(Ordering::Relaxed) / 1000;
-        let waves = (i.limits.max_queued_estimates / i.limits.max_concurrent_estimates.max(1)) as u64 + 1;
+        let waves =
+            (i.limits.max_queued_estimates / i.limits.max_concurrent_estimates.max(1)) as u64 + 1;
         (per_estimate_ms * waves).clamp(10, 10_000)
     }
 
@@ -559,7 +634,12 @@ impl<E: PoseEngine> Service<E> {
 
     /// Every object, ordered by id.
     pub fn list_objects(&self) -> Vec<ObjectInfo> {
-        let sessions: Vec<_> = self.inner.sessions.iter().map(|e| e.value().clone()).collect();
+        let sessions: Vec<_> = self
+            .inner
+            .sessions
+            .iter()
+            .map(|e| e.value().clone())
+            .collect();
         let mut out: Vec<_> = sessions.iter().map(|s| s.info()).collect();
         out.sort_by(|a, b| a.meta.object_id.cmp(&b.meta.object_id));
         out

@@ -131,9 +131,10 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         .register_encoded_file_descriptor_set(sa6d_proto::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("building reflection")?;
-    let pose = sa6d_proto::v1::pose_service_server::PoseServiceServer::new(GrpcApi::new(service.clone()))
-        .max_decoding_message_size(max_message)
-        .max_encoding_message_size(max_message);
+    let pose =
+        sa6d_proto::v1::pose_service_server::PoseServiceServer::new(GrpcApi::new(service.clone()))
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message);
     let mut grpc_builder = tonic::transport::Server::builder();
     if let Some((cert, k)) = &tls {
         let identity = tonic::transport::Identity::from_pem(cert, k);
@@ -144,7 +145,10 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
     let (grpc_stop_tx, grpc_stop_rx) = oneshot::channel::<()>();
     let grpc_server = grpc_builder
         .add_service(health_service)
-        .add_service(InterceptedService::new(reflection, auth_interceptor(key.clone())))
+        .add_service(InterceptedService::new(
+            reflection,
+            auth_interceptor(key.clone()),
+        ))
         .add_service(InterceptedService::new(pose, auth_interceptor(key.clone())))
         .serve_with_incoming_shutdown(
             // No Nagle: small HTTP/2 frames must not wait for delayed ACKs.
@@ -156,7 +160,9 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
 
     let app = http::router(service.clone(), key.clone(), max_message);
     let http_handle = axum_server::Handle::new();
-    let http_server: std::pin::Pin<Box<dyn std::future::Future<Output = std::io::Result<()>> + Send>> = match &tls {
+    let http_server: std::pin::Pin<
+        Box<dyn std::future::Future<Output = std::io::Result<()>> + Send>,
+    > = match &tls {
         Some((cert, k)) => {
             let rustls = axum_server::tls_rustls::RustlsConfig::from_pem(cert.clone(), k.clone())
                 .await
@@ -198,8 +204,12 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         };
         // Readiness off first, so balancers stop sending before the listeners close.
         core.stop_accepting();
-        health_reporter.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
-        health_reporter.set_service_status("", ServingStatus::NotServing).await;
+        health_reporter
+            .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
+            .await;
+        health_reporter
+            .set_service_status("", ServingStatus::NotServing)
+            .await;
         let _ = grpc_stop_tx.send(());
         http_handle.graceful_shutdown(Some(drain));
         if !grpc_done && tokio::time::timeout(drain, &mut grpc).await.is_err() {

@@ -210,13 +210,19 @@ mod tests {
         let (back, v) = decode(&bytes).unwrap();
         assert_eq!(back, obj);
         assert_eq!(v, 7);
-        assert_eq!(back.references[0].camera_from_object(), Iso3::translation(1.0, 2.0, 300.0));
+        assert_eq!(
+            back.references[0].camera_from_object(),
+            Iso3::translation(1.0, 2.0, 300.0)
+        );
     }
 
     #[test]
     fn every_damage_is_detected() {
         let bytes = encode(&sample(), 1);
-        assert!(matches!(decode(&bytes[..10]), Err(DecodeError::Truncated(_))));
+        assert!(matches!(
+            decode(&bytes[..10]),
+            Err(DecodeError::Truncated(_))
+        ));
         assert!(matches!(
             decode(&bytes[..bytes.len() - 1]),
             Err(DecodeError::Truncated(_))
@@ -224,7 +230,10 @@ mod tests {
         let mut flipped = bytes.clone();
         let last = flipped.len() - 3;
         flipped[last] ^= 0x40;
-        assert!(matches!(decode(&flipped), Err(DecodeError::Checksum { .. })));
+        assert!(matches!(
+            decode(&flipped),
+            Err(DecodeError::Checksum { .. })
+        ));
         let mut magic = bytes.clone();
         magic[0] = b'X';
         assert_eq!(decode(&magic), Err(DecodeError::BadMagic));

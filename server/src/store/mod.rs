@@ -65,7 +65,10 @@ impl Store {
     pub fn open(data_dir: &Path) -> Result<Self> {
         let dir = data_dir.join("objects");
         fs::create_dir_all(&dir).map_err(|e| {
-            Error::Internal(format!("cannot create data directory {}: {e}", dir.display()))
+            Error::Internal(format!(
+                "cannot create data directory {}: {e}",
+                dir.display()
+            ))
         })?;
         Ok(Self {
             dir,
@@ -131,9 +134,16 @@ impl Store {
         let bytes = match fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(Error::NotFound(format!("stored file of object {object_id}")))
+                return Err(Error::NotFound(format!(
+                    "stored file of object {object_id}"
+                )))
             }
-            Err(e) => return Err(Error::Internal(format!("cannot read {}: {e}", path.display()))),
+            Err(e) => {
+                return Err(Error::Internal(format!(
+                    "cannot read {}: {e}",
+                    path.display()
+                )))
+            }
         };
         let (object, engine_model_version) = format::decode(&bytes)
             .map_err(|e| Error::Internal(format!("{}: {e}", path.display())))?;
@@ -167,13 +177,16 @@ impl Store {
                 .and_then(|s| s.to_str())
                 .unwrap_or_default()
                 .to_owned();
-            match fs::read(&path).map_err(|e| e.to_string()).and_then(|b| {
-                format::decode(&b).map_err(|e| e.to_string())
-            }) {
-                Ok((object, _)) if object.meta.object_id != stem => report.corrupt.push(CorruptFile {
-                    path,
-                    reason: format!("holds object {:?}, not {stem:?}", object.meta.object_id),
-                }),
+            match fs::read(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| format::decode(&b).map_err(|e| e.to_string()))
+            {
+                Ok((object, _)) if object.meta.object_id != stem => {
+                    report.corrupt.push(CorruptFile {
+                        path,
+                        reason: format!("holds object {:?}, not {stem:?}", object.meta.object_id),
+                    })
+                }
                 Ok((object, engine_model_version)) => report.objects.push(LoadedObject {
                     object,
                     engine_model_version,
@@ -270,10 +283,7 @@ mod tests {
         assert_eq!(report.objects.len(), 1);
         assert_eq!(report.objects[0].object, object("kept", 2));
         assert_eq!(report.corrupt.len(), 2);
-        assert!(report
-            .corrupt
-            .iter()
-            .any(|c| c.reason.contains("checksum")));
+        assert!(report.corrupt.iter().any(|c| c.reason.contains("checksum")));
         fs::remove_dir_all(dir).unwrap();
     }
 }

@@ -19,20 +19,46 @@ async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
     assert_eq!(obj.state, pb::ObjectState::Registered as i32);
     assert_eq!(obj.reference_count, 8);
     let report = obj.report.unwrap();
-    assert!((report.diameter_mm - 80.0).abs() < 6.0, "diameter {}", report.diameter_mm);
+    assert!(
+        (report.diameter_mm - 80.0).abs() < 6.0,
+        "diameter {}",
+        report.diameter_mm
+    );
 
     // HTTP registration of the same views, sent as raw buffers.
-    let (s, body) = post_json(&format!("{base}/v1/objects"), &serde_json::json!({"objectId": "sphere_http"}), None).await;
+    let (s, body) = post_json(
+        &format!("{base}/v1/objects"),
+        &serde_json::json!({"objectId": "sphere_http"}),
+        None,
+    )
+    .await;
     assert_eq!(s, 201, "{body}");
     let refs = serde_json::to_value(fixtures::references(8, 1, false)).unwrap();
-    let (s, body) = post_json(&format!("{base}/v1/objects/sphere_http/references"), &serde_json::json!({"references": refs}), None).await;
-    assert_eq!((s, body["referenceCount"].as_u64()), (200, Some(8)), "{body}");
-    let (s, body) = post_json(&format!("{base}/v1/objects/sphere_http/register"), &serde_json::json!({}), None).await;
+    let (s, body) = post_json(
+        &format!("{base}/v1/objects/sphere_http/references"),
+        &serde_json::json!({"references": refs}),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (s, body["referenceCount"].as_u64()),
+        (200, Some(8)),
+        "{body}"
+    );
+    let (s, body) = post_json(
+        &format!("{base}/v1/objects/sphere_http/register"),
+        &serde_json::json!({}),
+        None,
+    )
+    .await;
     assert_eq!(s, 200, "{body}");
     assert_eq!(body["object"]["state"], "OBJECT_STATE_REGISTERED");
 
     // The same frame through both edges and both models.
-    let grpc = c.estimate(&["sphere", "sphere_http"], fixtures::query_frame()).await.unwrap();
+    let grpc = c
+        .estimate(&["sphere", "sphere_http"], fixtures::query_frame())
+        .await
+        .unwrap();
     let req = serde_json::json!({"objectIds": ["sphere", "sphere_http"], "frame": fixtures::query_frame()});
     let (s, body) = post_json(&format!("{base}/v1/estimate"), &req, None).await;
     assert_eq!(s, 200, "{body}");
@@ -40,7 +66,10 @@ async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
     assert_eq!(grpc.estimates.len(), 2);
     for (g, w) in grpc.estimates.iter().zip(&http.estimates) {
         assert_eq!(g.object_id, w.object_id);
-        assert_eq!(g.camera_from_object, w.camera_from_object, "gRPC and HTTP poses differ");
+        assert_eq!(
+            g.camera_from_object, w.camera_from_object,
+            "gRPC and HTTP poses differ"
+        );
         assert_eq!(g.mask, w.mask);
         let err = distance(translation(g), QUERY_CENTRE_MM);
         assert!(err < 5.0, "translation error {err:.2} mm");
@@ -52,7 +81,10 @@ async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
         assert_eq!(g.stage_timings.len(), 2);
     }
     // PNG and raw encodings of the same views decode to the same frames, hence the same model.
-    assert_eq!(grpc.estimates[0].camera_from_object, grpc.estimates[1].camera_from_object);
+    assert_eq!(
+        grpc.estimates[0].camera_from_object,
+        grpc.estimates[1].camera_from_object
+    );
 
     // A frame without the object is a normal answer, not an error.
     let empty = fixtures::raw_frame(&fixtures::render(QUERY_CENTRE_MM, false));
@@ -62,8 +94,18 @@ async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
 
     // List / get agree across edges.
     let list = c.list_objects().await.unwrap();
-    assert_eq!(list.iter().map(|o| o.object_id.as_str()).collect::<Vec<_>>(), ["sphere", "sphere_http"]);
-    let got: pb::Object = reqwest::get(format!("{base}/v1/objects/sphere")).await.unwrap().json().await.unwrap();
+    assert_eq!(
+        list.iter()
+            .map(|o| o.object_id.as_str())
+            .collect::<Vec<_>>(),
+        ["sphere", "sphere_http"]
+    );
+    let got: pb::Object = reqwest::get(format!("{base}/v1/objects/sphere"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(got, c.get_object("sphere").await.unwrap());
     h.shutdown().await.unwrap();
 }
@@ -83,10 +125,21 @@ async fn estimate_stream_follows_a_moving_object_with_priors() {
         .enumerate()
         .map(|(i, t)| pb::EstimateRequest {
             // Later messages leave the ids empty: "the same as before".
-            object_ids: if i == 0 { vec!["sphere".into()] } else { vec![] },
+            object_ids: if i == 0 {
+                vec!["sphere".into()]
+            } else {
+                vec![]
+            },
             frame: Some(fixtures::raw_frame(&fixtures::render(*t, true))),
             priors: if i == 0 {
-                [("sphere".to_string(), pb::Pose { rotation: quarter_turn.clone(), translation_mm: t.to_vec() })].into()
+                [(
+                    "sphere".to_string(),
+                    pb::Pose {
+                        rotation: quarter_turn.clone(),
+                        translation_mm: t.to_vec(),
+                    },
+                )]
+                .into()
             } else {
                 Default::default()
             },
@@ -94,19 +147,39 @@ async fn estimate_stream_follows_a_moving_object_with_priors() {
         })
         .collect();
     let out = c.estimate_stream(requests).await.unwrap();
-    assert_eq!(out.iter().map(|r| r.frame_index).collect::<Vec<_>>(), [0, 1, 2]);
+    assert_eq!(
+        out.iter().map(|r| r.frame_index).collect::<Vec<_>>(),
+        [0, 1, 2]
+    );
     for (r, t) in out.iter().zip(centres) {
         let err = distance(translation(&r.estimates[0]), t);
         assert!(err < 5.0, "frame {} error {err:.2} mm", r.frame_index);
         // The test engine answers with its prior's rotation: every frame keeps the quarter turn.
         let rotation = &r.estimates[0].camera_from_object.as_ref().unwrap().rotation;
-        let off = rotation.iter().zip(&quarter_turn).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let off = rotation
+            .iter()
+            .zip(&quarter_turn)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
         assert!(off < 1e-5, "frame {} rotation {rotation:?}", r.frame_index);
     }
     // Without the stream's memory, a unary call falls back to the model's rotation.
-    let unary = c.estimate(&["sphere"], fixtures::raw_frame(&fixtures::render(centres[1], true))).await.unwrap();
-    let rotation = &unary.estimates[0].camera_from_object.as_ref().unwrap().rotation;
-    assert!(rotation.iter().zip(&quarter_turn).any(|(a, b)| (a - b).abs() > 1e-3));
+    let unary = c
+        .estimate(
+            &["sphere"],
+            fixtures::raw_frame(&fixtures::render(centres[1], true)),
+        )
+        .await
+        .unwrap();
+    let rotation = &unary.estimates[0]
+        .camera_from_object
+        .as_ref()
+        .unwrap()
+        .rotation;
+    assert!(rotation
+        .iter()
+        .zip(&quarter_turn)
+        .any(|(a, b)| (a - b).abs() > 1e-3));
     h.shutdown().await.unwrap();
 }
 
@@ -121,15 +194,34 @@ async fn health_ready_metrics_docs_and_reflection_answer() {
     }
     let mut c = client(&h, None).await;
     c.list_objects().await.unwrap();
-    let metrics = reqwest::get(format!("{base}/metrics")).await.unwrap().text().await.unwrap();
-    assert!(metrics.contains("sa6d_requests_total{protocol=\"grpc\",method=\"ListObjects\",code=\"OK\"} 1"), "{metrics}");
-    assert!(metrics.contains("sa6d_ready 1"));
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr)).unwrap().connect().await.unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
-    let r = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "sa6d.v1.PoseService".into() })
+    let metrics = reqwest::get(format!("{base}/metrics"))
+        .await
+        .unwrap()
+        .text()
         .await
         .unwrap();
-    assert_eq!(r.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert!(
+        metrics.contains(
+            "sa6d_requests_total{protocol=\"grpc\",method=\"ListObjects\",code=\"OK\"} 1"
+        ),
+        "{metrics}"
+    );
+    assert!(metrics.contains("sa6d_ready 1"));
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let r = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "sa6d.v1.PoseService".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        r.into_inner().status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
     h.shutdown().await.unwrap();
 }

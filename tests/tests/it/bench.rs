@@ -37,7 +37,11 @@ async fn bench_restart_with_100_objects() {
     let register_s = t0.elapsed().as_secs_f64();
     let rss_loaded = rss_kib();
     h.shutdown().await.unwrap();
-    let bytes: u64 = std::fs::read_dir(dir.path().join("objects")).unwrap().flatten().map(|e| e.metadata().unwrap().len()).sum();
+    let bytes: u64 = std::fs::read_dir(dir.path().join("objects"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.metadata().unwrap().len())
+        .sum();
     let t1 = Instant::now();
     let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
     let restart_ms = t1.elapsed().as_secs_f64() * 1000.0;

@@ -13,7 +13,9 @@ use sa6d_tests::fixtures;
 /// Creates `id`, adds `n` seeded references and registers it over gRPC.
 pub async fn register_sphere(c: &mut Client, id: &str, n: usize, seed: u64) -> pb::Object {
     c.create_object(id, "red sphere").await.expect("create");
-    c.add_references(id, fixtures::references(n, seed, true)).await.expect("add references");
+    c.add_references(id, fixtures::references(n, seed, true))
+        .await
+        .expect("add references");
     c.register(id).await.expect("register")
 }
 
@@ -30,7 +32,11 @@ pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// POSTs proto3 JSON and returns the status and the parsed body.
-pub async fn post_json(url: &str, body: &serde_json::Value, key: Option<&str>) -> (u16, serde_json::Value) {
+pub async fn post_json(
+    url: &str,
+    body: &serde_json::Value,
+    key: Option<&str>,
+) -> (u16, serde_json::Value) {
     let mut req = reqwest::Client::new().post(url).json(body);
     if let Some(k) = key {
         req = req.bearer_auth(k);
@@ -38,5 +44,8 @@ pub async fn post_json(url: &str, body: &serde_json::Value, key: Option<&str>) -
     let r = req.send().await.expect("http request");
     let status = r.status().as_u16();
     let text = r.text().await.expect("body");
-    (status, serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)))
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)),
+    )
 }

@@ -23,37 +23,83 @@ async fn restart_keeps_every_object_and_delete_is_durable() {
     register_sphere(&mut c, "a", 5, 10).await;
     register_sphere(&mut c, "b", 3, 11).await;
     c.create_object("collecting", "").await.unwrap();
-    c.add_references("collecting", fixtures::references(2, 12, false)).await.unwrap();
+    c.add_references("collecting", fixtures::references(2, 12, false))
+        .await
+        .unwrap();
     c.create_object("empty", "nothing yet").await.unwrap();
     let before = c.list_objects().await.unwrap();
-    let pose_before = c.estimate(&["a"], fixtures::query_frame()).await.unwrap().estimates[0].camera_from_object.clone();
+    let pose_before = c
+        .estimate(&["a"], fixtures::query_frame())
+        .await
+        .unwrap()
+        .estimates[0]
+        .camera_from_object
+        .clone();
     h.shutdown().await.unwrap();
 
     // A damaged file next to the good ones must not stop the server.
-    std::fs::write(dir.path().join("objects/broken.sa6dobj"), b"SA6DOBJ\0garbage").unwrap();
+    std::fs::write(
+        dir.path().join("objects/broken.sa6dobj"),
+        b"SA6DOBJ\0garbage",
+    )
+    .unwrap();
     let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
     let mut c = client(&h, None).await;
     let after = c.list_objects().await.unwrap();
     assert_eq!(summary(&after), summary(&before));
-    assert_eq!(after.iter().map(|o| o.created_unix_ms).collect::<Vec<_>>(), before.iter().map(|o| o.created_unix_ms).collect::<Vec<_>>());
-    let pose_after = c.estimate(&["a"], fixtures::query_frame()).await.unwrap().estimates[0].camera_from_object.clone();
-    assert_eq!(pose_after, pose_before, "the reloaded model answers differently");
-    let metrics = reqwest::get(format!("{}/metrics", http_url(&h))).await.unwrap().text().await.unwrap();
-    assert!(metrics.contains("sa6d_store_corrupt_files_total 1"), "{metrics}");
+    assert_eq!(
+        after.iter().map(|o| o.created_unix_ms).collect::<Vec<_>>(),
+        before.iter().map(|o| o.created_unix_ms).collect::<Vec<_>>()
+    );
+    let pose_after = c
+        .estimate(&["a"], fixtures::query_frame())
+        .await
+        .unwrap()
+        .estimates[0]
+        .camera_from_object
+        .clone();
+    assert_eq!(
+        pose_after, pose_before,
+        "the reloaded model answers differently"
+    );
+    let metrics = reqwest::get(format!("{}/metrics", http_url(&h)))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("sa6d_store_corrupt_files_total 1"),
+        "{metrics}"
+    );
     // References collected before the restart still register.
-    c.add_references("collecting", fixtures::references(2, 13, true)).await.unwrap();
+    c.add_references("collecting", fixtures::references(2, 13, true))
+        .await
+        .unwrap();
     let reg = c.register("collecting").await.unwrap();
     assert_eq!(reg.reference_count, 4);
     c.delete_object("b").await.unwrap();
-    assert_eq!(c.get_object("b").await.unwrap_err().code(), tonic::Code::NotFound);
+    assert_eq!(
+        c.get_object("b").await.unwrap_err().code(),
+        tonic::Code::NotFound
+    );
     h.shutdown().await.unwrap();
 
     let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
     let mut c = client(&h, None).await;
-    let ids: Vec<String> = c.list_objects().await.unwrap().into_iter().map(|o| o.object_id).collect();
+    let ids: Vec<String> = c
+        .list_objects()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|o| o.object_id)
+        .collect();
     assert_eq!(ids, ["a", "collecting", "empty"]);
     assert!(!dir.path().join("objects/b.sa6dobj").exists());
-    assert_eq!(c.get_object("collecting").await.unwrap().state, pb::ObjectState::Registered as i32);
+    assert_eq!(
+        c.get_object("collecting").await.unwrap().state,
+        pb::ObjectState::Registered as i32
+    );
     h.shutdown().await.unwrap();
 }
 
@@ -67,10 +113,17 @@ async fn an_interrupted_write_never_damages_a_stored_object() {
     h.shutdown().await.unwrap();
     // What a crash mid-save leaves behind: a partial temporary file beside the real one.
     let file = std::fs::read(dir.path().join("objects/kept.sa6dobj")).unwrap();
-    std::fs::write(dir.path().join("objects/.tmp-kept-99-0"), &file[..file.len() / 3]).unwrap();
+    std::fs::write(
+        dir.path().join("objects/.tmp-kept-99-0"),
+        &file[..file.len() / 3],
+    )
+    .unwrap();
     let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
     let mut c = client(&h, None).await;
     assert_eq!(c.get_object("kept").await.unwrap(), before);
-    assert!(!dir.path().join("objects/.tmp-kept-99-0").exists(), "leftover temp file not cleaned");
+    assert!(
+        !dir.path().join("objects/.tmp-kept-99-0").exists(),
+        "leftover temp file not cleaned"
+    );
     h.shutdown().await.unwrap();
 }

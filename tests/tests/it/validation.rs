@@ -46,20 +46,27 @@ fn bad_frames() -> Vec<(&'static str, pb::Frame)> {
     cases.push(("frame.intrinsics.fy", f));
     // PNG colour 128×96 with PNG depth of another size: caught when decoding.
     let mut f = fixtures::png_frame(&fixtures::render(QUERY_CENTRE_MM, true));
-    let small = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(64, 48, vec![5000; 64 * 48]).unwrap();
+    let small =
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(64, 48, vec![5000; 64 * 48])
+            .unwrap();
     let mut png = Vec::new();
-    small.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+    small
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
     f.depth.as_mut().unwrap().data = Some(pb::depth_image::Data::Png16(png));
     cases.push(("frame.depth", f));
     // 8-bit depth PNG.
     let mut f = fixtures::png_frame(&fixtures::render(QUERY_CENTRE_MM, true));
     let grey = image::GrayImage::new(fixtures::WIDTH, fixtures::HEIGHT);
     let mut png = Vec::new();
-    grey.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+    grey.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
     f.depth.as_mut().unwrap().data = Some(pb::depth_image::Data::Png16(png));
     cases.push(("frame.depth.png16", f));
     let mut f = good();
-    f.rgb = Some(pb::ColorImage { data: Some(pb::color_image::Data::Encoded(b"not an image".to_vec())) });
+    f.rgb = Some(pb::ColorImage {
+        data: Some(pb::color_image::Data::Encoded(b"not an image".to_vec())),
+    });
     cases.push(("frame.rgb.encoded", f));
     let mut f = good();
     f.intrinsics = None;
@@ -72,10 +79,12 @@ fn bad_references() -> Vec<(&'static str, pb::ReferenceFrame)> {
     let good = || fixtures::references(1, 5, false).remove(0);
     let mut cases = Vec::new();
     let mut r = good();
-    r.camera_from_object.as_mut().unwrap().rotation = vec![2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    r.camera_from_object.as_mut().unwrap().rotation =
+        vec![2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     cases.push(("references[1].camera_from_object.rotation", r));
     let mut r = good();
-    r.camera_from_object.as_mut().unwrap().rotation = vec![-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    r.camera_from_object.as_mut().unwrap().rotation =
+        vec![-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
     cases.push(("references[1].camera_from_object.rotation", r));
     let mut r = good();
     r.camera_from_object.as_mut().unwrap().rotation[4] = f64::NAN;
@@ -90,7 +99,13 @@ fn bad_references() -> Vec<(&'static str, pb::ReferenceFrame)> {
     r.camera_from_object = None;
     cases.push(("references[1].camera_from_object", r));
     let mut r = good();
-    r.frame.as_mut().unwrap().depth.as_mut().unwrap().depth_scale_mm = 0.0;
+    r.frame
+        .as_mut()
+        .unwrap()
+        .depth
+        .as_mut()
+        .unwrap()
+        .depth_scale_mm = 0.0;
     cases.push(("references[1].frame.depth.depth_scale_mm", r));
     cases
 }
@@ -109,8 +124,16 @@ async fn each_bad_input_gets_the_right_code_and_field_and_changes_nothing() {
     for (field, frame) in bad_frames() {
         let s = c.estimate(&["obj"], frame.clone()).await.unwrap_err();
         assert_eq!(s.code(), Code::InvalidArgument, "{field}: {s:?}");
-        assert_eq!(bad_request_fields(&s).first().map(|f| f.0.as_str()), Some(field), "{s:?}");
-        if frame.depth.as_ref().is_some_and(|d| d.depth_scale_mm.is_nan()) {
+        assert_eq!(
+            bad_request_fields(&s).first().map(|f| f.0.as_str()),
+            Some(field),
+            "{s:?}"
+        );
+        if frame
+            .depth
+            .as_ref()
+            .is_some_and(|d| d.depth_scale_mm.is_nan())
+        {
             continue; // JSON carries NaN as the string "NaN"; covered over gRPC.
         }
         let req = serde_json::json!({"objectIds": ["obj"], "frame": frame});
@@ -124,46 +147,112 @@ async fn each_bad_input_gets_the_right_code_and_field_and_changes_nothing() {
         let refs = vec![fixtures::references(1, 4, false).remove(0), bad];
         let s = c.add_references("fresh", refs.clone()).await.unwrap_err();
         assert_eq!(s.code(), Code::InvalidArgument, "{field}: {s:?}");
-        assert_eq!(bad_request_fields(&s).first().map(|f| f.0.as_str()), Some(field), "{s:?}");
+        assert_eq!(
+            bad_request_fields(&s).first().map(|f| f.0.as_str()),
+            Some(field),
+            "{s:?}"
+        );
         let (status, body) = post_json(
             &format!("{base}/v1/objects/fresh/references"),
             &serde_json::json!({"references": refs}),
             None,
         )
         .await;
-        assert_eq!((status, body["field"].as_str()), (400, Some(field)), "{body}");
+        assert_eq!(
+            (status, body["field"].as_str()),
+            (400, Some(field)),
+            "{body}"
+        );
     }
 
     // Unknown objects, wrong states, bad ids.
-    let s = c.estimate(&["nobody"], fixtures::query_frame()).await.unwrap_err();
+    let s = c
+        .estimate(&["nobody"], fixtures::query_frame())
+        .await
+        .unwrap_err();
     assert_eq!(s.code(), Code::NotFound);
-    let (status, _) = post_json(&format!("{base}/v1/estimate"), &serde_json::json!({"objectIds": ["nobody"], "frame": fixtures::query_frame()}), None).await;
+    let (status, _) = post_json(
+        &format!("{base}/v1/estimate"),
+        &serde_json::json!({"objectIds": ["nobody"], "frame": fixtures::query_frame()}),
+        None,
+    )
+    .await;
     assert_eq!(status, 404);
-    let s = c.estimate(&["fresh"], fixtures::query_frame()).await.unwrap_err();
+    let s = c
+        .estimate(&["fresh"], fixtures::query_frame())
+        .await
+        .unwrap_err();
     assert_eq!(s.code(), Code::FailedPrecondition);
-    assert_eq!(c.register("fresh").await.unwrap_err().code(), Code::FailedPrecondition);
-    assert_eq!(c.add_references("nobody", fixtures::references(1, 1, false)).await.unwrap_err().code(), Code::NotFound);
-    assert_eq!(c.create_object("obj", "").await.unwrap_err().code(), Code::AlreadyExists);
+    assert_eq!(
+        c.register("fresh").await.unwrap_err().code(),
+        Code::FailedPrecondition
+    );
+    assert_eq!(
+        c.add_references("nobody", fixtures::references(1, 1, false))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::NotFound
+    );
+    assert_eq!(
+        c.create_object("obj", "").await.unwrap_err().code(),
+        Code::AlreadyExists
+    );
     let s = c.create_object("../escape", "").await.unwrap_err();
-    assert_eq!(bad_request_fields(&s).first().map(|f| f.0.as_str()), Some("object_id"));
-    let (status, body) = post_json(&format!("{base}/v1/objects"), &serde_json::json!({"objectId": "a b"}), None).await;
+    assert_eq!(
+        bad_request_fields(&s).first().map(|f| f.0.as_str()),
+        Some("object_id")
+    );
+    let (status, body) = post_json(
+        &format!("{base}/v1/objects"),
+        &serde_json::json!({"objectId": "a b"}),
+        None,
+    )
+    .await;
     assert_eq!((status, body["field"].as_str()), (400, Some("object_id")));
-    let (status, body) = post_json(&format!("{base}/v1/objects"), &serde_json::json!({"objectId": "obj"}), None).await;
-    assert_eq!((status, body["code"].as_str()), (409, Some("ALREADY_EXISTS")));
-    let r = reqwest::Client::new().post(format!("{base}/v1/estimate")).body("{not json").send().await.unwrap();
+    let (status, body) = post_json(
+        &format!("{base}/v1/objects"),
+        &serde_json::json!({"objectId": "obj"}),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (status, body["code"].as_str()),
+        (409, Some("ALREADY_EXISTS"))
+    );
+    let r = reqwest::Client::new()
+        .post(format!("{base}/v1/estimate"))
+        .body("{not json")
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 400);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
     let body: serde_json::Value = r.json().await.unwrap();
     assert_eq!(body["field"], "body");
-    let mut dup = pb::EstimateRequest { object_ids: vec!["obj".into(), "obj".into()], frame: Some(fixtures::query_frame()), ..Default::default() };
+    let mut dup = pb::EstimateRequest {
+        object_ids: vec!["obj".into(), "obj".into()],
+        frame: Some(fixtures::query_frame()),
+        ..Default::default()
+    };
     let s = c.estimate_with(dup.clone()).await.unwrap_err();
-    assert_eq!(bad_request_fields(&s).first().map(|f| f.0.as_str()), Some("object_ids[1]"));
+    assert_eq!(
+        bad_request_fields(&s).first().map(|f| f.0.as_str()),
+        Some("object_ids[1]")
+    );
     dup.object_ids.pop();
     dup.min_confidence = Some(f32::NAN);
     let s = c.estimate_with(dup).await.unwrap_err();
-    assert_eq!(bad_request_fields(&s).first().map(|f| f.0.as_str()), Some("min_confidence"));
+    assert_eq!(
+        bad_request_fields(&s).first().map(|f| f.0.as_str()),
+        Some("min_confidence")
+    );
 
-    assert_eq!(snapshot(dir.path()), stored, "a refused request changed the store");
+    assert_eq!(
+        snapshot(dir.path()),
+        stored,
+        "a refused request changed the store"
+    );
     assert_eq!(c.list_objects().await.unwrap(), objects);
     h.shutdown().await.unwrap();
 }

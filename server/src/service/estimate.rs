@@ -1,0 +1,133 @@
+//! The query path: admission, queueing, deadline and cancellation around `PoseEngine::estimate`.
+
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use super::metrics::{PresenceLabels, StageLabels};
+use super::session::{CancelOnDrop, GaugeGuard};
+use super::{blocking, FrameInput, Service};
+use crate::engine::contract::{CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence};
+use crate::error::{Error, Result};
+
+impl<E: PoseEngine> Service<E> {
+    /// Estimates every named object in one frame, in request order. `options` has one entry per
+    /// object. `deadline` bounds queueing and work together.
+    pub async fn estimate(
+        &self,
+        object_ids: Vec<String>,
+        frame: FrameInput,
+        options: Vec<EstimateOptions>,
+        deadline: Duration,
+    ) -> Result<Vec<(String, Estimate)>> {
+        self.check_accepting()?;
+        let i = &self.inner;
+        if object_ids.is_empty() {
+            return Err(Error::invalid("object_ids", "name at least one object"));
+        }
+        if object_ids.len() > i.limits.max_objects_per_estimate {
+            return Err(Error::invalid(
+                "object_ids",
+                format!(
+                    "{} objects named, limit {}",
+                    object_ids.len(),
+                    i.limits.max_objects_per_estimate
+                ),
+            ));
+        }
+        if options.len() != object_ids.len() {
+            return Err(Error::Internal("one option set per object expected".into()));
+        }
+        let mut targets = Vec::with_capacity(object_ids.len());
+        for id in object_ids {
+            let session = self.session(&id)?;
+            let model = session.read().registered.as_ref().map(|r| r.model.clone());
+            match model {
+                Some(m) => targets.push((id, m)),
+                None => {
+                    return Err(Error::FailedPrecondition(format!(
+                        "object {id} is not registered"
+                    )))
+                }
+            }
+        }
+        let slot = i
+            .admission
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| Error::Overloaded {
+                retry_after_ms: self.retry_after_ms(),
+            })?;
+        let queued = GaugeGuard::new(&i.metrics.queue_depth);
+        let cancel = CancelFlag::new();
+        let _cancel_on_drop = CancelOnDrop(cancel.clone());
+        let started = Instant::now();
+        let inner = i.clone();
+        let work = async move {
+            let worker = inner
+                .workers
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(|_| Error::NotReady("shutting down".into()))?;
+            drop(queued);
+            let in_flight = GaugeGuard::new(&inner.metrics.estimates_in_flight);
+            let engine_side = inner.clone();
+            blocking(move || {
+                let (_slot, _worker, _in_flight) = (slot, worker, in_flight);
+                cancel.check("decoding")?;
+                let frame = frame.decode("frame")?;
+                let mut out = Vec::with_capacity(targets.len());
+                for ((id, model), opts) in targets.into_iter().zip(options) {
+                    cancel.check("estimation")?;
+                    let estimate = engine_side
+                        .engine
+                        .estimate(&model, &frame, &opts, &cancel)?;
+                    out.push((id, estimate));
+                }
+                Ok(out)
+            })
+            .await
+        };
+        let out = match tokio::time::timeout(deadline, work).await {
+            Ok(r) => r?,
+            Err(_) => {
+                return Err(Error::Cancelled(format!(
+                    "deadline of {} ms passed",
+                    deadline.as_millis()
+                )))
+            }
+        };
+        self.record_estimates(&out, started.elapsed());
+        Ok(out)
+    }
+
+    fn record_estimates(&self, out: &[(String, Estimate)], elapsed: Duration) {
+        let m = &self.inner.metrics;
+        for (_, e) in out {
+            let status = match e.status {
+                Presence::Found => "found",
+                Presence::NotPresent => "not_present",
+            };
+            m.estimates.get_or_create(&PresenceLabels { status }).inc();
+            for t in &e.stage_timings {
+                m.stage_duration
+                    .get_or_create(&StageLabels { stage: t.stage })
+                    .observe(t.ms / 1000.0);
+            }
+        }
+        let us = elapsed.as_micros() as u64;
+        let old = self.inner.estimate_ewma_us.load(Ordering::Relaxed);
+        self.inner
+            .estimate_ewma_us
+            .store((old * 7 + us) / 8, Ordering::Relaxed);
+    }
+
+    /// Retry hint under overload: roughly the time for the queue ahead to clear.
+    fn retry_after_ms(&self) -> u64 {
+        let i = &self.inner;
+        let per_estimate_ms = i.estimate_ewma_us.load(Ordering::Relaxed) / 1000;
+        let waves =
+            (i.limits.max_queued_estimates / i.limits.max_concurrent_estimates.max(1)) as u64 + 1;
+        (per_estimate_ms * waves).clamp(10, 10_000)
+    }
+}

@@ -1,0 +1,175 @@
+//! [`ObjectModel`]: everything registration learns about one object, as plain serialisable data
+//! (the service persists it; [`MODEL_VERSION`] guards the layout).
+//!
+//! Units: metres in the object frame (the engine converts to mm only at the contract boundary).
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::math::{Iso3, Point3, Real, Vec3};
+
+/// Layout version of [`ObjectModel`]; bump whenever a field changes meaning or type.
+pub const MODEL_VERSION: u32 = 1;
+
+/// One reference view kept for the query stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceView {
+    /// Pose of the object in the reference camera, metres.
+    pub camera_from_object: Iso3,
+    /// Unit direction from the object toward the reference camera, object frame.
+    pub viewing_direction_in_object: Vec3,
+    /// Roll angles (radians) of the stored crop embeddings, one per embedding.
+    pub crop_rolls_rad: Vec<Real>,
+    /// Unit crop embeddings, `crop_rolls_rad.len() × embedding_dim`, row-major.
+    pub crop_embeddings: Vec<f32>,
+    /// Keypoints of the unrolled reference crop lifted to the object frame (metres).
+    pub keypoints_in_object: Vec<Point3>,
+    /// Their unit descriptors, `keypoints_in_object.len() × descriptor_dim`, row-major.
+    pub keypoint_descriptors: Vec<f32>,
+    /// Whether this view's positive segment survived the adaptation's outlier check.
+    pub positive_kept: bool,
+}
+
+/// The fused canonical cloud in the object frame, with what registration against it needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CanonicalCloud {
+    /// Fused points, object frame, metres.
+    pub points_in_object: Vec<Point3>,
+    /// Outward unit normals, one per point.
+    pub normals_in_object: Vec<Vec3>,
+    /// Mean colour of the views that saw each point.
+    pub colors: Vec<[u8; 3]>,
+    /// FPFH descriptors, `points × 33`, row-major (empty when not computed).
+    pub fpfh: Vec<f32>,
+    /// Voxel side the cloud was fused at, metres (also its point spacing).
+    pub voxel_m: Real,
+}
+
+/// A registered object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectModel {
+    /// [`MODEL_VERSION`] at creation.
+    pub version: u32,
+    /// Diameter estimated from the canonical cloud, metres.
+    pub diameter_m: Real,
+    /// The canonical cloud.
+    pub canonical: CanonicalCloud,
+    /// Reference views (crops, embeddings, keypoints), in input order.
+    pub references: Vec<ReferenceView>,
+    /// Width of each crop embedding.
+    pub embedding_dim: u32,
+    /// Width of each keypoint descriptor.
+    pub descriptor_dim: u32,
+    /// The self-adapted segment representation (serialised by the vision module).
+    pub adapted: crate::vision::AdaptedState,
+}
+
+/// Where a model's bytes go, for the size report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct ModelSize {
+    /// Canonical cloud: points, normals, colours, FPFH.
+    pub canonical_bytes: usize,
+    /// Crop embeddings of all references.
+    pub embedding_bytes: usize,
+    /// Keypoints and descriptors of all references.
+    pub keypoint_bytes: usize,
+    /// The adapted representation (approximate: its JSON length).
+    pub adapted_bytes: usize,
+    /// Everything together.
+    pub total_bytes: usize,
+}
+
+impl ObjectModel {
+    /// Heap bytes held, by part (what the memory-per-object goal is measured on).
+    pub fn size(&self) -> ModelSize {
+        let c = &self.canonical;
+        let canonical_bytes = c.points_in_object.len() * std::mem::size_of::<Point3>()
+            + c.normals_in_object.len() * std::mem::size_of::<Vec3>()
+            + c.colors.len() * 3
+            + c.fpfh.len() * 4;
+        let embedding_bytes = self
+            .references
+            .iter()
+            .map(|r| r.crop_embeddings.len() * 4 + r.crop_rolls_rad.len() * 4)
+            .sum();
+        let keypoint_bytes = self
+            .references
+            .iter()
+            .map(|r| {
+                r.keypoints_in_object.len() * std::mem::size_of::<Point3>()
+                    + r.keypoint_descriptors.len() * 4
+            })
+            .sum();
+        let adapted_bytes = serde_json::to_string(&self.adapted)
+            .map(|s| s.len())
+            .unwrap_or(0);
+        ModelSize {
+            canonical_bytes,
+            embedding_bytes,
+            keypoint_bytes,
+            adapted_bytes,
+            total_bytes: canonical_bytes + embedding_bytes + keypoint_bytes + adapted_bytes,
+        }
+    }
+
+    /// Heap bytes held in total.
+    pub fn size_bytes(&self) -> usize {
+        self.size().total_bytes
+    }
+
+    /// Checks the invariants the query stage indexes by, so a corrupt or foreign model is an
+    /// error rather than a panic.
+    pub fn validate(&self) -> Result<()> {
+        if self.version != MODEL_VERSION {
+            return Err(Error::FailedPrecondition(format!(
+                "object model version {} is not the supported {MODEL_VERSION}",
+                self.version
+            )));
+        }
+        let c = &self.canonical;
+        let n = c.points_in_object.len();
+        if n < 3 {
+            return Err(Error::invalid("model.canonical", "fewer than 3 points"));
+        }
+        if c.normals_in_object.len() != n || c.colors.len() != n {
+            return Err(Error::invalid(
+                "model.canonical",
+                "normals and colours must have one entry per point",
+            ));
+        }
+        if !c.fpfh.is_empty() && c.fpfh.len() != n * 33 {
+            return Err(Error::invalid("model.canonical.fpfh", "must be points × 33"));
+        }
+        if !(self.diameter_m.is_finite() && self.diameter_m > 0.0) {
+            return Err(Error::invalid("model.diameter_m", "must be finite and > 0"));
+        }
+        let (e, d) = (self.embedding_dim as usize, self.descriptor_dim as usize);
+        for (i, r) in self.references.iter().enumerate() {
+            if r.crop_embeddings.len() != r.crop_rolls_rad.len() * e {
+                return Err(Error::invalid(
+                    format!("model.references[{i}].crop_embeddings"),
+                    "must be rolls × embedding_dim",
+                ));
+            }
+            if r.keypoint_descriptors.len() != r.keypoints_in_object.len() * d {
+                return Err(Error::invalid(
+                    format!("model.references[{i}].keypoint_descriptors"),
+                    "must be keypoints × descriptor_dim",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Embedding `k` of reference `r`.
+    pub fn embedding(&self, r: usize, k: usize) -> &[f32] {
+        let e = self.embedding_dim as usize;
+        &self.references[r].crop_embeddings[k * e..(k + 1) * e]
+    }
+
+    /// Descriptor of keypoint `k` of reference `r`.
+    pub fn descriptor(&self, r: usize, k: usize) -> &[f32] {
+        let d = self.descriptor_dim as usize;
+        &self.references[r].keypoint_descriptors[k * d..(k + 1) * d]
+    }
+}

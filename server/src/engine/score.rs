@@ -1,0 +1,291 @@
+//! Hypothesis scoring by rendering: the canonical cloud is splatted into a (coarse) z-buffer
+//! under a candidate pose and compared with the observed depth and the target's segment.
+//!
+//! Per rendered pixel with a depth reading, the observation is *consistent* (within a tolerance
+//! that grows with the object's size), *in front* (an occluder: neutral) or *behind* (the camera
+//! sees through where the object should be: a free-space violation). The score rewards consistent
+//! pixels and the overlap of the visible rendered silhouette with the target segment.
+
+use crate::frame::DepthMm;
+use crate::math::{Intrinsics, Iso3, Point3, Real, Vec3};
+
+/// A depth image rendered from a cloud, at `1 / stride` of the frame's resolution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderedDepth {
+    /// Coarse width (`ceil(frame width / stride)`).
+    pub width: u32,
+    /// Coarse height.
+    pub height: u32,
+    /// Frame pixels per coarse pixel along each axis.
+    pub stride: u32,
+    /// Nearest rendered depth per coarse pixel, metres; 0 where nothing was rendered.
+    pub depth_m: Vec<f32>,
+}
+
+/// Splats `points_in_object` seen under `camera_from_object` (metres) into a z-buffer of the
+/// frame's size divided by `stride`. Points whose normal faces away from the camera are skipped
+/// when normals are given; each point covers a disc of `point_spacing_m` across.
+pub fn render_depth(
+    points_in_object: &[Point3],
+    normals_in_object: Option<&[Vec3]>,
+    camera_from_object: &Iso3,
+    intrinsics: &Intrinsics,
+    frame_size: (u32, u32),
+    stride: u32,
+    point_spacing_m: Real,
+) -> RenderedDepth {
+    let stride = stride.max(1);
+    let (w, h) = (frame_size.0.div_ceil(stride), frame_size.1.div_ceil(stride));
+    let mut depth = vec![f32::INFINITY; w as usize * h as usize];
+    let s = stride as f64;
+    for (i, p) in points_in_object.iter().enumerate() {
+        let pc = camera_from_object * p;
+        if pc.z <= 1e-4 {
+            continue;
+        }
+        if let Some(n) = normals_in_object {
+            let nc = camera_from_object.rotation * n[i];
+            if nc.dot(&pc.coords) > 0.0 {
+                continue;
+            }
+        }
+        let Some((u, v)) = intrinsics.project(&pc) else {
+            continue;
+        };
+        let (cu, cv) = ((u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5);
+        let radius = 0.5 * point_spacing_m as f64 * intrinsics.fx / (pc.z as f64 * s);
+        let r = radius.floor().clamp(0.0, 8.0) as i64;
+        let (iu, iv) = (cu.round() as i64, cv.round() as i64);
+        for dv in -r..=r {
+            for du in -r..=r {
+                let (x, y) = (iu + du, iv + dv);
+                if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
+                    continue;
+                }
+                let k = y as usize * w as usize + x as usize;
+                if pc.z < depth[k] {
+                    depth[k] = pc.z;
+                }
+            }
+        }
+    }
+    for d in &mut depth {
+        if !d.is_finite() {
+            *d = 0.0;
+        }
+    }
+    fill_holes(&mut depth, w as usize, h as usize);
+    RenderedDepth {
+        width: w,
+        height: h,
+        stride,
+        depth_m: depth,
+    }
+}
+
+/// Fills empty pixels that are mostly surrounded by rendered ones (gaps between sparse splats)
+/// with the nearest neighbouring depth, without growing the silhouette at its edges.
+fn fill_holes(depth: &mut [f32], w: usize, h: usize) {
+    let src = depth.to_vec();
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            if src[y * w + x] > 0.0 {
+                continue;
+            }
+            let mut filled = 0;
+            let mut nearest = f32::INFINITY;
+            for (dx, dy) in [
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
+                let d = src[(y as i64 + dy) as usize * w + (x as i64 + dx) as usize];
+                if d > 0.0 {
+                    filled += 1;
+                    nearest = nearest.min(d);
+                }
+            }
+            if filled >= 5 {
+                depth[y * w + x] = nearest;
+            }
+        }
+    }
+}
+
+/// Consistency figures of one pose against one frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PoseScore {
+    /// Rendered pixels whose observed depth agrees within the tolerance.
+    pub consistent: u32,
+    /// Rendered pixels where the camera sees farther than the object surface (free space).
+    pub violations: u32,
+    /// Rendered pixels hidden by something in front (neutral).
+    pub occluded: u32,
+    /// consistent / (consistent + violations).
+    pub depth_agreement: f32,
+    /// IoU of the visible rendered silhouette (consistent or violating) with the target segment.
+    pub silhouette_iou: f32,
+    /// Combined score in [0, 1]: `depth_agreement · silhouette_iou`.
+    pub score: f32,
+}
+
+/// Compares a rendering with the observed depth and the target segment (`target_mask`, one flag
+/// per frame pixel, or `None` to skip the silhouette term). `tolerance_m` separates consistent
+/// from in-front/behind.
+pub fn score_rendering(
+    rendered: &RenderedDepth,
+    observed: &DepthMm,
+    target_mask: Option<&[bool]>,
+    tolerance_m: Real,
+) -> PoseScore {
+    let s = rendered.stride;
+    let (fw, fh) = (observed.width, observed.height);
+    let mut out = PoseScore::default();
+    let (mut inter, mut union) = (0u32, 0u32);
+    for y in 0..rendered.height {
+        for x in 0..rendered.width {
+            let (u, v) = ((x * s + s / 2).min(fw - 1), (y * s + s / 2).min(fh - 1));
+            let idx = (v * fw + u) as usize;
+            let in_mask = target_mask.is_some_and(|m| m[idx]);
+            let r = rendered.depth_m[(y * rendered.width + x) as usize];
+            let obs_m = observed.data[idx] * 1e-3;
+            let mut visible = false;
+            if r > 0.0 && obs_m > 0.0 {
+                let diff = obs_m - r;
+                if diff.abs() <= tolerance_m {
+                    out.consistent += 1;
+                    visible = true;
+                } else if diff > 0.0 {
+                    out.violations += 1;
+                    visible = true;
+                } else {
+                    out.occluded += 1;
+                }
+            }
+            if visible && in_mask {
+                inter += 1;
+            }
+            if visible || in_mask {
+                union += 1;
+            }
+        }
+    }
+    let seen = out.consistent + out.violations;
+    out.depth_agreement = if seen > 0 {
+        out.consistent as f32 / seen as f32
+    } else {
+        0.0
+    };
+    out.silhouette_iou = match target_mask {
+        Some(_) if union > 0 => inter as f32 / union as f32,
+        Some(_) => 0.0,
+        None => 1.0,
+    };
+    out.score = out.depth_agreement * out.silhouette_iou;
+    out
+}
+
+/// The depth tolerance used for an object of diameter `diameter_m`: 4 % of it plus 3 mm of
+/// sensor noise.
+pub fn depth_tolerance_m(diameter_m: Real) -> Real {
+    0.04 * diameter_m + 0.003
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// Points on the surface of an axis-aligned box centred at the origin, `step_m` apart, with
+    /// outward normals: a deterministic stand-in object.
+    pub(crate) fn box_surface(half: Vec3, step_m: Real) -> (Vec<Point3>, Vec<Vec3>) {
+        let mut pts = Vec::new();
+        let mut nrm = Vec::new();
+        for axis in 0..3 {
+            let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
+            let na = (2.0 * half[a] / step_m).round() as i32;
+            let nb = (2.0 * half[b] / step_m).round() as i32;
+            for sign in [-1.0, 1.0] {
+                for i in 0..=na {
+                    for j in 0..=nb {
+                        let mut p = Vec3::zeros();
+                        p[axis] = sign * half[axis];
+                        p[a] = -half[a] + i as Real * step_m;
+                        p[b] = -half[b] + j as Real * step_m;
+                        let mut n = Vec3::zeros();
+                        n[axis] = sign;
+                        pts.push(Point3::from(p));
+                        nrm.push(n);
+                    }
+                }
+            }
+        }
+        (pts, nrm)
+    }
+
+    pub(crate) fn intrinsics() -> Intrinsics {
+        Intrinsics {
+            fx: 500.0,
+            fy: 500.0,
+            cx: 159.5,
+            cy: 119.5,
+        }
+    }
+
+    /// A full-resolution depth frame (mm) of the box at `pose` in front of a wall at 1 m.
+    pub(crate) fn depth_of_box(pose: &Iso3, half: Vec3) -> DepthMm {
+        let (pts, nrm) = box_surface(half, 0.002);
+        let r = render_depth(&pts, Some(&nrm), pose, &intrinsics(), (320, 240), 1, 0.004);
+        let data = r
+            .depth_m
+            .iter()
+            .map(|&d| if d > 0.0 { d * 1e3 } else { 1000.0 })
+            .collect();
+        DepthMm {
+            width: 320,
+            height: 240,
+            data,
+        }
+    }
+
+    #[test]
+    fn the_true_pose_scores_higher_than_wrong_ones() {
+        let half = Vec3::new(0.05, 0.03, 0.02);
+        let pose = Iso3::new(Vec3::new(0.01, 0.0, 0.5), Vec3::new(0.3, 0.2, 0.1));
+        let observed = depth_of_box(&pose, half);
+        let (pts, nrm) = box_surface(half, 0.005);
+        let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
+        let score = |p: &Iso3| {
+            let r = render_depth(&pts, Some(&nrm), p, &intrinsics(), (320, 240), 4, 0.005);
+            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12))
+        };
+        let good = score(&pose);
+        assert!(good.score > 0.8, "{good:?}");
+        let shifted = Iso3::new(Vec3::new(0.04, 0.0, 0.5), Vec3::new(0.3, 0.2, 0.1));
+        let turned = Iso3::new(Vec3::new(0.01, 0.0, 0.5), Vec3::new(0.3, 1.4, 0.1));
+        let closer = Iso3::new(Vec3::new(0.01, 0.0, 0.45), Vec3::new(0.3, 0.2, 0.1));
+        for bad in [shifted, turned, closer] {
+            let s = score(&bad);
+            assert!(s.score < good.score - 0.2, "{s:?} vs {good:?}");
+        }
+        // Farther than the observed surface is hidden (occluded), not a violation.
+        let farther = Iso3::new(Vec3::new(0.01, 0.0, 0.8), Vec3::new(0.3, 0.2, 0.1));
+        let s = score(&farther);
+        assert!(s.occluded > s.consistent, "{s:?}");
+    }
+
+    #[test]
+    fn rendering_culls_back_faces_and_keeps_the_nearest() {
+        let half = Vec3::new(0.05, 0.05, 0.05);
+        let (pts, nrm) = box_surface(half, 0.005);
+        let pose = Iso3::translation(0.0, 0.0, 0.5);
+        let r = render_depth(&pts, Some(&nrm), &pose, &intrinsics(), (320, 240), 2, 0.005);
+        let centre = r.depth_m[(60 * r.width + 80) as usize];
+        assert!((centre - 0.45).abs() < 1e-3, "{centre}");
+        assert_eq!(r.depth_m[0], 0.0);
+    }
+}

@@ -2,5 +2,11 @@
 
 pub mod contract;
 pub mod crops;
+pub mod model;
+pub mod refine;
+pub mod rpm;
 pub mod score;
 pub mod select;
+
+#[cfg(test)]
+pub(crate) mod testutil;

@@ -60,8 +60,6 @@ pub struct ObjectModel {
     pub embedding_dim: u32,
     /// Width of each keypoint descriptor.
     pub descriptor_dim: u32,
-    /// The self-adapted segment representation (serialised by the vision module).
-    pub adapted: crate::vision::AdaptedState,
 }
 
 /// Where a model's bytes go, for the size report.
@@ -100,9 +98,7 @@ impl ObjectModel {
                     + r.keypoint_descriptors.len() * 4
             })
             .sum();
-        let adapted_bytes = serde_json::to_string(&self.adapted)
-            .map(|s| s.len())
-            .unwrap_or(0);
+        let adapted_bytes = 0;
         ModelSize {
             canonical_bytes,
             embedding_bytes,
@@ -138,7 +134,10 @@ impl ObjectModel {
             ));
         }
         if !c.fpfh.is_empty() && c.fpfh.len() != n * 33 {
-            return Err(Error::invalid("model.canonical.fpfh", "must be points × 33"));
+            return Err(Error::invalid(
+                "model.canonical.fpfh",
+                "must be points × 33",
+            ));
         }
         if !(self.diameter_m.is_finite() && self.diameter_m > 0.0) {
             return Err(Error::invalid("model.diameter_m", "must be finite and > 0"));

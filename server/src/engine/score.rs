@@ -260,7 +260,7 @@ pub(crate) mod tests {
         let (pts, nrm) = box_surface(half, 0.005);
         let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
         let score = |p: &Iso3| {
-            let r = render_depth(&pts, Some(&nrm), p, &intrinsics(), (320, 240), 4, 0.005);
+            let r = render_depth(&pts, Some(&nrm), p, &intrinsics(), (320, 240), 5, 0.005);
             score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12))
         };
         let good = score(&pose);

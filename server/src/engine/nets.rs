@@ -1,0 +1,36 @@
+//! The two things the pipeline asks of the networks, behind a small trait so the pipeline can be
+//! tested with a hand-made stand-in and served by the ONNX models (`infer::Inference`).
+
+use image::RgbImage;
+
+use crate::error::Result;
+
+/// A keypoint in crop pixels with its unit descriptor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CropKeypoint {
+    /// Column, crop pixels.
+    pub x: f32,
+    /// Row, crop pixels.
+    pub y: f32,
+    /// Detector score (higher is better).
+    pub score: f32,
+    /// Unit-length descriptor.
+    pub descriptor: Vec<f32>,
+}
+
+/// Crop embeddings and keypoints: what registration stores and the query compares.
+pub trait Networks: Send + Sync {
+    /// Width of [`Networks::embed`]'s vectors.
+    fn embedding_dim(&self) -> usize;
+    /// Width of keypoint descriptors.
+    fn descriptor_dim(&self) -> usize;
+    /// One unit-length embedding per crop (crops are square, any size).
+    fn embed(&self, crops: &[RgbImage]) -> Result<Vec<Vec<f32>>>;
+    /// Up to `max_count` keypoints of one crop, best first.
+    fn keypoints(&self, crop: &RgbImage, max_count: usize) -> Result<Vec<CropKeypoint>>;
+}
+
+/// Cosine of two unit vectors.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}

@@ -1,0 +1,187 @@
+//! Refinement (RFM): robust point-to-plane ICP from each pose hypothesis against the canonical
+//! cloud, then a render-and-compare score (depth agreement × silhouette IoU) picks the answer.
+
+use crate::engine::score::{depth_tolerance_m, render_depth, score_rendering, PoseScore};
+use crate::error::Result;
+use crate::frame::RgbdFrame;
+use crate::geometry::icp::{icp_point_to_plane, IcpParams, RobustKernel};
+use crate::geometry::pipeline::PreparedCloud;
+use crate::math::{Iso3, Real};
+
+/// Where a hypothesis came from (bounded set, for logs and the ablation report).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Source {
+    /// The region proposal's refined global registration (T_init).
+    Rpm,
+    /// A raw RANSAC / FGR estimate of the region proposal.
+    Global,
+    /// Crop retrieval over in-plane rotations.
+    Retrieval,
+    /// Keypoint matches lifted to 3D, RANSAC + Kabsch.
+    Keypoints,
+    /// The caller's prior (e.g. the previous frame's pose).
+    Prior,
+    /// A fixed start (ICP-only ablation).
+    Naive,
+}
+
+impl Source {
+    /// Short name for logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Source::Rpm => "rpm",
+            Source::Global => "global",
+            Source::Retrieval => "retrieval",
+            Source::Keypoints => "keypoints",
+            Source::Prior => "prior",
+            Source::Naive => "naive",
+        }
+    }
+}
+
+/// A candidate pose, `camera_from_object` in metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hypothesis {
+    /// The pose.
+    pub camera_from_object: Iso3,
+    /// Its origin.
+    pub source: Source,
+}
+
+/// A hypothesis after (optional) ICP and scoring.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refined {
+    /// Final pose, metres.
+    pub camera_from_object: Iso3,
+    /// Origin of the hypothesis it started from.
+    pub source: Source,
+    /// Render-and-compare figures.
+    pub score: PoseScore,
+    /// Share of local points within the fine ICP distance (0 without ICP).
+    pub icp_fitness: f64,
+}
+
+/// What the scorer compares against: the frame, the target segment, the canonical cloud.
+pub struct ScoringContext<'a> {
+    /// The query frame (depth in mm).
+    pub frame: &'a RgbdFrame,
+    /// Target segment, one flag per pixel.
+    pub mask: &'a [bool],
+    /// Canonical cloud (object frame) with normals, kd-tree.
+    pub canonical: &'a PreparedCloud,
+    /// d̂, metres.
+    pub diameter_m: Real,
+    /// Point spacing of the canonical cloud (its voxel), metres.
+    pub spacing_m: Real,
+    /// Largest coarse-to-full resolution factor of the rendering (the scorer picks one so that
+    /// canonical points land at most one coarse pixel apart).
+    pub max_stride: u32,
+}
+
+impl ScoringContext<'_> {
+    /// Scores one pose.
+    pub fn score(&self, camera_from_object: &Iso3) -> PoseScore {
+        let c = &self.canonical.cloud;
+        let z = camera_from_object.translation.vector.z.max(0.05);
+        let spacing_px = self.spacing_m as f64 * self.frame.intrinsics.fx / z as f64;
+        let stride = (spacing_px.ceil() as u32).clamp(1, self.max_stride.max(1));
+        let r = render_depth(
+            &c.points,
+            c.normals.as_deref(),
+            camera_from_object,
+            &self.frame.intrinsics,
+            (self.frame.width(), self.frame.height()),
+            stride,
+            self.spacing_m,
+        );
+        score_rendering(
+            &r,
+            &self.frame.depth_mm,
+            Some(self.mask),
+            depth_tolerance_m(self.diameter_m),
+        )
+    }
+}
+
+/// ICP of the local cloud (camera frame) onto the canonical cloud, coarse then fine, from
+/// `camera_from_object`; returns the refined pose and the fine fitness.
+pub fn icp_refine(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+    diameter_m: Real,
+    voxel_m: Real,
+) -> Result<(Iso3, f64)> {
+    let normals = canonical
+        .cloud
+        .normals
+        .as_deref()
+        .ok_or_else(|| crate::Error::invalid("canonical.normals", "missing"))?;
+    let mut object_from_camera = camera_from_object.inverse();
+    let mut fitness = 0.0;
+    for (dist, iters) in [(0.12 * diameter_m, 15), (2.0 * voxel_m, 15), (voxel_m, 10)] {
+        let params = IcpParams {
+            max_correspondence_m: dist,
+            max_iterations: iters,
+            kernel: RobustKernel::Tukey(dist as f64),
+            ..Default::default()
+        };
+        let r = icp_point_to_plane(
+            &local.cloud.points,
+            &canonical.cloud.points,
+            normals,
+            &canonical.tree,
+            &object_from_camera,
+            &params,
+        )?;
+        object_from_camera = r.target_from_source;
+        fitness = r.fitness;
+    }
+    Ok((object_from_camera.inverse(), fitness))
+}
+
+/// Refines (when `icp`) and scores every hypothesis; returns them best first. Hypotheses that
+/// converge within `merge` of an earlier one are dropped, so the list stays short.
+pub fn refine_all(
+    hypotheses: &[Hypothesis],
+    local: &PreparedCloud,
+    ctx: &ScoringContext<'_>,
+    icp: bool,
+    voxel_m: Real,
+) -> Result<Vec<Refined>> {
+    let mut out: Vec<Refined> = Vec::with_capacity(hypotheses.len());
+    for h in hypotheses {
+        let (pose, icp_fitness) = if icp {
+            icp_refine(
+                local,
+                ctx.canonical,
+                &h.camera_from_object,
+                ctx.diameter_m,
+                voxel_m,
+            )?
+        } else {
+            (h.camera_from_object, 0.0)
+        };
+        let duplicate = out.iter().any(|o| {
+            let dt = (o.camera_from_object.translation.vector - pose.translation.vector).norm();
+            let dr = o.camera_from_object.rotation.angle_to(&pose.rotation);
+            dt < 0.01 * ctx.diameter_m && dr < 2f32.to_radians()
+        });
+        if duplicate {
+            continue;
+        }
+        out.push(Refined {
+            camera_from_object: pose,
+            source: h.source,
+            score: ctx.score(&pose),
+            icp_fitness,
+        });
+    }
+    out.sort_by(|a, b| {
+        b.score
+            .score
+            .total_cmp(&a.score.score)
+            .then(b.icp_fitness.total_cmp(&a.icp_fitness))
+    });
+    Ok(out)
+}

@@ -2,7 +2,9 @@
 
 pub mod contract;
 pub mod crops;
+pub mod initial_pose;
 pub mod model;
+pub mod nets;
 pub mod refine;
 pub mod rpm;
 pub mod score;

@@ -34,3 +34,31 @@ pub trait Networks: Send + Sync {
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
+
+/// The ONNX models: EfficientNet-Lite0 embeddings and XFeat keypoints.
+impl Networks for crate::infer::Inference {
+    fn embedding_dim(&self) -> usize {
+        crate::infer::EMBEDDING_DIM
+    }
+
+    fn descriptor_dim(&self) -> usize {
+        crate::infer::DESCRIPTOR_DIM
+    }
+
+    fn embed(&self, crops: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
+        Ok(self.embed_crops(crops)?.into_iter().map(|e| e.0).collect())
+    }
+
+    fn keypoints(&self, crop: &RgbImage, max_count: usize) -> Result<Vec<CropKeypoint>> {
+        let map = self.dense_features(crop)?;
+        Ok(crate::infer::keypoints(&map, max_count, 4)
+            .into_iter()
+            .map(|k| CropKeypoint {
+                x: k.x,
+                y: k.y,
+                score: k.score,
+                descriptor: k.descriptor.to_vec(),
+            })
+            .collect())
+    }
+}

@@ -125,20 +125,13 @@ pub fn lift_keypoints(
             if d_mm <= 0.0 {
                 return None;
             }
-            Some((
-                frame.intrinsics.back_project(u, v, d_mm as f64 * 1e-3),
-                i,
-            ))
+            Some((frame.intrinsics.back_project(u, v, d_mm as f64 * 1e-3), i))
         })
         .collect()
 }
 
 /// Mutual nearest neighbours by cosine, above `min_cos`: `(query index, reference index)`.
-pub fn mutual_matches(
-    query: &[&[f32]],
-    reference: &[&[f32]],
-    min_cos: f32,
-) -> Vec<(usize, usize)> {
+pub fn mutual_matches(query: &[&[f32]], reference: &[&[f32]], min_cos: f32) -> Vec<(usize, usize)> {
     if query.is_empty() || reference.is_empty() {
         return Vec::new();
     }
@@ -252,16 +245,14 @@ mod tests {
                 camera_from_object,
                 viewing_direction_in_object: Vec3::z(),
                 crop_rolls_rad: rolls.to_vec(),
-                crop_embeddings: rolls
-                    .iter()
-                    .flat_map(|&a| [a.cos(), a.sin()])
-                    .collect(),
+                crop_embeddings: rolls.iter().flat_map(|&a| [a.cos(), a.sin()]).collect(),
                 keypoints_in_object: vec![],
                 keypoint_descriptors: vec![],
                 positive_kept: true,
             }],
             embedding_dim: 2,
             descriptor_dim: 1,
+            adapted: crate::engine::testutil::frozen_state(),
         }
     }
 
@@ -280,8 +271,7 @@ mod tests {
             similarity: 1.0,
         };
         let q_pose = pose_from_retrieval(&model, &hit, &query_centre).unwrap();
-        let ref_win =
-            CropWindow::for_pose(&k, &ref_pose, 0.125, rolls[3], CROP_SIDE_PX).unwrap();
+        let ref_win = CropWindow::for_pose(&k, &ref_pose, 0.125, rolls[3], CROP_SIDE_PX).unwrap();
         let q_win = CropWindow::looking_at(&k, &query_centre, 0.125, 0.0, CROP_SIDE_PX).unwrap();
         for p in [
             Point3::new(0.03, 0.0, 0.0),
@@ -290,7 +280,10 @@ mod tests {
         ] {
             let a = ref_win.project_camera_point(&(ref_pose * p)).unwrap();
             let b = q_win.project_camera_point(&(q_pose * p)).unwrap();
-            assert!((a.0 - b.0).abs() < 0.5 && (a.1 - b.1).abs() < 0.5, "{a:?} vs {b:?}");
+            assert!(
+                (a.0 - b.0).abs() < 0.5 && (a.1 - b.1).abs() < 0.5,
+                "{a:?} vs {b:?}"
+            );
         }
     }
 

@@ -60,6 +60,8 @@ pub struct ObjectModel {
     pub embedding_dim: u32,
     /// Width of each keypoint descriptor.
     pub descriptor_dim: u32,
+    /// The self-adapted segment representation (the vision module's state).
+    pub adapted: crate::vision::AdaptedState,
 }
 
 /// Where a model's bytes go, for the size report.
@@ -98,7 +100,9 @@ impl ObjectModel {
                     + r.keypoint_descriptors.len() * 4
             })
             .sum();
-        let adapted_bytes = 0;
+        let adapted_bytes = serde_json::to_string(&self.adapted)
+            .map(|s| s.len())
+            .unwrap_or(0);
         ModelSize {
             canonical_bytes,
             embedding_bytes,

@@ -82,3 +82,25 @@ pub fn canonical(voxel_m: f32) -> CanonicalCloud {
 pub fn pose(rx: f32, ry: f32, rz: f32) -> Iso3 {
     Iso3::new(Vec3::new(0.01, -0.01, 0.5), Vec3::new(rx, ry, rz))
 }
+
+/// A small but real (frozen) adapted state, for tests that need a model but no identification.
+pub fn frozen_state() -> crate::vision::AdaptedState {
+    use crate::vision::features::{FeatureGrid, SegmentCells};
+    let grid = FeatureGrid::new(2, 1, 8, 2, vec![1.0, 0.0, 0.0, 1.0]).unwrap();
+    let segments = vec![
+        SegmentCells {
+            segment_id: 1,
+            cells: vec![(0, 1.0)],
+        },
+        SegmentCells {
+            segment_id: 2,
+            cells: vec![(1, 1.0)],
+        },
+    ];
+    let r = crate::vision::Reference {
+        features: grid,
+        segments,
+        positive: Some(0),
+    };
+    crate::vision::adapt::frozen(&[r.clone(), r]).unwrap()
+}

@@ -1,0 +1,276 @@
+//! One query (design: query steps 1–4): identify the target segment → RPM (global registration
+//! of its local cloud, T_init, ROI) → initial pose hypotheses (crop retrieval, keypoints, T_init)
+//! → RFM (ICP from each, render-and-compare score) → one pose with a confidence.
+//!
+//! Metres inside; [`QueryOutcome`] is converted to the contract's mm by the engine.
+
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::engine::contract::{CancelFlag, StageTiming};
+use crate::engine::crops::virtual_from_camera;
+use crate::engine::initial_pose::{keypoint_pose, pose_from_retrieval, query_window, retrieve};
+use crate::engine::model::ObjectModel;
+use crate::engine::nets::Networks;
+use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
+use crate::engine::register::FEATURE_CELL_PX;
+use crate::engine::rpm::{
+    canonical_index, local_cloud, prepare_local, propose, registration_params,
+};
+use crate::error::{Error, Result};
+use crate::frame::RgbdFrame;
+use crate::math::{Iso3, Point3};
+use crate::vision::features::colour_geometry_features;
+use crate::vision::identify::identify;
+use crate::vision::segment::Segmentor;
+
+/// Which parts of the pipeline run: the paper's ablations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Ablation {
+    /// Everything.
+    #[default]
+    Full,
+    /// No RPM and no initial-pose estimator: ICP from a fixed start (the first reference's view).
+    IcpOnly,
+    /// No region proposal: the crop is centred on the segment, no T_init hypothesis.
+    NoRpm,
+    /// No refinement: the best initial hypothesis by score, without ICP.
+    NoRfm,
+}
+
+impl std::str::FromStr for Ablation {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "full" | "none" => Ok(Self::Full),
+            "icp-only" => Ok(Self::IcpOnly),
+            "no-rpm" => Ok(Self::NoRpm),
+            "no-rfm" => Ok(Self::NoRfm),
+            other => Err(Error::invalid(
+                "ablation",
+                format!("unknown `{other}`, expected full, icp-only, no-rpm or no-rfm"),
+            )),
+        }
+    }
+}
+
+/// Knobs of the query stage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QueryConfig {
+    /// Ablation switch.
+    pub ablation: Ablation,
+    /// Retrieved references turned into rotation hypotheses.
+    pub retrieval_hypotheses: usize,
+    /// Retrieved references matched by keypoints.
+    pub keypoint_references: usize,
+    /// Segment threshold override (else the adapted state's own).
+    pub min_confidence: Option<f32>,
+}
+
+impl Default for QueryConfig {
+    fn default() -> Self {
+        Self {
+            ablation: Ablation::Full,
+            retrieval_hypotheses: 3,
+            keypoint_references: 2,
+            min_confidence: None,
+        }
+    }
+}
+
+/// The answer in metres, before the contract's conversion.
+#[derive(Debug, Clone)]
+pub struct QueryOutcome {
+    /// Pose when found.
+    pub camera_from_object: Option<Iso3>,
+    /// Target segment's cosine to r*.
+    pub segment_confidence: f32,
+    /// Best over second-best segment.
+    pub conf_seg: f32,
+    /// Render-and-compare score of the answer (0 when none).
+    pub pose_score: f32,
+    /// Target mask (full resolution) when found.
+    pub mask: Option<Vec<bool>>,
+    /// Which hypothesis won.
+    pub winner: Option<Source>,
+    /// Per-stage wall times.
+    pub timings: Vec<StageTiming>,
+}
+
+struct Clock {
+    last: Instant,
+    timings: Vec<StageTiming>,
+}
+
+impl Clock {
+    fn lap(&mut self, stage: &'static str) {
+        let now = Instant::now();
+        self.timings.push(StageTiming {
+            stage,
+            ms: (now - self.last).as_secs_f64() * 1e3,
+        });
+        self.last = now;
+    }
+}
+
+/// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
+pub fn query(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    segmentor: &dyn Segmentor,
+    nets: &dyn Networks,
+    config: &QueryConfig,
+    prior: Option<&Iso3>,
+    cancel: &CancelFlag,
+) -> Result<QueryOutcome> {
+    model.validate()?;
+    let mut clock = Clock {
+        last: Instant::now(),
+        timings: Vec::new(),
+    };
+    let features = colour_geometry_features(frame, FEATURE_CELL_PX)?;
+    let seg = segmentor.segment(frame, None)?;
+    let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
+    clock.lap("segment");
+    let not_found = |clock: Clock| QueryOutcome {
+        camera_from_object: None,
+        segment_confidence: id.conf,
+        conf_seg: id.conf_seg,
+        pose_score: 0.0,
+        mask: None,
+        winner: None,
+        timings: clock.timings,
+    };
+    let Some(mask) = id.mask(&seg) else {
+        return Ok(not_found(clock));
+    };
+    cancel.check("region proposal")?;
+
+    let d = model.diameter_m;
+    let params = registration_params(d, 0);
+    let local = match local_cloud(frame, &mask, d) {
+        Ok(c) => c,
+        Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
+        Err(e) => return Err(e),
+    };
+    let canonical = canonical_index(&model.canonical)?;
+    let use_rpm = matches!(config.ablation, Ablation::Full | Ablation::NoRfm);
+    let prepared = match prepare_local(&local, &params, use_rpm) {
+        Ok(p) => p,
+        Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
+        Err(e) => return Err(e),
+    };
+    let mut hypotheses: Vec<Hypothesis> = Vec::new();
+    // Centre estimate: T_init's translation, else the local cloud's centroid pushed back by a
+    // quarter diameter (the visible surface is in front of the centre).
+    let centroid = {
+        let n = local.points.len() as f32;
+        let s = local
+            .points
+            .iter()
+            .fold(Point3::origin().coords, |a, p| a + p.coords);
+        Point3::from(s / n)
+    };
+    let mut center = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
+    if use_rpm {
+        if let Ok(p) = propose(&prepared, &canonical, &params) {
+            center = Point3::from(p.camera_from_object.translation.vector);
+            hypotheses.push(Hypothesis {
+                camera_from_object: p.camera_from_object,
+                source: Source::Rpm,
+            });
+            hypotheses.extend(p.global_estimates.iter().map(|g| Hypothesis {
+                camera_from_object: *g,
+                source: Source::Global,
+            }));
+        }
+        // A T_init far from the segment is a failed registration: fall back to the centroid.
+        if (center - centroid).norm() > d {
+            center = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
+        }
+    }
+    clock.lap("rpm");
+    cancel.check("initial pose")?;
+
+    if config.ablation == Ablation::IcpOnly {
+        let r0 = &model.references[0];
+        let v_ref =
+            virtual_from_camera(&Point3::from(r0.camera_from_object.translation.vector), 0.0)?;
+        let v_q = virtual_from_camera(&center, 0.0)?;
+        let r = v_q.transpose()
+            * v_ref
+            * r0.camera_from_object
+                .rotation
+                .to_rotation_matrix()
+                .into_inner();
+        hypotheses.push(Hypothesis {
+            camera_from_object: Iso3::from_parts(
+                center.coords.into(),
+                nalgebra::UnitQuaternion::from_matrix(&r),
+            ),
+            source: Source::Naive,
+        });
+    } else if !model.references.is_empty() {
+        let window = query_window(frame, &center, d, 0.0)?;
+        let crop = window.cut(&frame.rgb, Some(&mask))?;
+        let embedding = nets.embed(std::slice::from_ref(&crop))?;
+        let embedding = embedding
+            .first()
+            .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
+        let top = config.retrieval_hypotheses.max(config.keypoint_references);
+        let hits = retrieve(model, embedding, top);
+        for h in hits.iter().take(config.retrieval_hypotheses) {
+            hypotheses.push(Hypothesis {
+                camera_from_object: pose_from_retrieval(model, h, &center)?,
+                source: Source::Retrieval,
+            });
+        }
+        for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
+            if let Some(kp) = keypoint_pose(model, nets, frame, &mask, h, &center, k as u64)? {
+                hypotheses.push(Hypothesis {
+                    camera_from_object: kp.camera_from_object,
+                    source: Source::Keypoints,
+                });
+            }
+        }
+    }
+    if let Some(p) = prior {
+        hypotheses.push(Hypothesis {
+            camera_from_object: *p,
+            source: Source::Prior,
+        });
+    }
+    clock.lap("initial_pose");
+    cancel.check("refinement")?;
+
+    let ctx = ScoringContext {
+        frame,
+        mask: &mask,
+        canonical: &canonical,
+        diameter_m: d,
+        spacing_m: model.canonical.voxel_m,
+        max_stride: 8,
+    };
+    let icp = config.ablation != Ablation::NoRfm;
+    let refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
+    clock.lap("refine");
+    let Some(best) = refined.first() else {
+        return Ok(not_found(clock));
+    };
+    tracing::debug!(
+        winner = best.source.name(),
+        score = best.score.score,
+        hypotheses = hypotheses.len(),
+        "query answered"
+    );
+    Ok(QueryOutcome {
+        camera_from_object: Some(best.camera_from_object),
+        segment_confidence: id.conf,
+        conf_seg: id.conf_seg,
+        pose_score: best.score.score,
+        mask: Some(mask),
+        winner: Some(best.source),
+        timings: clock.timings,
+    })
+}

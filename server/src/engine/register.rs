@@ -1,0 +1,251 @@
+//! Registration of one object from posed references (design: registration steps 1–5):
+//! segment every reference → positives/negatives → self-adaptation → target segments → fused
+//! canonical cloud and d̂ → reference crops (embeddings over in-plane rolls, 3D keypoints).
+//!
+//! Poses arrive here in metres (the engine converts at the contract boundary).
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::engine::contract::CancelFlag;
+use crate::engine::crops::CropWindow;
+use crate::engine::initial_pose::{
+    lift_keypoints, roll_angles, CROP_EXTENT_DIAMETERS, CROP_SIDE_PX, KEYPOINTS_PER_CROP,
+};
+use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VERSION};
+use crate::engine::nets::Networks;
+use crate::engine::rpm::registration_params;
+use crate::engine::select::viewing_direction_in_object;
+use crate::error::{Error, Result};
+use crate::frame::RgbdFrame;
+use crate::geometry::cloud::from_rgbd;
+use crate::geometry::fusion::{fuse_views, FusionParams, PosedView};
+use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
+use crate::math::Iso3;
+use crate::vision::adapt::{adapt, AdaptConfig, Reference};
+use crate::vision::features::{colour_geometry_features, FeatureGrid};
+use crate::vision::identify::identify;
+use crate::vision::segment::{Segmentation, Segmentor};
+
+/// Pixels around the projected centre searched for the positive segment.
+const POSITIVE_RADIUS_PX: u32 = 12;
+/// Cell size of the frozen features.
+pub const FEATURE_CELL_PX: u32 = 8;
+
+/// Figures of one registration, per stage (ms) and overall.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RegistrationTimings {
+    /// Segmentation and frozen features of all references.
+    pub segment_ms: f64,
+    /// Self-adaptation.
+    pub adapt_ms: f64,
+    /// Back-projection, fusion, diameter, descriptors of the canonical cloud.
+    pub fuse_ms: f64,
+    /// Crops, embeddings and keypoints.
+    pub crops_ms: f64,
+}
+
+/// What registration hands back besides the model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Registered {
+    /// The model.
+    pub model: ObjectModel,
+    /// Final adaptation loss.
+    pub loss: f32,
+    /// Adaptation steps.
+    pub iterations: u32,
+    /// Where the time went.
+    pub timings: RegistrationTimings,
+}
+
+/// One reference as registration sees it: frame and pose in metres.
+pub struct RefInput<'a> {
+    /// The frame.
+    pub frame: &'a RgbdFrame,
+    /// camera_from_object, metres.
+    pub camera_from_object: Iso3,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Registers an object; see the module docs.
+pub fn register(
+    refs: &[RefInput<'_>],
+    segmentor: &dyn Segmentor,
+    nets: &dyn Networks,
+    adapt_config: &AdaptConfig,
+    roll_steps: usize,
+    cancel: &CancelFlag,
+) -> Result<Registered> {
+    if refs.is_empty() {
+        return Err(Error::invalid("references", "need at least one"));
+    }
+    let mut timings = RegistrationTimings::default();
+    let t0 = Instant::now();
+    let segmented: Vec<(Segmentation, FeatureGrid)> = refs
+        .par_iter()
+        .map(|r| {
+            let features = colour_geometry_features(r.frame, FEATURE_CELL_PX)?;
+            let seg = segmentor.segment(r.frame, None)?;
+            Ok((seg, features))
+        })
+        .collect::<Result<_>>()?;
+    let adapt_refs: Vec<Reference> = segmented
+        .iter()
+        .zip(refs)
+        .map(|((seg, feat), r)| {
+            Reference::from_segmentation(
+                seg,
+                feat.clone(),
+                &r.camera_from_object,
+                &r.frame.intrinsics,
+                POSITIVE_RADIUS_PX,
+            )
+        })
+        .collect::<Result<_>>()?;
+    timings.segment_ms = ms(t0);
+    cancel.check("adaptation")?;
+
+    let t1 = Instant::now();
+    let state = adapt(&adapt_refs, adapt_config)?;
+    timings.adapt_ms = ms(t1);
+    cancel.check("fusion")?;
+
+    // Target segment per reference: the positive unless the adaptation rejected it, else the
+    // adapted identification (it survives a wrong positive), else nothing.
+    let t2 = Instant::now();
+    let masks: Vec<Option<Vec<bool>>> = segmented
+        .iter()
+        .zip(&adapt_refs)
+        .enumerate()
+        .map(|(i, ((seg, feat), ar))| {
+            let dropped = state.stats.dropped_references.contains(&i);
+            match (ar.positive, dropped) {
+                (Some(p), false) => Ok(Some(seg.mask(ar.segments[p].segment_id))),
+                _ => {
+                    let id = identify(&state, seg, feat, None)?;
+                    Ok(id.mask(seg))
+                }
+            }
+        })
+        .collect::<Result<_>>()?;
+    let clouds: Vec<Option<crate::geometry::cloud::PointCloud>> = refs
+        .iter()
+        .zip(&masks)
+        .map(|(r, m)| match m {
+            Some(m) => from_rgbd(r.frame, Some(m)).map(Some),
+            None => Ok(None),
+        })
+        .collect::<Result<_>>()?;
+    let views: Vec<PosedView<'_>> = refs
+        .iter()
+        .zip(&clouds)
+        .filter_map(|(r, c)| {
+            let c = c.as_ref()?;
+            (c.len() >= 10).then(|| PosedView {
+                points_in_camera: &c.points,
+                colors: c.colors.as_deref(),
+                object_from_camera: r.camera_from_object.inverse(),
+                depth_mm: &r.frame.depth_mm,
+                intrinsics: r.frame.intrinsics,
+            })
+        })
+        .collect();
+    if views.is_empty() {
+        return Err(Error::FailedPrecondition(
+            "no reference had a usable target segment".into(),
+        ));
+    }
+    let fused = fuse_views(
+        &views,
+        &FusionParams {
+            voxel_m: 0.003,
+            min_support: if views.len() >= 3 { 2 } else { 1 },
+            ..Default::default()
+        },
+    )?;
+    let diameter_m = fused.diameter_m;
+    let params = registration_params(diameter_m, 0);
+    let (down, tree) = downsample_with_normals(
+        &fused.cloud,
+        NormalHint::Existing,
+        &params,
+        "canonical cloud",
+    )?;
+    let prepared = with_features(down, tree, &params)?;
+    let n = prepared.cloud.points.len();
+    let canonical = CanonicalCloud {
+        normals_in_object: prepared.cloud.normals.clone().unwrap_or_default(),
+        colors: prepared
+            .cloud
+            .colors
+            .clone()
+            .unwrap_or_else(|| vec![[128, 128, 128]; n]),
+        fpfh: prepared.features.iter().flatten().copied().collect(),
+        points_in_object: prepared.cloud.points,
+        voxel_m: params.voxel_m,
+    };
+    timings.fuse_ms = ms(t2);
+    cancel.check("reference crops")?;
+
+    let t3 = Instant::now();
+    let rolls = roll_angles(roll_steps);
+    let mut references = Vec::with_capacity(refs.len());
+    for (i, (r, mask)) in refs.iter().zip(&masks).enumerate() {
+        cancel.check("reference crops")?;
+        let extent = CROP_EXTENT_DIAMETERS * diameter_m;
+        let windows: Vec<CropWindow> = rolls
+            .iter()
+            .map(|&a| {
+                CropWindow::for_pose(
+                    &r.frame.intrinsics,
+                    &r.camera_from_object,
+                    extent,
+                    a,
+                    CROP_SIDE_PX,
+                )
+            })
+            .collect::<Result<_>>()?;
+        let crops: Vec<image::RgbImage> = windows
+            .iter()
+            .map(|w| w.cut(&r.frame.rgb, mask.as_deref()))
+            .collect::<Result<_>>()?;
+        let embeddings = nets.embed(&crops)?;
+        let kps = nets.keypoints(&crops[0], KEYPOINTS_PER_CROP)?;
+        let lifted = lift_keypoints(&kps, &windows[0], r.frame, mask.as_deref());
+        let object_from_camera = r.camera_from_object.inverse();
+        references.push(ReferenceView {
+            camera_from_object: r.camera_from_object,
+            viewing_direction_in_object: viewing_direction_in_object(&r.camera_from_object),
+            crop_rolls_rad: rolls.clone(),
+            crop_embeddings: embeddings.into_iter().flatten().collect(),
+            keypoints_in_object: lifted.iter().map(|(p, _)| object_from_camera * p).collect(),
+            keypoint_descriptors: lifted
+                .iter()
+                .flat_map(|(_, k)| kps[*k].descriptor.iter().copied())
+                .collect(),
+            positive_kept: mask.is_some() && !state.stats.dropped_references.contains(&i),
+        });
+    }
+    timings.crops_ms = ms(t3);
+    let (loss, iterations) = (state.stats.final_loss, state.stats.iterations);
+    let model = ObjectModel {
+        version: MODEL_VERSION,
+        diameter_m,
+        canonical,
+        references,
+        embedding_dim: nets.embedding_dim() as u32,
+        descriptor_dim: nets.descriptor_dim() as u32,
+        adapted: state,
+    };
+    model.validate()?;
+    Ok(Registered {
+        loss,
+        iterations,
+        model,
+        timings,
+    })
+}

@@ -1,0 +1,197 @@
+//! [`Sa6dEngine`]: the real pose engine behind the service's [`PoseEngine`] contract. This is the
+//! one place where the contract's millimetres become the pipeline's metres and back.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::engine::contract::{
+    CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
+    RegisterOptions, RegisterReport,
+};
+use crate::engine::crops::roi_for_pose;
+use crate::engine::model::{ObjectModel, MODEL_VERSION};
+use crate::engine::nets::Networks;
+use crate::engine::query::{query, QueryConfig};
+use crate::engine::register::{register, RefInput};
+use crate::error::Result;
+use crate::frame::RgbdFrame;
+use crate::math::{Iso3, Real};
+use crate::vision::adapt::AdaptConfig;
+use crate::vision::segment::{GeometricSegmentor, Segmentor};
+
+/// Millimetres per metre, applied to translations only.
+const MM_PER_M: Real = 1000.0;
+
+/// A pose with its translation in mm (contract) turned into metres (pipeline).
+pub fn pose_mm_to_m(pose_mm: &Iso3) -> Iso3 {
+    Iso3::from_parts(
+        (pose_mm.translation.vector / MM_PER_M).into(),
+        pose_mm.rotation,
+    )
+}
+
+/// A pose with its translation in metres turned into mm.
+pub fn pose_m_to_mm(pose_m: &Iso3) -> Iso3 {
+    Iso3::from_parts(
+        (pose_m.translation.vector * MM_PER_M).into(),
+        pose_m.rotation,
+    )
+}
+
+/// Settings of the engine.
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    /// Query-stage knobs (ablation, hypothesis counts).
+    pub query: QueryConfig,
+    /// Adaptation knobs (the per-call iteration cap, stop loss and seed override these).
+    pub adapt: AdaptConfig,
+    /// In-plane rolls of the reference crop embeddings (12 = every 30°).
+    pub roll_steps: usize,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        Self {
+            query: QueryConfig::default(),
+            adapt: AdaptConfig::default(),
+            roll_steps: 12,
+        }
+    }
+}
+
+/// The SA6D pipeline: segmentor, networks and settings; stateless per object (`&self`).
+pub struct Sa6dEngine {
+    nets: Arc<dyn Networks>,
+    segmentor: Arc<dyn Segmentor>,
+    config: EngineConfig,
+}
+
+impl Sa6dEngine {
+    /// An engine over the given networks with the geometric segmentor.
+    pub fn new(nets: Arc<dyn Networks>, config: EngineConfig) -> Self {
+        Self {
+            nets,
+            segmentor: Arc::new(GeometricSegmentor::default()),
+            config,
+        }
+    }
+
+    /// Replaces the segmentor (e.g. a trained one).
+    pub fn with_segmentor(mut self, segmentor: Arc<dyn Segmentor>) -> Self {
+        self.segmentor = segmentor;
+        self
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &EngineConfig {
+        &self.config
+    }
+}
+
+impl PoseEngine for Sa6dEngine {
+    type Model = ObjectModel;
+
+    fn name(&self) -> &str {
+        "sa6d"
+    }
+
+    fn model_version(&self) -> u32 {
+        MODEL_VERSION
+    }
+
+    fn register(
+        &self,
+        references: &[ReferenceFrame],
+        options: &RegisterOptions,
+        cancel: &CancelFlag,
+    ) -> Result<(ObjectModel, RegisterReport)> {
+        let started = Instant::now();
+        let inputs: Vec<RefInput<'_>> = references
+            .iter()
+            .map(|r| RefInput {
+                frame: &r.frame,
+                camera_from_object: pose_mm_to_m(&r.camera_from_object),
+            })
+            .collect();
+        let mut adapt = self.config.adapt.clone();
+        adapt.max_iterations = options.max_adaptation_iterations;
+        adapt.stop_loss = options.loss_stop;
+        adapt.seed = options.seed;
+        let reg = register(
+            &inputs,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &adapt,
+            self.config.roll_steps,
+            cancel,
+        )?;
+        let report = RegisterReport {
+            loss: reg.loss,
+            iterations: reg.iterations,
+            canonical_points: reg.model.canonical.points_in_object.len() as u32,
+            diameter_mm: reg.model.diameter_m * MM_PER_M,
+            time_ms: started.elapsed().as_secs_f64() * 1e3,
+        };
+        tracing::debug!(?reg.timings, "registered object");
+        Ok((reg.model, report))
+    }
+
+    fn estimate(
+        &self,
+        model: &ObjectModel,
+        frame: &RgbdFrame,
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<Estimate> {
+        let mut cfg = self.config.query;
+        if options.min_confidence.is_some() {
+            cfg.min_confidence = options.min_confidence;
+        }
+        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        let out = query(
+            model,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &cfg,
+            prior.as_ref(),
+            cancel,
+        )?;
+        let (w, h) = (frame.width(), frame.height());
+        let mask = out
+            .mask
+            .as_ref()
+            .map(|m| MaskRle::from_bitmap(w, h, m))
+            .transpose()?;
+        Ok(match out.camera_from_object {
+            Some(pose_m) => Estimate {
+                status: Presence::Found,
+                camera_from_object: Some(pose_m_to_mm(&pose_m)),
+                confidence: confidence(out.segment_confidence, out.pose_score),
+                conf_seg: out.conf_seg,
+                mask,
+                roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
+                stage_timings: out.timings,
+            },
+            None => Estimate {
+                status: Presence::NotPresent,
+                camera_from_object: None,
+                confidence: out.segment_confidence,
+                conf_seg: out.conf_seg,
+                mask: None,
+                roi: None,
+                stage_timings: out.timings,
+            },
+        })
+    }
+
+    fn model_size_bytes(&self, model: &ObjectModel) -> usize {
+        model.size_bytes()
+    }
+}
+
+/// The reported confidence: geometric mean of the segment cosine and the pose's
+/// render-and-compare score, so a pose is only confident when both agree.
+pub fn confidence(segment_cosine: f32, pose_score: f32) -> f32 {
+    (segment_cosine.max(0.0) * pose_score.max(0.0)).sqrt()
+}

@@ -11,7 +11,7 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::plot::{write_accuracy_vs_refs, Series};
@@ -56,6 +56,9 @@ pub struct Args {
     /// At most this many overlays.
     #[arg(long, default_value_t = 12)]
     max_overlays: usize,
+    /// The in-process pipeline mode's options (used without `--predictions`).
+    #[command(flatten)]
+    pipeline: crate::cmd::eval_pipeline::PipelineArgs,
 }
 
 impl Args {
@@ -88,10 +91,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let rows = per_object(&ds, &evaluate(&ds, &est, &opts)?);
         curve.push((n, mean_add_01d(&rows).0));
     }
-    let Some(pred_path) = &args.predictions else {
-        bail!("give --predictions CSV (the in-process pipeline mode is not built yet)");
+    let (estimates, title) = match &args.predictions {
+        Some(p) => (read_results(p)?, p.display().to_string()),
+        None => (
+            crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?,
+            "in-process pipeline".to_string(),
+        ),
     };
-    let estimates = read_results(pred_path)?;
     let results = evaluate(&ds, &estimates, &opts)?;
     if let Some(dir) = &args.overlays {
         let init = match &args.predictions_init {
@@ -119,11 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         write_accuracy_vs_refs(&args.plot, &[series])?;
         println!("plot: {}\n", args.plot.display());
     }
-    print_report(
-        &ds,
-        &results,
-        &format!("{} ({})", pred_path.display(), args.split),
-    );
+    print_report(&ds, &results, &format!("{title} ({})", args.split));
     Ok(())
 }
 

@@ -10,6 +10,7 @@ pub mod crops;
 pub mod initial_pose;
 pub mod model;
 pub mod nets;
+pub mod protocol;
 pub mod query;
 pub mod refine;
 pub mod register;
@@ -25,3 +26,6 @@ pub use model::ObjectModel;
 pub use query::{Ablation, QueryConfig};
 pub use sa6d::{EngineConfig, Sa6dEngine};
 pub use select::RefSelect;
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,139 @@
+//! The in-process mode of `sa6d eval`: runs the whole pipeline (registration per object, every
+//! test image showing it as a query) and hands the estimates to the common report.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context;
+use sa6d::dataset::{csv::write_results, Dataset, PoseEstimate};
+use sa6d::engine::protocol::{quantile, run_protocol, ProtocolConfig, ProtocolRun, RefSource};
+use sa6d::engine::{Ablation, EngineConfig, RefSelect, Sa6dEngine};
+use sa6d::infer::{InferConfig, Inference};
+
+/// Options of the in-process pipeline mode (used when no `--predictions` is given).
+#[derive(clap::Args, Debug, Clone)]
+pub struct PipelineArgs {
+    /// References per object.
+    #[arg(long, default_value_t = 20)]
+    pub refs: usize,
+    /// How references are drawn: random or fps.
+    #[arg(long, default_value = "random")]
+    pub ref_select: String,
+    /// Pipeline ablation: full, icp-only, no-rpm, no-rfm.
+    #[arg(long, default_value = "full")]
+    pub ablation: String,
+    /// Split holding the reference frames; `none` takes them from the test split (other scenes,
+    /// or the first half of the only scene).
+    #[arg(long, default_value = "ref")]
+    pub ref_split: String,
+    /// Seed of the reference draw and of registration.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Adaptation iteration cap.
+    #[arg(long, default_value_t = 30)]
+    pub adapt_iterations: u32,
+    /// In-plane rolls of the reference crops (12 = every 30°).
+    #[arg(long, default_value_t = 12)]
+    pub rolls: usize,
+    /// Only these object ids (comma-separated; all when absent).
+    #[arg(long = "objects", value_delimiter = ',')]
+    pub objects: Vec<u32>,
+    /// At most this many queries per object.
+    #[arg(long)]
+    pub max_queries: Option<usize>,
+    /// Where to write the BOP result CSV of the run.
+    #[arg(long, default_value = "sa6d_results.csv")]
+    pub results_csv: PathBuf,
+    /// Model and runtime locations.
+    #[command(flatten)]
+    pub infer: InferConfig,
+}
+
+/// Runs the protocol, prints registration, size and latency figures, writes the CSV, and returns
+/// the estimates for the accuracy report.
+pub fn run(
+    ds: &Dataset,
+    split: &str,
+    min_visib: f64,
+    args: &PipelineArgs,
+) -> anyhow::Result<Vec<PoseEstimate>> {
+    let ablation: Ablation = args.ablation.parse()?;
+    let ref_select: RefSelect = args.ref_select.parse()?;
+    let nets = Inference::start(&args.infer).context("starting the inference thread")?;
+    let mut config = EngineConfig::default();
+    config.query.ablation = ablation;
+    config.roll_steps = args.rolls;
+    let engine = Sa6dEngine::new(Arc::new(nets), config);
+    let cfg = ProtocolConfig {
+        refs_from: if args.ref_split == "none" {
+            RefSource::OtherScenesOrFirstHalf
+        } else {
+            RefSource::Split(args.ref_split.clone())
+        },
+        test_split: split.to_string(),
+        refs: args.refs,
+        ref_select,
+        seed: args.seed,
+        adapt_iterations: args.adapt_iterations,
+        objects: args.objects.clone(),
+        max_queries_per_object: args.max_queries,
+        min_visib_fract: min_visib,
+    };
+    println!(
+        "## in-process pipeline: {} refs ({:?}), ablation {:?}, {} rolls, seed {}\n",
+        args.refs, ref_select, ablation, args.rolls, args.seed
+    );
+    let run = run_protocol(ds, &engine, &cfg, &mut |o| {
+        eprintln!(
+            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
+            o.obj_id,
+            o.register_ms,
+            o.model_bytes as f64 / 1e6,
+            o.diameter_mm,
+            o.queries,
+            o.not_present
+        );
+    })?;
+    print_figures(&run);
+    write_results(&args.results_csv, &run.estimates)?;
+    println!("results: {}\n", args.results_csv.display());
+    Ok(run.estimates)
+}
+
+/// Registration, memory and latency figures of a run (stage by stage).
+pub fn print_figures(run: &ProtocolRun) {
+    let reg: Vec<f64> = run.objects.iter().map(|o| o.register_ms).collect();
+    let mb: Vec<f64> = run
+        .objects
+        .iter()
+        .map(|o| o.model_bytes as f64 / 1e6)
+        .collect();
+    println!(
+        "registration: p50 {:.0} ms, max {:.0} ms over {} objects; model size p50 {:.2} MB, max {:.2} MB",
+        quantile(&reg, 0.5),
+        quantile(&reg, 1.0),
+        reg.len(),
+        quantile(&mb, 0.5),
+        quantile(&mb, 1.0)
+    );
+    let l = &run.latencies_ms;
+    println!(
+        "query latency: p50 {:.0} ms, p90 {:.0} ms, p99 {:.0} ms, max {:.0} ms over {} queries",
+        quantile(l, 0.5),
+        quantile(l, 0.9),
+        quantile(l, 0.99),
+        quantile(l, 1.0),
+        l.len()
+    );
+    let stages: Vec<String> = run
+        .stage_ms
+        .iter()
+        .map(|(s, v)| format!("{s} {:.1}", v.iter().sum::<f64>() / v.len().max(1) as f64))
+        .collect();
+    println!("mean per stage (ms): {}\n", stages.join(", "));
+}
+
+/// Default results path beside a dataset, for callers that have none.
+pub fn default_results_path(dir: &Path) -> PathBuf {
+    dir.join("sa6d_results.csv")
+}

@@ -1,0 +1,127 @@
+//! End-to-end tests of [`Sa6dEngine`] on the deterministic test scenes, with a hand-made
+//! stand-in for the networks (coarse colour layout as the embedding, no keypoints).
+
+use std::sync::Arc;
+
+use image::RgbImage;
+
+use crate::engine::contract::{
+    CancelFlag, EstimateOptions, PoseEngine, Presence, ReferenceFrame, RegisterOptions,
+};
+use crate::engine::nets::{CropKeypoint, Networks};
+use crate::engine::sa6d::{pose_m_to_mm, pose_mm_to_m, EngineConfig, Sa6dEngine};
+use crate::engine::testutil::{pose, scene};
+use crate::engine::ObjectModel;
+use crate::geometry::kabsch::pose_error;
+use crate::Result;
+
+/// 4×4 grid of mean colours, centred and normalised: rotation-sensitive like a CNN embedding.
+struct ColourLayout;
+
+impl Networks for ColourLayout {
+    fn embedding_dim(&self) -> usize {
+        48
+    }
+    fn descriptor_dim(&self) -> usize {
+        4
+    }
+    fn embed(&self, crops: &[RgbImage]) -> Result<Vec<Vec<f32>>> {
+        Ok(crops
+            .iter()
+            .map(|c| {
+                let (w, h) = (c.width(), c.height());
+                let mut v = vec![0f32; 48];
+                for (x, y, p) in c.enumerate_pixels() {
+                    let cell = ((y * 4 / h) * 4 + x * 4 / w) as usize;
+                    for k in 0..3 {
+                        v[cell * 3 + k] += p.0[k] as f32 / 255.0 - 0.5;
+                    }
+                }
+                let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+                v.iter().map(|x| x / n).collect()
+            })
+            .collect())
+    }
+    fn keypoints(&self, _crop: &RgbImage, _max: usize) -> Result<Vec<CropKeypoint>> {
+        Ok(Vec::new())
+    }
+}
+
+fn engine() -> Sa6dEngine {
+    Sa6dEngine::new(Arc::new(ColourLayout), EngineConfig::default())
+}
+
+fn references() -> Vec<ReferenceFrame> {
+    let mut out = Vec::new();
+    for i in 0..6 {
+        let a = i as f32 * 1.05;
+        let p = pose(0.6 * a.cos(), 0.6 * a.sin(), 0.3 * a);
+        let (frame, _) = scene(&p);
+        out.push(ReferenceFrame::new(frame, pose_m_to_mm(&p)).unwrap());
+    }
+    out
+}
+
+#[test]
+fn registers_round_trips_and_estimates() {
+    let engine = engine();
+    let cancel = CancelFlag::new();
+    let refs = references();
+    let (model, report) = engine
+        .register(&refs, &RegisterOptions::default(), &cancel)
+        .unwrap();
+    assert!(report.canonical_points > 100, "{report:?}");
+    // The test object is about 13–16 cm across.
+    assert!(
+        report.diameter_mm > 100.0 && report.diameter_mm < 200.0,
+        "{report:?}"
+    );
+    let size = model.size();
+    assert!(
+        size.total_bytes > 0 && size.total_bytes < 40_000_000,
+        "{size:?}"
+    );
+
+    let json = serde_json::to_string(&model).unwrap();
+    let back: ObjectModel = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, model);
+
+    let truth = pose(0.5, 0.2, 0.4);
+    let (frame, _) = scene(&truth);
+    let est = engine
+        .estimate(&model, &frame, &EstimateOptions::default(), &cancel)
+        .unwrap();
+    assert_eq!(est.status, Presence::Found, "{est:?}");
+    let found = pose_mm_to_m(&est.camera_from_object.unwrap());
+    let (rot_deg, t_m) = pose_error(&found, &truth);
+    assert!(rot_deg < 10.0 && t_m < 0.01, "{rot_deg}° {t_m} m");
+    let stages: Vec<&str> = est.stage_timings.iter().map(|s| s.stage).collect();
+    assert_eq!(stages, ["segment", "rpm", "initial_pose", "refine"]);
+    assert!(est.mask.is_some() && est.roi.is_some());
+
+    cancel.cancel();
+    assert!(engine
+        .estimate(&model, &frame, &EstimateOptions::default(), &cancel)
+        .is_err());
+}
+
+#[test]
+fn bad_models_are_errors_not_panics() {
+    let engine = engine();
+    let cancel = CancelFlag::new();
+    let (model, _) = engine
+        .register(&references()[..3], &RegisterOptions::default(), &cancel)
+        .unwrap();
+    let mut broken = model.clone();
+    broken.canonical.fpfh.pop();
+    let (frame, _) = scene(&pose(0.1, 0.1, 0.1));
+    assert!(engine
+        .estimate(&broken, &frame, &EstimateOptions::default(), &cancel)
+        .is_err());
+    let mut old = model;
+    old.version += 1;
+    assert!(old.validate().is_err());
+    assert!(engine
+        .register(&[], &RegisterOptions::default(), &cancel)
+        .is_err());
+}

@@ -66,6 +66,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         objects: Vec::new(),
         max_queries_per_object: None,
         min_visib_fract: 0.1,
+        known_present: true,
     };
     let run = run_protocol(&ds, &engine, &cfg, &mut |o| {
         println!(

@@ -1,7 +1,7 @@
 //! The in-process mode of `sa6d eval`: runs the whole pipeline (registration per object, every
 //! test image showing it as a query) and hands the estimates to the common report.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -41,6 +41,10 @@ pub struct PipelineArgs {
     /// At most this many queries per object.
     #[arg(long)]
     pub max_queries: Option<usize>,
+    /// Answer "not present" below the presence threshold instead of localising the best segment
+    /// (BOP's localisation setting, the default, knows the object is in every query).
+    #[arg(long)]
+    pub detect_presence: bool,
     /// Where to write the BOP result CSV of the run.
     #[arg(long, default_value = "sa6d_results.csv")]
     pub results_csv: PathBuf,
@@ -78,6 +82,7 @@ pub fn run(
         objects: args.objects.clone(),
         max_queries_per_object: args.max_queries,
         min_visib_fract: min_visib,
+        known_present: !args.detect_presence,
     };
     println!(
         "## in-process pipeline: {} refs ({:?}), ablation {:?}, {} rolls, seed {}\n",
@@ -131,9 +136,4 @@ pub fn print_figures(run: &ProtocolRun) {
         .map(|(s, v)| format!("{s} {:.1}", v.iter().sum::<f64>() / v.len().max(1) as f64))
         .collect();
     println!("mean per stage (ms): {}\n", stages.join(", "));
-}
-
-/// Default results path beside a dataset, for callers that have none.
-pub fn default_results_path(dir: &Path) -> PathBuf {
-    dir.join("sa6d_results.csv")
 }

@@ -50,6 +50,9 @@ pub struct ProtocolConfig {
     pub max_queries_per_object: Option<usize>,
     /// Smallest visible share of a queried instance.
     pub min_visib_fract: f64,
+    /// BOP's localisation setting: the object is known to be in every query, so the best
+    /// segment is used even below the presence threshold.
+    pub known_present: bool,
 }
 
 /// Per-object figures of a run.
@@ -189,11 +192,31 @@ pub fn run_protocol(
             queries: 0,
             not_present: 0,
         };
-        let limit = cfg.max_queries_per_object.unwrap_or(usize::MAX);
-        for &(s, im, _) in queries.iter().take(limit) {
+        // Only the dataset's declared targets are queried when it declares them.
+        let targets_file = ds.root().join("test_targets_bop19.json");
+        let queries: Vec<(u32, u32, Iso3)> = if targets_file.is_file() {
+            let wanted = crate::eval::protocol::read_targets(&targets_file)?;
+            queries
+                .into_iter()
+                .filter(|q| wanted.contains_key(&(q.0, q.1, obj_id)))
+                .collect()
+        } else {
+            queries
+        };
+        // An evenly spaced subset when capped, so a cap does not favour the first scene.
+        let limit = cfg.max_queries_per_object.unwrap_or(usize::MAX).max(1);
+        let step = (queries.len() as f64 / limit as f64).max(1.0);
+        let chosen: Vec<(u32, u32, Iso3)> = (0..queries.len().min(limit))
+            .map(|k| queries[(k as f64 * step) as usize])
+            .collect();
+        for &(s, im, _) in &chosen {
             let frame = ds.scene(&cfg.test_split, s)?.load_frame(im)?;
             let t = Instant::now();
-            let est = engine.estimate(&model, &frame, &EstimateOptions::default(), &cancel)?;
+            let options = EstimateOptions {
+                min_confidence: cfg.known_present.then_some(f32::MIN),
+                ..Default::default()
+            };
+            let est = engine.estimate(&model, &frame, &options, &cancel)?;
             let ms = t.elapsed().as_secs_f64() * 1e3;
             run.latencies_ms.push(ms);
             for st in &est.stage_timings {

@@ -11,7 +11,7 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::plot::{write_accuracy_vs_refs, Series};
@@ -60,6 +60,9 @@ pub struct Args {
     /// when no --predictions is given (a self-check: it must score 1.0).
     #[arg(long)]
     export_gt: Option<PathBuf>,
+    /// The in-process pipeline mode's options (used without `--predictions`).
+    #[command(flatten)]
+    pipeline: crate::cmd::eval_pipeline::PipelineArgs,
 }
 
 impl Args {
@@ -113,10 +116,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("wrote {} ground-truth rows to {}", gt.len(), path.display());
     }
     let pred_path = args.predictions.as_ref().or(args.export_gt.as_ref());
-    let Some(pred_path) = pred_path else {
-        bail!("give --predictions CSV (the in-process pipeline mode is not built yet)");
+    let (estimates, title) = match pred_path {
+        Some(p) => (read_results(p)?, p.display().to_string()),
+        None => (
+            crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?,
+            "in-process pipeline".to_string(),
+        ),
     };
-    let estimates = read_results(pred_path)?;
     let results = evaluate(&ds, &estimates, &opts)?;
     if let Some(dir) = &args.overlays {
         let init = match &args.predictions_init {
@@ -144,11 +150,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         write_accuracy_vs_refs(&args.plot, &[series])?;
         println!("plot: {}\n", args.plot.display());
     }
-    print_report(
-        &ds,
-        &results,
-        &format!("{} ({})", pred_path.display(), args.split),
-    );
+    print_report(&ds, &results, &format!("{title} ({})", args.split));
     Ok(())
 }
 

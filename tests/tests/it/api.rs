@@ -66,10 +66,26 @@ async fn register_and_estimate_over_grpc_and_http_give_the_same_pose() {
     assert_eq!(grpc.estimates.len(), 2);
     for (g, w) in grpc.estimates.iter().zip(&http.estimates) {
         assert_eq!(g.object_id, w.object_id);
-        assert_eq!(
-            g.camera_from_object, w.camera_from_object,
-            "gRPC and HTTP poses differ"
+        // Same numbers; proto3 JSON's float printing may move the last bit of an f64.
+        let (gp, wp) = (
+            g.camera_from_object.as_ref().unwrap(),
+            w.camera_from_object.as_ref().unwrap(),
         );
+        let flat = |p: &pb::Pose| {
+            p.rotation
+                .iter()
+                .chain(&p.translation_mm)
+                .copied()
+                .collect::<Vec<f64>>()
+        };
+        let (a, b) = (flat(gp), flat(wp));
+        assert_eq!(a.len(), 12);
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(1.0),
+                "gRPC and HTTP poses differ: {gp:?} vs {wp:?}"
+            );
+        }
         assert_eq!(g.mask, w.mask);
         let err = distance(translation(g), QUERY_CENTRE_MM);
         assert!(err < 5.0, "translation error {err:.2} mm");

@@ -129,12 +129,14 @@ async fn each_bad_input_gets_the_right_code_and_field_and_changes_nothing() {
             Some(field),
             "{s:?}"
         );
+        let k = frame.intrinsics.unwrap_or_default();
         if frame
             .depth
             .as_ref()
             .is_some_and(|d| d.depth_scale_mm.is_nan())
+            || k.fx.is_nan()
         {
-            continue; // JSON carries NaN as the string "NaN"; covered over gRPC.
+            continue; // JSON has no NaN (serde_json writes null); covered over gRPC.
         }
         let req = serde_json::json!({"objectIds": ["obj"], "frame": frame});
         let (status, body) = post_json(&format!("{base}/v1/estimate"), &req, None).await;
@@ -158,9 +160,17 @@ async fn each_bad_input_gets_the_right_code_and_field_and_changes_nothing() {
             None,
         )
         .await;
+        let pose = refs[1].camera_from_object.clone().unwrap_or_default();
+        let finite = pose
+            .rotation
+            .iter()
+            .chain(&pose.translation_mm)
+            .all(|v| v.is_finite());
+        // JSON cannot carry NaN or infinity (serde_json writes null): then the body is refused.
+        let expected = if finite { field } else { "body" };
         assert_eq!(
             (status, body["field"].as_str()),
-            (400, Some(field)),
+            (400, Some(expected)),
             "{body}"
         );
     }

@@ -15,7 +15,7 @@ use crate::engine::model::ObjectModel;
 use crate::engine::nets::{dot, CropKeypoint, Networks};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
-use crate::geometry::ransac::{ransac, RansacParams};
+use crate::geometry::ransac::{ransac, RansacParams, Scoring};
 use crate::math::{Iso3, Mat3, Point3, Real};
 
 /// Side of every crop (EfficientNet's input; a multiple of 32 for XFeat), pixels.
@@ -210,8 +210,15 @@ pub fn keypoint_pose(
         edge_length_ratio: 0.85,
         batch_size: 256,
         seed,
+        ..RansacParams::default()
     };
-    let Ok(found) = ransac(&object_points, &camera_points, &pairs, &params) else {
+    let Ok(found) = ransac(
+        &object_points,
+        &camera_points,
+        &pairs,
+        Scoring::Correspondences,
+        &params,
+    ) else {
         return Ok(None);
     };
     if found.inlier_correspondences < 5 {

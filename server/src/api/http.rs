@@ -2,6 +2,9 @@
 //! generated messages' serde impls), errors as `application/problem+json` naming the field.
 //! `/health`, `/ready`, `/metrics` and `/docs` are open; `/v1` needs the API key when one is set.
 
+// `Problem` is the error response itself, built once per failed request; boxing it buys nothing.
+#![allow(clippy::result_large_err)]
+
 use std::time::Instant;
 
 use axum::body::Bytes;

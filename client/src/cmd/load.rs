@@ -48,7 +48,7 @@ pub struct Args {
     quiet: bool,
 }
 
-fn dataset_frames(root: &PathBuf, args: &Args) -> anyhow::Result<Vec<pb::Frame>> {
+fn dataset_frames(root: &std::path::Path, args: &Args) -> anyhow::Result<Vec<pb::Frame>> {
     let ds = Dataset::open(root)?;
     let scene_id = match args.scene {
         Some(s) => s,

@@ -1,11 +1,16 @@
 //! `sa6d-server`: the long-running gRPC + HTTP/JSON pose service.
 //!
 //! Everything is in the library (`sa6d::service::run::run(config, engine)`, generic over
-//! `sa6d::engine::contract::PoseEngine`); this file only parses flags, sets up logging and picks
-//! the engine.
+//! `sa6d::engine::contract::PoseEngine`); this file only parses flags, sets up logging, starts the
+//! inference thread and builds the SA6D engine.
 
+use std::sync::Arc;
+
+use anyhow::Context;
 use clap::Parser;
 use sa6d::config::Config;
+use sa6d::engine::{EngineConfig, Sa6dEngine};
+use sa6d::infer::{InferConfig, Inference};
 
 fn main() -> anyhow::Result<()> {
     let config = Config::parse();
@@ -15,17 +20,20 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+    let mut infer = InferConfig {
+        intra_threads: config.engine.inference_threads.max(1),
+        ..InferConfig::default()
+    };
+    if let Some(dir) = &config.engine.cache_dir {
+        infer.cache_dir = dir.clone();
+    }
+    // Checks the model manifest, loads ONNX Runtime and warms up (about a second); a missing or
+    // altered model stops start-up here with the file's name and the set-up command.
+    let nets = Inference::start(&infer).context("starting the inference thread")?;
+    let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("sa6d-io")
         .build()?;
-    runtime.block_on(async move {
-        // The pose engine plugs in here, e.g.
-        //   sa6d::service::run::run(config, sa6d::engine::Sa6dEngine::new(&config.engine)?).await
-        let _ = &config;
-        anyhow::bail!(
-            "sa6d-server: no pose engine is built into this binary yet (the pipeline, issue #6); \
-             the service itself is ready: see sa6d::service::run::run(config, engine)"
-        )
-    })
+    runtime.block_on(sa6d::service::run::run(config, engine))
 }

@@ -156,6 +156,17 @@ pub fn run_protocol(
                 }
             }
         };
+        // Only the dataset's declared targets are queried (and only their objects registered) when it declares them.
+        let targets_file = ds.root().join("test_targets_bop19.json");
+        let queries: Vec<(u32, u32, Iso3)> = if targets_file.is_file() {
+            let wanted = crate::eval::protocol::read_targets(&targets_file)?;
+            queries
+                .into_iter()
+                .filter(|q| wanted.contains_key(&(q.0, q.1, obj_id)))
+                .collect()
+        } else {
+            queries
+        };
         if candidates.is_empty() || queries.is_empty() {
             tracing::info!(obj_id, "skipped: no reference or no query frames");
             continue;
@@ -191,17 +202,6 @@ pub fn run_protocol(
             diameter_mm: report.diameter_mm,
             queries: 0,
             not_present: 0,
-        };
-        // Only the dataset's declared targets are queried when it declares them.
-        let targets_file = ds.root().join("test_targets_bop19.json");
-        let queries: Vec<(u32, u32, Iso3)> = if targets_file.is_file() {
-            let wanted = crate::eval::protocol::read_targets(&targets_file)?;
-            queries
-                .into_iter()
-                .filter(|q| wanted.contains_key(&(q.0, q.1, obj_id)))
-                .collect()
-        } else {
-            queries
         };
         // An evenly spaced subset when capped, so a cap does not favour the first scene.
         let limit = cfg.max_queries_per_object.unwrap_or(usize::MAX).max(1);

@@ -30,7 +30,7 @@ impl Networks for ColourLayout {
             .iter()
             .map(|c| {
                 let (w, h) = (c.width(), c.height());
-                let mut v = vec![0f32; 48];
+                let mut v = [0f32; 48];
                 for (x, y, p) in c.enumerate_pixels() {
                     let cell = ((y * 4 / h) * 4 + x * 4 / w) as usize;
                     for k in 0..3 {

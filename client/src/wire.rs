@@ -19,15 +19,7 @@ pub fn intrinsics(k: &Intrinsics) -> pb::Intrinsics {
 
 /// A transform on the wire (row-major rotation, translation in mm).
 pub fn pose(p: &Iso3) -> pb::Pose {
-    let r = p.rotation.to_rotation_matrix();
-    let m = r.matrix();
-    let t = p.translation.vector;
-    pb::Pose {
-        rotation: (0..3)
-            .flat_map(|i| (0..3).map(move |j| m[(i, j)] as f64))
-            .collect(),
-        translation_mm: vec![t.x as f64, t.y as f64, t.z as f64],
-    }
+    sa6d::api::convert::pose_to_pb(p)
 }
 
 /// A BOP-style pose (row-major `cam_R_m2c`, `cam_t_m2c` in mm) on the wire.

@@ -17,8 +17,9 @@ pub enum PlyFormat {
     BinaryLittleEndian,
 }
 
+/// A PLY property's scalar type; shared with the mesh reader in `dataset::ply`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-enum Scalar {
+pub(crate) enum Scalar {
     I8,
     U8,
     I16,
@@ -30,7 +31,7 @@ enum Scalar {
 }
 
 impl Scalar {
-    fn parse(s: &str) -> Option<Self> {
+    pub(crate) fn parse(s: &str) -> Option<Self> {
         Some(match s {
             "char" | "int8" => Scalar::I8,
             "uchar" | "uint8" => Scalar::U8,
@@ -44,7 +45,7 @@ impl Scalar {
         })
     }
 
-    fn size(self) -> usize {
+    pub(crate) fn size(self) -> usize {
         match self {
             Scalar::I8 | Scalar::U8 => 1,
             Scalar::I16 | Scalar::U16 => 2,
@@ -53,7 +54,7 @@ impl Scalar {
         }
     }
 
-    fn read_le(self, b: &[u8]) -> f64 {
+    pub(crate) fn read_le(self, b: &[u8]) -> f64 {
         match self {
             Scalar::I8 => b[0] as i8 as f64,
             Scalar::U8 => b[0] as f64,

@@ -2,8 +2,8 @@
 //!
 //! Modes (one per run):
 //! - `--predictions CSV`: score a BOP result CSV (this file).
-//! - the in-process pipeline mode (`--refs/--ref-select/--ablation`) is added by the pose
-//!   pipeline and reuses [`print_report`].
+//! - the in-process pipeline mode (`--refs/--ref-select/--ablation`, `eval_pipeline.rs`);
+//! - the same protocol through a running server (`--server URL`, `eval_remote.rs`).
 //!
 //! `--curve N=CSV` (repeatable) adds an accuracy-versus-references table and plot from one CSV
 //! per reference count. The last line printed is always `mean ADD-0.1d = <x> (<n> targets)`.
@@ -63,6 +63,9 @@ pub struct Args {
     /// The in-process pipeline mode's options (used without `--predictions`).
     #[command(flatten)]
     pipeline: crate::cmd::eval_pipeline::PipelineArgs,
+    /// The server mode's options (`--server URL` runs the pipeline through the wire).
+    #[command(flatten)]
+    remote: crate::cmd::eval_remote::RemoteArgs,
 }
 
 impl Args {
@@ -118,10 +121,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pred_path = args.predictions.as_ref().or(args.export_gt.as_ref());
     let (estimates, title) = match pred_path {
         Some(p) => (read_results(p)?, p.display().to_string()),
-        None => (
-            crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?,
-            "in-process pipeline".to_string(),
-        ),
+        None => match &args.remote.server {
+            Some(url) => (
+                crate::cmd::eval_remote::run(
+                    &ds,
+                    &args.split,
+                    args.min_visib,
+                    &args.pipeline,
+                    &args.remote,
+                )?,
+                format!("pipeline through {url}"),
+            ),
+            None => (
+                crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?,
+                "in-process pipeline".to_string(),
+            ),
+        },
     };
     let results = evaluate(&ds, &estimates, &opts)?;
     if let Some(dir) = &args.overlays {

@@ -7,6 +7,7 @@ pub mod demo;
 pub mod estimate;
 pub mod eval;
 pub mod eval_pipeline;
+pub mod eval_remote;
 pub mod eval_seg;
 pub mod load;
 pub mod objects;

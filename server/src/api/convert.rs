@@ -176,16 +176,22 @@ pub fn pose(field: &str, p: Option<&pb::Pose>) -> Result<Iso3> {
             format!("needs 3 values, got {}", p.translation_mm.len()),
         )
     })?;
-    pose_from_rotation_matrix(field, &rotation, &translation).map_err(|e| match e {
-        // The contract names the translation `translation`; the wire calls it `translation_mm`.
-        Error::InvalidInput { field: f, reason } if f.ends_with(".translation") => {
-            Error::InvalidInput {
-                field: format!("{f}_mm"),
-                reason,
+    let checked =
+        pose_from_rotation_matrix(field, &rotation, &translation).map_err(|e| match e {
+            // The contract names the translation `translation`; the wire calls it `translation_mm`.
+            Error::InvalidInput { field: f, reason } if f.ends_with(".translation") => {
+                Error::InvalidInput {
+                    field: format!("{f}_mm"),
+                    reason,
+                }
             }
-        }
-        other => other,
-    })
+            other => other,
+        })?;
+    // Re-orthonormalised in f64 exactly as the BOP loader does, so that a pose sent with a
+    // dataset's own `cam_R_m2c` values is bit for bit the pose the in-process tools load.
+    let rotation =
+        crate::dataset::json::rotation_from_row_major(&rotation, &format!("{field}.rotation"))?;
+    Ok(Iso3::from_parts(checked.translation, rotation))
 }
 
 /// One reference; `index` is its position in the request or stream.

@@ -14,9 +14,9 @@ use tonic_types::{ErrorDetails, StatusExt};
 
 use super::auth::ApiKey;
 use super::convert;
-use crate::engine::contract::{PoseEngine, Presence};
+use super::stream::StreamState;
+use crate::engine::contract::PoseEngine;
 use crate::error::Error;
-use crate::math::Iso3;
 use crate::service::Service;
 
 /// Maps the engine error to a gRPC status, with rich details where a client can act on them.
@@ -274,10 +274,8 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
         let mut inbound = req.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(2);
         tokio::spawn(async move {
-            let deadline = service.limits().request_timeout;
-            let mut ids: Vec<String> = Vec::new();
-            let mut poses: HashMap<String, Iso3> = HashMap::new();
-            for frame_index in 0u64.. {
+            let mut state = StreamState::new();
+            loop {
                 let msg = tokio::select! {
                     m = inbound.message() => m,
                     _ = tx.closed() => break,
@@ -291,40 +289,13 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                     }
                 };
                 let started = Instant::now();
-                let result = match convert::estimate_request(msg, &ids, &poses) {
-                    Err(e) => Err(e),
-                    Ok(input) => {
-                        ids = input.object_ids.clone();
-                        poses.retain(|id, _| ids.contains(id));
-                        // Dropping the estimate when the client leaves cancels the engine work.
-                        tokio::select! {
-                            r = service.estimate(input.object_ids, input.frame, input.options, deadline) => r,
-                            _ = tx.closed() => break,
-                        }
-                    }
+                // Dropping the step when the client leaves cancels the engine work.
+                let result = tokio::select! {
+                    r = state.step(&service, msg) => r,
+                    _ = tx.closed() => break,
                 };
                 let (code, reply) = match result {
-                    Ok(out) => {
-                        for (id, e) in &out {
-                            match (e.status, e.camera_from_object) {
-                                (Presence::Found, Some(p)) => {
-                                    poses.insert(id.clone(), p);
-                                }
-                                _ => {
-                                    poses.remove(id);
-                                }
-                            }
-                        }
-                        let response = pb::EstimateResponse {
-                            estimates: out
-                                .iter()
-                                .map(|(id, e)| convert::estimate_to_pb(id, e))
-                                .collect(),
-                            total_ms: started.elapsed().as_secs_f64() * 1000.0,
-                            frame_index,
-                        };
-                        (Code::Ok, Ok(response))
-                    }
+                    Ok(response) => (Code::Ok, Ok(response)),
                     Err(e) => {
                         let s = to_status(e);
                         (s.code(), Err(s))

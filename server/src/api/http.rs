@@ -337,6 +337,125 @@ async fn estimate<E: PoseEngine>(
     finish(&s, "Estimate", started, r)
 }
 
+/// Media type of the streaming estimate's request and response bodies.
+const NDJSON: &str = "application/x-ndjson";
+
+/// `POST /v1/estimate/stream`: the HTTP counterpart of `EstimateStream`. The body is NDJSON, one
+/// `EstimateRequest` per line, answered by one `EstimateResponse` line per frame, in order, as
+/// each is ready; a failing frame is answered by one problem line and ends the stream (as the
+/// gRPC stream ends with a status). A client that goes away cancels the frame in progress.
+async fn estimate_stream<E: PoseEngine>(
+    s: Service<E>,
+    body: axum::body::Body,
+    max_line_bytes: usize,
+) -> Response {
+    use futures::StreamExt;
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::convert::Infallible>>(2);
+    tokio::spawn(async move {
+        let mut inbound = body.into_data_stream();
+        let mut state = super::stream::StreamState::new();
+        let mut pending: Vec<u8> = Vec::new();
+        let mut finished = false;
+        loop {
+            // The next complete line, reading more of the body as needed.
+            let line = loop {
+                if let Some(n) = pending.iter().position(|&b| b == b'\n') {
+                    let rest = pending.split_off(n + 1);
+                    break Line::Text(std::mem::replace(&mut pending, rest));
+                }
+                if pending.len() > max_line_bytes {
+                    break Line::TooLong;
+                }
+                if finished {
+                    break if pending.is_empty() {
+                        Line::End
+                    } else {
+                        Line::Text(std::mem::take(&mut pending))
+                    };
+                }
+                let chunk = tokio::select! {
+                    c = inbound.next() => c,
+                    _ = tx.closed() => return,
+                };
+                match chunk {
+                    Some(Ok(bytes)) => pending.extend_from_slice(&bytes),
+                    Some(Err(_)) | None => finished = true,
+                }
+            };
+            let line = match line {
+                Line::End => break,
+                Line::TooLong => {
+                    let p = Problem {
+                        field: Some("body".into()),
+                        ..Problem::new(
+                            StatusCode::PAYLOAD_TOO_LARGE,
+                            "RESOURCE_EXHAUSTED",
+                            format!("a line is longer than {max_line_bytes} bytes"),
+                        )
+                    };
+                    let _ = tx.send(Ok(problem_line(&p))).await;
+                    break;
+                }
+                Line::Text(t) if t.iter().all(u8::is_ascii_whitespace) => continue,
+                Line::Text(t) => t,
+            };
+            let started = Instant::now();
+            let parsed: Result<pb::EstimateRequest, Problem> = serde_json::from_slice(&line)
+                .map_err(|e| {
+                    Error::invalid("body", format!("not a valid JSON message: {e}")).into()
+                });
+            let result = match parsed {
+                Err(p) => Err(p),
+                Ok(req) => tokio::select! {
+                    r = state.step(&s, req) => r.map_err(Problem::from),
+                    _ = tx.closed() => return,
+                },
+            };
+            let (code, out, failed) = match result {
+                Ok(response) => match serde_json::to_vec(&response) {
+                    Ok(mut v) => {
+                        v.push(b'\n');
+                        ("OK", Bytes::from(v), false)
+                    }
+                    Err(e) => {
+                        let p = Problem::from(Error::Internal(format!("json encode: {e}")));
+                        (p.code, problem_line(&p), true)
+                    }
+                },
+                Err(p) => (p.code, problem_line(&p), true),
+            };
+            s.metrics().record_request(
+                "http",
+                "EstimateStream",
+                code,
+                started.elapsed().as_secs_f64(),
+            );
+            if tx.send(Ok(out)).await.is_err() || failed {
+                break;
+            }
+        }
+    });
+    let body = axum::body::Body::from_stream(tokio_stream::wrappers::ReceiverStream::new(rx));
+    (StatusCode::OK, [(header::CONTENT_TYPE, NDJSON)], body).into_response()
+}
+
+/// One step of reading an NDJSON body.
+enum Line {
+    /// A line (with its newline, if it had one).
+    Text(Vec<u8>),
+    /// More than the message limit without a newline.
+    TooLong,
+    /// The body ended.
+    End,
+}
+
+/// A problem as one NDJSON line.
+fn problem_line(p: &Problem) -> Bytes {
+    let mut v = serde_json::to_vec(p).unwrap_or_default();
+    v.push(b'\n');
+    Bytes::from(v)
+}
+
 async fn health() -> Response {
     (
         StatusCode::OK,
@@ -413,6 +532,12 @@ pub fn router<E: PoseEngine>(service: Service<E>, key: ApiKey, max_body_bytes: u
         )
         .route("/v1/objects/{object_id}/register", post(register::<E>))
         .route("/v1/estimate", post(estimate::<E>))
+        .route(
+            "/v1/estimate/stream",
+            post(move |State(s): State<Service<E>>, body: axum::body::Body| {
+                estimate_stream(s, body, max_body_bytes)
+            }),
+        )
         .route_layer(middleware::from_fn_with_state(key, require_key));
     let open = Router::new()
         .route("/health", get(health))

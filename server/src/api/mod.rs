@@ -4,3 +4,4 @@ pub mod auth;
 pub mod convert;
 pub mod grpc;
 pub mod http;
+pub mod stream;

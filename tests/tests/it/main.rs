@@ -4,7 +4,9 @@
 mod api;
 mod bench;
 mod limits;
+mod ndjson;
 mod persistence;
+mod tls;
 mod validation;
 
 use sa6d_client::{pb, Client};

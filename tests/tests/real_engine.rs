@@ -1,0 +1,252 @@
+//! The real SA6D engine behind the server, over real sockets: registering one generated object
+//! over gRPC and the same references over HTTP/JSON, then estimating one generated test frame
+//! through both edges, gives the same pose.
+//!
+//! Skips with a message when the set-up cache (ONNX Runtime, converted models) is absent;
+//! with `SA6D_REQUIRE_MODELS=1` a missing cache fails instead.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use sa6d::dataset::{Dataset, Scene};
+use sa6d::engine::{EngineConfig, Sa6dEngine};
+use sa6d::infer::{self, InferConfig, Inference};
+use sa6d::synth::{generate, SynthConfig};
+use sa6d_client::{pb, wire};
+use sa6d_tests::harness::{boot, client, config, http_url};
+
+/// References per object: few, to keep the test short in the dev profile.
+const REFS: usize = 6;
+
+fn models_present(config: &InferConfig) -> bool {
+    let needed: Vec<PathBuf> = vec![
+        config.manifest_path.clone(),
+        config.onnxruntime_library(),
+        config.xfeat_model(),
+        config.efficientnet_model(),
+    ];
+    let missing: Vec<_> = needed.iter().filter(|p| !p.is_file()).collect();
+    if missing.is_empty() {
+        return true;
+    }
+    let msg = format!(
+        "skipping: model files missing ({missing:?}); run `{}` or set SA6D_CACHE_DIR",
+        infer::SETUP_COMMAND
+    );
+    if std::env::var_os("SA6D_REQUIRE_MODELS").is_some_and(|v| v == "1") {
+        panic!("{msg}");
+    }
+    eprintln!("{msg}");
+    false
+}
+
+/// A dataset image as a wire frame, the files' bytes as they are.
+fn frame_of(scene: &Scene, im_id: u32) -> pb::Frame {
+    let cam = scene.camera(im_id).expect("camera");
+    wire::frame_from_files(
+        &scene.dir.join(format!("rgb/{im_id:06}.png")),
+        &scene.dir.join(format!("depth/{im_id:06}.png")),
+        cam.depth_scale_mm,
+        &cam.intrinsics,
+    )
+    .expect("frame files")
+}
+
+/// The generated object's reference frames (split `ref`, scene 1) with their poses.
+fn references(root: &Path) -> Vec<pb::ReferenceFrame> {
+    let ds = Dataset::open(root).expect("dataset");
+    let scene = ds.scene("ref", 1).expect("ref scene");
+    scene
+        .image_ids()
+        .into_iter()
+        .map(|im| {
+            let gt = scene
+                .gt_of(im)
+                .iter()
+                .find(|g| g.obj_id == 1)
+                .expect("target annotated");
+            pb::ReferenceFrame {
+                frame: Some(frame_of(&scene, im)),
+                camera_from_object: Some(wire::pose(&gt.camera_from_object)),
+            }
+        })
+        .collect()
+}
+
+async fn post(url: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .expect("http request");
+    let status = r.status().as_u16();
+    let text = r.text().await.expect("body");
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text)),
+    )
+}
+
+fn flat(p: &pb::Pose) -> Vec<f64> {
+    p.rotation
+        .iter()
+        .chain(&p.translation_mm)
+        .copied()
+        .collect()
+}
+
+/// Equal up to the last bits proto3 JSON's f64 printing may move.
+fn assert_same_pose(a: &pb::Pose, b: &pb::Pose, what: &str) {
+    let (x, y) = (flat(a), flat(b));
+    assert_eq!(x.len(), 12, "{what}: {a:?}");
+    for (u, v) in x.iter().zip(&y) {
+        assert!(
+            (u - v).abs() <= 1e-9 * u.abs().max(1.0),
+            "{what}: poses differ: {a:?} vs {b:?}"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
+    let infer_config = InferConfig {
+        intra_threads: 2,
+        ..InferConfig::default()
+    };
+    if !models_present(&infer_config) {
+        return;
+    }
+    let data = tempfile::tempdir().unwrap();
+    let synth = SynthConfig {
+        seed: 4,
+        objects: 1,
+        refs: REFS,
+        tests: 1,
+        distractors: 2,
+        ..SynthConfig::default()
+    };
+    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    let refs = references(data.path());
+    assert_eq!(refs.len(), REFS);
+    let ds = Dataset::open(data.path()).unwrap();
+    let test_scene = ds.scene("test", 1).unwrap();
+    let query = frame_of(&test_scene, 0);
+    let truth = test_scene.gt_of(0)[0].camera_from_object;
+
+    let nets = Inference::start(&infer_config).expect("inference starts");
+    let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());
+    let store = tempfile::tempdir().unwrap();
+    let h = boot(config(store.path()), engine).await;
+    let mut c = client(&h, None).await;
+    let base = http_url(&h);
+
+    // gRPC: create → stream references → register.
+    c.create_object("over_grpc", "generated object 1")
+        .await
+        .unwrap();
+    c.add_references("over_grpc", refs.clone()).await.unwrap();
+    let obj = c.register("over_grpc").await.expect("register over gRPC");
+    assert_eq!(obj.state, pb::ObjectState::Registered as i32);
+    let report = obj.report.expect("report");
+    assert!(report.canonical_points > 100, "{report:?}");
+    assert!(obj.model_size_bytes > 0);
+
+    // HTTP/JSON: the same references in proto3 JSON.
+    let (s, body) = post(
+        &format!("{base}/v1/objects"),
+        &serde_json::json!({"objectId": "over_http"}),
+    )
+    .await;
+    assert_eq!(s, 201, "{body}");
+    let (s, body) = post(
+        &format!("{base}/v1/objects/over_http/references"),
+        &serde_json::json!({ "references": refs }),
+    )
+    .await;
+    assert_eq!(s, 200, "{body}");
+    let (s, body) = post(
+        &format!("{base}/v1/objects/over_http/register"),
+        &serde_json::json!({}),
+    )
+    .await;
+    assert_eq!(s, 200, "{body}");
+    let http_obj: pb::Object = serde_json::from_value(body["object"].clone()).unwrap();
+    assert_eq!(
+        http_obj.report.map(|r| r.canonical_points),
+        Some(report.canonical_points),
+        "the same references register to the same model"
+    );
+
+    // One frame, both objects, both edges; the object is known to be present.
+    let grpc = c
+        .estimate_with(pb::EstimateRequest {
+            object_ids: vec!["over_grpc".into(), "over_http".into()],
+            frame: Some(query.clone()),
+            min_confidence: Some(-1.0),
+            ..Default::default()
+        })
+        .await
+        .expect("estimate over gRPC");
+    let req = serde_json::json!({
+        "objectIds": ["over_grpc", "over_http"],
+        "frame": query,
+        "minConfidence": -1.0,
+    });
+    let (s, body) = post(&format!("{base}/v1/estimate"), &req).await;
+    assert_eq!(s, 200, "{body}");
+    let http: pb::EstimateResponse = serde_json::from_value(body).unwrap();
+    assert_eq!(grpc.estimates.len(), 2);
+    assert_eq!(http.estimates.len(), 2);
+    for (g, w) in grpc.estimates.iter().zip(&http.estimates) {
+        assert_eq!(g.object_id, w.object_id);
+        assert_eq!(g.status, pb::Presence::Found as i32, "{g:?}");
+        assert_eq!(w.status, g.status);
+        let (gp, wp) = (
+            g.camera_from_object.as_ref().unwrap(),
+            w.camera_from_object.as_ref().unwrap(),
+        );
+        assert_same_pose(gp, wp, &format!("{} over gRPC vs HTTP", g.object_id));
+        assert_eq!(g.mask, w.mask);
+        assert!(g.roi.is_some());
+        let stages: Vec<&str> = g.stage_timings.iter().map(|s| s.stage.as_str()).collect();
+        assert!(stages.contains(&"segment"), "{stages:?}");
+    }
+    // References sent as PNG over gRPC and as JSON over HTTP made the same model.
+    assert_same_pose(
+        grpc.estimates[0].camera_from_object.as_ref().unwrap(),
+        grpc.estimates[1].camera_from_object.as_ref().unwrap(),
+        "object registered over gRPC vs over HTTP",
+    );
+    // A sanity bound, not an accuracy goal: the estimate lies near the object.
+    let t = &grpc.estimates[0]
+        .camera_from_object
+        .as_ref()
+        .unwrap()
+        .translation_mm;
+    let err = ((t[0] - truth.translation.x as f64).powi(2)
+        + (t[1] - truth.translation.y as f64).powi(2)
+        + (t[2] - truth.translation.z as f64).powi(2))
+    .sqrt();
+    assert!(
+        err < report.diameter_mm as f64,
+        "translation error {err:.1} mm ≥ estimated diameter {:.1} mm",
+        report.diameter_mm
+    );
+
+    // The memory figure of a registered object is visible through GetObject on both edges.
+    let got = c.get_object("over_http").await.unwrap();
+    assert!(got.model_size_bytes > 0);
+    let got_http: serde_json::Value = reqwest::get(format!("{base}/v1/objects/over_grpc"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(
+        got_http["modelSizeBytes"].as_str(),
+        Some(obj.model_size_bytes.to_string().as_str()),
+        "{got_http}"
+    );
+    h.shutdown().await.unwrap();
+}

@@ -6,7 +6,7 @@
 //! with `SA6D_REQUIRE_MODELS=1` a missing cache fails instead.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use sa6d::dataset::{Dataset, Scene};
 use sa6d::engine::{EngineConfig, Sa6dEngine};
@@ -38,6 +38,36 @@ fn models_present(config: &InferConfig) -> bool {
     }
     eprintln!("{msg}");
     false
+}
+
+/// One inference thread for the whole test binary (ONNX Runtime allows one environment per
+/// process); `None` when the models are absent (the message was printed).
+fn inference() -> Option<Inference> {
+    static SHARED: OnceLock<Option<Inference>> = OnceLock::new();
+    SHARED
+        .get_or_init(|| {
+            let config = InferConfig {
+                intra_threads: 2,
+                ..InferConfig::default()
+            };
+            models_present(&config).then(|| Inference::start(&config).expect("inference starts"))
+        })
+        .clone()
+}
+
+/// A generated dataset of one target: `REFS` reference frames and one test frame.
+fn generated() -> tempfile::TempDir {
+    let data = tempfile::tempdir().unwrap();
+    let synth = SynthConfig {
+        seed: 4,
+        objects: 1,
+        refs: REFS,
+        tests: 1,
+        distractors: 2,
+        ..SynthConfig::default()
+    };
+    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    data
 }
 
 /// A dataset image as a wire frame, the files' bytes as they are.
@@ -110,23 +140,8 @@ fn assert_same_pose(a: &pb::Pose, b: &pb::Pose, what: &str) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
-    let infer_config = InferConfig {
-        intra_threads: 2,
-        ..InferConfig::default()
-    };
-    if !models_present(&infer_config) {
-        return;
-    }
-    let data = tempfile::tempdir().unwrap();
-    let synth = SynthConfig {
-        seed: 4,
-        objects: 1,
-        refs: REFS,
-        tests: 1,
-        distractors: 2,
-        ..SynthConfig::default()
-    };
-    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    let Some(nets) = inference() else { return };
+    let data = generated();
     let refs = references(data.path());
     assert_eq!(refs.len(), REFS);
     let ds = Dataset::open(data.path()).unwrap();
@@ -134,7 +149,6 @@ async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
     let query = frame_of(&test_scene, 0);
     let truth = test_scene.gt_of(0)[0].camera_from_object;
 
-    let nets = Inference::start(&infer_config).expect("inference starts");
     let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());
     let store = tempfile::tempdir().unwrap();
     let h = boot(config(store.path()), engine).await;
@@ -247,6 +261,57 @@ async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
         got_http["modelSizeBytes"].as_str(),
         Some(obj.model_size_bytes.to_string().as_str()),
         "{got_http}"
+    );
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "fails: the real engine's model does not decode from the store after a restart \
+            (postcard cannot read vision::adapt::Representation, an internally tagged enum)"]
+async fn real_engine_model_survives_a_restart() {
+    let Some(nets) = inference() else { return };
+    let data = generated();
+    let refs = references(data.path());
+    let ds = Dataset::open(data.path()).unwrap();
+    let query = frame_of(&ds.scene("test", 1).unwrap(), 0);
+    let store = tempfile::tempdir().unwrap();
+    let estimate = |c: &mut sa6d_client::Client| {
+        let mut c = c.clone();
+        let query = query.clone();
+        async move {
+            c.estimate_with(pb::EstimateRequest {
+                object_ids: vec!["kept".into()],
+                frame: Some(query),
+                min_confidence: Some(-1.0),
+                ..Default::default()
+            })
+            .await
+            .expect("estimate")
+        }
+    };
+    let engine = Sa6dEngine::new(Arc::new(nets.clone()), EngineConfig::default());
+    let h = boot(config(store.path()), engine).await;
+    let mut c = client(&h, None).await;
+    c.create_object("kept", "").await.unwrap();
+    c.add_references("kept", refs).await.unwrap();
+    let before_obj = c.register("kept").await.expect("register");
+    let before = estimate(&mut c).await;
+    h.shutdown().await.unwrap();
+
+    let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());
+    let h = boot(config(store.path()), engine).await;
+    let mut c = client(&h, None).await;
+    let after_obj = c.get_object("kept").await.unwrap();
+    assert_eq!(
+        after_obj.state,
+        pb::ObjectState::Registered as i32,
+        "the model was not reloaded: {after_obj:?}"
+    );
+    assert_eq!(after_obj.model_size_bytes, before_obj.model_size_bytes);
+    let after = estimate(&mut c).await;
+    assert_eq!(
+        before.estimates[0].camera_from_object, after.estimates[0].camera_from_object,
+        "the reloaded model answers differently"
     );
     h.shutdown().await.unwrap();
 }

@@ -124,15 +124,11 @@ impl<E: PoseEngine> Service<E> {
     /// blocking pool). Damaged files are logged, counted and skipped.
     pub fn open(engine: E, store: Store, limits: Limits) -> Result<Self> {
         let started = Instant::now();
-        let report = store.load_all()?;
         let metrics = Metrics::new();
         let sessions = DashMap::new();
         let version = engine.model_version();
-        for c in &report.corrupt {
-            tracing::warn!(path = %c.path.display(), reason = %c.reason, "skipping damaged object file");
-            metrics.store_corrupt_files.inc();
-        }
-        for loaded in report.objects {
+        // One file at a time: its reference images are dropped as soon as the session is built.
+        let report = store.load_each(&mut |loaded| {
             let StoredObject {
                 meta,
                 references,
@@ -167,6 +163,10 @@ impl<E: PoseEngine> Service<E> {
                 deleted: false,
             };
             sessions.insert(id, Arc::new(Session::new(state)));
+        })?;
+        for c in &report.corrupt {
+            tracing::warn!(path = %c.path.display(), reason = %c.reason, "skipping damaged object file");
+            metrics.store_corrupt_files.inc();
         }
         let n = sessions.len();
         if n > limits.max_objects {

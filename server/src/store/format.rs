@@ -38,8 +38,10 @@ pub struct ObjectMeta {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReferenceRecord {
     /// PNG or JPEG bytes of the colour image.
+    #[serde(with = "byte_buf")]
     pub rgb_encoded: Vec<u8>,
     /// 16-bit greyscale PNG of raw depth values.
+    #[serde(with = "byte_buf")]
     pub depth_png16: Vec<u8>,
     /// Millimetres per raw depth unit.
     pub depth_scale_mm: f64,
@@ -74,6 +76,7 @@ pub struct Registration {
     /// What registration reported.
     pub report: RegisterReport,
     /// postcard(`PoseEngine::Model`), written under the header's engine model version.
+    #[serde(with = "byte_buf")]
     pub model: Vec<u8>,
 }
 
@@ -86,6 +89,42 @@ pub struct StoredObject {
     pub references: Vec<ReferenceRecord>,
     /// Present once registered.
     pub registration: Option<Registration>,
+}
+
+/// Byte fields as one serde byte string instead of a sequence of `u8`: postcard writes both as
+/// a varint length and the raw bytes (the files are the same), but reads a byte string with one
+/// copy instead of one call per byte, which is what makes start-up with many objects fast.
+mod byte_buf {
+    use serde::de::{Error, SeqAccess, Visitor};
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(v)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        struct Bytes;
+        impl<'de> Visitor<'de> for Bytes {
+            type Value = Vec<u8>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a byte string")
+            }
+            fn visit_bytes<E: Error>(self, v: &[u8]) -> Result<Vec<u8>, E> {
+                Ok(v.to_vec())
+            }
+            fn visit_byte_buf<E: Error>(self, v: Vec<u8>) -> Result<Vec<u8>, E> {
+                Ok(v)
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<u8>, A::Error> {
+                let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 20));
+                while let Some(b) = seq.next_element()? {
+                    out.push(b);
+                }
+                Ok(out)
+            }
+        }
+        d.deserialize_byte_buf(Bytes)
+    }
 }
 
 /// Why a file could not be read back; each names what was wrong, for the warning log.
@@ -214,6 +253,39 @@ mod tests {
             back.references[0].camera_from_object(),
             Iso3::translation(1.0, 2.0, 300.0)
         );
+    }
+
+    /// The layout before byte fields were byte strings: plain `Vec<u8>` sequences.
+    #[derive(Serialize)]
+    struct SeqBytes {
+        rgb_encoded: Vec<u8>,
+        depth_png16: Vec<u8>,
+    }
+
+    #[derive(Serialize)]
+    struct StrBytes<'a> {
+        #[serde(with = "byte_buf")]
+        rgb_encoded: &'a Vec<u8>,
+        #[serde(with = "byte_buf")]
+        depth_png16: &'a Vec<u8>,
+    }
+
+    #[test]
+    fn byte_fields_keep_the_file_layout() {
+        let (rgb, depth) = ((0..=255u8).collect::<Vec<u8>>(), vec![7u8; 300]);
+        let seq = postcard::to_allocvec(&SeqBytes {
+            rgb_encoded: rgb.clone(),
+            depth_png16: depth.clone(),
+        })
+        .unwrap();
+        let strs = postcard::to_allocvec(&StrBytes {
+            rgb_encoded: &rgb,
+            depth_png16: &depth,
+        })
+        .unwrap();
+        assert_eq!(seq, strs, "files written before and after read the same");
+        let whole = encode(&sample(), 3);
+        assert_eq!(decode(&whole).unwrap().0, sample());
     }
 
     #[test]

@@ -156,6 +156,17 @@ impl Store {
     /// Scans the directory: removes leftovers of interrupted writes, reads every object file,
     /// and reports (without failing) the ones that are damaged.
     pub fn load_all(&self) -> Result<LoadReport> {
+        let mut objects = Vec::new();
+        let mut report = self.load_each(&mut |o| objects.push(o))?;
+        objects.sort_by(|a, b| a.object.meta.object_id.cmp(&b.object.meta.object_id));
+        report.objects = objects;
+        Ok(report)
+    }
+
+    /// Like [`Store::load_all`], but hands each object to `visit` as soon as it is read (in
+    /// directory order) instead of collecting them, so that at start-up only one file's bytes
+    /// (mostly reference images) are in memory at a time. `report.objects` stays empty.
+    pub fn load_each(&self, visit: &mut dyn FnMut(LoadedObject)) -> Result<LoadReport> {
         let mut report = LoadReport::default();
         let entries = fs::read_dir(&self.dir)
             .map_err(|e| Error::Internal(format!("cannot list {}: {e}", self.dir.display())))?;
@@ -187,7 +198,7 @@ impl Store {
                         reason: format!("holds object {:?}, not {stem:?}", object.meta.object_id),
                     })
                 }
-                Ok((object, engine_model_version)) => report.objects.push(LoadedObject {
+                Ok((object, engine_model_version)) => visit(LoadedObject {
                     object,
                     engine_model_version,
                 }),
@@ -197,9 +208,6 @@ impl Store {
         if report.removed_temp_files > 0 {
             sync_dir(&self.dir)?;
         }
-        report
-            .objects
-            .sort_by(|a, b| a.object.meta.object_id.cmp(&b.object.meta.object_id));
         Ok(report)
     }
 }

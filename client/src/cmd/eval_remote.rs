@@ -249,11 +249,11 @@ async fn run_object(
     let mut gt_files: BTreeMap<u32, serde_json::Value> = BTreeMap::new();
     for &(s, im, pose) in &p.references {
         let scene = ds.scene(&p.ref_split, s)?;
-        if !gt_files.contains_key(&s) {
-            gt_files.insert(s, read_scene_gt(&scene)?);
-        }
-        let camera_from_object =
-            bop_pose(&gt_files[&s], im, p.obj_id).unwrap_or_else(|| wire::pose(&pose));
+        let gt = match gt_files.entry(s) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => e.insert(read_scene_gt(&scene)?),
+        };
+        let camera_from_object = bop_pose(gt, im, p.obj_id).unwrap_or_else(|| wire::pose(&pose));
         refs.push(pb::ReferenceFrame {
             frame: Some(frame_of(&scene, im)?),
             camera_from_object: Some(camera_from_object),

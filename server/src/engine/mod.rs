@@ -10,6 +10,7 @@ pub mod crops;
 pub mod initial_pose;
 pub mod model;
 pub mod nets;
+pub mod polish;
 pub mod protocol;
 pub mod query;
 pub mod refine;

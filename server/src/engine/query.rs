@@ -13,6 +13,7 @@ use crate::engine::crops::virtual_from_camera;
 use crate::engine::initial_pose::{keypoint_pose, pose_from_retrieval, query_window, retrieve};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
+use crate::engine::polish::polish_top;
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -66,6 +67,8 @@ pub struct QueryConfig {
     pub keypoint_references: usize,
     /// Segment threshold override (else the adapted state's own).
     pub min_confidence: Option<f32>,
+    /// Refined poses whose score is climbed by [`crate::engine::polish`] (0 turns it off).
+    pub polish_top: usize,
 }
 
 impl Default for QueryConfig {
@@ -75,6 +78,7 @@ impl Default for QueryConfig {
             retrieval_hypotheses: 3,
             keypoint_references: 2,
             min_confidence: None,
+            polish_top: 3,
         }
     }
 }
@@ -96,6 +100,8 @@ pub struct QueryOutcome {
     pub winner: Option<Source>,
     /// Per-stage wall times.
     pub timings: Vec<StageTiming>,
+    /// Every refined hypothesis, best first (the winner is the first): for diagnostics.
+    pub candidates: Vec<Refined>,
 }
 
 struct Clock {
@@ -141,6 +147,7 @@ pub fn query(
         mask: None,
         winner: None,
         timings: clock.timings,
+        candidates: Vec::new(),
     };
     let Some(mask) = id.mask(&seg) else {
         return Ok(not_found(clock));
@@ -253,7 +260,16 @@ pub fn query(
         max_stride: 8,
     };
     let icp = config.ablation != Ablation::NoRfm;
-    let refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
+    let mut refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
+    if icp && config.polish_top > 0 {
+        polish_top(
+            &ctx,
+            &prepared,
+            params.voxel_m,
+            &mut refined,
+            config.polish_top,
+        )?;
+    }
     clock.lap("refine");
     let Some(best) = refined.first() else {
         return Ok(not_found(clock));
@@ -272,5 +288,6 @@ pub fn query(
         mask: Some(mask),
         winner: Some(best.source),
         timings: clock.timings,
+        candidates: refined.clone(),
     })
 }

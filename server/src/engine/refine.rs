@@ -1,7 +1,9 @@
 //! Refinement (RFM): robust point-to-plane ICP from each pose hypothesis against the canonical
 //! cloud, then a render-and-compare score (depth agreement × silhouette IoU) picks the answer.
 
-use crate::engine::score::{depth_tolerance_m, render_depth, score_rendering, PoseScore};
+use crate::engine::score::{
+    depth_tolerance_m, render_depth, score_rendering, Appearance, PoseScore,
+};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::geometry::icp::{icp_point_to_plane, IcpParams, RobustKernel};
@@ -94,11 +96,16 @@ impl ScoringContext<'_> {
             stride,
             self.spacing_m,
         );
+        let appearance = c.colors.as_deref().map(|point_colors| Appearance {
+            point_colors,
+            observed_rgb: &self.frame.rgb,
+        });
         score_rendering(
             &r,
             &self.frame.depth_mm,
             Some(self.mask),
             depth_tolerance_m(self.diameter_m),
+            appearance,
         )
     }
 }
@@ -112,6 +119,33 @@ pub fn icp_refine(
     diameter_m: Real,
     voxel_m: Real,
 ) -> Result<(Iso3, f64)> {
+    let stages = [(0.12 * diameter_m, 15), (2.0 * voxel_m, 15), (voxel_m, 10)];
+    icp_stages(local, canonical, camera_from_object, &stages)
+}
+
+/// ICP at the fine distances only (two voxels, then one): settles a pose that is already
+/// close without letting it slide to another basin.
+pub fn icp_fine(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+    voxel_m: Real,
+) -> Result<(Iso3, f64)> {
+    icp_stages(
+        local,
+        canonical,
+        camera_from_object,
+        &[(2.0 * voxel_m, 8), (voxel_m, 6)],
+    )
+}
+
+/// Runs ICP stages of (correspondence distance, iterations) in order.
+fn icp_stages(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+    stages: &[(Real, usize)],
+) -> Result<(Iso3, f64)> {
     let normals = canonical
         .cloud
         .normals
@@ -119,7 +153,7 @@ pub fn icp_refine(
         .ok_or_else(|| crate::Error::invalid("canonical.normals", "missing"))?;
     let mut object_from_camera = camera_from_object.inverse();
     let mut fitness = 0.0;
-    for (dist, iters) in [(0.12 * diameter_m, 15), (2.0 * voxel_m, 15), (voxel_m, 10)] {
+    for &(dist, iters) in stages {
         let params = IcpParams {
             max_correspondence_m: dist,
             max_iterations: iters,

@@ -11,7 +11,7 @@ use crate::engine::contract::{
 use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
 use crate::engine::nets::Networks;
-use crate::engine::query::{query, QueryConfig};
+use crate::engine::query::{query, QueryConfig, QueryOutcome};
 use crate::engine::register::{register, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
@@ -86,6 +86,31 @@ impl Sa6dEngine {
     pub fn config(&self) -> &EngineConfig {
         &self.config
     }
+
+    /// The query in metres with every refined hypothesis: what `estimate` answers from, kept
+    /// whole for diagnostics and evaluation tools.
+    pub fn query_detailed(
+        &self,
+        model: &ObjectModel,
+        frame: &RgbdFrame,
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<QueryOutcome> {
+        let mut cfg = self.config.query;
+        if options.min_confidence.is_some() {
+            cfg.min_confidence = options.min_confidence;
+        }
+        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        query(
+            model,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &cfg,
+            prior.as_ref(),
+            cancel,
+        )
+    }
 }
 
 impl PoseEngine for Sa6dEngine {
@@ -143,20 +168,7 @@ impl PoseEngine for Sa6dEngine {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
-        let mut cfg = self.config.query;
-        if options.min_confidence.is_some() {
-            cfg.min_confidence = options.min_confidence;
-        }
-        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
-        let out = query(
-            model,
-            frame,
-            self.segmentor.as_ref(),
-            self.nets.as_ref(),
-            &cfg,
-            prior.as_ref(),
-            cancel,
-        )?;
+        let out = self.query_detailed(model, frame, options, cancel)?;
         let (w, h) = (frame.width(), frame.height());
         let mask = out
             .mask

@@ -20,7 +20,13 @@ pub struct RenderedDepth {
     pub stride: u32,
     /// Nearest rendered depth per coarse pixel, metres; 0 where nothing was rendered.
     pub depth_m: Vec<f32>,
+    /// Index of the point that won each coarse pixel ([`NO_POINT`] where nothing was rendered):
+    /// lets the scorer compare the point's colour with the observed one.
+    pub point_index: Vec<u32>,
 }
+
+/// `point_index` value of a pixel nothing was rendered into.
+pub const NO_POINT: u32 = u32::MAX;
 
 /// Splats `points_in_object` seen under `camera_from_object` (metres) into a z-buffer of the
 /// frame's size divided by `stride`. Points whose normal faces away from the camera are skipped
@@ -37,6 +43,7 @@ pub fn render_depth(
     let stride = stride.max(1);
     let (w, h) = (frame_size.0.div_ceil(stride), frame_size.1.div_ceil(stride));
     let mut depth = vec![f32::INFINITY; w as usize * h as usize];
+    let mut index = vec![NO_POINT; w as usize * h as usize];
     let s = stride as f64;
     for (i, p) in points_in_object.iter().enumerate() {
         let pc = camera_from_object * p;
@@ -65,6 +72,7 @@ pub fn render_depth(
                 let k = y as usize * w as usize + x as usize;
                 if pc.z < depth[k] {
                     depth[k] = pc.z;
+                    index[k] = i as u32;
                 }
             }
         }
@@ -74,19 +82,21 @@ pub fn render_depth(
             *d = 0.0;
         }
     }
-    fill_holes(&mut depth, w as usize, h as usize);
+    fill_holes(&mut depth, &mut index, w as usize, h as usize);
     RenderedDepth {
         width: w,
         height: h,
         stride,
         depth_m: depth,
+        point_index: index,
     }
 }
 
 /// Fills empty pixels that are mostly surrounded by rendered ones (gaps between sparse splats)
 /// with the nearest neighbouring depth, without growing the silhouette at its edges.
-fn fill_holes(depth: &mut [f32], w: usize, h: usize) {
+fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, h: usize) {
     let src = depth.to_vec();
+    let src_index = index.to_vec();
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
             if src[y * w + x] > 0.0 {
@@ -94,6 +104,7 @@ fn fill_holes(depth: &mut [f32], w: usize, h: usize) {
             }
             let mut filled = 0;
             let mut nearest = f32::INFINITY;
+            let mut nearest_index = NO_POINT;
             for (dx, dy) in [
                 (-1, -1),
                 (0, -1),
@@ -104,14 +115,19 @@ fn fill_holes(depth: &mut [f32], w: usize, h: usize) {
                 (0, 1),
                 (1, 1),
             ] {
-                let d = src[(y as i64 + dy) as usize * w + (x as i64 + dx) as usize];
+                let k = (y as i64 + dy) as usize * w + (x as i64 + dx) as usize;
+                let d = src[k];
                 if d > 0.0 {
                     filled += 1;
-                    nearest = nearest.min(d);
+                    if d < nearest {
+                        nearest = d;
+                        nearest_index = src_index[k];
+                    }
                 }
             }
             if filled >= 5 {
                 depth[y * w + x] = nearest;
+                index[y * w + x] = nearest_index;
             }
         }
     }
@@ -130,8 +146,62 @@ pub struct PoseScore {
     pub depth_agreement: f32,
     /// IoU of the visible rendered silhouette (consistent or violating) with the target segment.
     pub silhouette_iou: f32,
-    /// Combined score in [0, 1]: `depth_agreement · silhouette_iou`.
+    /// Normalised cross-correlation of the points' colours with the observed colours over the
+    /// consistent pixels, in [-1, 1] (0 without colours or with too few pixels): separates poses
+    /// that geometry alone cannot (a box turned by 180°).
+    pub appearance: f32,
+    /// Combined score in [0, 1], see [`combined_score`].
     pub score: f32,
+}
+
+/// Colours of what is compared: the rendered points' colours and the observed image.
+#[derive(Clone, Copy)]
+pub struct Appearance<'a> {
+    /// One colour per rendered point (same order as the points).
+    pub point_colors: &'a [[u8; 3]],
+    /// The observed frame's colours.
+    pub observed_rgb: &'a image::RgbImage,
+}
+
+/// Consistent pixels needed before the appearance term counts.
+const MIN_APPEARANCE_PIXELS: usize = 24;
+
+/// The combined score: geometry (`depth_agreement · silhouette_iou`) weighted by how well the
+/// colours agree, `(1 + max(ncc, 0)) / 2`, so appearance can only break ties between
+/// geometrically similar poses, never rescue a geometrically wrong one.
+pub fn combined_score(depth_agreement: f32, silhouette_iou: f32, appearance: f32) -> f32 {
+    depth_agreement * silhouette_iou * (0.5 + 0.5 * appearance.max(0.0))
+}
+
+/// Normalised cross-correlation over three channels of paired colour samples.
+fn colour_ncc(pairs: &[([u8; 3], [u8; 3])]) -> f32 {
+    if pairs.len() < MIN_APPEARANCE_PIXELS {
+        return 0.0;
+    }
+    let n = pairs.len() as f64;
+    let mut mean_a = [0f64; 3];
+    let mut mean_b = [0f64; 3];
+    for (a, b) in pairs {
+        for c in 0..3 {
+            mean_a[c] += a[c] as f64 / n;
+            mean_b[c] += b[c] as f64 / n;
+        }
+    }
+    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
+    for (a, b) in pairs {
+        for c in 0..3 {
+            let (x, y) = (a[c] as f64 - mean_a[c], b[c] as f64 - mean_b[c]);
+            ab += x * y;
+            aa += x * x;
+            bb += y * y;
+        }
+    }
+    // A flat patch (no texture, no shading) says nothing either way.
+    let floor = n * 3.0 * 4.0;
+    if aa < floor || bb < floor {
+        return 0.0;
+    }
+    (ab / (aa * bb).sqrt()) as f32
 }
 
 /// Compares a rendering with the observed depth and the target segment (`target_mask`, one flag
@@ -142,11 +212,13 @@ pub fn score_rendering(
     observed: &DepthMm,
     target_mask: Option<&[bool]>,
     tolerance_m: Real,
+    appearance: Option<Appearance<'_>>,
 ) -> PoseScore {
     let s = rendered.stride;
     let (fw, fh) = (observed.width, observed.height);
     let mut out = PoseScore::default();
     let (mut inter, mut union) = (0u32, 0u32);
+    let mut colour_pairs: Vec<([u8; 3], [u8; 3])> = Vec::new();
     for y in 0..rendered.height {
         for x in 0..rendered.width {
             let (u, v) = ((x * s + s / 2).min(fw - 1), (y * s + s / 2).min(fh - 1));
@@ -160,7 +232,17 @@ pub fn score_rendering(
                 if diff.abs() <= tolerance_m {
                     out.consistent += 1;
                     visible = true;
-                } else if diff > 0.0 {
+                    if let Some(a) = &appearance {
+                        let i = rendered.point_index[(y * rendered.width + x) as usize];
+                        if let Some(pc) = a.point_colors.get(i as usize) {
+                            if u < a.observed_rgb.width() && v < a.observed_rgb.height() {
+                                colour_pairs.push((*pc, a.observed_rgb.get_pixel(u, v).0));
+                            }
+                        }
+                    }
+                } else if diff > 0.0 || in_mask {
+                    // Seeing through the object is free space; the target's own segment in
+                    // front of the rendered surface means the pose sits too far back.
                     out.violations += 1;
                     visible = true;
                 } else {
@@ -186,7 +268,8 @@ pub fn score_rendering(
         Some(_) => 0.0,
         None => 1.0,
     };
-    out.score = out.depth_agreement * out.silhouette_iou;
+    out.appearance = colour_ncc(&colour_pairs);
+    out.score = combined_score(out.depth_agreement, out.silhouette_iou, out.appearance);
     out
 }
 
@@ -261,7 +344,7 @@ pub(crate) mod tests {
         let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
         let score = |p: &Iso3| {
             let r = render_depth(&pts, Some(&nrm), p, &intrinsics(), (320, 240), 5, 0.005);
-            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12))
+            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12), None)
         };
         let good = score(&pose);
         assert!(good.score > 0.8, "{good:?}");

@@ -1,0 +1,214 @@
+//! Developer tool: where does each query go wrong? For every target of the chosen objects it
+//! prints the chosen segment's IoU with the ground-truth visible mask, the ground-truth pose's own
+//! render-and-compare score, and every refined hypothesis (source, ADD(-S)/d error, score), so a
+//! wrong answer can be blamed on identification, on hypothesis generation or on the scorer.
+//!
+//! `cargo run --release -p sa6d-client --example diagnose -- DATASET [OBJ,..] [REFS] [QUERIES]`
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use sa6d::dataset::Dataset;
+use sa6d::engine::contract::{CancelFlag, EstimateOptions, PoseEngine, ReferenceFrame};
+use sa6d::engine::refine::ScoringContext;
+use sa6d::engine::rpm::canonical_index;
+use sa6d::engine::sa6d::{pose_m_to_mm, pose_mm_to_m};
+use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
+use sa6d::eval::metrics::{add_mm, adds_mm};
+use sa6d::infer::{InferConfig, Inference};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let root = PathBuf::from(
+        args.first()
+            .context("usage: diagnose DATASET [OBJS] [REFS] [Q]")?,
+    );
+    let ds = Dataset::open(&root)?;
+    let objs: Vec<u32> = match args.get(1) {
+        Some(s) if s != "all" => s.split(',').map(|x| x.parse()).collect::<Result<_, _>>()?,
+        _ => ds.models().keys().copied().collect(),
+    };
+    let refs: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(20);
+    let max_q: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(10);
+    let nets = Inference::start(&InferConfig::default())?;
+    let mut config = EngineConfig::default();
+    if let Ok(v) = std::env::var("POLISH_TOP") {
+        config.query.polish_top = v.parse()?;
+    }
+    let engine = Sa6dEngine::new(Arc::new(nets), config);
+    let cancel = CancelFlag::new();
+    let (mut n, mut ok, mut seg_ok, mut cand_ok, mut gt_better) = (0, 0, 0, 0, 0);
+    for obj in objs {
+        let info = ds.model_info(obj)?.clone();
+        let d_mm = info.diameter_mm;
+        let mesh = ds.load_model(obj)?;
+        let pts: Vec<_> = mesh.vertices_mm.iter().step_by(7).copied().collect();
+        let err = |gt: &sa6d::math::Iso3, est: &sa6d::math::Iso3| {
+            if info.is_symmetric() {
+                adds_mm(&pts, gt, est) / d_mm
+            } else {
+                add_mm(&pts, gt, est) / d_mm
+            }
+        };
+        let views = |split: &str| -> anyhow::Result<Vec<(u32, u32, usize, sa6d::math::Iso3)>> {
+            let mut out = Vec::new();
+            for s in ds.scene_ids(split)? {
+                let sc = ds.scene(split, s)?;
+                for im in sc.image_ids() {
+                    if let Some((k, g)) = sc
+                        .gt_of(im)
+                        .iter()
+                        .enumerate()
+                        .find(|(_, g)| g.obj_id == obj)
+                    {
+                        let vis = g.info.and_then(|i| i.visib_fract).unwrap_or(1.0);
+                        if split == "ref" || vis >= 0.1 {
+                            out.push((s, im, k, g.camera_from_object));
+                        }
+                    }
+                }
+            }
+            Ok(out)
+        };
+        let cands = views("ref")?;
+        let poses: Vec<_> = cands.iter().map(|c| c.3).collect();
+        let picked =
+            sa6d::engine::select::select_references(&poses, refs, RefSelect::Random, obj as u64)?;
+        let mut frames = Vec::new();
+        for &i in &picked {
+            let (s, im, _, p) = cands[i];
+            frames.push(ReferenceFrame::new(ds.scene("ref", s)?.load_frame(im)?, p)?);
+        }
+        let (model, report) = engine.register(&frames, &Default::default(), &cancel)?;
+        println!(
+            "== obj {obj}: d {:.0} mm (true {d_mm:.0}), {} canonical points, symmetric {}",
+            report.diameter_mm,
+            report.canonical_points,
+            info.is_symmetric()
+        );
+        let canonical = canonical_index(&model.canonical)?;
+        let tests = views("test")?;
+        let step = (tests.len() as f64 / max_q as f64).max(1.0);
+        for q in 0..tests.len().min(max_q) {
+            let (s, im, k, gt_mm) = tests[(q as f64 * step) as usize];
+            let sc = ds.scene("test", s)?;
+            let frame = sc.load_frame(im)?;
+            let gt_mask: Vec<bool> = sc
+                .load_mask_visib(im, k)?
+                .context("mask_visib")?
+                .pixels()
+                .map(|p| p.0[0] > 0)
+                .collect();
+            let opts = EstimateOptions {
+                min_confidence: Some(f32::MIN),
+                ..Default::default()
+            };
+            let out = engine.query_detailed(&model, &frame, &opts, &cancel)?;
+            n += 1;
+            let Some(mask) = out.mask.as_ref() else {
+                println!("  s{s} im{im}: no segment");
+                continue;
+            };
+            let inter = mask
+                .iter()
+                .zip(&gt_mask)
+                .filter(|(a, b)| **a && **b)
+                .count();
+            let uni = mask
+                .iter()
+                .zip(&gt_mask)
+                .filter(|(a, b)| **a || **b)
+                .count();
+            let iou = inter as f64 / uni.max(1) as f64;
+            let ctx = ScoringContext {
+                frame: &frame,
+                mask,
+                canonical: &canonical,
+                diameter_m: model.diameter_m,
+                spacing_m: model.canonical.voxel_m,
+                max_stride: 8,
+            };
+            let t0 = std::time::Instant::now();
+            let gt_score = ctx.score(&pose_mm_to_m(&gt_mm));
+            let score_us = t0.elapsed().as_secs_f64() * 1e6;
+            let stages: Vec<String> = out
+                .timings
+                .iter()
+                .map(|t| format!("{}={:.0}", t.stage, t.ms))
+                .collect();
+            {
+                let params = sa6d::engine::rpm::registration_params(model.diameter_m, 0);
+                let local = sa6d::engine::rpm::local_cloud(&frame, &gt_mask, model.diameter_m)?;
+                let prep = sa6d::engine::rpm::prepare_local(&local, &params, false)?;
+                let (p, _) = sa6d::engine::refine::icp_refine(
+                    &prep,
+                    &canonical,
+                    &pose_mm_to_m(&gt_mm),
+                    model.diameter_m,
+                    params.voxel_m,
+                )?;
+                let p = pose_m_to_mm(&p);
+                let dt = p.translation.vector - gt_mm.translation.vector;
+                println!(
+                    "    icp from gt (gt mask): rot {:.1} dt [{:.1} {:.1} {:.1}] err {:.3}",
+                    p.rotation.angle_to(&gt_mm.rotation).to_degrees(),
+                    dt.x,
+                    dt.y,
+                    dt.z,
+                    err(&gt_mm, &p)
+                );
+            }
+            if let Some(w) = out.candidates.first() {
+                let est = pose_m_to_mm(&w.camera_from_object);
+                let dt = est.translation.vector - gt_mm.translation.vector;
+                let gt_r = gt_mm.rotation;
+                println!(
+                    "    winner: rot {:.1} deg, dt_mm [{:.1} {:.1} {:.1}]; score {score_us:.0} us; stages {}",
+                    est.rotation.angle_to(&gt_r).to_degrees(),
+                    dt.x, dt.y, dt.z,
+                    stages.join(" ")
+                );
+            }
+            let errs: Vec<f64> = out
+                .candidates
+                .iter()
+                .map(|c| err(&gt_mm, &pose_m_to_mm(&c.camera_from_object)))
+                .collect();
+            let win_ok = errs.first().is_some_and(|e| *e < 0.1);
+            let any_ok = errs.iter().any(|e| *e < 0.1);
+            ok += win_ok as usize;
+            seg_ok += (iou >= 0.5) as usize;
+            cand_ok += any_ok as usize;
+            let best_score = out.candidates.first().map_or(0.0, |c| c.score.score);
+            gt_better += (gt_score.score > best_score) as usize;
+            let list: Vec<String> = out
+                .candidates
+                .iter()
+                .zip(&errs)
+                .map(|(c, e)| {
+                    format!(
+                        "{}:{e:.2}/{:.2}/{:.2}",
+                        c.source.name(),
+                        c.score.score,
+                        c.score.appearance
+                    )
+                })
+                .collect();
+            println!(
+                "  s{s} im{im} {} iou {iou:.2} conf {:.2} gt_score {:.2} (da {:.2} sil {:.2} app {:.2}) | {}",
+                if win_ok { "OK " } else { "BAD" },
+                out.segment_confidence,
+                gt_score.score,
+                gt_score.depth_agreement,
+                gt_score.silhouette_iou,
+                gt_score.appearance,
+                list.join(" ")
+            );
+        }
+    }
+    println!(
+        "queries {n}: correct {ok}, segment iou>=0.5 {seg_ok}, some candidate correct {cand_ok}, gt scores above winner {gt_better}"
+    );
+    Ok(())
+}

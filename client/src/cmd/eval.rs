@@ -116,14 +116,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("wrote {} ground-truth rows to {}", gt.len(), path.display());
     }
     let pred_path = args.predictions.as_ref().or(args.export_gt.as_ref());
-    let (estimates, title) = match pred_path {
-        Some(p) => (read_results(p)?, p.display().to_string()),
-        None => (
-            crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?,
-            "in-process pipeline".to_string(),
-        ),
+    let (estimates, title, queried) = match pred_path {
+        Some(p) => (read_results(p)?, p.display().to_string(), None),
+        None => {
+            let (est, queried) =
+                crate::cmd::eval_pipeline::run(&ds, &args.split, args.min_visib, &args.pipeline)?;
+            (est, "in-process pipeline".to_string(), Some(queried))
+        }
     };
-    let results = evaluate(&ds, &estimates, &opts)?;
+    let mut results = evaluate(&ds, &estimates, &opts)?;
+    if let Some(queried) = queried {
+        // A capped run (--max-queries) is scored on the targets it queried, not on all of them.
+        let queried: std::collections::HashSet<(u32, u32, u32)> = queried.into_iter().collect();
+        results.retain(|r| queried.contains(&(r.scene_id, r.im_id, r.obj_id)));
+    }
     if let Some(dir) = &args.overlays {
         let init = match &args.predictions_init {
             Some(p) => read_results(p)?,

@@ -54,13 +54,13 @@ pub struct PipelineArgs {
 }
 
 /// Runs the protocol, prints registration, size and latency figures, writes the CSV, and returns
-/// the estimates for the accuracy report.
+/// the estimates for the accuracy report with the (scene, image, object) targets queried.
 pub fn run(
     ds: &Dataset,
     split: &str,
     min_visib: f64,
     args: &PipelineArgs,
-) -> anyhow::Result<Vec<PoseEstimate>> {
+) -> anyhow::Result<(Vec<PoseEstimate>, Vec<(u32, u32, u32)>)> {
     let ablation: Ablation = args.ablation.parse()?;
     let ref_select: RefSelect = args.ref_select.parse()?;
     let nets = Inference::start(&args.infer).context("starting the inference thread")?;
@@ -102,7 +102,7 @@ pub fn run(
     print_figures(&run);
     write_results(&args.results_csv, &run.estimates)?;
     println!("results: {}\n", args.results_csv.display());
-    Ok(run.estimates)
+    Ok((run.estimates, run.queried))
 }
 
 /// Registration, memory and latency figures of a run (stage by stage).

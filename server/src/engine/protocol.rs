@@ -83,6 +83,9 @@ pub struct ProtocolRun {
     pub objects: Vec<ObjectRun>,
     /// Query wall times, ms.
     pub latencies_ms: Vec<f64>,
+    /// Every (scene, image, object) that was queried, answered or not: the targets a capped run
+    /// (`max_queries_per_object`) is scored on.
+    pub queried: Vec<(u32, u32, u32)>,
     /// Per-stage times over all queries, ms.
     pub stage_ms: BTreeMap<&'static str, Vec<f64>>,
 }
@@ -219,6 +222,7 @@ pub fn run_protocol(
             let est = engine.estimate(&model, &frame, &options, &cancel)?;
             let ms = t.elapsed().as_secs_f64() * 1e3;
             run.latencies_ms.push(ms);
+            run.queried.push((s, im, obj_id));
             for st in &est.stage_timings {
                 run.stage_ms.entry(st.stage).or_default().push(st.ms);
             }

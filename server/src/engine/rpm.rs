@@ -213,7 +213,8 @@ mod tests {
             let refined = refine_all(&hyps, &prepared, &ctx, true, params.voxel_m).unwrap();
             let (r2, t2) = pose_error(&refined[0].camera_from_object, truth);
             assert!(r2 < 3.0 && t2 < 0.005, "case {i}: refine {r2}° {t2} m");
-            assert!(refined[0].score.score > 0.7, "{:?}", refined[0].score);
+            let geometry = refined[0].score.depth_agreement * refined[0].score.silhouette_iou;
+            assert!(geometry > 0.7, "{:?}", refined[0].score);
             eprintln!("case {i}: rpm {rot_deg:.1}° {t_m:.4} m (fitness {:.2}, {} local, {} canonical), refined {r2:.2}° {t2:.4} m", prop.fitness, prepared.cloud.len(), index.cloud.len());
             if rot_deg < 5.0 && t_m < 0.01 {
                 good += 1;

@@ -150,7 +150,7 @@ pub struct PoseScore {
     /// consistent pixels, in [-1, 1] (0 without colours or with too few pixels): separates poses
     /// that geometry alone cannot (a box turned by 180°).
     pub appearance: f32,
-    /// Combined score in [0, 1], see [`combined_score`].
+    /// Combined score in [0, 1], see [`combined_score`] (geometry alone without colours).
     pub score: f32,
 }
 
@@ -268,8 +268,12 @@ pub fn score_rendering(
         Some(_) => 0.0,
         None => 1.0,
     };
-    out.appearance = colour_ncc(&colour_pairs);
-    out.score = combined_score(out.depth_agreement, out.silhouette_iou, out.appearance);
+    out.score = if appearance.is_some() {
+        out.appearance = colour_ncc(&colour_pairs);
+        combined_score(out.depth_agreement, out.silhouette_iou, out.appearance)
+    } else {
+        out.depth_agreement * out.silhouette_iou
+    };
     out
 }
 
@@ -355,10 +359,76 @@ pub(crate) mod tests {
             let s = score(&bad);
             assert!(s.score < good.score - 0.2, "{s:?} vs {good:?}");
         }
-        // Farther than the observed surface is hidden (occluded), not a violation.
+        // Farther than the observed surface: hidden (occluded) where something else is in
+        // front, but a violation where the target's own segment is in front.
         let farther = Iso3::new(Vec3::new(0.01, 0.0, 0.8), Vec3::new(0.3, 0.2, 0.1));
         let s = score(&farther);
-        assert!(s.occluded > s.consistent, "{s:?}");
+        assert!(s.violations > s.consistent, "{s:?}");
+        let r = render_depth(
+            &pts,
+            Some(&nrm),
+            &farther,
+            &intrinsics(),
+            (320, 240),
+            5,
+            0.005,
+        );
+        let unmasked = score_rendering(&r, &observed, None, depth_tolerance_m(0.12), None);
+        assert!(unmasked.occluded > unmasked.consistent, "{unmasked:?}");
+    }
+
+    /// A box whose +x half is red and −x half blue, seen under its true pose and turned by 180°
+    /// about its z axis (same silhouette and depth): only the colour term tells them apart.
+    #[test]
+    fn colour_agreement_separates_a_half_turn_that_geometry_cannot() {
+        let half = Vec3::new(0.05, 0.03, 0.02);
+        let pose = Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(0.2, -0.3, 0.0));
+        let (pts, nrm) = box_surface(half, 0.002);
+        let colour = |p: &Point3| {
+            if p.x > 0.0 {
+                [220u8, 30, 30]
+            } else {
+                [30u8, 40, 210]
+            }
+        };
+        let colors: Vec<[u8; 3]> = pts.iter().map(colour).collect();
+        let k = intrinsics();
+        let truth = render_depth(&pts, Some(&nrm), &pose, &k, (320, 240), 1, 0.003);
+        let mut rgb = image::RgbImage::from_pixel(320, 240, image::Rgb([90, 90, 90]));
+        let mut depth = vec![1000.0f32; 320 * 240];
+        for (i, &idx) in truth.point_index.iter().enumerate() {
+            if idx != NO_POINT {
+                depth[i] = truth.depth_m[i] * 1e3;
+                rgb.put_pixel(
+                    i as u32 % 320,
+                    i as u32 / 320,
+                    image::Rgb(colors[idx as usize]),
+                );
+            }
+        }
+        let observed = DepthMm {
+            width: 320,
+            height: 240,
+            data: depth,
+        };
+        let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
+        let flipped = pose * Iso3::rotation(Vec3::new(0.0, 0.0, std::f32::consts::PI));
+        let score = |p: &Iso3, with_colour: bool| {
+            let r = render_depth(&pts, Some(&nrm), p, &k, (320, 240), 2, 0.004);
+            let a = with_colour.then_some(Appearance {
+                point_colors: &colors,
+                observed_rgb: &rgb,
+            });
+            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12), a)
+        };
+        let (good, bad) = (score(&pose, false), score(&flipped, false));
+        assert!((good.score - bad.score).abs() < 0.05, "{good:?} vs {bad:?}");
+        let (good, bad) = (score(&pose, true), score(&flipped, true));
+        assert!(
+            good.appearance > 0.8 && bad.appearance < 0.0,
+            "{good:?} vs {bad:?}"
+        );
+        assert!(good.score > bad.score + 0.3, "{good:?} vs {bad:?}");
     }
 
     #[test]

@@ -179,7 +179,8 @@ pub fn query(
             .fold(Point3::origin().coords, |a, p| a + p.coords);
         Point3::from(s / n)
     };
-    let mut center = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
+    let pushed_back = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
+    let mut center = pushed_back;
     if use_rpm {
         if let Ok(p) = propose(&prepared, &canonical, &params) {
             center = Point3::from(p.camera_from_object.translation.vector);
@@ -193,9 +194,15 @@ pub fn query(
             }));
         }
         // A T_init far from the segment is a failed registration: fall back to the centroid.
-        if (center - centroid).norm() > d {
-            center = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
+        if (center - centroid).norm() > 0.5 * d {
+            center = pushed_back;
         }
+    }
+    // The appearance routes below run from both centre estimates when they disagree, so a
+    // wrong T_init cannot drag every hypothesis with it.
+    let mut centres = vec![center];
+    if (center - pushed_back).norm() > 0.1 * d {
+        centres.push(pushed_back);
     }
     clock.lap("rpm");
     cancel.check("initial pose")?;
@@ -227,11 +234,13 @@ pub fn query(
             .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
         let top = config.retrieval_hypotheses.max(config.keypoint_references);
         let hits = retrieve(model, embedding, top);
-        for h in hits.iter().take(config.retrieval_hypotheses) {
-            hypotheses.push(Hypothesis {
-                camera_from_object: pose_from_retrieval(model, h, &center)?,
-                source: Source::Retrieval,
-            });
+        for c in &centres {
+            for h in hits.iter().take(config.retrieval_hypotheses) {
+                hypotheses.push(Hypothesis {
+                    camera_from_object: pose_from_retrieval(model, h, c)?,
+                    source: Source::Retrieval,
+                });
+            }
         }
         for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
             if let Some(kp) = keypoint_pose(model, nets, frame, &mask, h, &center, k as u64)? {

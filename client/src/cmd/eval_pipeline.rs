@@ -10,6 +10,9 @@ use sa6d::engine::protocol::{quantile, run_protocol, ProtocolConfig, ProtocolRun
 use sa6d::engine::{Ablation, EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::infer::{InferConfig, Inference};
 
+/// One queried target: (scene, image, object).
+pub type Target = (u32, u32, u32);
+
 /// Options of the in-process pipeline mode (used when no `--predictions` is given).
 #[derive(clap::Args, Debug, Clone)]
 pub struct PipelineArgs {
@@ -60,7 +63,7 @@ pub fn run(
     split: &str,
     min_visib: f64,
     args: &PipelineArgs,
-) -> anyhow::Result<(Vec<PoseEstimate>, Vec<(u32, u32, u32)>)> {
+) -> anyhow::Result<(Vec<PoseEstimate>, Vec<Target>)> {
     let ablation: Ablation = args.ablation.parse()?;
     let ref_select: RefSelect = args.ref_select.parse()?;
     let nets = Inference::start(&args.infer).context("starting the inference thread")?;

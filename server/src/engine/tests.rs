@@ -88,6 +88,10 @@ fn registers_round_trips_and_estimates() {
     // JSON re-reads floats to the nearest value; the second trip must be exact and stable.
     assert_eq!(serde_json::to_string(&back).unwrap(), json);
     back.validate().unwrap();
+    // The store persists models with postcard (not self-describing): it must decode too.
+    let bytes = postcard::to_stdvec(&model).unwrap();
+    let back: ObjectModel = postcard::from_bytes(&bytes).expect("postcard round trip");
+    assert_eq!(postcard::to_stdvec(&back).unwrap(), bytes);
 
     let truth = pose(0.5, 0.2, 0.4);
     let (frame, _) = scene(&truth);

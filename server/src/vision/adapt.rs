@@ -119,7 +119,8 @@ impl Default for AdaptConfig {
 
 /// How segment representations are computed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+// Externally tagged (serde's default): the store's postcard encoding cannot read internal tags.
+#[serde(rename_all = "snake_case")]
 pub enum Representation {
     /// No adaptation: standardised frozen features, averaged (the "without adaptation" baseline).
     Frozen {

@@ -266,8 +266,6 @@ async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails: the real engine's model does not decode from the store after a restart \
-            (postcard cannot read vision::adapt::Representation, an internally tagged enum)"]
 async fn real_engine_model_survives_a_restart() {
     let Some(nets) = inference() else { return };
     let data = generated();

@@ -19,7 +19,7 @@ use sa6d::engine::RefSelect;
 use sa6d::math::Iso3;
 use sa6d_client::{pb, wire, Client, ConnectOptions};
 
-use crate::cmd::eval_pipeline::{print_figures, PipelineArgs};
+use crate::cmd::eval_pipeline::{print_figures, PipelineArgs, Target};
 
 /// The server-mode options of `sa6d eval` (with `--server`, the pipeline runs remotely).
 #[derive(clap::Args, Debug, Clone)]
@@ -299,6 +299,7 @@ async fn run_object(
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let est = resp.estimates.first().context("server sent no estimate")?;
         run.latencies_ms.push(ms);
+        run.queried.push((s, im, p.obj_id));
         for st in &est.stage_timings {
             run.stage_ms
                 .entry(stage_key(&st.stage))
@@ -328,14 +329,14 @@ async fn run_object(
 }
 
 /// Runs the protocol through `remote.server`, prints the same figures as the in-process mode,
-/// writes the CSV, and returns the estimates for the accuracy report.
+/// writes the CSV, and returns the estimates for the accuracy report with the targets queried.
 pub fn run(
     ds: &Dataset,
     split: &str,
     min_visib: f64,
     pipeline: &PipelineArgs,
     remote: &RemoteArgs,
-) -> anyhow::Result<Vec<PoseEstimate>> {
+) -> anyhow::Result<(Vec<PoseEstimate>, Vec<Target>)> {
     let url = remote.server.clone().context("--server is required")?;
     if pipeline.ablation != "full" || pipeline.rolls != 12 {
         bail!(
@@ -377,7 +378,7 @@ pub fn run(
     print_figures(&run);
     write_results(&pipeline.results_csv, &run.estimates)?;
     println!("results: {}\n", pipeline.results_csv.display());
-    Ok(run.estimates)
+    Ok((run.estimates, run.queried))
 }
 
 #[cfg(test)]

@@ -121,14 +121,14 @@ fn main() -> anyhow::Result<()> {
                 .filter(|(a, b)| **a || **b)
                 .count();
             let iou = inter as f64 / uni.max(1) as f64;
-            let ctx = ScoringContext {
-                frame: &frame,
+            let ctx = ScoringContext::new(
+                &frame,
                 mask,
-                canonical: &canonical,
-                diameter_m: model.diameter_m,
-                spacing_m: model.canonical.voxel_m,
-                max_stride: 8,
-            };
+                &canonical,
+                model.diameter_m,
+                model.canonical.voxel_m,
+                8,
+            );
             let t0 = std::time::Instant::now();
             let gt_score = ctx.score(&pose_mm_to_m(&gt_mm));
             let score_us = t0.elapsed().as_secs_f64() * 1e6;

@@ -260,14 +260,7 @@ pub fn query(
     clock.lap("initial_pose");
     cancel.check("refinement")?;
 
-    let ctx = ScoringContext {
-        frame,
-        mask: &mask,
-        canonical: &canonical,
-        diameter_m: d,
-        spacing_m: model.canonical.voxel_m,
-        max_stride: 8,
-    };
+    let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
     let icp = config.ablation != Ablation::NoRfm;
     let mut refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
     if icp && config.polish_top > 0 {

@@ -2,7 +2,7 @@
 //! cloud, then a render-and-compare score (depth agreement × silhouette IoU) picks the answer.
 
 use crate::engine::score::{
-    depth_tolerance_m, render_depth, score_rendering, Appearance, PoseScore,
+    depth_tolerance_m, render_depth, score_rendering, Appearance, PoseScore, TargetMask,
 };
 use crate::error::Result;
 use crate::frame::RgbdFrame;
@@ -67,8 +67,8 @@ pub struct Refined {
 pub struct ScoringContext<'a> {
     /// The query frame (depth in mm).
     pub frame: &'a RgbdFrame,
-    /// Target segment, one flag per pixel.
-    pub mask: &'a [bool],
+    /// Target segment with its box.
+    pub target: TargetMask<'a>,
     /// Canonical cloud (object frame) with normals, kd-tree.
     pub canonical: &'a PreparedCloud,
     /// d̂, metres.
@@ -80,7 +80,26 @@ pub struct ScoringContext<'a> {
     pub max_stride: u32,
 }
 
-impl ScoringContext<'_> {
+impl<'a> ScoringContext<'a> {
+    /// A context for one query: finds the segment's box once; `max_stride` as on the field.
+    pub fn new(
+        frame: &'a RgbdFrame,
+        mask: &'a [bool],
+        canonical: &'a PreparedCloud,
+        diameter_m: Real,
+        spacing_m: Real,
+        max_stride: u32,
+    ) -> Self {
+        Self {
+            frame,
+            target: TargetMask::new(mask, frame.width()),
+            canonical,
+            diameter_m,
+            spacing_m,
+            max_stride,
+        }
+    }
+
     /// Scores one pose.
     pub fn score(&self, camera_from_object: &Iso3) -> PoseScore {
         let c = &self.canonical.cloud;
@@ -103,7 +122,7 @@ impl ScoringContext<'_> {
         score_rendering(
             &r,
             &self.frame.depth_mm,
-            Some(self.mask),
+            Some(&self.target),
             depth_tolerance_m(self.diameter_m),
             appearance,
         )

@@ -198,14 +198,7 @@ mod tests {
             // Refinement from a perturbed truth must come back and score high.
             let perturbed =
                 truth * Iso3::new(Vec3::new(0.01, 0.005, -0.01), Vec3::new(0.1, -0.08, 0.05));
-            let ctx = ScoringContext {
-                frame: &frame,
-                mask: &mask,
-                canonical: &index,
-                diameter_m: diameter,
-                spacing_m: params.voxel_m,
-                max_stride: 4,
-            };
+            let ctx = ScoringContext::new(&frame, &mask, &index, diameter, params.voxel_m, 4);
             let hyps = [Hypothesis {
                 camera_from_object: perturbed,
                 source: Source::Naive,

@@ -23,6 +23,9 @@ pub struct RenderedDepth {
     /// Index of the point that won each coarse pixel ([`NO_POINT`] where nothing was rendered):
     /// lets the scorer compare the point's colour with the observed one.
     pub point_index: Vec<u32>,
+    /// Coarse pixels written, `[x0, y0, x1, y1)` (empty when `x0 >= x1`): everything outside is
+    /// empty, so fill and scoring only visit this box.
+    pub bounds: [u32; 4],
 }
 
 /// `point_index` value of a pixel nothing was rendered into.
@@ -44,6 +47,7 @@ pub fn render_depth(
     let (w, h) = (frame_size.0.div_ceil(stride), frame_size.1.div_ceil(stride));
     let mut depth = vec![f32::INFINITY; w as usize * h as usize];
     let mut index = vec![NO_POINT; w as usize * h as usize];
+    let mut bounds = [w, h, 0u32, 0u32];
     let s = stride as f64;
     for (i, p) in points_in_object.iter().enumerate() {
         let pc = camera_from_object * p;
@@ -73,6 +77,10 @@ pub fn render_depth(
                 if pc.z < depth[k] {
                     depth[k] = pc.z;
                     index[k] = i as u32;
+                    bounds[0] = bounds[0].min(x as u32);
+                    bounds[1] = bounds[1].min(y as u32);
+                    bounds[2] = bounds[2].max(x as u32 + 1);
+                    bounds[3] = bounds[3].max(y as u32 + 1);
                 }
             }
         }
@@ -82,24 +90,35 @@ pub fn render_depth(
             *d = 0.0;
         }
     }
-    fill_holes(&mut depth, &mut index, w as usize, h as usize);
+    fill_holes(&mut depth, &mut index, w as usize, bounds);
     RenderedDepth {
         width: w,
         height: h,
         stride,
         depth_m: depth,
         point_index: index,
+        bounds,
     }
 }
 
 /// Fills empty pixels that are mostly surrounded by rendered ones (gaps between sparse splats)
-/// with the nearest neighbouring depth, without growing the silhouette at its edges.
-fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, h: usize) {
-    let src = depth.to_vec();
-    let src_index = index.to_vec();
-    for y in 1..h.saturating_sub(1) {
-        for x in 1..w.saturating_sub(1) {
-            if src[y * w + x] > 0.0 {
+/// with the nearest neighbouring depth, without growing the silhouette at its edges. Only the
+/// written box `bounds` is visited: a pixel outside it has at most three written neighbours.
+fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, bounds: [u32; 4]) {
+    let [x0, y0, x1, y1] = bounds.map(|b| b as usize);
+    if x0 >= x1 || y0 >= y1 {
+        return;
+    }
+    let (bw, bh) = (x1 - x0, y1 - y0);
+    let src: Vec<f32> = (y0..y1)
+        .flat_map(|y| depth[y * w + x0..y * w + x1].iter().copied())
+        .collect();
+    let src_index: Vec<u32> = (y0..y1)
+        .flat_map(|y| index[y * w + x0..y * w + x1].iter().copied())
+        .collect();
+    for by in 1..bh.saturating_sub(1) {
+        for bx in 1..bw.saturating_sub(1) {
+            if src[by * bw + bx] > 0.0 {
                 continue;
             }
             let mut filled = 0;
@@ -115,7 +134,7 @@ fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, h: usize) {
                 (0, 1),
                 (1, 1),
             ] {
-                let k = (y as i64 + dy) as usize * w + (x as i64 + dx) as usize;
+                let k = (by as i64 + dy) as usize * bw + (bx as i64 + dx) as usize;
                 let d = src[k];
                 if d > 0.0 {
                     filled += 1;
@@ -126,10 +145,37 @@ fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, h: usize) {
                 }
             }
             if filled >= 5 {
-                depth[y * w + x] = nearest;
-                index[y * w + x] = nearest_index;
+                let k = (y0 + by) * w + x0 + bx;
+                depth[k] = nearest;
+                index[k] = nearest_index;
             }
         }
+    }
+}
+
+/// A target segment with its bounding box, computed once per query so that scoring only visits
+/// the pixels a pose can touch.
+#[derive(Clone, Copy)]
+pub struct TargetMask<'a> {
+    /// One flag per frame pixel.
+    pub mask: &'a [bool],
+    /// Full-resolution box of the set pixels, `[x0, y0, x1, y1)`.
+    pub bounds_px: [u32; 4],
+}
+
+impl<'a> TargetMask<'a> {
+    /// Wraps `mask` (row-major, `width` pixels per row) and finds its box.
+    pub fn new(mask: &'a [bool], width: u32) -> Self {
+        let mut b = [u32::MAX, u32::MAX, 0, 0];
+        let w = width.max(1) as usize;
+        for (i, _) in mask.iter().enumerate().filter(|(_, &m)| m) {
+            let (x, y) = ((i % w) as u32, (i / w) as u32);
+            b = [b[0].min(x), b[1].min(y), b[2].max(x + 1), b[3].max(y + 1)];
+        }
+        if b[0] == u32::MAX {
+            b = [0, 0, 0, 0];
+        }
+        Self { mask, bounds_px: b }
     }
 }
 
@@ -210,17 +256,40 @@ fn colour_ncc(pairs: &[([u8; 3], [u8; 3])]) -> f32 {
 pub fn score_rendering(
     rendered: &RenderedDepth,
     observed: &DepthMm,
-    target_mask: Option<&[bool]>,
+    target: Option<&TargetMask<'_>>,
     tolerance_m: Real,
     appearance: Option<Appearance<'_>>,
 ) -> PoseScore {
     let s = rendered.stride;
     let (fw, fh) = (observed.width, observed.height);
+    let target_mask = target.map(|t| t.mask);
     let mut out = PoseScore::default();
     let (mut inter, mut union) = (0u32, 0u32);
     let mut colour_pairs: Vec<([u8; 3], [u8; 3])> = Vec::new();
-    for y in 0..rendered.height {
-        for x in 0..rendered.width {
+    // Only the union of the rendered box and the segment's box (in coarse pixels) can count.
+    let mut region = rendered.bounds;
+    if let Some(t) = target {
+        let [mx0, my0, mx1, my1] = t.bounds_px;
+        if mx0 < mx1 && my0 < my1 {
+            let coarse = [mx0 / s, my0 / s, mx1.div_ceil(s), my1.div_ceil(s)];
+            region = if region[0] < region[2] && region[1] < region[3] {
+                [
+                    region[0].min(coarse[0]),
+                    region[1].min(coarse[1]),
+                    region[2].max(coarse[2]),
+                    region[3].max(coarse[3]),
+                ]
+            } else {
+                coarse
+            };
+        }
+    }
+    let (x_end, y_end) = (
+        region[2].min(rendered.width),
+        region[3].min(rendered.height),
+    );
+    for y in region[1]..y_end {
+        for x in region[0]..x_end {
             let (u, v) = ((x * s + s / 2).min(fw - 1), (y * s + s / 2).min(fh - 1));
             let idx = (v * fw + u) as usize;
             let in_mask = target_mask.is_some_and(|m| m[idx]);
@@ -348,7 +417,13 @@ pub(crate) mod tests {
         let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
         let score = |p: &Iso3| {
             let r = render_depth(&pts, Some(&nrm), p, &intrinsics(), (320, 240), 5, 0.005);
-            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12), None)
+            score_rendering(
+                &r,
+                &observed,
+                Some(&TargetMask::new(&mask, 320)),
+                depth_tolerance_m(0.12),
+                None,
+            )
         };
         let good = score(&pose);
         assert!(good.score > 0.8, "{good:?}");
@@ -419,7 +494,13 @@ pub(crate) mod tests {
                 point_colors: &colors,
                 observed_rgb: &rgb,
             });
-            score_rendering(&r, &observed, Some(&mask), depth_tolerance_m(0.12), a)
+            score_rendering(
+                &r,
+                &observed,
+                Some(&TargetMask::new(&mask, 320)),
+                depth_tolerance_m(0.12),
+                a,
+            )
         };
         let (good, bad) = (score(&pose, false), score(&flipped, false));
         assert!((good.score - bad.score).abs() < 0.05, "{good:?} vs {bad:?}");

@@ -101,6 +101,7 @@ pub fn frozen_state() -> crate::vision::AdaptedState {
         features: grid,
         segments,
         positive: Some(0),
+        centre_gap_mm: None,
     };
     crate::vision::adapt::frozen(&[r.clone(), r]).unwrap()
 }

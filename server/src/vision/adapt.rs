@@ -37,6 +37,10 @@ pub struct Reference {
     pub segments: Vec<SegmentCells>,
     /// Index into `segments` of the positive; `None` when the centre fell on no segment.
     pub positive: Option<usize>,
+    /// Depth of the object centre minus the positive's mean depth, mm (how far the visible
+    /// surface lies in front of the centre); an occluder hit by the projected centre lies much
+    /// further in front than the object's own surface does in the other references.
+    pub centre_gap_mm: Option<f32>,
 }
 
 impl Reference {
@@ -62,10 +66,15 @@ impl Reference {
             .project(&Point3::from(t))
             .and_then(|(u, v)| seg.segment_near(u, v, radius_px))
             .map(|id| id as usize - 1);
+        let centre_gap_mm = positive
+            .map(|p| seg.segments[p].mean_depth_mm)
+            .filter(|&z| z > 0.0)
+            .map(|z| t.z as f32 - z);
         Ok(Self {
             features,
             segments,
             positive,
+            centre_gap_mm,
         })
     }
 }
@@ -95,6 +104,14 @@ pub struct AdaptConfig {
     pub outlier_margin: f32,
     /// Iteration whose representations the adapted check uses (before memorisation).
     pub check_iteration: u32,
+    /// A positive whose centre gap ([`Reference::centre_gap_mm`]) is this far (mm) from the
+    /// references' median, and beyond 3 robust deviations, is set aside (0 = no depth check).
+    #[serde(default)]
+    pub gap_outlier_mm: f32,
+    /// Probability per segment and step of hiding part of it (a random straight cut) in the
+    /// step's gradient, so the head also matches partly occluded views; 0 = off.
+    #[serde(default)]
+    pub augment_occlusion: f32,
     /// Seed of the head's initial weights.
     pub seed: u64,
 }
@@ -112,6 +129,8 @@ impl Default for AdaptConfig {
             reject_outliers: true,
             outlier_margin: 0.2,
             check_iteration: 5,
+            gap_outlier_mm: 25.0,
+            augment_occlusion: 0.5,
             seed: 0,
         }
     }
@@ -189,16 +208,22 @@ struct Batch {
     x: DMatrix<f32>,
     /// Per kept cell: weight within its segment (renormalised).
     weight: Vec<f32>,
+    /// Per kept cell: its grid position (cell column, cell row), for occlusion augmentation.
+    cell_xy: Vec<[f32; 2]>,
     /// Per segment: `(reference, segment index, first column, end column)`.
     segments: Vec<(usize, usize, usize, usize)>,
 }
 
-fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
-    let dim = refs[0].features.dim;
+fn build_batch<'a>(
+    refs: impl Iterator<Item = &'a Reference>,
+    dim: usize,
+    max_cells: usize,
+) -> Batch {
     let mut cols: Vec<f32> = Vec::new();
     let mut weight = Vec::new();
+    let mut cell_xy = Vec::new();
     let mut segments = Vec::new();
-    for (r, re) in refs.iter().enumerate() {
+    for (r, re) in refs.enumerate() {
         for (s, sc) in re.segments.iter().enumerate() {
             if sc.cells.is_empty() {
                 continue;
@@ -207,9 +232,11 @@ fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
             let stride = sc.cells.len().div_ceil(max_cells.max(1));
             let kept: Vec<(u32, f32)> = sc.cells.iter().step_by(stride).copied().collect();
             let total: f32 = kept.iter().map(|c| c.1).sum();
+            let gw = re.features.width;
             for (cell, w) in kept {
                 cols.extend_from_slice(re.features.descriptor(cell as usize));
                 weight.push(w / total.max(1e-12));
+                cell_xy.push([(cell % gw) as f32, (cell / gw) as f32]);
             }
             segments.push((r, s, start, weight.len()));
         }
@@ -218,6 +245,7 @@ fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
     Batch {
         x: DMatrix::from_vec(dim, n, cols),
         weight,
+        cell_xy,
         segments,
     }
 }
@@ -245,15 +273,59 @@ fn standardise(x: &mut DMatrix<f32>, mean: &[f32], inv_std: &[f32]) {
 }
 
 /// Weighted per-segment means of `y` (`out × cells`) → `out × segments`.
-fn segment_means(y: &DMatrix<f32>, batch: &Batch) -> DMatrix<f32> {
+fn segment_means(y: &DMatrix<f32>, batch: &Batch, weight: &[f32]) -> DMatrix<f32> {
     let mut m = DMatrix::zeros(y.nrows(), batch.segments.len());
     for (s, &(_, _, a, b)) in batch.segments.iter().enumerate() {
         let mut col = m.column_mut(s);
         for c in a..b {
-            col.axpy(batch.weight[c], &y.column(c), 1.0);
+            if weight[c] != 0.0 {
+                col.axpy(weight[c], &y.column(c), 1.0);
+            }
         }
     }
     m
+}
+
+/// Cell weights of one augmented step: with probability `p`, a segment loses the cells on one
+/// side of a random line through it (keeping 40–100 % of its extent), as an occluder would
+/// hide them; kept weights are renormalised.
+fn occluded_weights(batch: &Batch, p: f32, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    use rand::Rng;
+    let mut w = batch.weight.clone();
+    if p <= 0.0 {
+        return w;
+    }
+    for &(_, _, a, b) in &batch.segments {
+        if b - a < 4 || rng.gen::<f32>() >= p {
+            continue;
+        }
+        let ang = rng.gen_range(0.0..std::f32::consts::TAU);
+        let (dx, dy) = (ang.cos(), ang.sin());
+        let proj: Vec<f32> = (a..b)
+            .map(|c| batch.cell_xy[c][0] * dx + batch.cell_xy[c][1] * dy)
+            .collect();
+        let (lo, hi) = proj
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
+                (l.min(v), h.max(v))
+            });
+        let cut = lo + (hi - lo) * rng.gen_range(0.4..1.0);
+        let mut total = 0.0;
+        for (k, c) in (a..b).enumerate() {
+            if proj[k] > cut {
+                w[c] = 0.0;
+            }
+            total += w[c];
+        }
+        if total <= 0.0 {
+            w[a..b].copy_from_slice(&batch.weight[a..b]);
+            continue;
+        }
+        for v in &mut w[a..b] {
+            *v /= total;
+        }
+    }
+    w
 }
 
 /// Columns divided by `sqrt(|m|² + ε²)` (ε = 1e-3): unit length in practice, but a segment whose
@@ -269,10 +341,15 @@ fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
     (r, norms)
 }
 
-/// Positive and negative segment indices (into `batch.segments`), skipping dropped references.
+/// Positive and negative segment indices (into `batch.segments`), skipping dropped references;
+/// every segment of a frame past `refs` (the extra negatives) is a negative.
 fn split(refs: &[Reference], batch: &Batch, dropped: &[usize]) -> (Vec<usize>, Vec<usize>) {
     let (mut pos, mut neg) = (Vec::new(), Vec::new());
     for (k, &(r, s, _, _)) in batch.segments.iter().enumerate() {
+        if r >= refs.len() {
+            neg.push(k);
+            continue;
+        }
         if refs[r].positive.is_none() || dropped.contains(&r) {
             // The object is somewhere in this frame, unknown where: not a clean negative either.
             continue;
@@ -388,10 +465,10 @@ fn finish(
 pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
     let started = std::time::Instant::now();
     let dim = check_refs(refs)?;
-    let mut batch = build_batch(refs, usize::MAX);
+    let mut batch = build_batch(refs.iter(), dim, usize::MAX);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
-    let (r, _) = normalise_columns(&segment_means(&batch.x, &batch));
+    let (r, _) = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight));
     let (pos, neg) = split(refs, &batch, &[]);
     let stats = AdaptStats {
         iterations: 0,
@@ -420,8 +497,29 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
 
 /// Adapts a fresh head (seeded) to the references; see the module docs.
 pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
+    adapt_with_negatives(refs, &[], cfg)
+}
+
+/// [`adapt`] with extra negatives: every segment of each frame in `negatives` (their `positive`
+/// is ignored) counts as a negative, e.g. the positive segments of other registered objects, so
+/// the head learns to tell the object from things its own references never showed.
+pub fn adapt_with_negatives(
+    refs: &[Reference],
+    negatives: &[Reference],
+    cfg: &AdaptConfig,
+) -> Result<AdaptedState> {
     let started = std::time::Instant::now();
     let dim = check_refs(refs)?;
+    if let Some((i, n)) = negatives
+        .iter()
+        .enumerate()
+        .find(|(_, n)| n.features.dim != dim)
+    {
+        return Err(Error::invalid(
+            format!("negatives[{i}].features"),
+            format!("has {} channels, the references have {dim}", n.features.dim),
+        ));
+    }
     if cfg.hidden == 0 || cfg.out_dim == 0 {
         return Err(Error::invalid("adapt.hidden/out_dim", "must be > 0"));
     }
@@ -434,7 +532,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             "must be finite and > 0",
         ));
     }
-    let mut batch = build_batch(refs, cfg.max_cells_per_segment);
+    let mut batch = build_batch(refs.iter().chain(negatives), dim, cfg.max_cells_per_segment);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
 
@@ -442,7 +540,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
     // matches the other references' consensus better) are set aside before adapting.
     let mut dropped: Vec<usize> = Vec::new();
     if cfg.reject_outliers {
-        let (r0, _) = normalise_columns(&segment_means(&batch.x, &batch));
+        let (r0, _) = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight));
         let (pos0, _) = split(refs, &batch, &[]);
         if pos0.len() >= 3 {
             dropped = suspects(&r0, &batch, &pos0, cfg.outlier_margin);
@@ -451,6 +549,11 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
         // the positives: trust the check only when it agrees with most of them.
         if pos0.len() - dropped.len() < 2 || dropped.len() as f32 > 0.3 * pos0.len() as f32 {
             dropped.clear();
+        }
+        for r in depth_suspects(refs, cfg.gap_outlier_mm) {
+            if !dropped.contains(&r) {
+                dropped.push(r);
+            }
         }
     }
     let mut total_iters = 0;
@@ -467,15 +570,18 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             &mut || standard_normal(&mut rng),
         );
         let mut adam = head::Adam::new(&head, cfg.learning_rate);
+        let mut aug_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_A06);
         let mut loss_now = f32::NAN;
         let mut early: Option<DMatrix<f32>> = None;
         for it in 0..=cfg.max_iterations {
             let fw = head.forward_standardised(&batch.x);
-            let m = segment_means(&fw.y, &batch);
-            let (r, norms) = normalise_columns(&m);
             if it == cfg.check_iteration {
-                early = Some(r.clone());
+                let m = segment_means(&fw.y, &batch, &batch.weight);
+                early = Some(normalise_columns(&m).0);
             }
+            // The stop test sees the whole segments; the step may see occluded ones.
+            let m = segment_means(&fw.y, &batch, &batch.weight);
+            let (r, norms) = normalise_columns(&m);
             let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
             if initial_loss.is_nan() {
                 initial_loss = loss;
@@ -485,16 +591,24 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             if loss < cfg.stop_loss || it == cfg.max_iterations {
                 break;
             }
+            let (weight, r, norms, d_r) = if cfg.augment_occlusion > 0.0 {
+                let w = occluded_weights(&batch, cfg.augment_occlusion, &mut aug_rng);
+                let (r, norms) = normalise_columns(&segment_means(&fw.y, &batch, &w));
+                let (_, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
+                (w, r, norms, d_r)
+            } else {
+                (batch.weight.clone(), r, norms, d_r)
+            };
             let d_m = d_m_from_d_r(&r, &norms, &d_r);
             let grads = head.backward(&batch.x, &fw, &d_m, &|c| {
                 let s = batch.segments.partition_point(|seg| seg.3 <= c);
-                (s, batch.weight[c])
+                (s, weight[c])
             });
             adam.step(&mut head, &grads);
             total_iters += 1;
         }
         let fw = head.forward_standardised(&batch.x);
-        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch));
+        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch, &batch.weight));
         if cfg.reject_outliers && round == 0 && pos.len() >= 3 {
             // Checked on the early representation: a head learns what the positives share before
             // it memorises the odd ones out.
@@ -536,6 +650,35 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
         ));
     }
     unreachable!("the second round always returns")
+}
+
+/// References whose positive lies much further in front of the object centre (or behind it)
+/// than in the others: the projected centre hit an occluder or the background. Robust: median
+/// and median absolute deviation; never more than a third of the positives.
+fn depth_suspects(refs: &[Reference], min_mm: f32) -> Vec<usize> {
+    if min_mm <= 0.0 {
+        return Vec::new();
+    }
+    let gaps: Vec<(usize, f32)> = refs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.positive.is_some())
+        .filter_map(|(i, r)| r.centre_gap_mm.map(|g| (i, g)))
+        .collect();
+    if gaps.len() < 4 {
+        return Vec::new();
+    }
+    let med = percentile(gaps.iter().map(|g| g.1).collect(), 0.5);
+    let mad = percentile(gaps.iter().map(|g| (g.1 - med).abs()).collect(), 0.5);
+    let limit = min_mm.max(3.0 * 1.4826 * mad);
+    let mut out: Vec<(f32, usize)> = gaps
+        .iter()
+        .filter(|g| (g.1 - med).abs() > limit)
+        .map(|g| ((g.1 - med).abs(), g.0))
+        .collect();
+    out.sort_by(|a, b| b.0.total_cmp(&a.0));
+    out.truncate(gaps.len() / 3);
+    out.into_iter().map(|o| o.1).collect()
 }
 
 /// Back through the column normalisation: dm = (I − r rᵀ) dr / |m|.

@@ -156,9 +156,59 @@ fn srgb_lut() -> &'static [f32; 256] {
     })
 }
 
+/// Cube root for positive `x` from an exponent-bits guess and two Newton steps (relative error
+/// below 1e-6; `f32::cbrt` was a tenth of the per-frame time).
+#[inline]
+fn fast_cbrt(x: f32) -> f32 {
+    let mut y = f32::from_bits(x.to_bits() / 3 + 709_921_077);
+    for _ in 0..2 {
+        y -= (y * y * y - x) / (3.0 * y * y);
+    }
+    y
+}
+
+/// `atan2(y, x)` within 0.002 rad (odd polynomial on the octant), for hue bins.
+#[inline]
+fn fast_atan2(y: f32, x: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, PI};
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den) = if ax >= ay { (ay, ax) } else { (ax, ay) };
+    if den == 0.0 {
+        return 0.0;
+    }
+    let t = num / den;
+    let t2 = t * t;
+    let mut a = t
+        * (0.999_866
+            + t2 * (-0.330_299_5 + t2 * (0.180_141 + t2 * (-0.085_133 + t2 * 0.020_835_1))));
+    if ay > ax {
+        a = FRAC_PI_2 - a;
+    }
+    if x < 0.0 {
+        a = PI - a;
+    }
+    if y < 0.0 {
+        -a
+    } else {
+        a
+    }
+}
+
+/// Linear-light sRGB value of an 8-bit channel.
+#[inline]
+pub(crate) fn srgb_to_linear(c: u8) -> f32 {
+    srgb_lut()[c as usize]
+}
+
+/// CIE Lab (D65) of a linear-light RGB colour.
+#[inline]
+pub(crate) fn linear_rgb_to_lab(rgb: [f32; 3]) -> [f32; 3] {
+    linear_to_lab(rgb[0], rgb[1], rgb[2])
+}
+
 fn lab_f(t: f32) -> f32 {
     if t > 0.008856 {
-        t.cbrt()
+        fast_cbrt(t)
     } else {
         7.787 * t + 16.0 / 116.0
     }
@@ -253,7 +303,7 @@ pub fn colour_geometry_features(frame: &RgbdFrame, cell_px: u32) -> Result<Featu
                         n += 1.0;
                         let chroma = (lab[1] * lab[1] + lab[2] * lab[2]).sqrt();
                         if chroma > 4.0 {
-                            let ang = lab[2].atan2(lab[1]).rem_euclid(std::f32::consts::TAU);
+                            let ang = fast_atan2(lab[2], lab[1]).rem_euclid(std::f32::consts::TAU);
                             let pos = ang / std::f32::consts::TAU * HUE_BINS as f32;
                             let b0 = pos.floor() as usize % HUE_BINS;
                             let f = pos - pos.floor();
@@ -360,5 +410,26 @@ impl HashMapCounts {
                 self.items.push((cell, 1));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod fast_math_tests {
+    use super::{fast_atan2, fast_cbrt};
+
+    #[test]
+    fn fast_cbrt_and_atan2_match_the_library() {
+        for k in 0..2000 {
+            let x = 0.008 + k as f32 * 0.0007;
+            let (a, b) = (fast_cbrt(x), x.cbrt());
+            assert!((a - b).abs() <= 1e-5 * b, "cbrt({x}) {a} vs {b}");
+        }
+        for k in 0..720 {
+            let ang = (k as f32 * 0.5).to_radians() - std::f32::consts::PI + 1e-3;
+            let (y, x) = (3.0 * ang.sin(), 3.0 * ang.cos());
+            let d = (fast_atan2(y, x) - y.atan2(x)).abs();
+            assert!(d < 2e-3, "atan2 at {ang}: off by {d}");
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 }

@@ -61,6 +61,22 @@ pub struct Args {
     /// Segmentor depth-step threshold (relative to z), overriding the default.
     #[arg(long)]
     pub depth_step: Option<f32>,
+    /// Segmentor part joining: height drop (mm) that makes a segment rest on its neighbour.
+    #[arg(long)]
+    pub attach_drop_mm: Option<f32>,
+    /// Segmentor part joining: minimum border share of the shorter perimeter (0 = off).
+    #[arg(long)]
+    pub attach_share: Option<f32>,
+    /// Segmentor part joining: largest flat share of the lower side of the border.
+    #[arg(long)]
+    pub attach_flat: Option<f32>,
+    /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
+    #[arg(long)]
+    pub augment_occlusion: Option<f32>,
+    /// Adaptation: add the other objects' reference positives as negatives (as an engine with
+    /// several registered objects could).
+    #[arg(long)]
+    pub cross_negatives: bool,
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
     #[arg(long)]
     pub xfeat: bool,
@@ -112,6 +128,15 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(d) = args.depth_step {
         seg_cfg.depth_step_rel = d;
+    }
+    if let Some(d) = args.attach_drop_mm {
+        seg_cfg.attach_drop_mm = d;
+    }
+    if let Some(s) = args.attach_share {
+        seg_cfg.attach_min_share = s;
+    }
+    if let Some(f) = args.attach_flat {
+        seg_cfg.attach_max_flat = f;
     }
     let segmentor = GeometricSegmentor::new(seg_cfg);
     let xfeat = if args.xfeat {
@@ -329,6 +354,7 @@ pub(crate) fn build_references(
                 });
             if let Some(o) = other {
                 r.positive = Some(o.id as usize - 1);
+                r.centre_gap_mm = (o.mean_depth_mm > 0.0).then(|| t.z as f32 - o.mean_depth_mm);
             }
         }
         out.push(r);
@@ -336,24 +362,29 @@ pub(crate) fn build_references(
     Ok(out)
 }
 
-/// Outcome of one query under one state: chosen segment's IoU with the target and presence.
+/// Outcome of one query under one state: chosen segment's IoU with the target, presence and
+/// the chosen segment.
 pub(crate) fn query_outcome(
     state: &AdaptedState,
     p: &Processed,
     k: usize,
-) -> Result<(f64, bool, f32)> {
+) -> Result<(f64, bool, Option<u32>)> {
     let id = identify(state, &p.seg, &p.features, None)?;
     let iou = match id.segment_id {
         Some(s) => p.seg.iou_with(s, &p.gt[k].mask_visib)?,
         None => 0.0,
     };
-    Ok((iou, id.present, id.conf))
+    Ok((iou, id.present, id.segment_id))
 }
 
 /// Convenience for tests and the report: the adapted and frozen states of one reference set.
 pub(crate) fn states(
     refs: &[Reference],
+    negatives: &[Reference],
     cfg: &AdaptConfig,
 ) -> Result<(AdaptedState, AdaptedState)> {
-    Ok((adapt::adapt(refs, cfg)?, adapt::frozen(refs)?))
+    Ok((
+        adapt::adapt_with_negatives(refs, negatives, cfg)?,
+        adapt::frozen(refs)?,
+    ))
 }

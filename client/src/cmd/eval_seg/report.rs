@@ -41,6 +41,11 @@ pub struct IdentReport {
     pub planted_wrong: usize,
     pub per_object: Vec<(u32, usize, f64, f64, f64)>,
     pub targets_file: bool,
+    /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
+    /// the chosen segment lies mostly on the target (a part of it), or on something else.
+    pub fail_segmentation: usize,
+    pub fail_part: usize,
+    pub fail_other: usize,
 }
 
 pub fn identification(
@@ -71,13 +76,43 @@ pub fn identification(
             rep.targets_file = true;
         }
     }
+    let defaults = AdaptConfig::default();
     let cfg = AdaptConfig {
         max_iterations: args.max_iterations,
         seed: args.seed,
-        ..AdaptConfig::default()
+        augment_occlusion: args.augment_occlusion.unwrap_or(defaults.augment_occlusion),
+        ..defaults
     };
+    let rng_of =
+        |obj: u32| ChaCha8Rng::seed_from_u64(args.seed ^ (obj as u64).wrapping_mul(0x9E37_79B9));
+    // Each object's reference positives, as negatives for the others (--cross-negatives).
+    let mut positives_of: Vec<(u32, Vec<adapt::Reference>)> = Vec::new();
+    if args.cross_negatives {
+        for &obj in &objects {
+            let chosen = pick_references(ref_pool, obj, args.refs, &mut rng_of(obj));
+            let refs = build_references(&chosen, &[])?;
+            let only_pos = refs
+                .into_iter()
+                .filter_map(|r| {
+                    let p = r.positive?;
+                    Some(adapt::Reference {
+                        segments: vec![r.segments[p].clone()],
+                        features: r.features,
+                        positive: None,
+                        centre_gap_mm: None,
+                    })
+                })
+                .collect();
+            positives_of.push((obj, only_pos));
+        }
+    }
     for &obj in &objects {
-        let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ (obj as u64).wrapping_mul(0x9E37_79B9));
+        let negatives: Vec<adapt::Reference> = positives_of
+            .iter()
+            .filter(|(o, _)| *o != obj)
+            .flat_map(|(_, v)| v.iter().cloned())
+            .collect();
+        let mut rng = rng_of(obj);
         let chosen = pick_references(ref_pool, obj, args.refs, &mut rng);
         if chosen.len() < 2 {
             continue;
@@ -96,14 +131,14 @@ pub fn identification(
         idx.shuffle(&mut rng);
         let wrong_idx: Vec<usize> = idx[..n_wrong].to_vec();
         let refs_wrong = build_references(&chosen, &wrong_idx)?;
-        let (adapted, frozen) = match states(&refs, &cfg) {
+        let (adapted, frozen) = match states(&refs, &negatives, &cfg) {
             Ok(s) => s,
             Err(e) => {
                 eprintln!("object {obj}: adaptation failed: {e}");
                 continue;
             }
         };
-        let wrong = adapt::adapt(&refs_wrong, &cfg)?;
+        let wrong = adapt::adapt_with_negatives(&refs_wrong, &negatives, &cfg)?;
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong
             .stats
@@ -136,17 +171,29 @@ pub fn identification(
                     continue;
                 }
                 nq += 1;
-                for (t, s, n) in [
+                for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
                     (&mut rep.frozen, &frozen, &mut nf),
                     (&mut rep.wrong, &wrong, &mut nw),
-                ] {
-                    let (iou, present, _) = query_outcome(s, p, k)?;
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    let (iou, present, chosen) = query_outcome(s, p, k)?;
                     t.queries += 1;
                     t.present += present as usize;
                     if iou >= 0.5 {
                         t.correct += 1;
                         *n += 1;
+                    } else if v == 0 {
+                        let mask = &p.gt[k].mask_visib;
+                        if p.seg.best_iou(mask)?.1 < 0.5 {
+                            rep.fail_segmentation += 1;
+                        } else if chosen.is_some_and(|c| on_mask_share(&p.seg, c, mask) > 0.5) {
+                            rep.fail_part += 1;
+                        } else {
+                            rep.fail_other += 1;
+                        }
                     }
                 }
             }
@@ -190,6 +237,10 @@ pub fn print_identification(rep: &IdentReport) {
         );
     }
     println!(
+        "  adapted failures: {} no segment with IoU >= 0.5, {} chose a part of the target, {} chose another segment",
+        rep.fail_segmentation, rep.fail_part, rep.fail_other
+    );
+    println!(
         "  wrong positives planted {}, dropped by the outlier check {}",
         rep.planted_wrong, rep.dropped_wrong
     );
@@ -204,6 +255,18 @@ pub fn print_identification(rep: &IdentReport) {
     for (o, n, a, f, w) in &rep.per_object {
         println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {w:.3}");
     }
+}
+
+/// Share of segment `id`'s pixels that lie on `mask`.
+fn on_mask_share(seg: &sa6d::vision::Segmentation, id: u32, mask: &[bool]) -> f64 {
+    let (mut on, mut all) = (0u64, 0u64);
+    for (&l, &m) in seg.labels.iter().zip(mask) {
+        if l == id {
+            all += 1;
+            on += m as u64;
+        }
+    }
+    on as f64 / all.max(1) as f64
 }
 
 /// Writes `<scene>_<im>.png`: segments in distinct colours, unsegmented pixels dimmed.

@@ -70,6 +70,7 @@ fn synthetic_refs(n: usize, seed: u64) -> Vec<Reference> {
                 features,
                 segments,
                 positive,
+                centre_gap_mm: None,
             }
         })
         .collect()
@@ -361,4 +362,58 @@ fn positive_is_the_segment_under_the_projected_centre() {
     assert_eq!(r.positive, None);
     let nan = Iso3::translation(f32::NAN, 0.0, 100.0);
     assert!(Reference::from_segmentation(&seg, grid, &nan, &k, 3).is_err());
+}
+
+#[test]
+fn depth_check_sets_aside_positives_on_an_occluder() {
+    let mut refs = synthetic_refs(12, 8);
+    for (i, r) in refs.iter_mut().enumerate() {
+        // The object's surface lies 30–40 mm in front of its centre; two centres hit something
+        // 150 mm further forward.
+        r.centre_gap_mm = Some(30.0 + (i % 5) as f32 * 2.5);
+    }
+    refs[3].centre_gap_mm = Some(180.0);
+    refs[8].centre_gap_mm = Some(200.0);
+    let mut d = super::depth_suspects(&refs, 25.0);
+    d.sort_unstable();
+    assert_eq!(d, vec![3, 8]);
+    assert!(
+        super::depth_suspects(&refs, 0.0).is_empty(),
+        "0 turns it off"
+    );
+    let state = adapt(&refs, &AdaptConfig::default()).unwrap();
+    for r in [3, 8] {
+        assert!(state.stats.dropped_references.contains(&r));
+    }
+}
+
+#[test]
+fn extra_negatives_and_occlusion_augmentation_keep_adaptation_working() {
+    let refs = synthetic_refs(16, 9);
+    let others: Vec<Reference> = synthetic_refs(6, 10)
+        .into_iter()
+        .map(|r| Reference {
+            positive: None,
+            ..r
+        })
+        .collect();
+    let cfg = AdaptConfig {
+        augment_occlusion: 0.5,
+        ..AdaptConfig::default()
+    };
+    let state = adapt_with_negatives(&refs, &others, &cfg).unwrap();
+    let plain = adapt(&refs, &AdaptConfig::default()).unwrap();
+    assert!(state.stats.negatives > plain.stats.negatives);
+    assert!(state.stats.final_loss < state.stats.initial_loss);
+    assert!(
+        hit_rate(&state, 12) >= 0.9,
+        "hit rate {}",
+        hit_rate(&state, 12)
+    );
+    let mut bad = others.clone();
+    bad[0].features = FeatureGrid::new(1, 1, 8, 1, vec![0.0]).unwrap();
+    assert!(matches!(
+        adapt_with_negatives(&refs, &bad, &cfg),
+        Err(crate::error::Error::InvalidInput { .. })
+    ));
 }

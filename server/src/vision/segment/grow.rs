@@ -4,7 +4,7 @@
 use super::plane::SupportPlane;
 use super::SegmentorConfig;
 use crate::frame::RgbdFrame;
-use crate::vision::features::{rgb_to_lab, FeatureGrid};
+use crate::vision::features::{linear_rgb_to_lab, srgb_to_linear, FeatureGrid};
 use rayon::prelude::*;
 
 /// What the segmentor knows per half-resolution pixel. Flat arrays, allocated once per frame.
@@ -57,7 +57,7 @@ impl HalfRes {
                 for x in 0..w {
                     let mut vals = [0f32; 4];
                     let mut nv = 0;
-                    let mut col = [0u32; 3];
+                    let mut col = [0f32; 3];
                     let mut nc = 0;
                     for dy in 0..2 {
                         for dx in 0..2 {
@@ -72,7 +72,7 @@ impl HalfRes {
                                 nv += 1;
                             }
                             for k in 0..3 {
-                                col[k] += rgb[3 * j + k] as u32;
+                                col[k] += srgb_to_linear(rgb[3 * j + k]);
                             }
                             nc += 1;
                         }
@@ -81,12 +81,9 @@ impl HalfRes {
                         vals[..nv].sort_unstable_by(f32::total_cmp);
                         zrow[x] = vals[(nv - 1) / 2];
                     }
-                    let c = [
-                        col[0] as f32 / nc as f32,
-                        col[1] as f32 / nc as f32,
-                        col[2] as f32 / nc as f32,
-                    ];
-                    labrow[x] = rgb_to_lab(c);
+                    // Averaged in linear light (as a lower-resolution camera would).
+                    let c = col.map(|v| v / nc as f32);
+                    labrow[x] = linear_rgb_to_lab(c);
                 }
             });
         let k = frame.intrinsics;

@@ -1,8 +1,9 @@
 //! After growing: small and flying segments merged into a depth-compatible neighbour or dropped,
-//! crease and hole pixels given to a neighbouring segment, labels upsampled to full resolution.
+//! crease and hole pixels given to a neighbouring segment, parts of compound objects joined,
+//! labels upsampled to full resolution.
 
 use super::grow::{HalfRes, Role, UnionFind};
-use super::SegmentorConfig;
+use super::{Plane, SegmentorConfig};
 use crate::frame::RgbdFrame;
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -190,4 +191,116 @@ pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -
         }
     });
     out
+}
+
+/// Joins the parts of compound objects: a segment whose lowest points (2nd percentile of height
+/// above the support plane) lie at least `attach_drop_mm` above those of a neighbour it meets
+/// without a depth step, along at least `attach_min_share` of the shorter of their perimeters,
+/// rests on that neighbour and is merged into it (a drill's barrel on its handle, a handle on its
+/// base, an animal's body on its legs). Objects standing side by side on the table both reach
+/// it, so they are never joined this way; a segment split from its neighbour by a depth step
+/// (occlusion) is not either, nor one that sits on a flat top face of the lower segment (more
+/// than `attach_max_flat` of the lower side of the border parallel to the plane), which is how
+/// separate objects are stacked. Labels stay dense `1..=n`.
+pub(super) fn merge_attached(
+    half: &HalfRes,
+    labels: &mut [u32],
+    plane: &Plane,
+    cfg: &SegmentorConfig,
+) {
+    let (w, h) = (half.w, half.h);
+    let n = compact(labels);
+    if n < 2 || cfg.attach_min_share <= 0.0 {
+        return;
+    }
+    let mut heights: Vec<Vec<f32>> = vec![Vec::new(); n + 1];
+    for (i, &l) in labels.iter().enumerate() {
+        if l != 0 && half.z_smooth[i] > 0.0 {
+            heights[l as usize].push(plane.signed_distance_mm(half.point(i)));
+        }
+    }
+    let low: Vec<f32> = heights
+        .iter_mut()
+        .map(|v| {
+            if v.is_empty() {
+                return f32::NAN;
+            }
+            let k = (v.len() as f32 * 0.02) as usize;
+            *v.select_nth_unstable_by(k, f32::total_cmp).1
+        })
+        .collect();
+    let mut perimeter = vec![0u32; n + 1];
+    // Per unordered pair: continuous border length, and per side (lower id first) how many of
+    // its border pixels lie on a surface parallel to the support plane.
+    let mut border: HashMap<(u32, u32), [u32; 3]> = HashMap::new();
+    let near = |i: usize, j: usize| {
+        let (a, b) = (half.z[i], half.z[j]);
+        a > 0.0 && b > 0.0 && (a - b).abs() < 2.0 * cfg.depth_step_rel * a.min(b)
+    };
+    // Judged a few pixels inside the segment: border pixels sit on the crease itself.
+    let flat = |i: usize, away_from: usize| {
+        let step = i as isize - away_from as isize;
+        let mut k = i;
+        for _ in 0..3 {
+            let next = k as isize + step;
+            let ok = next >= 0
+                && (next as usize) < labels.len()
+                && (step.abs() != 1 || (next as usize) / w == k / w);
+            if !ok || labels[next as usize] != labels[i] {
+                break;
+            }
+            k = next as usize;
+        }
+        let n = half.normal[k];
+        (n[0] * plane.normal[0] + n[1] * plane.normal[1] + n[2] * plane.normal[2]).abs() > 0.85
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
+                .into_iter()
+                .flatten()
+            {
+                let (a, b) = (labels[i], labels[j]);
+                if a == b {
+                    continue;
+                }
+                perimeter[a as usize] += 1;
+                perimeter[b as usize] += 1;
+                if a != 0 && b != 0 && near(i, j) {
+                    let (lo_px, hi_px) = if a < b { (i, j) } else { (j, i) };
+                    let e = border.entry((a.min(b), a.max(b))).or_insert([0; 3]);
+                    e[0] += 1;
+                    e[1] += flat(lo_px, hi_px) as u32;
+                    e[2] += flat(hi_px, lo_px) as u32;
+                }
+            }
+        }
+    }
+    let mut pairs: Vec<((u32, u32), u32)> = border
+        .into_iter()
+        .filter(|&((a, b), [c, flat_a, flat_b])| {
+            let (la, lb) = (low[a as usize], low[b as usize]);
+            let short = perimeter[a as usize].min(perimeter[b as usize]) as f32;
+            // A separate object set on another rests on a flat top face; a part of a compound
+            // object joins its support at the side.
+            let flat_below = if la < lb { flat_a } else { flat_b };
+            c >= 3
+                && c as f32 >= cfg.attach_min_share * short
+                && (la - lb).abs() >= cfg.attach_drop_mm
+                && flat_below as f32 <= cfg.attach_max_flat * c as f32
+        })
+        .map(|(k, v)| (k, v[0]))
+        .collect();
+    pairs.sort_by_key(|&((a, b), c)| (std::cmp::Reverse(c), a, b));
+    let mut uf = UnionFind::new(n + 1);
+    for ((a, b), _) in pairs {
+        uf.union(a, b);
+    }
+    for l in labels.iter_mut() {
+        if *l != 0 {
+            *l = uf.find(*l);
+        }
+    }
+    compact(labels);
 }

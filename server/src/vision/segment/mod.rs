@@ -5,7 +5,8 @@
 //! estimates normals, removes the support plane (seeded RANSAC), grows regions that stop at depth
 //! steps (relative to z) and at concave creases between surfaces, lets appearance edges (colour,
 //! dense features) lower those thresholds to split touching objects, merges or drops small and
-//! flying segments, fills depth holes from their neighbours, and upsamples the labels to full
+//! flying segments, fills depth holes from their neighbours, joins the parts of compound objects
+//! (a part resting on another above the support plane), and upsamples the labels to full
 //! resolution with a depth-guided choice at boundaries.
 
 mod grow;
@@ -284,6 +285,15 @@ pub struct SegmentorConfig {
     pub appearance_factor: f32,
     /// Segments smaller than this many full-resolution pixels are merged or dropped.
     pub min_segment_px: u32,
+    /// Part joining: a segment whose lowest points are this much higher (mm above the support
+    /// plane) than those of a depth-continuous neighbour rests on it and joins it.
+    pub attach_drop_mm: f32,
+    /// Part joining: the continuous border must be at least this share of the shorter
+    /// perimeter (0 turns part joining off).
+    pub attach_min_share: f32,
+    /// Part joining: largest share of the lower segment's border pixels lying on a surface
+    /// parallel to the support plane (a flat top face carries a separate, stacked object).
+    pub attach_max_flat: f32,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -301,6 +311,9 @@ impl Default for SegmentorConfig {
             feature_edge_distance: 0.5,
             appearance_factor: 0.4,
             min_segment_px: 400,
+            attach_drop_mm: 10.0,
+            attach_min_share: 0.05,
+            attach_max_flat: 0.5,
             seed: 7,
         }
     }
@@ -338,6 +351,9 @@ impl Segmentor for GeometricSegmentor {
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
+        if let Some(p) = &plane {
+            merge::merge_attached(&half, &mut labels_half, &p.plane, &self.config);
+        }
         // Fragments that only the fill created stay as they are; a second merge drops slivers.
         merge::merge_small(&half, &mut labels_half, &self.config);
         let labels = merge::upsample(frame, &half, &labels_half);
@@ -350,3 +366,5 @@ impl Segmentor for GeometricSegmentor {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_parts;

@@ -5,6 +5,7 @@ use super::grow::HalfRes;
 use super::SegmentorConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// A plane `normal · x + offset_mm = 0` in camera coordinates (mm), the normal facing the camera
@@ -133,19 +134,27 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
             })
             .count()
     };
-    let mut best: Option<(usize, Plane)> = None;
-    for _ in 0..cfg.plane_iterations {
-        let a = sample[rng.gen_range(0..sample.len())].0;
-        let b = sample[rng.gen_range(0..sample.len())].0;
-        let c = sample[rng.gen_range(0..sample.len())].0;
-        let Some(pl) = plane_from(a, b, c) else {
-            continue;
-        };
-        let n = count(&pl);
-        if best.is_none_or(|(bn, _)| n > bn) {
-            best = Some((n, pl));
-        }
-    }
+    // Hypotheses drawn in sequence (seeded), scored in parallel; a triple whose own normals
+    // disagree with its plane cannot lie on one surface and is skipped before counting.
+    let agrees = |pl: &Plane, n: &[f32; 3]| {
+        (n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2]).abs() > cos_max
+    };
+    let hypotheses: Vec<Plane> = (0..cfg.plane_iterations)
+        .filter_map(|_| {
+            let a = sample[rng.gen_range(0..sample.len())];
+            let b = sample[rng.gen_range(0..sample.len())];
+            let c = sample[rng.gen_range(0..sample.len())];
+            let pl = plane_from(a.0, b.0, c.0)?;
+            (agrees(&pl, &a.1) && agrees(&pl, &b.1) && agrees(&pl, &c.1)).then_some(pl)
+        })
+        .collect();
+    let best: Option<(usize, Plane)> = hypotheses
+        .par_iter()
+        .enumerate()
+        .map(|(k, pl)| (count(pl), k))
+        // Most inliers; the earliest hypothesis on ties, as a sequential loop would pick.
+        .max_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)))
+        .map(|(n, k)| (n, hypotheses[k]));
     let (_, mut pl) = best?;
     // Two refinement rounds on the inliers.
     for _ in 0..2 {

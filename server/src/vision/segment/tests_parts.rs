@@ -1,0 +1,143 @@
+//! Part joining on ray-cast box scenes: a compound object (an arm fixed to the side of a post)
+//! becomes one segment, while a box set on the flat top of another stays separate.
+
+use super::*;
+use crate::frame::DepthMm;
+use crate::math::Intrinsics;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const W: u32 = 240;
+const H: u32 = 180;
+const F: f64 = 260.0;
+
+/// A box in table coordinates (mm): x along the image rows, y away from the camera, z up.
+struct Cuboid {
+    min: [f32; 3],
+    max: [f32; 3],
+    colour: [u8; 3],
+}
+
+/// Table frame in camera coordinates: origin 600 mm ahead, tilted 45° (an oblique view).
+fn table_axes() -> ([f32; 3], [[f32; 3]; 3]) {
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    let origin = [0.0, 60.0, 600.0];
+    // x right; y away from the camera along the table; z up (towards the camera's side).
+    (origin, [[1.0, 0.0, 0.0], [0.0, -s, s], [0.0, -s, -s]])
+}
+
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Ray-casts the table (grey) and the boxes; returns the frame and each box's visible mask.
+fn render(boxes: &[Cuboid]) -> (RgbdFrame, Vec<Vec<bool>>) {
+    let (o, axes) = table_axes();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut depth = vec![0f32; (W * H) as usize];
+    let mut rgb = image::RgbImage::new(W, H);
+    let mut masks = vec![vec![false; (W * H) as usize]; boxes.len()];
+    for v in 0..H {
+        for u in 0..W {
+            let d = [
+                (u as f32 - W as f32 / 2.0) / F as f32,
+                (v as f32 - H as f32 / 2.0) / F as f32,
+                1.0,
+            ];
+            // Ray origin (camera centre) and direction in table coordinates.
+            let ro = axes.map(|a| -dot(a, o));
+            let rd = axes.map(|a| dot(a, d));
+            let mut best = (f32::INFINITY, [150u8, 150, 150], None);
+            if rd[2] < 0.0 {
+                best.0 = -ro[2] / rd[2];
+            }
+            for (k, b) in boxes.iter().enumerate() {
+                let (mut t0, mut t1) = (0f32, f32::INFINITY);
+                for a in 0..3 {
+                    let (p, q) = ((b.min[a] - ro[a]) / rd[a], (b.max[a] - ro[a]) / rd[a]);
+                    t0 = t0.max(p.min(q));
+                    t1 = t1.min(p.max(q));
+                }
+                if t0 <= t1 && t0 < best.0 {
+                    best = (t0, b.colour, Some(k));
+                }
+            }
+            let i = (v * W + u) as usize;
+            if best.0.is_finite() {
+                depth[i] = best.0 + rng.gen_range(-0.5..0.5);
+            }
+            if let Some(k) = best.2 {
+                masks[k][i] = true;
+            }
+            rgb.put_pixel(u, v, image::Rgb(best.1));
+        }
+    }
+    let k = Intrinsics {
+        fx: F,
+        fy: F,
+        cx: W as f64 / 2.0,
+        cy: H as f64 / 2.0,
+    };
+    let depth = DepthMm {
+        width: W,
+        height: H,
+        data: depth,
+    };
+    (RgbdFrame::new(rgb, depth, k).unwrap(), masks)
+}
+
+fn union(a: &[bool], b: &[bool]) -> Vec<bool> {
+    a.iter().zip(b).map(|(x, y)| *x || *y).collect()
+}
+
+#[test]
+fn joins_an_arm_fixed_to_the_side_of_a_post() {
+    let (frame, masks) = render(&[
+        Cuboid {
+            min: [-20.0, -20.0, 0.0],
+            max: [20.0, 20.0, 160.0],
+            colour: [30, 30, 30],
+        },
+        Cuboid {
+            min: [20.0, -25.0, 110.0],
+            max: [120.0, 25.0, 150.0],
+            colour: [40, 160, 60],
+        },
+    ]);
+    let whole = union(&masks[0], &masks[1]);
+    let seg = GeometricSegmentor::default().segment(&frame, None).unwrap();
+    let joined = seg.best_iou(&whole).unwrap().1;
+    assert!(joined > 0.8, "post + arm best IoU {joined:.3}");
+
+    let off = SegmentorConfig {
+        attach_min_share: 0.0,
+        ..SegmentorConfig::default()
+    };
+    let seg = GeometricSegmentor::new(off).segment(&frame, None).unwrap();
+    let split = seg.best_iou(&whole).unwrap().1;
+    assert!(
+        split < 0.75,
+        "without joining the parts stay apart ({split:.3})"
+    );
+}
+
+#[test]
+fn keeps_a_box_set_on_the_flat_top_of_another() {
+    let (frame, masks) = render(&[
+        Cuboid {
+            min: [-70.0, -50.0, 0.0],
+            max: [70.0, 50.0, 40.0],
+            colour: [200, 170, 120],
+        },
+        Cuboid {
+            min: [-30.0, -20.0, 40.0],
+            max: [30.0, 20.0, 130.0],
+            colour: [40, 60, 200],
+        },
+    ]);
+    let seg = GeometricSegmentor::default().segment(&frame, None).unwrap();
+    for (k, m) in masks.iter().enumerate() {
+        let iou = seg.best_iou(m).unwrap().1;
+        assert!(iou > 0.8, "box {k}: best IoU {iou:.3}");
+    }
+}

@@ -146,6 +146,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
+    let mut seg_cpu_ms = Vec::new();
     let mut process = |split: &load::Split, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
         let mut out = Vec::new();
         for &(scene_id, im_id) in ids {
@@ -159,7 +160,9 @@ pub fn run(args: Args) -> Result<()> {
             };
             let features = frozen_features(&f.frame, map.as_ref())?;
             let t1 = Instant::now();
+            let c1 = process_cpu_ms();
             let seg = segmentor.segment(&f.frame, None)?;
+            seg_cpu_ms.push(process_cpu_ms() - c1);
             let t2 = Instant::now();
             feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
             seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
@@ -239,6 +242,11 @@ pub fn run(args: Args) -> Result<()> {
         rayon::current_num_threads(),
         if cfg!(debug_assertions) { ", debug build" } else { "" }
     );
+    println!(
+        "segmentation CPU time per frame (all threads, load-independent): mean {:.1} ms, p50 {:.1} ms",
+        mean(&seg_cpu_ms),
+        pct(&seg_cpu_ms, 0.5)
+    );
     if args.seg_only {
         println!("seg_best_iou_mean={seg_mean:.4} ident_adapted=nan ident_frozen=nan ident_wrong_pos=nan");
         return Ok(());
@@ -278,6 +286,21 @@ pub fn run(args: Args) -> Result<()> {
         ident.wrong.rate()
     );
     Ok(())
+}
+
+/// CPU time of the whole process so far, ms: on a shared machine it measures the work done
+/// where wall time measures the neighbours too.
+fn process_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the clock id is a constant the kernel knows.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
 }
 
 pub(crate) fn mean(v: &[f64]) -> f64 {

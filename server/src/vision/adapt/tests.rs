@@ -138,23 +138,26 @@ fn info_nce_gradient_matches_finite_differences() {
 #[test]
 fn head_gradient_matches_finite_differences() {
     let refs = synthetic_refs(4, 2);
-    let mut batch = build_batch(&refs, 64);
+    let mut batch = build_batch(refs.iter(), DIM, 64);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let head = Head::init(DIM, 12, 4, mean, inv_std, &mut || standard_normal(&mut rng));
     let (pos, neg) = split(&refs, &batch, &[]);
+    // Occlusion-augmented cell weights, so the check covers that path too.
+    let weight = occluded_weights(&batch, 0.7, &mut ChaCha8Rng::seed_from_u64(4));
+    assert!(weight.iter().filter(|&&w| w == 0.0).count() > 0);
     let loss_of = |h: &Head| {
         let fw = h.forward_standardised(&batch.x);
-        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch));
+        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch, &weight));
         info_nce(&r, &pos, &neg, 0.5).0
     };
     let fw = head.forward_standardised(&batch.x);
-    let (r, norms) = normalise_columns(&segment_means(&fw.y, &batch));
+    let (r, norms) = normalise_columns(&segment_means(&fw.y, &batch, &weight));
     let (_, d_r) = info_nce(&r, &pos, &neg, 0.5);
     let g = head.backward(&batch.x, &fw, &d_m_from_d_r(&r, &norms, &d_r), &|c| {
         let s = batch.segments.partition_point(|seg| seg.3 <= c);
-        (s, batch.weight[c])
+        (s, weight[c])
     });
     let eps = 2e-3f32;
     let mut checked = 0;
@@ -390,11 +393,14 @@ fn depth_check_sets_aside_positives_on_an_occluder() {
 #[test]
 fn extra_negatives_and_occlusion_augmentation_keep_adaptation_working() {
     let refs = synthetic_refs(16, 9);
+    // Frames of other scenes without the object: every segment there is something else.
     let others: Vec<Reference> = synthetic_refs(6, 10)
         .into_iter()
-        .map(|r| Reference {
-            positive: None,
-            ..r
+        .map(|mut r| {
+            if let Some(p) = r.positive.take() {
+                r.segments.remove(p);
+            }
+            r
         })
         .collect();
     let cfg = AdaptConfig {

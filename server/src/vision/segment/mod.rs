@@ -293,6 +293,8 @@ pub struct SegmentorConfig {
     pub attach_min_share: f32,
     /// Part joining: largest share of the lower segment's border pixels lying on a surface
     /// parallel to the support plane (a flat top face carries a separate, stacked object).
+    /// 1 = no such limit (the default: the limit also kept drills off their bases, which cost
+    /// more on the generated set than it saved on stacked real objects).
     pub attach_max_flat: f32,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
@@ -313,7 +315,7 @@ impl Default for SegmentorConfig {
             min_segment_px: 400,
             attach_drop_mm: 10.0,
             attach_min_share: 0.05,
-            attach_max_flat: 0.5,
+            attach_max_flat: 1.0,
             seed: 7,
         }
     }

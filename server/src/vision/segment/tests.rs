@@ -175,7 +175,13 @@ fn colour_edge_helps_split_flush_objects_with_a_small_step() {
     };
     let colour = |u: u32, _v: u32| if u < 96 { [220, 30, 30] } else { [30, 30, 220] };
     let f = frame_from(depth, colour, 0.5, 6);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    // The two faces float 170 mm above the table at slightly different heights, which part
+    // joining would read as one resting on the other; this test is about region growing.
+    let cfg = SegmentorConfig {
+        attach_min_share: 0.0,
+        ..SegmentorConfig::default()
+    };
+    let seg = GeometricSegmentor::new(cfg).segment(&f, None).unwrap();
     let a = iou(&seg, &region(40, 96, 30, 110));
     let b = iou(&seg, &region(96, 150, 30, 110));
     assert!(a > 0.85 && b > 0.85, "IoUs {a:.3} {b:.3}");

@@ -1,4 +1,4 @@
-//! Part joining on ray-cast box scenes: a compound object (an arm fixed to the side of a post)
+//! Part joining on ray-cast box scenes: a compound object (an arm fixed to the front of a post)
 //! becomes one segment, while a box set on the flat top of another stays separate.
 
 use super::*;
@@ -91,16 +91,18 @@ fn union(a: &[bool], b: &[bool]) -> Vec<bool> {
 }
 
 #[test]
-fn joins_an_arm_fixed_to_the_side_of_a_post() {
+fn joins_an_arm_fixed_to_the_front_of_a_post() {
     let (frame, masks) = render(&[
         Cuboid {
-            min: [-20.0, -20.0, 0.0],
-            max: [20.0, 20.0, 160.0],
+            min: [-40.0, -25.0, 0.0],
+            max: [40.0, 25.0, 220.0],
             colour: [30, 30, 30],
         },
+        // Sticks out of the post's front face towards the camera: a concave crease between its
+        // top and the post above it.
         Cuboid {
-            min: [20.0, -25.0, 110.0],
-            max: [120.0, 25.0, 150.0],
+            min: [-12.0, -110.0, 120.0],
+            max: [12.0, -25.0, 150.0],
             colour: [40, 160, 60],
         },
     ]);
@@ -108,16 +110,24 @@ fn joins_an_arm_fixed_to_the_side_of_a_post() {
     let seg = GeometricSegmentor::default().segment(&frame, None).unwrap();
     let joined = seg.best_iou(&whole).unwrap().1;
     assert!(joined > 0.8, "post + arm best IoU {joined:.3}");
+    let (post, arm) = (
+        seg.best_iou(&masks[0]).unwrap().0,
+        seg.best_iou(&masks[1]).unwrap().0,
+    );
+    assert_eq!(post, arm, "post and arm in one segment");
 
     let off = SegmentorConfig {
         attach_min_share: 0.0,
         ..SegmentorConfig::default()
     };
     let seg = GeometricSegmentor::new(off).segment(&frame, None).unwrap();
-    let split = seg.best_iou(&whole).unwrap().1;
-    assert!(
-        split < 0.75,
-        "without joining the parts stay apart ({split:.3})"
+    let (post, arm) = (
+        seg.best_iou(&masks[0]).unwrap().0,
+        seg.best_iou(&masks[1]).unwrap().0,
+    );
+    assert_ne!(
+        post, arm,
+        "without joining the crease keeps the parts apart"
     );
 }
 
@@ -135,7 +145,12 @@ fn keeps_a_box_set_on_the_flat_top_of_another() {
             colour: [40, 60, 200],
         },
     ]);
-    let seg = GeometricSegmentor::default().segment(&frame, None).unwrap();
+    // With the flat-top limit on; by default (limit off) the two would be joined.
+    let cfg = SegmentorConfig {
+        attach_max_flat: 0.5,
+        ..SegmentorConfig::default()
+    };
+    let seg = GeometricSegmentor::new(cfg).segment(&frame, None).unwrap();
     for (k, m) in masks.iter().enumerate() {
         let iou = seg.best_iou(m).unwrap().1;
         assert!(iou > 0.8, "box {k}: best IoU {iou:.3}");

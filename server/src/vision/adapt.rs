@@ -69,7 +69,7 @@ impl Reference {
         let centre_gap_mm = positive
             .map(|p| seg.segments[p].mean_depth_mm)
             .filter(|&z| z > 0.0)
-            .map(|z| t.z as f32 - z);
+            .map(|z| t.z - z);
         Ok(Self {
             features,
             segments,
@@ -277,9 +277,9 @@ fn segment_means(y: &DMatrix<f32>, batch: &Batch, weight: &[f32]) -> DMatrix<f32
     let mut m = DMatrix::zeros(y.nrows(), batch.segments.len());
     for (s, &(_, _, a, b)) in batch.segments.iter().enumerate() {
         let mut col = m.column_mut(s);
-        for c in a..b {
-            if weight[c] != 0.0 {
-                col.axpy(weight[c], &y.column(c), 1.0);
+        for (c, &w) in weight.iter().enumerate().take(b).skip(a) {
+            if w != 0.0 {
+                col.axpy(w, &y.column(c), 1.0);
             }
         }
     }
@@ -570,7 +570,7 @@ pub fn adapt_with_negatives(
             &mut || standard_normal(&mut rng),
         );
         let mut adam = head::Adam::new(&head, cfg.learning_rate);
-        let mut aug_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_A06);
+        let mut aug_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x05EE_DA06);
         let mut loss_now = f32::NAN;
         let mut early: Option<DMatrix<f32>> = None;
         for it in 0..=cfg.max_iterations {

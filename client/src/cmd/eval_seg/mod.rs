@@ -377,7 +377,7 @@ pub(crate) fn build_references(
                 });
             if let Some(o) = other {
                 r.positive = Some(o.id as usize - 1);
-                r.centre_gap_mm = (o.mean_depth_mm > 0.0).then(|| t.z as f32 - o.mean_depth_mm);
+                r.centre_gap_mm = (o.mean_depth_mm > 0.0).then(|| t.z - o.mean_depth_mm);
             }
         }
         out.push(r);

@@ -21,6 +21,10 @@ use serde::{Deserialize, Serialize};
 
 mod head;
 mod loss;
+mod robust;
+mod state;
+
+use robust::{depth_suspects, occluded_weights, suspects};
 
 pub use head::Head;
 pub use loss::info_nce;
@@ -284,48 +288,6 @@ fn segment_means(y: &DMatrix<f32>, batch: &Batch, weight: &[f32]) -> DMatrix<f32
         }
     }
     m
-}
-
-/// Cell weights of one augmented step: with probability `p`, a segment loses the cells on one
-/// side of a random line through it (keeping 40–100 % of its extent), as an occluder would
-/// hide them; kept weights are renormalised.
-fn occluded_weights(batch: &Batch, p: f32, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    use rand::Rng;
-    let mut w = batch.weight.clone();
-    if p <= 0.0 {
-        return w;
-    }
-    for &(_, _, a, b) in &batch.segments {
-        if b - a < 4 || rng.gen::<f32>() >= p {
-            continue;
-        }
-        let ang = rng.gen_range(0.0..std::f32::consts::TAU);
-        let (dx, dy) = (ang.cos(), ang.sin());
-        let proj: Vec<f32> = (a..b)
-            .map(|c| batch.cell_xy[c][0] * dx + batch.cell_xy[c][1] * dy)
-            .collect();
-        let (lo, hi) = proj
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &v| {
-                (l.min(v), h.max(v))
-            });
-        let cut = lo + (hi - lo) * rng.gen_range(0.4..1.0);
-        let mut total = 0.0;
-        for (k, c) in (a..b).enumerate() {
-            if proj[k] > cut {
-                w[c] = 0.0;
-            }
-            total += w[c];
-        }
-        if total <= 0.0 {
-            w[a..b].copy_from_slice(&batch.weight[a..b]);
-            continue;
-        }
-        for v in &mut w[a..b] {
-            *v /= total;
-        }
-    }
-    w
 }
 
 /// Columns divided by `sqrt(|m|² + ε²)` (ε = 1e-3): unit length in practice, but a segment whose
@@ -652,35 +614,6 @@ pub fn adapt_with_negatives(
     unreachable!("the second round always returns")
 }
 
-/// References whose positive lies much further in front of the object centre (or behind it)
-/// than in the others: the projected centre hit an occluder or the background. Robust: median
-/// and median absolute deviation; never more than a third of the positives.
-fn depth_suspects(refs: &[Reference], min_mm: f32) -> Vec<usize> {
-    if min_mm <= 0.0 {
-        return Vec::new();
-    }
-    let gaps: Vec<(usize, f32)> = refs
-        .iter()
-        .enumerate()
-        .filter(|(_, r)| r.positive.is_some())
-        .filter_map(|(i, r)| r.centre_gap_mm.map(|g| (i, g)))
-        .collect();
-    if gaps.len() < 4 {
-        return Vec::new();
-    }
-    let med = percentile(gaps.iter().map(|g| g.1).collect(), 0.5);
-    let mad = percentile(gaps.iter().map(|g| (g.1 - med).abs()).collect(), 0.5);
-    let limit = min_mm.max(3.0 * 1.4826 * mad);
-    let mut out: Vec<(f32, usize)> = gaps
-        .iter()
-        .filter(|g| (g.1 - med).abs() > limit)
-        .map(|g| ((g.1 - med).abs(), g.0))
-        .collect();
-    out.sort_by(|a, b| b.0.total_cmp(&a.0));
-    out.truncate(gaps.len() / 3);
-    out.into_iter().map(|o| o.1).collect()
-}
-
 /// Back through the column normalisation: dm = (I − r rᵀ) dr / |m|.
 fn d_m_from_d_r(r: &DMatrix<f32>, norms: &[f32], d_r: &DMatrix<f32>) -> DMatrix<f32> {
     let mut d_m = d_r.clone();
@@ -691,149 +624,6 @@ fn d_m_from_d_r(r: &DMatrix<f32>, norms: &[f32], d_r: &DMatrix<f32>) -> DMatrix<
         col /= norms[s];
     }
     d_m
-}
-
-/// References (indices) whose positive looks wrong under representations `r`: with t the
-/// normalised mean of the *other* positives, another segment of the same frame scores higher
-/// against t, or the positive's score is `margin` below the median positive score.
-fn suspects(r: &DMatrix<f32>, batch: &Batch, pos: &[usize], margin: f32) -> Vec<usize> {
-    // Centred first: early in training all segments share one dominant direction.
-    let mut centre = DVector::<f32>::zeros(r.nrows());
-    for c in r.column_iter() {
-        centre += c;
-    }
-    centre /= r.ncols().max(1) as f32;
-    let mut rc = r.clone();
-    for mut c in rc.column_iter_mut() {
-        c -= &centre;
-        let n = c.norm().max(1e-12);
-        c /= n;
-    }
-    let r = &rc;
-    let mut sum = DVector::<f32>::zeros(r.nrows());
-    for &p in pos {
-        sum += r.column(p);
-    }
-    let scored: Vec<(usize, f32, f32)> = pos
-        .iter()
-        .map(|&p| {
-            let others = &sum - r.column(p);
-            let t = &others / others.norm().max(1e-12);
-            let own = r.column(p).dot(&t);
-            let frame = batch.segments[p].0;
-            let rival = batch
-                .segments
-                .iter()
-                .enumerate()
-                .filter(|(k, s)| s.0 == frame && *k != p)
-                .map(|(k, _)| r.column(k).dot(&t))
-                .fold(f32::NEG_INFINITY, f32::max);
-            (frame, own, rival)
-        })
-        .collect();
-    let med = percentile(scored.iter().map(|s| s.1).collect(), 0.5);
-    scored
-        .iter()
-        .filter(|(_, own, rival)| rival > own || *own < med - margin)
-        .map(|(frame, _, _)| *frame)
-        .collect()
-}
-
-impl AdaptedState {
-    /// Normalised representations of the given segments of one frame.
-    pub fn represent(
-        &self,
-        grid: &FeatureGrid,
-        segments: &[SegmentCells],
-    ) -> Result<Vec<Vec<f32>>> {
-        if grid.dim != self.feature_dim {
-            return Err(Error::invalid(
-                "features",
-                format!(
-                    "have {} channels, the adapted state expects {}",
-                    grid.dim, self.feature_dim
-                ),
-            ));
-        }
-        if self.version != STATE_VERSION {
-            return Err(Error::FailedPrecondition(format!(
-                "adapted state version {} is not the supported {STATE_VERSION}",
-                self.version
-            )));
-        }
-        // Only the cells some segment covers go through the head.
-        let mut used = vec![u32::MAX; grid.cells()];
-        let mut order = Vec::new();
-        for s in segments {
-            for &(c, _) in &s.cells {
-                if used[c as usize] == u32::MAX {
-                    used[c as usize] = order.len() as u32;
-                    order.push(c);
-                }
-            }
-        }
-        let mut x = DMatrix::zeros(grid.dim, order.len());
-        for (k, &c) in order.iter().enumerate() {
-            x.column_mut(k).copy_from_slice(grid.descriptor(c as usize));
-        }
-        let y = match &self.representation {
-            Representation::Frozen { mean, inv_std } => {
-                standardise(&mut x, mean, inv_std);
-                x
-            }
-            Representation::Head(h) => h.forward(&x),
-        };
-        Ok(segments
-            .iter()
-            .map(|s| {
-                let mut m = DVector::<f32>::zeros(y.nrows());
-                for &(c, w) in &s.cells {
-                    m.axpy(w, &y.column(used[c as usize] as usize), 1.0);
-                }
-                let n = m.norm().max(1e-12);
-                (m / n).iter().copied().collect()
-            })
-            .collect())
-    }
-
-    /// JSON text of the state (for persistence by object sessions).
-    pub fn to_json(&self) -> Result<String> {
-        serde_json::to_string(self).map_err(|e| Error::Internal(format!("serialise state: {e}")))
-    }
-
-    /// Parses a state, rejecting other versions and inconsistent sizes.
-    pub fn from_json(text: &str) -> Result<Self> {
-        let s: AdaptedState = serde_json::from_str(text)
-            .map_err(|e| Error::invalid("adapted_state", format!("not a valid state: {e}")))?;
-        if s.version != STATE_VERSION {
-            return Err(Error::invalid(
-                "adapted_state.version",
-                format!("{} is not the supported {STATE_VERSION}", s.version),
-            ));
-        }
-        let out = match &s.representation {
-            Representation::Frozen { mean, inv_std } => {
-                if mean.len() != s.feature_dim || inv_std.len() != s.feature_dim {
-                    return Err(Error::invalid(
-                        "adapted_state",
-                        "standardisation size mismatch",
-                    ));
-                }
-                s.feature_dim
-            }
-            Representation::Head(h) => {
-                h.validate(s.feature_dim)?;
-                h.d_out
-            }
-        };
-        if s.target.len() != out {
-            return Err(Error::invalid(
-                "adapted_state.target",
-                format!("has {} values, expected {out}", s.target.len()),
-            ));
-        }
-        Ok(s)
-    }
 }
 
 #[cfg(test)]

@@ -196,6 +196,13 @@ pub struct AdaptedState {
     pub stats: AdaptStats,
 }
 
+/// Milliseconds since `started`, rounded to the microsecond: a short decimal that every JSON
+/// reader parses back to the same `f64` (long ones were misread by one ulp, so a persisted
+/// state did not re-serialise identically).
+fn elapsed_ms(started: std::time::Instant) -> f64 {
+    (started.elapsed().as_secs_f64() * 1e6).round() / 1e3
+}
+
 /// Private normal sampler (Box–Muller), so no extra crate is needed.
 mod rand_distr_normal {
     use rand::Rng;
@@ -440,7 +447,7 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
         positives: 0,
         negatives: 0,
         dropped_references: vec![],
-        elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+        elapsed_ms: elapsed_ms(started),
         positive_similarity_p10: 0.0,
         negative_similarity_p99: 0.0,
     };
@@ -598,7 +605,7 @@ pub fn adapt_with_negatives(
                 d.sort_unstable();
                 d
             },
-            elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+            elapsed_ms: elapsed_ms(started),
             positive_similarity_p10: 0.0,
             negative_similarity_p99: 0.0,
         };

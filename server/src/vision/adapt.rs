@@ -21,6 +21,10 @@ use serde::{Deserialize, Serialize};
 
 mod head;
 mod loss;
+mod robust;
+mod state;
+
+use robust::{depth_suspects, occluded_weights, suspects};
 
 pub use head::Head;
 pub use loss::info_nce;
@@ -37,6 +41,10 @@ pub struct Reference {
     pub segments: Vec<SegmentCells>,
     /// Index into `segments` of the positive; `None` when the centre fell on no segment.
     pub positive: Option<usize>,
+    /// Depth of the object centre minus the positive's mean depth, mm (how far the visible
+    /// surface lies in front of the centre); an occluder hit by the projected centre lies much
+    /// further in front than the object's own surface does in the other references.
+    pub centre_gap_mm: Option<f32>,
 }
 
 impl Reference {
@@ -62,10 +70,15 @@ impl Reference {
             .project(&Point3::from(t))
             .and_then(|(u, v)| seg.segment_near(u, v, radius_px))
             .map(|id| id as usize - 1);
+        let centre_gap_mm = positive
+            .map(|p| seg.segments[p].mean_depth_mm)
+            .filter(|&z| z > 0.0)
+            .map(|z| t.z - z);
         Ok(Self {
             features,
             segments,
             positive,
+            centre_gap_mm,
         })
     }
 }
@@ -95,6 +108,14 @@ pub struct AdaptConfig {
     pub outlier_margin: f32,
     /// Iteration whose representations the adapted check uses (before memorisation).
     pub check_iteration: u32,
+    /// A positive whose centre gap ([`Reference::centre_gap_mm`]) is this far (mm) from the
+    /// references' median, and beyond 3 robust deviations, is set aside (0 = no depth check).
+    #[serde(default)]
+    pub gap_outlier_mm: f32,
+    /// Probability per segment and step of hiding part of it (a random straight cut) in the
+    /// step's gradient, so the head also matches partly occluded views; 0 = off.
+    #[serde(default)]
+    pub augment_occlusion: f32,
     /// Seed of the head's initial weights.
     pub seed: u64,
 }
@@ -112,6 +133,8 @@ impl Default for AdaptConfig {
             reject_outliers: true,
             outlier_margin: 0.2,
             check_iteration: 5,
+            gap_outlier_mm: 25.0,
+            augment_occlusion: 0.5,
             seed: 0,
         }
     }
@@ -173,6 +196,13 @@ pub struct AdaptedState {
     pub stats: AdaptStats,
 }
 
+/// Milliseconds since `started`, rounded to the microsecond: a short decimal that every JSON
+/// reader parses back to the same `f64` (long ones were misread by one ulp, so a persisted
+/// state did not re-serialise identically).
+fn elapsed_ms(started: std::time::Instant) -> f64 {
+    (started.elapsed().as_secs_f64() * 1e6).round() / 1e3
+}
+
 /// Private normal sampler (Box–Muller), so no extra crate is needed.
 mod rand_distr_normal {
     use rand::Rng;
@@ -190,16 +220,22 @@ struct Batch {
     x: DMatrix<f32>,
     /// Per kept cell: weight within its segment (renormalised).
     weight: Vec<f32>,
+    /// Per kept cell: its grid position (cell column, cell row), for occlusion augmentation.
+    cell_xy: Vec<[f32; 2]>,
     /// Per segment: `(reference, segment index, first column, end column)`.
     segments: Vec<(usize, usize, usize, usize)>,
 }
 
-fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
-    let dim = refs[0].features.dim;
+fn build_batch<'a>(
+    refs: impl Iterator<Item = &'a Reference>,
+    dim: usize,
+    max_cells: usize,
+) -> Batch {
     let mut cols: Vec<f32> = Vec::new();
     let mut weight = Vec::new();
+    let mut cell_xy = Vec::new();
     let mut segments = Vec::new();
-    for (r, re) in refs.iter().enumerate() {
+    for (r, re) in refs.enumerate() {
         for (s, sc) in re.segments.iter().enumerate() {
             if sc.cells.is_empty() {
                 continue;
@@ -208,9 +244,11 @@ fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
             let stride = sc.cells.len().div_ceil(max_cells.max(1));
             let kept: Vec<(u32, f32)> = sc.cells.iter().step_by(stride).copied().collect();
             let total: f32 = kept.iter().map(|c| c.1).sum();
+            let gw = re.features.width;
             for (cell, w) in kept {
                 cols.extend_from_slice(re.features.descriptor(cell as usize));
                 weight.push(w / total.max(1e-12));
+                cell_xy.push([(cell % gw) as f32, (cell / gw) as f32]);
             }
             segments.push((r, s, start, weight.len()));
         }
@@ -219,6 +257,7 @@ fn build_batch(refs: &[Reference], max_cells: usize) -> Batch {
     Batch {
         x: DMatrix::from_vec(dim, n, cols),
         weight,
+        cell_xy,
         segments,
     }
 }
@@ -246,12 +285,14 @@ fn standardise(x: &mut DMatrix<f32>, mean: &[f32], inv_std: &[f32]) {
 }
 
 /// Weighted per-segment means of `y` (`out × cells`) → `out × segments`.
-fn segment_means(y: &DMatrix<f32>, batch: &Batch) -> DMatrix<f32> {
+fn segment_means(y: &DMatrix<f32>, batch: &Batch, weight: &[f32]) -> DMatrix<f32> {
     let mut m = DMatrix::zeros(y.nrows(), batch.segments.len());
     for (s, &(_, _, a, b)) in batch.segments.iter().enumerate() {
         let mut col = m.column_mut(s);
-        for c in a..b {
-            col.axpy(batch.weight[c], &y.column(c), 1.0);
+        for (c, &w) in weight.iter().enumerate().take(b).skip(a) {
+            if w != 0.0 {
+                col.axpy(w, &y.column(c), 1.0);
+            }
         }
     }
     m
@@ -270,10 +311,15 @@ fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
     (r, norms)
 }
 
-/// Positive and negative segment indices (into `batch.segments`), skipping dropped references.
+/// Positive and negative segment indices (into `batch.segments`), skipping dropped references;
+/// every segment of a frame past `refs` (the extra negatives) is a negative.
 fn split(refs: &[Reference], batch: &Batch, dropped: &[usize]) -> (Vec<usize>, Vec<usize>) {
     let (mut pos, mut neg) = (Vec::new(), Vec::new());
     for (k, &(r, s, _, _)) in batch.segments.iter().enumerate() {
+        if r >= refs.len() {
+            neg.push(k);
+            continue;
+        }
         if refs[r].positive.is_none() || dropped.contains(&r) {
             // The object is somewhere in this frame, unknown where: not a clean negative either.
             continue;
@@ -389,10 +435,10 @@ fn finish(
 pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
     let started = std::time::Instant::now();
     let dim = check_refs(refs)?;
-    let mut batch = build_batch(refs, usize::MAX);
+    let mut batch = build_batch(refs.iter(), dim, usize::MAX);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
-    let (r, _) = normalise_columns(&segment_means(&batch.x, &batch));
+    let (r, _) = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight));
     let (pos, neg) = split(refs, &batch, &[]);
     let stats = AdaptStats {
         iterations: 0,
@@ -401,7 +447,7 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
         positives: 0,
         negatives: 0,
         dropped_references: vec![],
-        elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+        elapsed_ms: elapsed_ms(started),
         positive_similarity_p10: 0.0,
         negative_similarity_p99: 0.0,
     };
@@ -421,8 +467,29 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
 
 /// Adapts a fresh head (seeded) to the references; see the module docs.
 pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
+    adapt_with_negatives(refs, &[], cfg)
+}
+
+/// [`adapt`] with extra negatives: every segment of each frame in `negatives` (their `positive`
+/// is ignored) counts as a negative, e.g. the positive segments of other registered objects, so
+/// the head learns to tell the object from things its own references never showed.
+pub fn adapt_with_negatives(
+    refs: &[Reference],
+    negatives: &[Reference],
+    cfg: &AdaptConfig,
+) -> Result<AdaptedState> {
     let started = std::time::Instant::now();
     let dim = check_refs(refs)?;
+    if let Some((i, n)) = negatives
+        .iter()
+        .enumerate()
+        .find(|(_, n)| n.features.dim != dim)
+    {
+        return Err(Error::invalid(
+            format!("negatives[{i}].features"),
+            format!("has {} channels, the references have {dim}", n.features.dim),
+        ));
+    }
     if cfg.hidden == 0 || cfg.out_dim == 0 {
         return Err(Error::invalid("adapt.hidden/out_dim", "must be > 0"));
     }
@@ -435,7 +502,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             "must be finite and > 0",
         ));
     }
-    let mut batch = build_batch(refs, cfg.max_cells_per_segment);
+    let mut batch = build_batch(refs.iter().chain(negatives), dim, cfg.max_cells_per_segment);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
 
@@ -443,7 +510,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
     // matches the other references' consensus better) are set aside before adapting.
     let mut dropped: Vec<usize> = Vec::new();
     if cfg.reject_outliers {
-        let (r0, _) = normalise_columns(&segment_means(&batch.x, &batch));
+        let (r0, _) = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight));
         let (pos0, _) = split(refs, &batch, &[]);
         if pos0.len() >= 3 {
             dropped = suspects(&r0, &batch, &pos0, cfg.outlier_margin);
@@ -452,6 +519,11 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
         // the positives: trust the check only when it agrees with most of them.
         if pos0.len() - dropped.len() < 2 || dropped.len() as f32 > 0.3 * pos0.len() as f32 {
             dropped.clear();
+        }
+        for r in depth_suspects(refs, cfg.gap_outlier_mm) {
+            if !dropped.contains(&r) {
+                dropped.push(r);
+            }
         }
     }
     let mut total_iters = 0;
@@ -468,15 +540,18 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             &mut || standard_normal(&mut rng),
         );
         let mut adam = head::Adam::new(&head, cfg.learning_rate);
+        let mut aug_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x05EE_DA06);
         let mut loss_now = f32::NAN;
         let mut early: Option<DMatrix<f32>> = None;
         for it in 0..=cfg.max_iterations {
             let fw = head.forward_standardised(&batch.x);
-            let m = segment_means(&fw.y, &batch);
-            let (r, norms) = normalise_columns(&m);
             if it == cfg.check_iteration {
-                early = Some(r.clone());
+                let m = segment_means(&fw.y, &batch, &batch.weight);
+                early = Some(normalise_columns(&m).0);
             }
+            // The stop test sees the whole segments; the step may see occluded ones.
+            let m = segment_means(&fw.y, &batch, &batch.weight);
+            let (r, norms) = normalise_columns(&m);
             let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
             if initial_loss.is_nan() {
                 initial_loss = loss;
@@ -486,16 +561,24 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
             if loss < cfg.stop_loss || it == cfg.max_iterations {
                 break;
             }
+            let (weight, r, norms, d_r) = if cfg.augment_occlusion > 0.0 {
+                let w = occluded_weights(&batch, cfg.augment_occlusion, &mut aug_rng);
+                let (r, norms) = normalise_columns(&segment_means(&fw.y, &batch, &w));
+                let (_, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
+                (w, r, norms, d_r)
+            } else {
+                (batch.weight.clone(), r, norms, d_r)
+            };
             let d_m = d_m_from_d_r(&r, &norms, &d_r);
             let grads = head.backward(&batch.x, &fw, &d_m, &|c| {
                 let s = batch.segments.partition_point(|seg| seg.3 <= c);
-                (s, batch.weight[c])
+                (s, weight[c])
             });
             adam.step(&mut head, &grads);
             total_iters += 1;
         }
         let fw = head.forward_standardised(&batch.x);
-        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch));
+        let (r, _) = normalise_columns(&segment_means(&fw.y, &batch, &batch.weight));
         if cfg.reject_outliers && round == 0 && pos.len() >= 3 {
             // Checked on the early representation: a head learns what the positives share before
             // it memorises the odd ones out.
@@ -522,7 +605,7 @@ pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
                 d.sort_unstable();
                 d
             },
-            elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+            elapsed_ms: elapsed_ms(started),
             positive_similarity_p10: 0.0,
             negative_similarity_p99: 0.0,
         };
@@ -549,149 +632,6 @@ fn d_m_from_d_r(r: &DMatrix<f32>, norms: &[f32], d_r: &DMatrix<f32>) -> DMatrix<
         col /= norms[s];
     }
     d_m
-}
-
-/// References (indices) whose positive looks wrong under representations `r`: with t the
-/// normalised mean of the *other* positives, another segment of the same frame scores higher
-/// against t, or the positive's score is `margin` below the median positive score.
-fn suspects(r: &DMatrix<f32>, batch: &Batch, pos: &[usize], margin: f32) -> Vec<usize> {
-    // Centred first: early in training all segments share one dominant direction.
-    let mut centre = DVector::<f32>::zeros(r.nrows());
-    for c in r.column_iter() {
-        centre += c;
-    }
-    centre /= r.ncols().max(1) as f32;
-    let mut rc = r.clone();
-    for mut c in rc.column_iter_mut() {
-        c -= &centre;
-        let n = c.norm().max(1e-12);
-        c /= n;
-    }
-    let r = &rc;
-    let mut sum = DVector::<f32>::zeros(r.nrows());
-    for &p in pos {
-        sum += r.column(p);
-    }
-    let scored: Vec<(usize, f32, f32)> = pos
-        .iter()
-        .map(|&p| {
-            let others = &sum - r.column(p);
-            let t = &others / others.norm().max(1e-12);
-            let own = r.column(p).dot(&t);
-            let frame = batch.segments[p].0;
-            let rival = batch
-                .segments
-                .iter()
-                .enumerate()
-                .filter(|(k, s)| s.0 == frame && *k != p)
-                .map(|(k, _)| r.column(k).dot(&t))
-                .fold(f32::NEG_INFINITY, f32::max);
-            (frame, own, rival)
-        })
-        .collect();
-    let med = percentile(scored.iter().map(|s| s.1).collect(), 0.5);
-    scored
-        .iter()
-        .filter(|(_, own, rival)| rival > own || *own < med - margin)
-        .map(|(frame, _, _)| *frame)
-        .collect()
-}
-
-impl AdaptedState {
-    /// Normalised representations of the given segments of one frame.
-    pub fn represent(
-        &self,
-        grid: &FeatureGrid,
-        segments: &[SegmentCells],
-    ) -> Result<Vec<Vec<f32>>> {
-        if grid.dim != self.feature_dim {
-            return Err(Error::invalid(
-                "features",
-                format!(
-                    "have {} channels, the adapted state expects {}",
-                    grid.dim, self.feature_dim
-                ),
-            ));
-        }
-        if self.version != STATE_VERSION {
-            return Err(Error::FailedPrecondition(format!(
-                "adapted state version {} is not the supported {STATE_VERSION}",
-                self.version
-            )));
-        }
-        // Only the cells some segment covers go through the head.
-        let mut used = vec![u32::MAX; grid.cells()];
-        let mut order = Vec::new();
-        for s in segments {
-            for &(c, _) in &s.cells {
-                if used[c as usize] == u32::MAX {
-                    used[c as usize] = order.len() as u32;
-                    order.push(c);
-                }
-            }
-        }
-        let mut x = DMatrix::zeros(grid.dim, order.len());
-        for (k, &c) in order.iter().enumerate() {
-            x.column_mut(k).copy_from_slice(grid.descriptor(c as usize));
-        }
-        let y = match &self.representation {
-            Representation::Frozen { mean, inv_std } => {
-                standardise(&mut x, mean, inv_std);
-                x
-            }
-            Representation::Head(h) => h.forward(&x),
-        };
-        Ok(segments
-            .iter()
-            .map(|s| {
-                let mut m = DVector::<f32>::zeros(y.nrows());
-                for &(c, w) in &s.cells {
-                    m.axpy(w, &y.column(used[c as usize] as usize), 1.0);
-                }
-                let n = m.norm().max(1e-12);
-                (m / n).iter().copied().collect()
-            })
-            .collect())
-    }
-
-    /// JSON text of the state (for persistence by object sessions).
-    pub fn to_json(&self) -> Result<String> {
-        serde_json::to_string(self).map_err(|e| Error::Internal(format!("serialise state: {e}")))
-    }
-
-    /// Parses a state, rejecting other versions and inconsistent sizes.
-    pub fn from_json(text: &str) -> Result<Self> {
-        let s: AdaptedState = serde_json::from_str(text)
-            .map_err(|e| Error::invalid("adapted_state", format!("not a valid state: {e}")))?;
-        if s.version != STATE_VERSION {
-            return Err(Error::invalid(
-                "adapted_state.version",
-                format!("{} is not the supported {STATE_VERSION}", s.version),
-            ));
-        }
-        let out = match &s.representation {
-            Representation::Frozen { mean, inv_std } => {
-                if mean.len() != s.feature_dim || inv_std.len() != s.feature_dim {
-                    return Err(Error::invalid(
-                        "adapted_state",
-                        "standardisation size mismatch",
-                    ));
-                }
-                s.feature_dim
-            }
-            Representation::Head(h) => {
-                h.validate(s.feature_dim)?;
-                h.d_out
-            }
-        };
-        if s.target.len() != out {
-            return Err(Error::invalid(
-                "adapted_state.target",
-                format!("has {} values, expected {out}", s.target.len()),
-            ));
-        }
-        Ok(s)
-    }
 }
 
 #[cfg(test)]

@@ -61,6 +61,22 @@ pub struct Args {
     /// Segmentor depth-step threshold (relative to z), overriding the default.
     #[arg(long)]
     pub depth_step: Option<f32>,
+    /// Segmentor part joining: height drop (mm) that makes a segment rest on its neighbour.
+    #[arg(long)]
+    pub attach_drop_mm: Option<f32>,
+    /// Segmentor part joining: minimum border share of the shorter perimeter (0 = off).
+    #[arg(long)]
+    pub attach_share: Option<f32>,
+    /// Segmentor part joining: largest flat share of the lower side of the border.
+    #[arg(long)]
+    pub attach_flat: Option<f32>,
+    /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
+    #[arg(long)]
+    pub augment_occlusion: Option<f32>,
+    /// Adaptation: add the other objects' reference positives as negatives (as an engine with
+    /// several registered objects could).
+    #[arg(long)]
+    pub cross_negatives: bool,
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
     #[arg(long)]
     pub xfeat: bool,
@@ -113,6 +129,15 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(d) = args.depth_step {
         seg_cfg.depth_step_rel = d;
     }
+    if let Some(d) = args.attach_drop_mm {
+        seg_cfg.attach_drop_mm = d;
+    }
+    if let Some(s) = args.attach_share {
+        seg_cfg.attach_min_share = s;
+    }
+    if let Some(f) = args.attach_flat {
+        seg_cfg.attach_max_flat = f;
+    }
     let segmentor = GeometricSegmentor::new(seg_cfg);
     let xfeat = if args.xfeat {
         Some(sa6d::infer::Inference::start(&args.infer)?)
@@ -121,6 +146,7 @@ pub fn run(args: Args) -> Result<()> {
     };
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
+    let mut seg_cpu_ms = Vec::new();
     let mut process = |split: &load::Split, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
         let mut out = Vec::new();
         for &(scene_id, im_id) in ids {
@@ -134,7 +160,9 @@ pub fn run(args: Args) -> Result<()> {
             };
             let features = frozen_features(&f.frame, map.as_ref())?;
             let t1 = Instant::now();
+            let c1 = process_cpu_ms();
             let seg = segmentor.segment(&f.frame, None)?;
+            seg_cpu_ms.push(process_cpu_ms() - c1);
             let t2 = Instant::now();
             feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
             seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
@@ -214,6 +242,11 @@ pub fn run(args: Args) -> Result<()> {
         rayon::current_num_threads(),
         if cfg!(debug_assertions) { ", debug build" } else { "" }
     );
+    println!(
+        "segmentation CPU time per frame (all threads, load-independent): mean {:.1} ms, p50 {:.1} ms",
+        mean(&seg_cpu_ms),
+        pct(&seg_cpu_ms, 0.5)
+    );
     if args.seg_only {
         println!("seg_best_iou_mean={seg_mean:.4} ident_adapted=nan ident_frozen=nan ident_wrong_pos=nan");
         return Ok(());
@@ -253,6 +286,21 @@ pub fn run(args: Args) -> Result<()> {
         ident.wrong.rate()
     );
     Ok(())
+}
+
+/// CPU time of the whole process so far, ms: on a shared machine it measures the work done
+/// where wall time measures the neighbours too.
+fn process_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; the clock id is a constant the kernel knows.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
 }
 
 pub(crate) fn mean(v: &[f64]) -> f64 {
@@ -329,6 +377,7 @@ pub(crate) fn build_references(
                 });
             if let Some(o) = other {
                 r.positive = Some(o.id as usize - 1);
+                r.centre_gap_mm = (o.mean_depth_mm > 0.0).then(|| t.z - o.mean_depth_mm);
             }
         }
         out.push(r);
@@ -336,24 +385,29 @@ pub(crate) fn build_references(
     Ok(out)
 }
 
-/// Outcome of one query under one state: chosen segment's IoU with the target and presence.
+/// Outcome of one query under one state: chosen segment's IoU with the target, presence and
+/// the chosen segment.
 pub(crate) fn query_outcome(
     state: &AdaptedState,
     p: &Processed,
     k: usize,
-) -> Result<(f64, bool, f32)> {
+) -> Result<(f64, bool, Option<u32>)> {
     let id = identify(state, &p.seg, &p.features, None)?;
     let iou = match id.segment_id {
         Some(s) => p.seg.iou_with(s, &p.gt[k].mask_visib)?,
         None => 0.0,
     };
-    Ok((iou, id.present, id.conf))
+    Ok((iou, id.present, id.segment_id))
 }
 
 /// Convenience for tests and the report: the adapted and frozen states of one reference set.
 pub(crate) fn states(
     refs: &[Reference],
+    negatives: &[Reference],
     cfg: &AdaptConfig,
 ) -> Result<(AdaptedState, AdaptedState)> {
-    Ok((adapt::adapt(refs, cfg)?, adapt::frozen(refs)?))
+    Ok((
+        adapt::adapt_with_negatives(refs, negatives, cfg)?,
+        adapt::frozen(refs)?,
+    ))
 }

@@ -535,14 +535,31 @@ fn debug_trial(
     };
     let (mu, fw) = (m.mutual(), m.forward());
     let best = m.forward_by_ratio();
+    let bw: Vec<(u32, u32)> = m
+        .target_to_source
+        .iter()
+        .enumerate()
+        .map(|(j, &i)| (i, j as u32))
+        .collect();
+    // How many target points have a true counterpart at all.
+    let reachable = t
+        .cloud
+        .points
+        .iter()
+        .filter(|q| {
+            let p = gt.inverse() * **q;
+            s.tree.nearest(&p).1 < 0.0075 * 0.0075
+        })
+        .count();
     eprintln!(
-        "trial: src {} tgt {} mutual {} ok {} forward {} ok {} top100 ok {} top300 ok {}",
+        "trial: src {} tgt {} (with counterpart {reachable}) mutual {} ok {} forward {} ok {} backward ok {} top100 ok {} top300 ok {}",
         s.cloud.len(),
         t.cloud.len(),
         mu.len(),
         ok(&mu),
         fw.len(),
         ok(&fw),
+        ok(&bw),
         ok(&best[..100]),
         ok(&best[..300])
     );

@@ -217,6 +217,7 @@ pub fn fgr_on_correspondences(
         inlier_correspondences: inliers,
         iterations: params.iterations,
         fitness: Fitness::default(),
+        candidates: vec![iso],
     })
 }
 

@@ -1,7 +1,7 @@
 //! Correspondences from descriptors: nearest neighbours in FPFH space, both ways, so RANSAC and
 //! FGR can share one matching pass (and its mutual filter).
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::DMatrix;
 use rayon::prelude::*;
 
 use super::fpfh::{Fpfh, FPFH_DIM};
@@ -66,31 +66,111 @@ impl FeatureMatches {
     }
 }
 
-type FeatureTree = ImmutableKdTree<f32, FPFH_DIM>;
+/// Source rows per parallel task and target columns per tile: a 128 × 2048 tile of squared
+/// distances (1 MiB) stays in cache while it is scanned.
+const ROW_BLOCK: usize = 128;
+const COL_BLOCK: usize = 2048;
 
-/// Nearest index and nearest/second-nearest distance ratio for every query.
-fn nearest_all(index_of: &[Fpfh], queries: &[Fpfh]) -> Result<Vec<(u32, f32)>> {
-    let tree = FeatureTree::new_from_slice(index_of)
-        .map_err(|e| Error::Internal(format!("feature kd-tree: {e:?}")))?;
-    let two = std::num::NonZeroUsize::new(2.min(index_of.len())).expect("non-empty");
-    Ok(queries
-        .par_iter()
-        .map(|q| {
-            let r = tree
-                .query(q)
-                .nearest_n::<SquaredEuclidean<f32>>(two)
-                .execute();
-            let ratio = if r.len() > 1 && r[1].distance > 0.0 {
-                (r[0].distance / r[1].distance).sqrt()
+/// Best two target candidates of one source row: (squared distance, index) each.
+#[derive(Clone, Copy)]
+struct BestTwo {
+    d0: f32,
+    i0: u32,
+    d1: f32,
+}
+
+impl BestTwo {
+    const EMPTY: Self = Self {
+        d0: f32::INFINITY,
+        i0: u32::MAX,
+        d1: f32::INFINITY,
+    };
+
+    #[inline]
+    fn push(&mut self, d: f32, i: u32) {
+        if d < self.d0 {
+            self.d1 = self.d0;
+            self.d0 = d;
+            self.i0 = i;
+        } else if d < self.d1 {
+            self.d1 = d;
+        }
+    }
+}
+
+/// Exact nearest neighbours both ways from one pass over the full distance matrix, computed in
+/// cache-sized tiles as ‖s‖² + ‖t‖² − 2 s·t with a matrix product (SIMD, via nalgebra's
+/// matrixmultiply backend): in 33-D a kd-tree visits most leaves anyway, so the dense product is
+/// many times faster. Ties go to the lower index, and the result is independent of the thread
+/// count. Returns per source (nearest target, nearest/second distance ratio) and per target its
+/// nearest source.
+fn nearest_both_ways(source: &[Fpfh], target: &[Fpfh]) -> (Vec<(u32, f32)>, Vec<u32>) {
+    let flat = |f: &[Fpfh]| -> Vec<f32> { f.iter().flat_map(|d| d.iter().copied()).collect() };
+    let (fs, ft) = (flat(source), flat(target));
+    // Column j of each matrix is descriptor j.
+    let s_mat = DMatrix::from_column_slice(FPFH_DIM, source.len(), &fs);
+    let t_mat = DMatrix::from_column_slice(FPFH_DIM, target.len(), &ft);
+    let sq = |f: &[Fpfh]| -> Vec<f32> {
+        f.iter()
+            .map(|d| d.iter().map(|v| v * v).sum::<f32>())
+            .collect()
+    };
+    let (ns, nt) = (sq(source), sq(target));
+    let m = target.len();
+    let blocks: Vec<(Vec<BestTwo>, Vec<(f32, u32)>)> = (0..source.len().div_ceil(ROW_BLOCK))
+        .into_par_iter()
+        .map(|b| {
+            let r0 = b * ROW_BLOCK;
+            let rows = ROW_BLOCK.min(source.len() - r0);
+            let a = s_mat.columns(r0, rows).transpose();
+            let mut best = vec![BestTwo::EMPTY; rows];
+            let mut col_best = vec![(f32::INFINITY, u32::MAX); m];
+            let mut tile = DMatrix::<f32>::zeros(rows, COL_BLOCK.min(m));
+            for c0 in (0..m).step_by(COL_BLOCK) {
+                let cols = COL_BLOCK.min(m - c0);
+                if tile.ncols() != cols {
+                    tile = DMatrix::zeros(rows, cols);
+                }
+                // tile = −2 · Sᵀ T over this block.
+                tile.gemm(-2.0, &a, &t_mat.columns(c0, cols), 0.0);
+                for (jj, col) in tile.column_iter().enumerate() {
+                    let j = c0 + jj;
+                    let tj = nt[j];
+                    let cb = &mut col_best[j];
+                    for (ii, &v) in col.iter().enumerate() {
+                        let d = (ns[r0 + ii] + tj + v).max(0.0);
+                        best[ii].push(d, j as u32);
+                        if d < cb.0 {
+                            *cb = (d, (r0 + ii) as u32);
+                        }
+                    }
+                }
+            }
+            (best, col_best)
+        })
+        .collect();
+    let mut s2t = Vec::with_capacity(source.len());
+    let mut t2s = vec![(f32::INFINITY, u32::MAX); m];
+    for (best, col_best) in blocks {
+        s2t.extend(best.iter().map(|b| {
+            let ratio = if b.d1.is_finite() && b.d1 > 0.0 {
+                (b.d0 / b.d1).sqrt()
             } else {
                 1.0
             };
-            (r[0].item, ratio)
-        })
-        .collect())
+            (b.i0, ratio)
+        }));
+        // Blocks come in source order, so a strict comparison keeps the lowest index on ties.
+        for (t, c) in t2s.iter_mut().zip(col_best) {
+            if c.0 < t.0 {
+                *t = c;
+            }
+        }
+    }
+    (s2t, t2s.into_iter().map(|t| t.1).collect())
 }
 
-/// Matches descriptors both ways with kd-trees in the 33-D descriptor space.
+/// Matches descriptors both ways (exact nearest neighbours in the 33-D descriptor space).
 pub fn match_features(source: &[Fpfh], target: &[Fpfh]) -> Result<FeatureMatches> {
     if source.is_empty() || target.is_empty() {
         return Err(Error::invalid("features", "no descriptors to match"));
@@ -105,14 +185,10 @@ pub fn match_features(source: &[Fpfh], target: &[Fpfh]) -> Result<FeatureMatches
             "contains NaN or infinite values",
         ));
     }
-    let (s2t, t2s) = rayon::join(
-        || nearest_all(target, source),
-        || nearest_all(source, target),
-    );
-    let (s2t, t2s) = (s2t?, t2s?);
+    let (s2t, t2s) = nearest_both_ways(source, target);
     Ok(FeatureMatches {
         source_to_target: s2t.iter().map(|m| m.0).collect(),
-        target_to_source: t2s.iter().map(|m| m.0).collect(),
+        target_to_source: t2s,
         source_ratio: s2t.iter().map(|m| m.1).collect(),
     })
 }

@@ -16,6 +16,7 @@ use super::normals::{estimate_normals, NormalParams, Orientation};
 use super::ransac::{ransac, GlobalResult, RansacParams, Scoring};
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3};
+use rayon::prelude::*;
 
 /// How to sign the normals of a cloud being prepared.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,6 +48,12 @@ pub struct PipelineParams {
     pub use_ransac: bool,
     /// Run FGR; default true.
     pub use_fgr: bool,
+    /// Screening of the global candidates (RANSAC's `keep_top` and FGR's): a short ICP of this
+    /// many iterations on at most `screen_points` source points from each, the best fit going on
+    /// to the full ICP; default 10 (0 = no screening: full ICP from every candidate).
+    pub screen_icp_iterations: usize,
+    /// See `screen_icp_iterations`; default 1500.
+    pub screen_points: usize,
 }
 
 impl Default for PipelineParams {
@@ -71,6 +78,8 @@ impl PipelineParams {
             },
             ransac: RansacParams {
                 max_correspondence_m: 1.5 * voxel_m,
+                guided_probes: 64,
+                keep_top: 8,
                 ..Default::default()
             },
             fgr: FgrParams {
@@ -84,6 +93,8 @@ impl PipelineParams {
             },
             use_ransac: true,
             use_fgr: true,
+            screen_icp_iterations: 10,
+            screen_points: 1500,
         }
     }
 }
@@ -293,31 +304,50 @@ pub fn register_prepared(
         .normals
         .as_deref()
         .ok_or_else(|| Error::invalid("target.normals", "missing"))?;
-    let refine = |g: &GlobalResult| -> Result<IcpResult> {
-        icp_point_to_plane(
-            sp,
-            tp,
-            normals,
-            &tgt.tree,
-            &g.target_from_source,
-            &params.icp,
-        )
+    // Every candidate start: RANSAC's distinct best few, then FGR's.
+    let starts: Vec<(Iso3, &'static str)> = [(&ransac_res, "ransac"), (&fgr_res, "fgr")]
+        .into_iter()
+        .filter_map(|(g, name)| g.as_ref().map(|g| (g, name)))
+        .flat_map(|(g, name)| g.candidates.iter().map(move |t| (*t, name)))
+        .collect();
+    let refine = |pts: &[Point3], start: &Iso3, p: &IcpParams| -> Result<IcpResult> {
+        icp_point_to_plane(pts, tp, normals, &tgt.tree, start, p)
     };
-    let mut best: Option<(IcpResult, &'static str)> = None;
-    for (g, name) in [(&ransac_res, "ransac"), (&fgr_res, "fgr")] {
-        let Some(g) = g else { continue };
-        let r = refine(g)?;
-        let better = match &best {
-            None => true,
-            Some((b, _)) => {
-                r.fitness > b.fitness + 1e-9
-                    || ((r.fitness - b.fitness).abs() <= 1e-9 && r.inlier_rmse_m < b.inlier_rmse_m)
-            }
+    // Better fit first, then lower RMSE; ties keep the earlier candidate.
+    let better = |r: &IcpResult, b: &IcpResult| {
+        r.fitness > b.fitness + 1e-9
+            || ((r.fitness - b.fitness).abs() <= 1e-9 && r.inlier_rmse_m < b.inlier_rmse_m)
+    };
+    let pick = |results: Vec<(IcpResult, &'static str)>| {
+        results
+            .into_iter()
+            .fold(None, |best, (r, name)| match best {
+                Some((b, n)) if !better(&r, &b) => Some((b, n)),
+                _ => Some((r, name)),
+            })
+    };
+    let best = if params.screen_icp_iterations > 0 && starts.len() > 1 {
+        let step = sp.len().div_ceil(params.screen_points.max(1)).max(1);
+        let sub: Vec<Point3> = sp.iter().step_by(step).copied().collect();
+        let screen = IcpParams {
+            max_iterations: params.screen_icp_iterations,
+            ..params.icp
         };
-        if better {
-            best = Some((r, name));
+        let screened = starts
+            .par_iter()
+            .map(|(t, name)| refine(&sub, t, &screen).map(|r| (r, *name)))
+            .collect::<Result<Vec<_>>>()?;
+        match pick(screened) {
+            Some((r, name)) => Some((refine(sp, &r.target_from_source, &params.icp)?, name)),
+            None => None,
         }
-    }
+    } else {
+        let full = starts
+            .iter()
+            .map(|(t, name)| refine(sp, t, &params.icp).map(|r| (r, *name)))
+            .collect::<Result<Vec<_>>>()?;
+        pick(full)
+    };
     let (icp, name) = best.ok_or_else(|| Error::Internal("no global estimate".into()))?;
     let icp_ms = ms(t4);
     Ok(Registration {

@@ -25,6 +25,14 @@ pub struct RansacParams {
     /// Samples are drawn from the first this-many correspondences (callers pass them best first,
     /// e.g. by descriptor ratio) while scoring uses all; 0 = all. Default 0.
     pub sample_from_best: usize,
+    /// Guided sampling: after drawing the first pair uniformly, probe up to this many random pairs
+    /// for a second one whose edge to the first passes the edge-length check, and up to 4× as many
+    /// for a third agreeing with both; 0 = plain uniform triples (Open3D's way). Every draw of a
+    /// first pair counts as one iteration either way. Default 0.
+    pub guided_probes: usize,
+    /// Keep this many mutually distinct best hypotheses (best first in `GlobalResult::candidates`)
+    /// so a caller can refine several and pick by fit; default 1.
+    pub keep_top: usize,
     /// Hypotheses per independently seeded batch; default 512.
     pub batch_size: usize,
     /// Seed of every batch's RNG (batch b uses stream b); default 0.
@@ -39,6 +47,8 @@ impl Default for RansacParams {
             confidence: 0.999,
             edge_length_ratio: 0.9,
             sample_from_best: 0,
+            guided_probes: 0,
+            keep_top: 1,
             batch_size: 512,
             seed: 0,
         }
@@ -56,6 +66,9 @@ pub struct GlobalResult {
     pub iterations: usize,
     /// Filled in by the pipeline from a nearest-neighbour evaluation; zero here.
     pub fitness: Fitness,
+    /// The distinct best hypotheses, best first (the first is `target_from_source`); RANSAC keeps
+    /// `keep_top` of them, FGR just its one.
+    pub candidates: Vec<Iso3>,
 }
 
 /// How hypotheses are ranked.
@@ -147,6 +160,81 @@ struct Best {
     transform: Iso3,
 }
 
+/// Two hypotheses closer than this (rotation, and displacement of the correspondences' centroid)
+/// count as one when keeping the top few.
+const SAME_ROTATION_RAD: f32 = 10.0 * std::f32::consts::PI / 180.0;
+const SAME_DISPLACEMENT_M: f32 = 0.01;
+
+/// The best few mutually distinct hypotheses, best first.
+#[derive(Clone)]
+struct TopK {
+    k: usize,
+    centre: Point3,
+    items: Vec<Best>,
+}
+
+impl TopK {
+    fn new(k: usize, centre: Point3) -> Self {
+        Self {
+            k: k.max(1),
+            centre,
+            items: Vec::with_capacity(k.max(1) + 1),
+        }
+    }
+
+    /// Score a newcomer must beat to enter (0 while not full).
+    #[inline]
+    fn to_beat(&self) -> f32 {
+        if self.items.len() < self.k {
+            0.0
+        } else {
+            self.items.last().map_or(0.0, |b| b.score)
+        }
+    }
+
+    fn same(&self, a: &Iso3, b: &Iso3) -> bool {
+        a.rotation.angle_to(&b.rotation) < SAME_ROTATION_RAD
+            && (a * self.centre - b * self.centre).norm() < SAME_DISPLACEMENT_M
+    }
+
+    /// Higher score first; ties to the lower batch (order-independent merging).
+    fn ahead(a: &Best, b: &Best) -> bool {
+        a.score > b.score || (a.score == b.score && a.batch < b.batch)
+    }
+
+    fn push(&mut self, c: Best) {
+        if c.score <= 0.0 {
+            return;
+        }
+        if let Some(pos) = self
+            .items
+            .iter()
+            .position(|b| self.same(&b.transform, &c.transform))
+        {
+            if !Self::ahead(&c, &self.items[pos]) {
+                return;
+            }
+            self.items.remove(pos);
+        } else if self.items.len() >= self.k && !Self::ahead(&c, self.items.last().expect("full")) {
+            return;
+        }
+        let at = self
+            .items
+            .iter()
+            .position(|b| Self::ahead(&c, b))
+            .unwrap_or(self.items.len());
+        self.items.insert(at, c);
+        self.items.truncate(self.k);
+    }
+
+    fn merge(mut self, other: TopK) -> TopK {
+        for c in other.items {
+            self.push(c);
+        }
+        self
+    }
+}
+
 /// Estimates `target_from_source` from candidate correspondences (source index, target index).
 pub fn ransac(
     source: &[Point3],
@@ -171,28 +259,43 @@ pub fn ransac(
     let batch_size = params.batch_size.max(1);
     let total_batches = params.max_iterations.div_ceil(batch_size);
 
-    let mut best: Option<Best> = None;
+    let centre =
+        Point3::from(src.iter().map(|p| p.coords).sum::<crate::math::Vec3>() / src.len() as f32);
+    let mut top = TopK::new(params.keep_top, centre);
     let mut done = 0usize;
     let mut batch0 = 0usize;
+    let ctx = BatchCtx {
+        src: &src,
+        dst: &dst,
+        pool,
+        scoring: &scoring,
+        thr2,
+        sim,
+        probes: params.guided_probes,
+        seed: params.seed,
+        keep: params.keep_top,
+        centre,
+    };
     while batch0 < total_batches {
         let round_end = (batch0 + ROUND_BATCHES).min(total_batches);
-        let round_best = (batch0..round_end)
+        let round: Vec<TopK> = (batch0..round_end)
             .into_par_iter()
-            .filter_map(|b| {
+            .map(|b| {
                 let iters = batch_size.min(params.max_iterations - b * batch_size);
-                run_batch(&src, &dst, pool, &scoring, thr2, sim, iters, params.seed, b)
+                run_batch(&ctx, iters, b)
             })
-            .reduce_with(better);
+            .collect();
         done += (batch0..round_end)
             .map(|b| batch_size.min(params.max_iterations - b * batch_size))
             .sum::<usize>();
         batch0 = round_end;
-        best = match (best, round_best) {
-            (Some(a), Some(b)) => Some(better(a, b)),
-            (a, b) => a.or(b),
-        };
-        if let Some(b) = &best {
-            // The inlier ratio of the sampled head bounds how many draws are needed.
+        // Merged in batch order, so the result does not depend on the thread count.
+        for r in round {
+            top = top.merge(r);
+        }
+        if let Some(b) = top.items.first() {
+            // The inlier ratio of the sampled head bounds how many draws are needed (guided
+            // sampling only raises the chance of an all-inlier triple, so this stays valid).
             let head_inliers = src[..pool]
                 .iter()
                 .zip(&dst[..pool])
@@ -203,15 +306,40 @@ pub fn ransac(
             }
         }
     }
-    let best = best.ok_or_else(|| {
-        Error::invalid(
+    if top.items.is_empty() {
+        return Err(Error::invalid(
             "correspondences",
             "no sample passed the edge-length and distance checks",
-        )
-    })?;
-    // Polish on the consensus set: least squares over inliers while the score does not drop.
-    let mut t = best.transform;
-    let mut score = best.score;
+        ));
+    }
+    let polished: Vec<(Iso3, f32)> = top
+        .items
+        .iter()
+        .map(|b| polish(&corr, &src, &dst, &scoring, thr2, b.transform, b.score))
+        .collect();
+    let (t, score) = polished[0];
+    let inliers = score_transform(&t, &src, &dst, thr2).1;
+    tracing::trace!(iterations = done, inliers, score, "ransac done");
+    Ok(GlobalResult {
+        target_from_source: t,
+        inlier_correspondences: inliers,
+        iterations: done,
+        fitness: Fitness::default(),
+        candidates: polished.iter().map(|p| p.0).collect(),
+    })
+}
+
+/// Least squares on the consensus set while the score does not drop.
+fn polish(
+    corr: &[(Point3, Point3)],
+    src: &[Point3],
+    dst: &[Point3],
+    scoring: &Scoring<'_>,
+    thr2: f32,
+    start: Iso3,
+    start_score: f32,
+) -> (Iso3, f32) {
+    let (mut t, mut score) = (start, start_score);
     for _ in 0..3 {
         let set: Vec<(Point3, Point3, f64)> = corr
             .iter()
@@ -223,7 +351,7 @@ pub fn ransac(
         }
         match kabsch_weighted(set.iter().copied()) {
             Some(t2) => {
-                let s2 = scoring.score(&t2, &src, &dst, thr2);
+                let s2 = scoring.score(&t2, src, dst, thr2);
                 if s2 < score {
                     break;
                 }
@@ -233,14 +361,7 @@ pub fn ransac(
             None => break,
         }
     }
-    let inliers = score_transform(&t, &src, &dst, thr2).1;
-    tracing::trace!(iterations = done, inliers, score, "ransac done");
-    Ok(GlobalResult {
-        target_from_source: t,
-        inlier_correspondences: inliers,
-        iterations: done,
-        fitness: Fitness::default(),
-    })
+    (t, score)
 }
 
 fn validate(
@@ -276,15 +397,6 @@ fn validate(
     Ok(())
 }
 
-/// Higher score wins; ties go to the lower batch index so the result is order-independent.
-fn better(a: Best, b: Best) -> Best {
-    if b.score > a.score || (b.score == a.score && b.batch < a.batch) {
-        b
-    } else {
-        a
-    }
-}
-
 /// Samples needed for `confidence` at inlier ratio `w` with 3-point samples.
 fn needed_iterations(w: f64, confidence: f64) -> usize {
     let p3 = w.clamp(0.0, 1.0).powi(3);
@@ -303,36 +415,63 @@ fn edges_similar(a: f32, b: f32, sim: f32) -> bool {
     lo >= hi * sim
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_batch(
-    src: &[Point3],
-    dst: &[Point3],
+/// What every batch shares.
+struct BatchCtx<'a> {
+    src: &'a [Point3],
+    dst: &'a [Point3],
     pool: usize,
-    scoring: &Scoring<'_>,
+    scoring: &'a Scoring<'a>,
     thr2: f32,
     sim: f32,
-    iters: usize,
+    probes: usize,
     seed: u64,
-    batch: usize,
-) -> Option<Best> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    keep: usize,
+    centre: Point3,
+}
+
+impl BatchCtx<'_> {
+    /// Edge-length checker for pairs i, j: a rigid motion preserves the distance.
+    #[inline]
+    fn edge_ok(&self, i: usize, j: usize) -> bool {
+        edges_similar(
+            (self.src[i] - self.src[j]).norm_squared(),
+            (self.dst[i] - self.dst[j]).norm_squared(),
+            self.sim * self.sim,
+        )
+    }
+
+    /// The second and third pairs of a sample seeded by `a`, or `None` when none qualify.
+    #[inline]
+    fn partners(&self, rng: &mut ChaCha8Rng, a: usize) -> Option<(usize, usize)> {
+        let n = self.pool;
+        if self.probes == 0 {
+            let (b, c) = (rng.gen_range(0..n), rng.gen_range(0..n));
+            if a == b || b == c || a == c {
+                return None;
+            }
+            let ok = self.edge_ok(a, b) && self.edge_ok(b, c) && self.edge_ok(a, c);
+            return ok.then_some((b, c));
+        }
+        let b = (0..self.probes)
+            .map(|_| rng.gen_range(0..n))
+            .find(|&b| b != a && self.edge_ok(a, b))?;
+        let c = (0..4 * self.probes)
+            .map(|_| rng.gen_range(0..n))
+            .find(|&c| c != a && c != b && self.edge_ok(a, c) && self.edge_ok(b, c))?;
+        Some((b, c))
+    }
+}
+
+fn run_batch(ctx: &BatchCtx<'_>, iters: usize, batch: usize) -> TopK {
+    let mut rng = ChaCha8Rng::seed_from_u64(ctx.seed);
     rng.set_stream(batch as u64);
-    let n = pool;
-    let mut best: Option<Best> = None;
+    let (src, dst, thr2) = (ctx.src, ctx.dst, ctx.thr2);
+    let mut top = TopK::new(ctx.keep, ctx.centre);
     for _ in 0..iters {
-        let a = rng.gen_range(0..n);
-        let b = rng.gen_range(0..n);
-        let c = rng.gen_range(0..n);
-        if a == b || b == c || a == c {
+        let a = rng.gen_range(0..ctx.pool);
+        let Some((b, c)) = ctx.partners(&mut rng, a) else {
             continue;
-        }
-        // Edge-length checker: a rigid motion preserves the triangle's side lengths.
-        let ok = [(a, b), (b, c), (a, c)]
-            .iter()
-            .all(|&(i, j)| edges_similar((src[i] - src[j]).norm(), (dst[i] - dst[j]).norm(), sim));
-        if !ok {
-            continue;
-        }
+        };
         let sample = [
             (a as u32, a as u32),
             (b as u32, b as u32),
@@ -348,19 +487,17 @@ fn run_batch(
         {
             continue;
         }
-        let to_beat = best.map_or(0.0, |b| b.score);
-        let score = scoring.score_bounded(&t, src, dst, thr2, to_beat);
-        let cand = Best {
-            score,
-            batch,
-            transform: t,
-        };
-        best = Some(match best {
-            Some(cur) if cur.score >= score => cur,
-            _ => cand,
-        });
+        let to_beat = top.to_beat();
+        let score = ctx.scoring.score_bounded(&t, src, dst, thr2, to_beat);
+        if score > to_beat {
+            top.push(Best {
+                score,
+                batch,
+                transform: t,
+            });
+        }
     }
-    best
+    top
 }
 
 /// Truncated quadratic (MSAC) score and inlier count over all correspondences.

@@ -4,8 +4,6 @@
 //! with Open3D in both directions; prints per-stage median/p90 ms and success rates.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::Instant;
 
 use anyhow::{bail, Context};
 use sa6d::geometry::cloud::PointCloud;
@@ -15,8 +13,10 @@ use sa6d::geometry::ply::{write_ply, PlyFormat};
 use sa6d::geometry::synthetic::{object_model, simulate_view, ViewParams};
 use sa6d::math::{Iso3, Point3};
 
-/// Open3D wheel installed into the cache (the CPU build of the 0.20 release).
-const OPEN3D_REQUIREMENT: &str = "open3d-cpu==0.20.0";
+mod open3d_env;
+
+use open3d_env::{ensure_open3d, Open3dPython};
+
 const OPEN3D_SCRIPT: &str = include_str!("../../bench/open3d_registration.py");
 
 /// Options of `sa6d bench registration`.
@@ -34,6 +34,10 @@ pub struct Args {
     /// Also run Open3D (installed on first use into $SA6D_CACHE_DIR/open3d-venv).
     #[arg(long)]
     open3d: bool,
+    /// Open3D directions to run: `both` (model -> query and query -> model, the best one is
+    /// compared) or `model-to-query` (its better direction on this workload, half the time).
+    #[arg(long, default_value = "both")]
+    open3d_directions: String,
     /// Which workloads: `small` (20k-point model, 10k-point views, 5 mm voxels), `large`
     /// (50k / 50k, 2.5 mm voxels) or `both`.
     #[arg(long, default_value = "both")]
@@ -210,6 +214,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.trials == 0 || args.threads == 0 {
         bail!("--trials and --threads must be >= 1");
     }
+    let directions = match args.open3d_directions.as_str() {
+        "both" => "model_to_query,query_to_model",
+        "model-to-query" => "model_to_query",
+        other => bail!("--open3d-directions must be both or model-to-query, got {other}"),
+    };
     let scales: Vec<&Scale> = match args.scale.as_str() {
         "both" => SCALES.iter().collect(),
         "small" => vec![&SCALES[0]],
@@ -221,7 +230,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| cache_dir().join("bench-registration"));
     let python = if args.open3d {
-        Some(ensure_open3d()?)
+        Some(ensure_open3d(&cache_dir())?)
     } else {
         None
     };
@@ -299,10 +308,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     if let Some(g) = g {
                         let (d, m) = pose_error(&g.target_from_source, &view.camera_from_object);
                         eprintln!(
-                            "  {name}: {d:.1} deg {:.1} mm inl {} fit {:.3}",
+                            "  {name}: {d:.1} deg {:.1} mm inl {} fit {:.3} iterations {} candidates {}",
                             m * 1e3,
                             g.inlier_correspondences,
-                            g.fitness.fitness
+                            g.fitness.fitness,
+                            g.iterations,
+                            g.candidates.len()
                         );
                     }
                 }
@@ -323,7 +334,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let mut rows = vec![ours];
         if let Some(py) = &python {
-            rows.extend(run_open3d(py, &dir, &args, scale, &model, &views)?);
+            rows.extend(
+                run_open3d(py, &dir, &args, directions, scale, &model, &views)?
+                    .into_iter()
+                    .filter(|r| !r.outcomes.is_empty()),
+            );
         }
         let refs: Vec<&Summary> = rows.iter().collect();
         print_table(&refs, diameter);
@@ -337,7 +352,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         .cmp(&b.successes())
                         .then(b.median_total().total_cmp(&a.median_total()))
                 })
-                .expect("two Open3D rows");
+                .expect("at least one Open3D row");
             let speedup = best.median_total() / ours.median_total();
             println!(
                 "scale={} speedup_vs_open3d={speedup:.2}x (vs {}) success={}/{} open3d_success={}/{}",
@@ -388,55 +403,11 @@ fn iso_from_rows(rows: &[Vec<f64>]) -> anyhow::Result<Iso3> {
     ))
 }
 
-/// Creates the venv and installs Open3D on first use; returns its python.
-fn ensure_open3d() -> anyhow::Result<PathBuf> {
-    let venv = cache_dir().join("open3d-venv");
-    let py = venv.join("bin/python");
-    let check = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import open3d; print(open3d.__version__)"])
-            .output()
-    };
-    if let Ok(o) = check(&py) {
-        if o.status.success() {
-            return Ok(py);
-        }
-    }
-    eprintln!(
-        "installing {OPEN3D_REQUIREMENT} into {} (once)",
-        venv.display()
-    );
-    let started = Instant::now();
-    let st = Command::new("python3")
-        .args(["-m", "venv"])
-        .arg(&venv)
-        .status()
-        .context("running python3 -m venv")?;
-    if !st.success() {
-        bail!("python3 -m venv failed");
-    }
-    let st = Command::new(venv.join("bin/pip"))
-        .args(["install", "-q", OPEN3D_REQUIREMENT])
-        .status()
-        .context("running pip")?;
-    if !st.success() {
-        bail!("pip install {OPEN3D_REQUIREMENT} failed");
-    }
-    let o = check(&py)?;
-    if !o.status.success() {
-        bail!(
-            "open3d does not import: {}\n(on Debian, Open3D needs the system library libusb-1.0-0: apt-get install libusb-1.0-0)",
-            String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or("")
-        );
-    }
-    eprintln!("installed in {:.0} s", started.elapsed().as_secs_f64());
-    Ok(py)
-}
-
 fn run_open3d(
-    py: &Path,
+    py: &Open3dPython,
     dir: &Path,
     args: &Args,
+    directions: &str,
     scale: &Scale,
     model: &PointCloud,
     views: &[sa6d::geometry::synthetic::SyntheticView],
@@ -445,7 +416,8 @@ fn run_open3d(
     std::fs::write(&script, OPEN3D_SCRIPT)?;
     let p = params_for(scale);
     let threads = args.threads.to_string();
-    let o = Command::new(py)
+    let o = py
+        .command()
         .arg(&script)
         .args(["--dir".as_ref(), dir.as_os_str()])
         .args(["--trials", &args.trials.to_string()])
@@ -457,6 +429,7 @@ fn run_open3d(
         .args(["--icp-dist", &p.icp.max_correspondence_m.to_string()])
         .args(["--icp-iterations", &p.icp.max_iterations.to_string()])
         .args(["--seed", &args.seed.to_string()])
+        .args(["--directions", directions])
         .env("OMP_NUM_THREADS", &threads)
         .env("OMP_WAIT_POLICY", "PASSIVE")
         .output()

@@ -222,4 +222,37 @@ mod tests {
         assert_eq!(m.mutual().len(), 200);
         assert!(match_features(&[], &tgt).is_err());
     }
+
+    #[test]
+    fn both_directions_are_nearest_across_tile_boundaries() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut gen = |n: usize| -> Vec<Fpfh> {
+            (0..n)
+                .map(|_| {
+                    let mut f = [0f32; FPFH_DIM];
+                    f.iter_mut().for_each(|v| *v = rng.gen_range(0.0..60.0));
+                    f
+                })
+                .collect()
+        };
+        // More rows than one row block and more columns than one column tile.
+        let (src, tgt) = (gen(ROW_BLOCK + 45), gen(COL_BLOCK + 77));
+        let m = match_features(&src, &tgt).unwrap();
+        let d2 = |a: &Fpfh, b: &Fpfh| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum() };
+        for (i, q) in src.iter().enumerate() {
+            let mut ds: Vec<f32> = tgt.iter().map(|t| d2(q, t)).collect();
+            let got = ds[m.source_to_target[i] as usize];
+            ds.sort_by(f32::total_cmp);
+            assert!(got <= ds[0] * 1.0001 + 1e-3, "row {i}: {got} vs {}", ds[0]);
+            let ratio = (ds[0] / ds[1]).sqrt();
+            assert!((m.source_ratio[i] - ratio).abs() < 1e-3, "ratio of row {i}");
+        }
+        for (j, t) in tgt.iter().enumerate() {
+            let best = src.iter().map(|q| d2(q, t)).fold(f32::INFINITY, f32::min);
+            let got = d2(&src[m.target_to_source[j] as usize], t);
+            assert!(got <= best * 1.0001 + 1e-3, "column {j}: {got} vs {best}");
+        }
+        assert!(match_features(&src, &[[f32::NAN; FPFH_DIM]]).is_err());
+    }
 }

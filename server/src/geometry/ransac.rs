@@ -150,90 +150,12 @@ impl Scoring<'_> {
     }
 }
 
+mod sampler;
+
+use sampler::{run_batch, BatchCtx, Probes, TopK};
+
 /// Batches run per round; fixed so that early exit happens at the same point on any machine.
 const ROUND_BATCHES: usize = 16;
-
-#[derive(Clone, Copy)]
-struct Best {
-    score: f32,
-    batch: usize,
-    transform: Iso3,
-}
-
-/// Two hypotheses closer than this (rotation, and displacement of the correspondences' centroid)
-/// count as one when keeping the top few.
-const SAME_ROTATION_RAD: f32 = 10.0 * std::f32::consts::PI / 180.0;
-const SAME_DISPLACEMENT_M: f32 = 0.01;
-
-/// The best few mutually distinct hypotheses, best first.
-#[derive(Clone)]
-struct TopK {
-    k: usize,
-    centre: Point3,
-    items: Vec<Best>,
-}
-
-impl TopK {
-    fn new(k: usize, centre: Point3) -> Self {
-        Self {
-            k: k.max(1),
-            centre,
-            items: Vec::with_capacity(k.max(1) + 1),
-        }
-    }
-
-    /// Score a newcomer must beat to enter (0 while not full).
-    #[inline]
-    fn to_beat(&self) -> f32 {
-        if self.items.len() < self.k {
-            0.0
-        } else {
-            self.items.last().map_or(0.0, |b| b.score)
-        }
-    }
-
-    fn same(&self, a: &Iso3, b: &Iso3) -> bool {
-        a.rotation.angle_to(&b.rotation) < SAME_ROTATION_RAD
-            && (a * self.centre - b * self.centre).norm() < SAME_DISPLACEMENT_M
-    }
-
-    /// Higher score first; ties to the lower batch (order-independent merging).
-    fn ahead(a: &Best, b: &Best) -> bool {
-        a.score > b.score || (a.score == b.score && a.batch < b.batch)
-    }
-
-    fn push(&mut self, c: Best) {
-        if c.score <= 0.0 {
-            return;
-        }
-        if let Some(pos) = self
-            .items
-            .iter()
-            .position(|b| self.same(&b.transform, &c.transform))
-        {
-            if !Self::ahead(&c, &self.items[pos]) {
-                return;
-            }
-            self.items.remove(pos);
-        } else if self.items.len() >= self.k && !Self::ahead(&c, self.items.last().expect("full")) {
-            return;
-        }
-        let at = self
-            .items
-            .iter()
-            .position(|b| Self::ahead(&c, b))
-            .unwrap_or(self.items.len());
-        self.items.insert(at, c);
-        self.items.truncate(self.k);
-    }
-
-    fn merge(mut self, other: TopK) -> TopK {
-        for c in other.items {
-            self.push(c);
-        }
-        self
-    }
-}
 
 /// Estimates `target_from_source` from candidate correspondences (source index, target index).
 pub fn ransac(
@@ -262,6 +184,7 @@ pub fn ransac(
     let centre =
         Point3::from(src.iter().map(|p| p.coords).sum::<crate::math::Vec3>() / src.len() as f32);
     let mut top = TopK::new(params.keep_top, centre);
+    let mut probes = Probes::default();
     let mut done = 0usize;
     let mut batch0 = 0usize;
     let ctx = BatchCtx {
@@ -278,7 +201,7 @@ pub fn ransac(
     };
     while batch0 < total_batches {
         let round_end = (batch0 + ROUND_BATCHES).min(total_batches);
-        let round: Vec<TopK> = (batch0..round_end)
+        let round: Vec<(TopK, Probes)> = (batch0..round_end)
             .into_par_iter()
             .map(|b| {
                 let iters = batch_size.min(params.max_iterations - b * batch_size);
@@ -290,18 +213,22 @@ pub fn ransac(
             .sum::<usize>();
         batch0 = round_end;
         // Merged in batch order, so the result does not depend on the thread count.
-        for r in round {
+        for (r, p) in round {
             top = top.merge(r);
+            probes.add(&p);
         }
         if let Some(b) = top.items.first() {
-            // The inlier ratio of the sampled head bounds how many draws are needed (guided
-            // sampling only raises the chance of an all-inlier triple, so this stays valid).
-            let head_inliers = src[..pool]
-                .iter()
-                .zip(&dst[..pool])
-                .filter(|(s, d)| (b.transform * *s - *d).norm_squared() <= thr2)
-                .count();
-            if done >= needed_iterations(head_inliers as f64 / pool as f64, params.confidence) {
+            // The inlier ratio of the sampled head bounds how many draws are needed; guided
+            // sampling raises the chance of an all-inlier triple, estimated from the probes.
+            let head_inliers: Vec<usize> = (0..pool)
+                .filter(|&i| (b.transform * src[i] - dst[i]).norm_squared() <= thr2)
+                .collect();
+            let w = head_inliers.len() as f64 / pool as f64;
+            let mut needed = needed_iterations(w, params.confidence);
+            if params.guided_probes > 0 {
+                needed = needed.min(ctx.guided_needed(&head_inliers, &probes, params.confidence));
+            }
+            if done >= needed {
                 break;
             }
         }
@@ -409,97 +336,6 @@ fn needed_iterations(w: f64, confidence: f64) -> usize {
     ((1.0 - confidence).ln() / (1.0 - p3).ln()).ceil().max(1.0) as usize
 }
 
-#[inline]
-fn edges_similar(a: f32, b: f32, sim: f32) -> bool {
-    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-    lo >= hi * sim
-}
-
-/// What every batch shares.
-struct BatchCtx<'a> {
-    src: &'a [Point3],
-    dst: &'a [Point3],
-    pool: usize,
-    scoring: &'a Scoring<'a>,
-    thr2: f32,
-    sim: f32,
-    probes: usize,
-    seed: u64,
-    keep: usize,
-    centre: Point3,
-}
-
-impl BatchCtx<'_> {
-    /// Edge-length checker for pairs i, j: a rigid motion preserves the distance.
-    #[inline]
-    fn edge_ok(&self, i: usize, j: usize) -> bool {
-        edges_similar(
-            (self.src[i] - self.src[j]).norm_squared(),
-            (self.dst[i] - self.dst[j]).norm_squared(),
-            self.sim * self.sim,
-        )
-    }
-
-    /// The second and third pairs of a sample seeded by `a`, or `None` when none qualify.
-    #[inline]
-    fn partners(&self, rng: &mut ChaCha8Rng, a: usize) -> Option<(usize, usize)> {
-        let n = self.pool;
-        if self.probes == 0 {
-            let (b, c) = (rng.gen_range(0..n), rng.gen_range(0..n));
-            if a == b || b == c || a == c {
-                return None;
-            }
-            let ok = self.edge_ok(a, b) && self.edge_ok(b, c) && self.edge_ok(a, c);
-            return ok.then_some((b, c));
-        }
-        let b = (0..self.probes)
-            .map(|_| rng.gen_range(0..n))
-            .find(|&b| b != a && self.edge_ok(a, b))?;
-        let c = (0..4 * self.probes)
-            .map(|_| rng.gen_range(0..n))
-            .find(|&c| c != a && c != b && self.edge_ok(a, c) && self.edge_ok(b, c))?;
-        Some((b, c))
-    }
-}
-
-fn run_batch(ctx: &BatchCtx<'_>, iters: usize, batch: usize) -> TopK {
-    let mut rng = ChaCha8Rng::seed_from_u64(ctx.seed);
-    rng.set_stream(batch as u64);
-    let (src, dst, thr2) = (ctx.src, ctx.dst, ctx.thr2);
-    let mut top = TopK::new(ctx.keep, ctx.centre);
-    for _ in 0..iters {
-        let a = rng.gen_range(0..ctx.pool);
-        let Some((b, c)) = ctx.partners(&mut rng, a) else {
-            continue;
-        };
-        let sample = [
-            (a as u32, a as u32),
-            (b as u32, b as u32),
-            (c as u32, c as u32),
-        ];
-        let Some(t) = kabsch(src, dst, &sample) else {
-            continue;
-        };
-        // Distance checker on the sample itself.
-        if [a, b, c]
-            .iter()
-            .any(|&i| (t * src[i] - dst[i]).norm_squared() > thr2)
-        {
-            continue;
-        }
-        let to_beat = top.to_beat();
-        let score = ctx.scoring.score_bounded(&t, src, dst, thr2, to_beat);
-        if score > to_beat {
-            top.push(Best {
-                score,
-                batch,
-                transform: t,
-            });
-        }
-    }
-    top
-}
-
 /// Truncated quadratic (MSAC) score and inlier count over all correspondences.
 #[inline]
 fn score_transform(t: &Iso3, src: &[Point3], dst: &[Point3], thr2: f32) -> (f32, usize) {
@@ -521,14 +357,15 @@ fn score_transform(t: &Iso3, src: &[Point3], dst: &[Point3], thr2: f32) -> (f32,
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::geometry::kabsch::pose_error;
     use crate::math::Vec3;
 
-    type Scene = (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3);
+    pub(super) type Scene = (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3);
 
-    fn scene(outlier_ratio: f64, seed: u64) -> Scene {
+    /// 600 pairs on a 10 cm cube under a known transform, `outlier_ratio` of them random.
+    pub(super) fn scene(outlier_ratio: f64, seed: u64) -> Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let t = Iso3::new(Vec3::new(0.05, -0.02, 0.4), Vec3::new(0.4, -1.1, 2.0));
         let n = 600;

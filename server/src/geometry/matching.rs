@@ -239,7 +239,8 @@ mod tests {
         // More rows than one row block and more columns than one column tile.
         let (src, tgt) = (gen(ROW_BLOCK + 45), gen(COL_BLOCK + 77));
         let m = match_features(&src, &tgt).unwrap();
-        let d2 = |a: &Fpfh, b: &Fpfh| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum() };
+        let d2 =
+            |a: &Fpfh, b: &Fpfh| -> f32 { a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum() };
         for (i, q) in src.iter().enumerate() {
             let mut ds: Vec<f32> = tgt.iter().map(|t| d2(q, t)).collect();
             let got = ds[m.source_to_target[i] as usize];

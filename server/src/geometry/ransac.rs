@@ -245,6 +245,13 @@ pub fn ransac(
         .map(|b| polish(&corr, &src, &dst, &scoring, thr2, b.transform, b.score))
         .collect();
     let (t, score) = polished[0];
+    // Polishing can pull two hypotheses onto the same pose: keep the first of each.
+    let mut candidates: Vec<Iso3> = Vec::with_capacity(polished.len());
+    for (c, _) in &polished {
+        if !candidates.iter().any(|k| top.same(k, c)) {
+            candidates.push(*c);
+        }
+    }
     let inliers = score_transform(&t, &src, &dst, thr2).1;
     tracing::trace!(iterations = done, inliers, score, "ransac done");
     Ok(GlobalResult {
@@ -252,7 +259,7 @@ pub fn ransac(
         inlier_correspondences: inliers,
         iterations: done,
         fitness: Fitness::default(),
-        candidates: polished.iter().map(|p| p.0).collect(),
+        candidates,
     })
 }
 

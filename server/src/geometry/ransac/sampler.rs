@@ -48,7 +48,8 @@ impl TopK {
         }
     }
 
-    fn same(&self, a: &Iso3, b: &Iso3) -> bool {
+    /// Whether two hypotheses count as one (close rotation and close centroid displacement).
+    pub(super) fn same(&self, a: &Iso3, b: &Iso3) -> bool {
         a.rotation.angle_to(&b.rotation) < SAME_ROTATION_RAD
             && (a * self.centre - b * self.centre).norm() < SAME_DISPLACEMENT_M
     }
@@ -188,7 +189,12 @@ impl BatchCtx<'_> {
     /// where b is uniform over the pairs compatible with a (about q_b · n of them, q_b measured by
     /// the probes) of which the inliers compatible with a are a share f_b measured on the inliers
     /// themselves; likewise for c.
-    pub(super) fn guided_needed(&self, inliers: &[usize], probes: &Probes, confidence: f64) -> usize {
+    pub(super) fn guided_needed(
+        &self,
+        inliers: &[usize],
+        probes: &Probes,
+        confidence: f64,
+    ) -> usize {
         let k = inliers.len();
         if k < 3 || probes.b_hits == 0 || probes.c_hits == 0 {
             return usize::MAX;
@@ -269,7 +275,6 @@ pub(super) fn run_batch(ctx: &BatchCtx<'_>, iters: usize, batch: usize) -> (TopK
     (top, probes)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::super::tests::scene;
@@ -300,7 +305,10 @@ mod tests {
             &RansacParams::default(),
         )
         .unwrap();
-        assert_eq!(plain.iterations, 100_000, "uniform sampling cannot exit here");
+        assert_eq!(
+            plain.iterations, 100_000,
+            "uniform sampling cannot exit here"
+        );
     }
 
     #[test]

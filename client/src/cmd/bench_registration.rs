@@ -334,11 +334,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let mut rows = vec![ours];
         if let Some(py) = &python {
-            rows.extend(
-                run_open3d(py, &dir, &args, directions, scale, &model, &views)?
-                    .into_iter()
-                    .filter(|r| !r.outcomes.is_empty()),
-            );
+            let o3d: Vec<Summary> = run_open3d(py, &dir, &args, directions, scale, &model, &views)?
+                .into_iter()
+                .filter(|r| !r.outcomes.is_empty())
+                .collect();
+            if o3d.is_empty() {
+                bail!("the Open3D script printed no results");
+            }
+            rows.extend(o3d);
         }
         let refs: Vec<&Summary> = rows.iter().collect();
         print_table(&refs, diameter);

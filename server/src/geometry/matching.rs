@@ -98,6 +98,9 @@ impl BestTwo {
     }
 }
 
+/// One row block's best two targets per row and best (squared distance, source) per target.
+type BlockBest = (Vec<BestTwo>, Vec<(f32, u32)>);
+
 /// Exact nearest neighbours both ways from one pass over the full distance matrix, computed in
 /// cache-sized tiles as ‖s‖² + ‖t‖² − 2 s·t with a matrix product (SIMD, via nalgebra's
 /// matrixmultiply backend): in 33-D a kd-tree visits most leaves anyway, so the dense product is
@@ -117,7 +120,7 @@ fn nearest_both_ways(source: &[Fpfh], target: &[Fpfh]) -> (Vec<(u32, f32)>, Vec<
     };
     let (ns, nt) = (sq(source), sq(target));
     let m = target.len();
-    let blocks: Vec<(Vec<BestTwo>, Vec<(f32, u32)>)> = (0..source.len().div_ceil(ROW_BLOCK))
+    let blocks: Vec<BlockBest> = (0..source.len().div_ceil(ROW_BLOCK))
         .into_par_iter()
         .map(|b| {
             let r0 = b * ROW_BLOCK;

@@ -1,13 +1,12 @@
-//! RANSAC over 3D–3D correspondences: 3-point samples, an edge-length check before Kabsch, a
-//! distance check after it, truncated-quadratic scoring on the correspondences, early exit on
-//! confidence, and seeded parallel batches whose result does not depend on the thread count.
+//! RANSAC over 3D–3D correspondences: 3-point samples (uniform or edge-guided), an edge-length
+//! check before Kabsch, a distance check after it, scoring on the correspondences or by
+//! whole-cloud fitness, early exit on confidence, the best few distinct hypotheses kept, and
+//! seeded parallel batches whose result does not depend on the thread count.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::grid::OccupancyGrid;
-use super::kabsch::{kabsch, kabsch_weighted, Fitness};
+use super::kabsch::{kabsch_weighted, Fitness};
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3};
 
@@ -365,6 +364,9 @@ fn score_transform(t: &Iso3, src: &[Point3], dst: &[Point3], thr2: f32) -> (f32,
 
 #[cfg(test)]
 pub(super) mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
     use super::*;
     use crate::geometry::kabsch::pose_error;
     use crate::math::Vec3;

@@ -10,6 +10,9 @@ use sa6d::engine::protocol::{quantile, run_protocol, ProtocolConfig, ProtocolRun
 use sa6d::engine::{Ablation, EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::infer::{InferConfig, Inference};
 
+/// One queried target: (scene, image, object).
+pub type Target = (u32, u32, u32);
+
 /// Options of the in-process pipeline mode (used when no `--predictions` is given).
 #[derive(clap::Args, Debug, Clone)]
 pub struct PipelineArgs {
@@ -54,13 +57,13 @@ pub struct PipelineArgs {
 }
 
 /// Runs the protocol, prints registration, size and latency figures, writes the CSV, and returns
-/// the estimates for the accuracy report.
+/// the estimates for the accuracy report with the (scene, image, object) targets queried.
 pub fn run(
     ds: &Dataset,
     split: &str,
     min_visib: f64,
     args: &PipelineArgs,
-) -> anyhow::Result<Vec<PoseEstimate>> {
+) -> anyhow::Result<(Vec<PoseEstimate>, Vec<Target>)> {
     let ablation: Ablation = args.ablation.parse()?;
     let ref_select: RefSelect = args.ref_select.parse()?;
     let nets = Inference::start(&args.infer).context("starting the inference thread")?;
@@ -102,7 +105,7 @@ pub fn run(
     print_figures(&run);
     write_results(&args.results_csv, &run.estimates)?;
     println!("results: {}\n", args.results_csv.display());
-    Ok(run.estimates)
+    Ok((run.estimates, run.queried))
 }
 
 /// Registration, memory and latency figures of a run (stage by stage).

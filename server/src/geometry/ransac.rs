@@ -1,13 +1,12 @@
-//! RANSAC over 3D–3D correspondences: 3-point samples, an edge-length check before Kabsch, a
-//! distance check after it, truncated-quadratic scoring on the correspondences, early exit on
-//! confidence, and seeded parallel batches whose result does not depend on the thread count.
+//! RANSAC over 3D–3D correspondences: 3-point samples (uniform or edge-guided), an edge-length
+//! check before Kabsch, a distance check after it, scoring on the correspondences or by
+//! whole-cloud fitness, early exit on confidence, the best few distinct hypotheses kept, and
+//! seeded parallel batches whose result does not depend on the thread count.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::grid::OccupancyGrid;
-use super::kabsch::{kabsch, kabsch_weighted, Fitness};
+use super::kabsch::{kabsch_weighted, Fitness};
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3};
 
@@ -25,6 +24,14 @@ pub struct RansacParams {
     /// Samples are drawn from the first this-many correspondences (callers pass them best first,
     /// e.g. by descriptor ratio) while scoring uses all; 0 = all. Default 0.
     pub sample_from_best: usize,
+    /// Guided sampling: after drawing the first pair uniformly, probe up to this many random pairs
+    /// for a second one whose edge to the first passes the edge-length check, and up to 4× as many
+    /// for a third agreeing with both; 0 = plain uniform triples (Open3D's way). Every draw of a
+    /// first pair counts as one iteration either way. Default 0.
+    pub guided_probes: usize,
+    /// Keep this many mutually distinct best hypotheses (best first in `GlobalResult::candidates`)
+    /// so a caller can refine several and pick by fit; default 1.
+    pub keep_top: usize,
     /// Hypotheses per independently seeded batch; default 512.
     pub batch_size: usize,
     /// Seed of every batch's RNG (batch b uses stream b); default 0.
@@ -39,6 +46,8 @@ impl Default for RansacParams {
             confidence: 0.999,
             edge_length_ratio: 0.9,
             sample_from_best: 0,
+            guided_probes: 0,
+            keep_top: 1,
             batch_size: 512,
             seed: 0,
         }
@@ -56,6 +65,9 @@ pub struct GlobalResult {
     pub iterations: usize,
     /// Filled in by the pipeline from a nearest-neighbour evaluation; zero here.
     pub fitness: Fitness,
+    /// The distinct best hypotheses, best first (the first is `target_from_source`); RANSAC keeps
+    /// `keep_top` of them, FGR just its one.
+    pub candidates: Vec<Iso3>,
 }
 
 /// How hypotheses are ranked.
@@ -137,15 +149,12 @@ impl Scoring<'_> {
     }
 }
 
+mod sampler;
+
+use sampler::{run_batch, BatchCtx, Probes, TopK};
+
 /// Batches run per round; fixed so that early exit happens at the same point on any machine.
 const ROUND_BATCHES: usize = 16;
-
-#[derive(Clone, Copy)]
-struct Best {
-    score: f32,
-    batch: usize,
-    transform: Iso3,
-}
 
 /// Estimates `target_from_source` from candidate correspondences (source index, target index).
 pub fn ransac(
@@ -171,47 +180,99 @@ pub fn ransac(
     let batch_size = params.batch_size.max(1);
     let total_batches = params.max_iterations.div_ceil(batch_size);
 
-    let mut best: Option<Best> = None;
+    let centre =
+        Point3::from(src.iter().map(|p| p.coords).sum::<crate::math::Vec3>() / src.len() as f32);
+    let mut top = TopK::new(params.keep_top, centre);
+    let mut probes = Probes::default();
     let mut done = 0usize;
     let mut batch0 = 0usize;
+    let ctx = BatchCtx {
+        src: &src,
+        dst: &dst,
+        pool,
+        scoring: &scoring,
+        thr2,
+        sim,
+        probes: params.guided_probes,
+        seed: params.seed,
+        keep: params.keep_top,
+        centre,
+    };
     while batch0 < total_batches {
         let round_end = (batch0 + ROUND_BATCHES).min(total_batches);
-        let round_best = (batch0..round_end)
+        let round: Vec<(TopK, Probes)> = (batch0..round_end)
             .into_par_iter()
-            .filter_map(|b| {
+            .map(|b| {
                 let iters = batch_size.min(params.max_iterations - b * batch_size);
-                run_batch(&src, &dst, pool, &scoring, thr2, sim, iters, params.seed, b)
+                run_batch(&ctx, iters, b)
             })
-            .reduce_with(better);
+            .collect();
         done += (batch0..round_end)
             .map(|b| batch_size.min(params.max_iterations - b * batch_size))
             .sum::<usize>();
         batch0 = round_end;
-        best = match (best, round_best) {
-            (Some(a), Some(b)) => Some(better(a, b)),
-            (a, b) => a.or(b),
-        };
-        if let Some(b) = &best {
-            // The inlier ratio of the sampled head bounds how many draws are needed.
-            let head_inliers = src[..pool]
-                .iter()
-                .zip(&dst[..pool])
-                .filter(|(s, d)| (b.transform * *s - *d).norm_squared() <= thr2)
-                .count();
-            if done >= needed_iterations(head_inliers as f64 / pool as f64, params.confidence) {
+        // Merged in batch order, so the result does not depend on the thread count.
+        for (r, p) in round {
+            top = top.merge(r);
+            probes.add(&p);
+        }
+        if let Some(b) = top.items.first() {
+            // The inlier ratio of the sampled head bounds how many draws are needed; guided
+            // sampling raises the chance of an all-inlier triple, estimated from the probes.
+            let head_inliers: Vec<usize> = (0..pool)
+                .filter(|&i| (b.transform * src[i] - dst[i]).norm_squared() <= thr2)
+                .collect();
+            let w = head_inliers.len() as f64 / pool as f64;
+            let mut needed = needed_iterations(w, params.confidence);
+            if params.guided_probes > 0 {
+                needed = needed.min(ctx.guided_needed(&head_inliers, &probes, params.confidence));
+            }
+            if done >= needed {
                 break;
             }
         }
     }
-    let best = best.ok_or_else(|| {
-        Error::invalid(
+    if top.items.is_empty() {
+        return Err(Error::invalid(
             "correspondences",
             "no sample passed the edge-length and distance checks",
-        )
-    })?;
-    // Polish on the consensus set: least squares over inliers while the score does not drop.
-    let mut t = best.transform;
-    let mut score = best.score;
+        ));
+    }
+    let polished: Vec<(Iso3, f32)> = top
+        .items
+        .iter()
+        .map(|b| polish(&corr, &src, &dst, &scoring, thr2, b.transform, b.score))
+        .collect();
+    let (t, score) = polished[0];
+    // Polishing can pull two hypotheses onto the same pose: keep the first of each.
+    let mut candidates: Vec<Iso3> = Vec::with_capacity(polished.len());
+    for (c, _) in &polished {
+        if !candidates.iter().any(|k| top.same(k, c)) {
+            candidates.push(*c);
+        }
+    }
+    let inliers = score_transform(&t, &src, &dst, thr2).1;
+    tracing::trace!(iterations = done, inliers, score, "ransac done");
+    Ok(GlobalResult {
+        target_from_source: t,
+        inlier_correspondences: inliers,
+        iterations: done,
+        fitness: Fitness::default(),
+        candidates,
+    })
+}
+
+/// Least squares on the consensus set while the score does not drop.
+fn polish(
+    corr: &[(Point3, Point3)],
+    src: &[Point3],
+    dst: &[Point3],
+    scoring: &Scoring<'_>,
+    thr2: f32,
+    start: Iso3,
+    start_score: f32,
+) -> (Iso3, f32) {
+    let (mut t, mut score) = (start, start_score);
     for _ in 0..3 {
         let set: Vec<(Point3, Point3, f64)> = corr
             .iter()
@@ -223,7 +284,7 @@ pub fn ransac(
         }
         match kabsch_weighted(set.iter().copied()) {
             Some(t2) => {
-                let s2 = scoring.score(&t2, &src, &dst, thr2);
+                let s2 = scoring.score(&t2, src, dst, thr2);
                 if s2 < score {
                     break;
                 }
@@ -233,14 +294,7 @@ pub fn ransac(
             None => break,
         }
     }
-    let inliers = score_transform(&t, &src, &dst, thr2).1;
-    tracing::trace!(iterations = done, inliers, score, "ransac done");
-    Ok(GlobalResult {
-        target_from_source: t,
-        inlier_correspondences: inliers,
-        iterations: done,
-        fitness: Fitness::default(),
-    })
+    (t, score)
 }
 
 fn validate(
@@ -276,15 +330,6 @@ fn validate(
     Ok(())
 }
 
-/// Higher score wins; ties go to the lower batch index so the result is order-independent.
-fn better(a: Best, b: Best) -> Best {
-    if b.score > a.score || (b.score == a.score && b.batch < a.batch) {
-        b
-    } else {
-        a
-    }
-}
-
 /// Samples needed for `confidence` at inlier ratio `w` with 3-point samples.
 fn needed_iterations(w: f64, confidence: f64) -> usize {
     let p3 = w.clamp(0.0, 1.0).powi(3);
@@ -295,72 +340,6 @@ fn needed_iterations(w: f64, confidence: f64) -> usize {
         return 1;
     }
     ((1.0 - confidence).ln() / (1.0 - p3).ln()).ceil().max(1.0) as usize
-}
-
-#[inline]
-fn edges_similar(a: f32, b: f32, sim: f32) -> bool {
-    let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-    lo >= hi * sim
-}
-
-#[allow(clippy::too_many_arguments)]
-fn run_batch(
-    src: &[Point3],
-    dst: &[Point3],
-    pool: usize,
-    scoring: &Scoring<'_>,
-    thr2: f32,
-    sim: f32,
-    iters: usize,
-    seed: u64,
-    batch: usize,
-) -> Option<Best> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(batch as u64);
-    let n = pool;
-    let mut best: Option<Best> = None;
-    for _ in 0..iters {
-        let a = rng.gen_range(0..n);
-        let b = rng.gen_range(0..n);
-        let c = rng.gen_range(0..n);
-        if a == b || b == c || a == c {
-            continue;
-        }
-        // Edge-length checker: a rigid motion preserves the triangle's side lengths.
-        let ok = [(a, b), (b, c), (a, c)]
-            .iter()
-            .all(|&(i, j)| edges_similar((src[i] - src[j]).norm(), (dst[i] - dst[j]).norm(), sim));
-        if !ok {
-            continue;
-        }
-        let sample = [
-            (a as u32, a as u32),
-            (b as u32, b as u32),
-            (c as u32, c as u32),
-        ];
-        let Some(t) = kabsch(src, dst, &sample) else {
-            continue;
-        };
-        // Distance checker on the sample itself.
-        if [a, b, c]
-            .iter()
-            .any(|&i| (t * src[i] - dst[i]).norm_squared() > thr2)
-        {
-            continue;
-        }
-        let to_beat = best.map_or(0.0, |b| b.score);
-        let score = scoring.score_bounded(&t, src, dst, thr2, to_beat);
-        let cand = Best {
-            score,
-            batch,
-            transform: t,
-        };
-        best = Some(match best {
-            Some(cur) if cur.score >= score => cur,
-            _ => cand,
-        });
-    }
-    best
 }
 
 /// Truncated quadratic (MSAC) score and inlier count over all correspondences.
@@ -384,14 +363,18 @@ fn score_transform(t: &Iso3, src: &[Point3], dst: &[Point3], thr2: f32) -> (f32,
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
     use super::*;
     use crate::geometry::kabsch::pose_error;
     use crate::math::Vec3;
 
-    type Scene = (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3);
+    pub(super) type Scene = (Vec<Point3>, Vec<Point3>, Vec<(u32, u32)>, Iso3);
 
-    fn scene(outlier_ratio: f64, seed: u64) -> Scene {
+    /// 600 pairs on a 10 cm cube under a known transform, `outlier_ratio` of them random.
+    pub(super) fn scene(outlier_ratio: f64, seed: u64) -> Scene {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let t = Iso3::new(Vec3::new(0.05, -0.02, 0.4), Vec3::new(0.4, -1.1, 2.0));
         let n = 600;

@@ -10,35 +10,34 @@
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
 use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
-use crate::math::{Iso3, Real, Vec3};
+use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Rotation steps of the search, degrees, coarse to fine.
 const STEPS_DEG: [Real; 4] = [16.0, 8.0, 4.0, 2.0];
 /// Accepted moves per step size before the step shrinks.
 const MOVES_PER_STEP: usize = 4;
 
-/// The 6 neighbours of a pose at one step: ± a turn about each object axis, about the object's
-/// origin (its centre, so the silhouette stays put).
-fn neighbours(pose: &Iso3, rot_deg: Real) -> [Iso3; 6] {
+/// The 6 neighbours of a pose at one step: ± a turn about each object axis through `centre`
+/// (the canonical cloud's centroid, object frame), so the silhouette stays put whatever the
+/// object frame's origin.
+fn neighbours(pose: &Iso3, centre: &Point3, rot_deg: Real) -> [Iso3; 6] {
     let a = rot_deg.to_radians();
     let mut out = [*pose; 6];
     for axis in 0..3 {
         for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
-            let mut w = Vec3::zeros();
-            w[axis] = sign * a;
-            out[axis * 2 + k] = pose * Iso3::rotation(w);
+            out[axis * 2 + k] = turned(pose, centre, &Vec3::ith(axis, 1.0), sign * a);
         }
     }
     out
 }
 
-/// Climbs the score over rotations from `start`; returns the best pose found with its score
+/// Climbs the score over rotations about `centre` from `start`; returns the best pose found with its score
 /// (never worse than the start's).
-pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined) -> Refined {
+pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined, centre: &Point3) -> Refined {
     let mut best = *start;
     for rot_deg in STEPS_DEG {
         for _ in 0..MOVES_PER_STEP {
-            let winner = neighbours(&best.camera_from_object, rot_deg)
+            let winner = neighbours(&best.camera_from_object, centre, rot_deg)
                 .into_iter()
                 .map(|p| (p, ctx.score(&p)))
                 .max_by(|a, b| a.1.score.total_cmp(&b.1.score));
@@ -56,7 +55,7 @@ pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined) -> Refined {
 
 /// Principal axes and centroid of a cloud (object frame): the axes about which a shape is
 /// most likely to look the same when turned.
-pub fn principal_axes(points: &[crate::math::Point3]) -> Option<(crate::math::Point3, [Vec3; 3])> {
+pub fn principal_axes(points: &[Point3]) -> Option<(Point3, [Vec3; 3])> {
     if points.len() < 3 {
         return None;
     }
@@ -69,11 +68,11 @@ pub fn principal_axes(points: &[crate::math::Point3]) -> Option<(crate::math::Po
     }
     let eig = (cov / n).symmetric_eigen();
     let axes = [0, 1, 2].map(|i| eig.eigenvectors.column(i).into_owned());
-    Some((crate::math::Point3::from(c), axes))
+    Some((Point3::from(c), axes))
 }
 
 /// The pose turned by `angle_rad` about `axis` through `centre` (both in the object frame).
-fn turned(pose: &Iso3, centre: &crate::math::Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
+fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
     let r = Iso3::rotation(axis.normalize() * angle_rad);
     let to_centre = Iso3::translation(centre.x, centre.y, centre.z);
     pose * to_centre * r * to_centre.inverse()
@@ -81,11 +80,7 @@ fn turned(pose: &Iso3, centre: &crate::math::Point3, axis: &Vec3, angle_rad: Rea
 
 /// The best-scoring of a pose and its quarter/half turns about the cloud's principal axes:
 /// catches the end-for-end flips of boxes and cans that no local search reaches.
-fn best_turn(
-    ctx: &ScoringContext<'_>,
-    start: &Refined,
-    axes: &(crate::math::Point3, [Vec3; 3]),
-) -> Refined {
+fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &(Point3, [Vec3; 3])) -> Refined {
     let mut best = *start;
     for axis in &axes.1 {
         for quarter in 1..4 {
@@ -117,11 +112,11 @@ pub fn polish_top(
     let n = top.min(refined.len());
     let axes = principal_axes(&ctx.canonical.cloud.points);
     for r in refined.iter_mut().take(n) {
-        let turned = match &axes {
-            Some(a) => best_turn(ctx, r, a),
-            None => *r,
+        let Some(a) = &axes else {
+            continue;
         };
-        let climbed = climb_rotation(ctx, &turned);
+        let turned = best_turn(ctx, r, a);
+        let climbed = climb_rotation(ctx, &turned, &a.0);
         if climbed.camera_from_object == r.camera_from_object {
             continue;
         }

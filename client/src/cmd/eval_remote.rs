@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use sa6d::dataset::{csv::write_results, Dataset, PoseEstimate, Scene};
-use sa6d::engine::protocol::{ObjectRun, ProtocolRun};
+use sa6d::engine::protocol::{views_of, ObjectRun, ProtocolRun};
 use sa6d::engine::select::select_references;
 use sa6d::engine::RefSelect;
 use sa6d::math::Iso3;
@@ -51,38 +51,6 @@ struct ObjectPlan {
     ref_split: String,
     references: Vec<(u32, u32, Iso3)>,
     queries: Vec<(u32, u32)>,
-}
-
-/// (scene, image, pose in mm) of every image in `split` annotating `obj_id` with at least
-/// `min_visib` visible (the in-process protocol's rule: no visib_fract counts as visible).
-fn views_of(
-    ds: &Dataset,
-    split: &str,
-    obj_id: u32,
-    min_visib: f64,
-) -> anyhow::Result<Vec<(u32, u32, Iso3)>> {
-    let mut out = Vec::new();
-    let Ok(scenes) = ds.scene_ids(split) else {
-        return Ok(out);
-    };
-    for s in scenes {
-        let scene = ds.scene(split, s)?;
-        for im in scene.image_ids() {
-            let gt = scene
-                .gt_of(im)
-                .iter()
-                .find(|g| g.obj_id == obj_id)
-                .filter(|g| {
-                    g.info
-                        .and_then(|i| i.visib_fract)
-                        .is_none_or(|v| v >= min_visib)
-                });
-            if let Some(g) = gt {
-                out.push((s, im, g.camera_from_object));
-            }
-        }
-    }
-    Ok(out)
 }
 
 /// The protocol's choices for every object, without running anything.

@@ -91,8 +91,9 @@ pub struct ProtocolRun {
 }
 
 /// (scene, image, pose in mm) of every image in `split` annotating `obj_id` with at least
-/// `min_visib` visible.
-fn views_of(
+/// `min_visib` visible (no visib_fract counts as visible): the protocol's query and reference
+/// candidates, shared with the client's `eval --server`.
+pub fn views_of(
     ds: &Dataset,
     split: &str,
     obj_id: u32,

@@ -67,6 +67,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_queries_per_object: None,
         min_visib_fract: 0.1,
         known_present: true,
+        gt_masks: false,
     };
     let run = run_protocol(&ds, &engine, &cfg, &mut |o| {
         println!(

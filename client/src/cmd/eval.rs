@@ -5,6 +5,7 @@
 //! - the in-process pipeline mode (`--refs/--ref-select/--ablation`, `eval_pipeline.rs`);
 //! - the same protocol through a running server (`--server URL`, `eval_remote.rs`).
 //!
+//! `--baseline` adds the geometry-only reference rows (`eval_baseline.rs`).
 //! `--curve N=CSV` (repeatable) adds an accuracy-versus-references table and plot from one CSV
 //! per reference count. The last line printed is always `mean ADD-0.1d = <x> (<n> targets)`.
 
@@ -147,11 +148,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let mut results = evaluate(&ds, &estimates, &opts)?;
-    if let Some(queried) = queried {
+    if let Some(queried) = &queried {
         // A capped run (--max-queries) is scored on the targets it queried, not on all of them.
-        let queried: std::collections::HashSet<(u32, u32, u32)> = queried.into_iter().collect();
-        results.retain(|r| queried.contains(&(r.scene_id, r.im_id, r.obj_id)));
+        results = crate::cmd::eval_baseline::scored_on(results, queried);
     }
+    let baselines = if args.pipeline.baseline && queried.is_some() && args.remote.server.is_none() {
+        crate::cmd::eval_baseline::run(&ds, &args.split, args.min_visib, &args.pipeline, &opts)?
+    } else {
+        if args.pipeline.baseline {
+            eprintln!("note: --baseline runs only in the in-process pipeline mode; skipped");
+        }
+        Vec::new()
+    };
     if let Some(dir) = &args.overlays {
         let init = match &args.predictions_init {
             Some(p) => read_results(p)?,
@@ -177,6 +185,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         write_accuracy_vs_refs(&args.plot, &[series])?;
         println!("plot: {}\n", args.plot.display());
+    }
+    if !baselines.is_empty() {
+        crate::cmd::eval_baseline::print_table(&ds, &per_object(&ds, &results), &baselines);
     }
     print_report(&ds, &results, &format!("{title} ({})", args.split));
     Ok(())

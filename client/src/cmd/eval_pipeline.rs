@@ -22,7 +22,7 @@ pub struct PipelineArgs {
     /// How references are drawn: random or fps.
     #[arg(long, default_value = "random")]
     pub ref_select: String,
-    /// Pipeline ablation: full, icp-only, no-rpm, no-rfm.
+    /// Pipeline ablation: full, icp-only, no-rpm, no-rfm, geometry-only.
     #[arg(long, default_value = "full")]
     pub ablation: String,
     /// Split holding the reference frames; `none` takes them from the test split (other scenes,
@@ -48,6 +48,14 @@ pub struct PipelineArgs {
     /// (BOP's localisation setting, the default, knows the object is in every query).
     #[arg(long)]
     pub detect_presence: bool,
+    /// Hand the engine each target's ground-truth visible mask instead of its own segmentation.
+    #[arg(long)]
+    pub gt_masks: bool,
+    /// Also run the geometry-only reference (FPFH + RANSAC/FGR + ICP, geometric score) with and
+    /// without ground-truth masks on the same references and queries, and print it beside the
+    /// main run.
+    #[arg(long)]
+    pub baseline: bool,
     /// Where to write the BOP result CSV of the run.
     #[arg(long, default_value = "sa6d_results.csv")]
     pub results_csv: PathBuf,
@@ -86,10 +94,20 @@ pub fn run(
         max_queries_per_object: args.max_queries,
         min_visib_fract: min_visib,
         known_present: !args.detect_presence,
+        gt_masks: args.gt_masks,
     };
     println!(
-        "## in-process pipeline: {} refs ({:?}), ablation {:?}, {} rolls, seed {}\n",
-        args.refs, ref_select, ablation, args.rolls, args.seed
+        "## in-process pipeline: {} refs ({:?}), ablation {:?}, {} rolls, seed {}{}\n",
+        args.refs,
+        ref_select,
+        ablation,
+        args.rolls,
+        args.seed,
+        if args.gt_masks {
+            ", ground-truth masks"
+        } else {
+            ""
+        }
     );
     let run = run_protocol(ds, &engine, &cfg, &mut |o| {
         eprintln!(

@@ -53,6 +53,9 @@ pub struct ProtocolConfig {
     /// BOP's localisation setting: the object is known to be in every query, so the best
     /// segment is used even below the presence threshold.
     pub known_present: bool,
+    /// Give the engine each target's ground-truth visible mask instead of its own segmentation
+    /// (the geometry-only reference rows); needs the split's `mask_visib/`.
+    pub gt_masks: bool,
 }
 
 /// Per-object figures of a run.
@@ -220,7 +223,12 @@ pub fn run_protocol(
                 min_confidence: cfg.known_present.then_some(f32::MIN),
                 ..Default::default()
             };
-            let est = engine.estimate(&model, &frame, &options, &cancel)?;
+            let est = if cfg.gt_masks {
+                let mask = gt_visible_mask(ds, &cfg.test_split, s, im, obj_id)?;
+                engine.estimate_with_mask(&model, &frame, &mask, &options, &cancel)?
+            } else {
+                engine.estimate(&model, &frame, &options, &cancel)?
+            };
             let ms = t.elapsed().as_secs_f64() * 1e3;
             run.latencies_ms.push(ms);
             run.queried.push((s, im, obj_id));
@@ -249,6 +257,31 @@ pub fn run_protocol(
         ));
     }
     Ok(run)
+}
+
+/// The visible mask of the first instance of `obj_id` in image `im` (the instance
+/// [`views_of`] queries), one flag per pixel.
+fn gt_visible_mask(
+    ds: &Dataset,
+    split: &str,
+    scene_id: u32,
+    im: u32,
+    obj_id: u32,
+) -> Result<Vec<bool>> {
+    let scene = ds.scene(split, scene_id)?;
+    let k = scene
+        .gt_of(im)
+        .iter()
+        .position(|g| g.obj_id == obj_id)
+        .ok_or_else(|| {
+            Error::NotFound(format!("object {obj_id} in scene {scene_id} image {im}"))
+        })?;
+    let mask = scene.load_mask_visib(im, k)?.ok_or_else(|| {
+        Error::FailedPrecondition(format!(
+            "--gt-masks needs mask_visib/{im:06}_{k:06}.png in scene {scene_id} of split {split}"
+        ))
+    })?;
+    Ok(mask.pixels().map(|p| p.0[0] > 0).collect())
 }
 
 /// The q-quantile (0..=1) of a sample, nearest rank; 0 for an empty one.

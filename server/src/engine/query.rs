@@ -38,6 +38,9 @@ pub enum Ablation {
     NoRpm,
     /// No refinement: the best initial hypothesis by score, without ICP.
     NoRfm,
+    /// The geometry-only reference: global registration (FPFH + RANSAC/FGR) and ICP against the
+    /// canonical cloud, scored by depth and silhouette alone; no appearance, no polish.
+    GeometryOnly,
 }
 
 impl std::str::FromStr for Ablation {
@@ -48,9 +51,12 @@ impl std::str::FromStr for Ablation {
             "icp-only" => Ok(Self::IcpOnly),
             "no-rpm" => Ok(Self::NoRpm),
             "no-rfm" => Ok(Self::NoRfm),
+            "geometry-only" => Ok(Self::GeometryOnly),
             other => Err(Error::invalid(
                 "ablation",
-                format!("unknown `{other}`, expected full, icp-only, no-rpm or no-rfm"),
+                format!(
+                    "unknown `{other}`, expected full, icp-only, no-rpm, no-rfm or geometry-only"
+                ),
             )),
         }
     }
@@ -121,6 +127,9 @@ impl Clock {
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
+/// `given_mask` (one flag per pixel) replaces segmentation and identification when the caller
+/// already knows the target's pixels.
+#[allow(clippy::too_many_arguments)]
 pub fn query(
     model: &ObjectModel,
     frame: &RgbdFrame,
@@ -128,6 +137,7 @@ pub fn query(
     nets: &dyn Networks,
     config: &QueryConfig,
     prior: Option<&Iso3>,
+    given_mask: Option<&[bool]>,
     cancel: &CancelFlag,
 ) -> Result<QueryOutcome> {
     model.validate()?;
@@ -135,21 +145,36 @@ pub fn query(
         last: Instant::now(),
         timings: Vec::new(),
     };
-    let features = colour_geometry_features(frame, FEATURE_CELL_PX)?;
-    let seg = segmentor.segment(frame, None)?;
-    let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
+    let (mask, conf, conf_seg) = match given_mask {
+        Some(m) => {
+            let pixels = frame.width() as usize * frame.height() as usize;
+            if m.len() != pixels {
+                return Err(Error::invalid(
+                    "target_mask",
+                    format!("has {} flags, the frame {pixels} pixels", m.len()),
+                ));
+            }
+            (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0)
+        }
+        None => {
+            let features = colour_geometry_features(frame, FEATURE_CELL_PX)?;
+            let seg = segmentor.segment(frame, None)?;
+            let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
+            (id.mask(&seg), id.conf, id.conf_seg)
+        }
+    };
     clock.lap("segment");
     let not_found = |clock: Clock| QueryOutcome {
         camera_from_object: None,
-        segment_confidence: id.conf,
-        conf_seg: id.conf_seg,
+        segment_confidence: conf,
+        conf_seg,
         pose_score: 0.0,
         mask: None,
         winner: None,
         timings: clock.timings,
         candidates: Vec::new(),
     };
-    let Some(mask) = id.mask(&seg) else {
+    let Some(mask) = mask else {
         return Ok(not_found(clock));
     };
     cancel.check("region proposal")?;
@@ -161,8 +186,15 @@ pub fn query(
         Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
         Err(e) => return Err(e),
     };
-    let canonical = canonical_index(&model.canonical)?;
-    let use_rpm = matches!(config.ablation, Ablation::Full | Ablation::NoRfm);
+    let geometry_only = config.ablation == Ablation::GeometryOnly;
+    let mut canonical = canonical_index(&model.canonical)?;
+    if geometry_only {
+        canonical.cloud.colors = None;
+    }
+    let use_rpm = matches!(
+        config.ablation,
+        Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
+    );
     let prepared = match prepare_local(&local, &params, use_rpm) {
         Ok(p) => p,
         Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
@@ -225,7 +257,7 @@ pub fn query(
             ),
             source: Source::Naive,
         });
-    } else if !model.references.is_empty() {
+    } else if !model.references.is_empty() && !geometry_only {
         let window = query_window(frame, &center, d, 0.0)?;
         let crop = window.cut(&frame.rgb, Some(&mask))?;
         let embedding = nets.embed(std::slice::from_ref(&crop))?;
@@ -263,7 +295,7 @@ pub fn query(
     let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
     let icp = config.ablation != Ablation::NoRfm;
     let mut refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
-    if icp && config.polish_top > 0 {
+    if icp && config.polish_top > 0 && !geometry_only {
         polish_top(
             &ctx,
             &prepared,
@@ -284,8 +316,8 @@ pub fn query(
     );
     Ok(QueryOutcome {
         camera_from_object: Some(best.camera_from_object),
-        segment_confidence: id.conf,
-        conf_seg: id.conf_seg,
+        segment_confidence: conf,
+        conf_seg,
         pose_score: best.score.score,
         mask: Some(mask),
         winner: Some(best.source),

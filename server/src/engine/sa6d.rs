@@ -108,9 +108,64 @@ impl Sa6dEngine {
             self.nets.as_ref(),
             &cfg,
             prior.as_ref(),
+            None,
             cancel,
         )
     }
+
+    /// An estimate from a target mask the caller already has (one flag per frame pixel), which
+    /// replaces segmentation and identification: the evaluation's ground-truth-mask rows.
+    pub fn estimate_with_mask(
+        &self,
+        model: &ObjectModel,
+        frame: &RgbdFrame,
+        target_mask: &[bool],
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<Estimate> {
+        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        let out = query(
+            model,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &self.config.query,
+            prior.as_ref(),
+            Some(target_mask),
+            cancel,
+        )?;
+        to_estimate(model, frame, out)
+    }
+}
+
+/// The contract's answer (mm, RLE mask, ROI, confidence) from a query outcome in metres.
+fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Result<Estimate> {
+    let (w, h) = (frame.width(), frame.height());
+    let mask = out
+        .mask
+        .as_ref()
+        .map(|m| MaskRle::from_bitmap(w, h, m))
+        .transpose()?;
+    Ok(match out.camera_from_object {
+        Some(pose_m) => Estimate {
+            status: Presence::Found,
+            camera_from_object: Some(pose_m_to_mm(&pose_m)),
+            confidence: confidence(out.segment_confidence, out.pose_score),
+            conf_seg: out.conf_seg,
+            mask,
+            roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
+            stage_timings: out.timings,
+        },
+        None => Estimate {
+            status: Presence::NotPresent,
+            camera_from_object: None,
+            confidence: out.segment_confidence,
+            conf_seg: out.conf_seg,
+            mask: None,
+            roi: None,
+            stage_timings: out.timings,
+        },
+    })
 }
 
 impl PoseEngine for Sa6dEngine {
@@ -169,32 +224,7 @@ impl PoseEngine for Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
         let out = self.query_detailed(model, frame, options, cancel)?;
-        let (w, h) = (frame.width(), frame.height());
-        let mask = out
-            .mask
-            .as_ref()
-            .map(|m| MaskRle::from_bitmap(w, h, m))
-            .transpose()?;
-        Ok(match out.camera_from_object {
-            Some(pose_m) => Estimate {
-                status: Presence::Found,
-                camera_from_object: Some(pose_m_to_mm(&pose_m)),
-                confidence: confidence(out.segment_confidence, out.pose_score),
-                conf_seg: out.conf_seg,
-                mask,
-                roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
-                stage_timings: out.timings,
-            },
-            None => Estimate {
-                status: Presence::NotPresent,
-                camera_from_object: None,
-                confidence: out.segment_confidence,
-                conf_seg: out.conf_seg,
-                mask: None,
-                roi: None,
-                stage_timings: out.timings,
-            },
-        })
+        to_estimate(model, frame, out)
     }
 
     fn model_size_bytes(&self, model: &ObjectModel) -> usize {

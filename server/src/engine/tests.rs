@@ -9,6 +9,7 @@ use crate::engine::contract::{
     CancelFlag, EstimateOptions, PoseEngine, Presence, ReferenceFrame, RegisterOptions,
 };
 use crate::engine::nets::{CropKeypoint, Networks};
+use crate::engine::query::QueryConfig;
 use crate::engine::sa6d::{pose_m_to_mm, pose_mm_to_m, EngineConfig, Sa6dEngine};
 use crate::engine::testutil::{pose, scene};
 use crate::engine::ObjectModel;
@@ -106,6 +107,58 @@ fn registers_round_trips_and_estimates() {
     let stages: Vec<&str> = est.stage_timings.iter().map(|s| s.stage).collect();
     assert_eq!(stages, ["segment", "rpm", "initial_pose", "refine"]);
     assert!(est.mask.is_some() && est.roi.is_some());
+
+    // A known mask replaces segmentation; a wrong-sized one is an error naming the field.
+    let (frame, object_mask) = scene(&truth);
+    let given = engine
+        .estimate_with_mask(
+            &model,
+            &frame,
+            &object_mask,
+            &EstimateOptions::default(),
+            &cancel,
+        )
+        .unwrap();
+    assert_eq!(given.status, Presence::Found, "{given:?}");
+    let (_, t_m) = pose_error(&pose_mm_to_m(&given.camera_from_object.unwrap()), &truth);
+    assert!(t_m < 0.15, "{t_m} m");
+    let empty = vec![false; object_mask.len()];
+    let none = engine
+        .estimate_with_mask(&model, &frame, &empty, &EstimateOptions::default(), &cancel)
+        .unwrap();
+    assert_eq!(none.status, Presence::NotPresent);
+    let err = engine
+        .estimate_with_mask(
+            &model,
+            &frame,
+            &object_mask[1..],
+            &EstimateOptions::default(),
+            &cancel,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("target_mask"), "{err}");
+
+    // The geometry-only reference answers from global registration alone.
+    let geometry = Sa6dEngine::new(
+        Arc::new(ColourLayout),
+        EngineConfig {
+            query: QueryConfig {
+                ablation: "geometry-only".parse().unwrap(),
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    );
+    let est = geometry
+        .estimate_with_mask(
+            &model,
+            &frame,
+            &object_mask,
+            &EstimateOptions::default(),
+            &cancel,
+        )
+        .unwrap();
+    assert_eq!(est.status, Presence::Found, "{est:?}");
 
     cancel.cancel();
     assert!(engine

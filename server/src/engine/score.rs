@@ -5,153 +5,17 @@
 //! that grows with the object's size), *in front* (an occluder: neutral) or *behind* (the camera
 //! sees through where the object should be: a free-space violation). The score rewards consistent
 //! pixels and the overlap of the visible rendered silhouette with the target segment.
+//!
+//! Scoring runs hundreds of times per query, so the hot path ([`render_and_score`]) renders only
+//! the box the object covers into per-thread buffers reused from call to call, and sums the
+//! colour statistics on the fly instead of collecting pixel pairs.
+
+use std::cell::RefCell;
 
 use crate::frame::DepthMm;
-use crate::math::{Intrinsics, Iso3, Point3, Real, Vec3};
-
-/// A depth image rendered from a cloud, at `1 / stride` of the frame's resolution.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RenderedDepth {
-    /// Coarse width (`ceil(frame width / stride)`).
-    pub width: u32,
-    /// Coarse height.
-    pub height: u32,
-    /// Frame pixels per coarse pixel along each axis.
-    pub stride: u32,
-    /// Nearest rendered depth per coarse pixel, metres; 0 where nothing was rendered.
-    pub depth_m: Vec<f32>,
-    /// Index of the point that won each coarse pixel ([`NO_POINT`] where nothing was rendered):
-    /// lets the scorer compare the point's colour with the observed one.
-    pub point_index: Vec<u32>,
-    /// Coarse pixels written, `[x0, y0, x1, y1)` (empty when `x0 >= x1`): everything outside is
-    /// empty, so fill and scoring only visit this box.
-    pub bounds: [u32; 4],
-}
-
-/// `point_index` value of a pixel nothing was rendered into.
-pub const NO_POINT: u32 = u32::MAX;
-
-/// Splats `points_in_object` seen under `camera_from_object` (metres) into a z-buffer of the
-/// frame's size divided by `stride`. Points whose normal faces away from the camera are skipped
-/// when normals are given; each point covers a disc of `point_spacing_m` across.
-pub fn render_depth(
-    points_in_object: &[Point3],
-    normals_in_object: Option<&[Vec3]>,
-    camera_from_object: &Iso3,
-    intrinsics: &Intrinsics,
-    frame_size: (u32, u32),
-    stride: u32,
-    point_spacing_m: Real,
-) -> RenderedDepth {
-    let stride = stride.max(1);
-    let (w, h) = (frame_size.0.div_ceil(stride), frame_size.1.div_ceil(stride));
-    let mut depth = vec![f32::INFINITY; w as usize * h as usize];
-    let mut index = vec![NO_POINT; w as usize * h as usize];
-    let mut bounds = [w, h, 0u32, 0u32];
-    let s = stride as f64;
-    for (i, p) in points_in_object.iter().enumerate() {
-        let pc = camera_from_object * p;
-        if pc.z <= 1e-4 {
-            continue;
-        }
-        if let Some(n) = normals_in_object {
-            let nc = camera_from_object.rotation * n[i];
-            if nc.dot(&pc.coords) > 0.0 {
-                continue;
-            }
-        }
-        let Some((u, v)) = intrinsics.project(&pc) else {
-            continue;
-        };
-        let (cu, cv) = ((u + 0.5) / s - 0.5, (v + 0.5) / s - 0.5);
-        let radius = 0.5 * point_spacing_m as f64 * intrinsics.fx / (pc.z as f64 * s);
-        let r = radius.floor().clamp(0.0, 8.0) as i64;
-        let (iu, iv) = (cu.round() as i64, cv.round() as i64);
-        for dv in -r..=r {
-            for du in -r..=r {
-                let (x, y) = (iu + du, iv + dv);
-                if x < 0 || y < 0 || x >= w as i64 || y >= h as i64 {
-                    continue;
-                }
-                let k = y as usize * w as usize + x as usize;
-                if pc.z < depth[k] {
-                    depth[k] = pc.z;
-                    index[k] = i as u32;
-                    bounds[0] = bounds[0].min(x as u32);
-                    bounds[1] = bounds[1].min(y as u32);
-                    bounds[2] = bounds[2].max(x as u32 + 1);
-                    bounds[3] = bounds[3].max(y as u32 + 1);
-                }
-            }
-        }
-    }
-    for d in &mut depth {
-        if !d.is_finite() {
-            *d = 0.0;
-        }
-    }
-    fill_holes(&mut depth, &mut index, w as usize, bounds);
-    RenderedDepth {
-        width: w,
-        height: h,
-        stride,
-        depth_m: depth,
-        point_index: index,
-        bounds,
-    }
-}
-
-/// Fills empty pixels that are mostly surrounded by rendered ones (gaps between sparse splats)
-/// with the nearest neighbouring depth, without growing the silhouette at its edges. Only the
-/// written box `bounds` is visited: a pixel outside it has at most three written neighbours.
-fn fill_holes(depth: &mut [f32], index: &mut [u32], w: usize, bounds: [u32; 4]) {
-    let [x0, y0, x1, y1] = bounds.map(|b| b as usize);
-    if x0 >= x1 || y0 >= y1 {
-        return;
-    }
-    let (bw, bh) = (x1 - x0, y1 - y0);
-    let src: Vec<f32> = (y0..y1)
-        .flat_map(|y| depth[y * w + x0..y * w + x1].iter().copied())
-        .collect();
-    let src_index: Vec<u32> = (y0..y1)
-        .flat_map(|y| index[y * w + x0..y * w + x1].iter().copied())
-        .collect();
-    for by in 1..bh.saturating_sub(1) {
-        for bx in 1..bw.saturating_sub(1) {
-            if src[by * bw + bx] > 0.0 {
-                continue;
-            }
-            let mut filled = 0;
-            let mut nearest = f32::INFINITY;
-            let mut nearest_index = NO_POINT;
-            for (dx, dy) in [
-                (-1, -1),
-                (0, -1),
-                (1, -1),
-                (-1, 0),
-                (1, 0),
-                (-1, 1),
-                (0, 1),
-                (1, 1),
-            ] {
-                let k = (by as i64 + dy) as usize * bw + (bx as i64 + dx) as usize;
-                let d = src[k];
-                if d > 0.0 {
-                    filled += 1;
-                    if d < nearest {
-                        nearest = d;
-                        nearest_index = src_index[k];
-                    }
-                }
-            }
-            if filled >= 5 {
-                let k = (y0 + by) * w + x0 + bx;
-                depth[k] = nearest;
-                index[k] = nearest_index;
-            }
-        }
-    }
-}
+use crate::geometry::render::{render_box, RenderScratch, RenderView};
+pub use crate::geometry::render::{render_depth, RenderInput, RenderedDepth, NO_POINT};
+use crate::math::{Intrinsics, Iso3, Real};
 
 /// A target segment with its bounding box, computed once per query so that scoring only visits
 /// the pixels a pose can touch.
@@ -210,7 +74,7 @@ pub struct Appearance<'a> {
 }
 
 /// Consistent pixels needed before the appearance term counts.
-const MIN_APPEARANCE_PIXELS: usize = 24;
+const MIN_APPEARANCE_PIXELS: u64 = 24;
 
 /// The combined score: geometry (`depth_agreement · silhouette_iou`) weighted by how well the
 /// colours agree, `(1 + max(ncc, 0)) / 2`, so appearance can only break ties between
@@ -219,35 +83,52 @@ pub fn combined_score(depth_agreement: f32, silhouette_iou: f32, appearance: f32
     depth_agreement * silhouette_iou * (0.5 + 0.5 * appearance.max(0.0))
 }
 
-/// Normalised cross-correlation over three channels of paired colour samples.
-fn colour_ncc(pairs: &[([u8; 3], [u8; 3])]) -> f32 {
-    if pairs.len() < MIN_APPEARANCE_PIXELS {
-        return 0.0;
-    }
-    let n = pairs.len() as f64;
-    let mut mean_a = [0f64; 3];
-    let mut mean_b = [0f64; 3];
-    for (a, b) in pairs {
+/// Running sums of paired colour samples (exact integers), from which the normalised
+/// cross-correlation over three channels follows without keeping the samples.
+#[derive(Default)]
+struct ColourSums {
+    n: u64,
+    a: [u64; 3],
+    b: [u64; 3],
+    aa: [u64; 3],
+    bb: [u64; 3],
+    ab: [u64; 3],
+}
+
+impl ColourSums {
+    #[inline]
+    fn add(&mut self, a: [u8; 3], b: [u8; 3]) {
+        self.n += 1;
         for c in 0..3 {
-            mean_a[c] += a[c] as f64 / n;
-            mean_b[c] += b[c] as f64 / n;
+            let (x, y) = (a[c] as u64, b[c] as u64);
+            self.a[c] += x;
+            self.b[c] += y;
+            self.aa[c] += x * x;
+            self.bb[c] += y * y;
+            self.ab[c] += x * y;
         }
     }
-    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
-    for (a, b) in pairs {
-        for c in 0..3 {
-            let (x, y) = (a[c] as f64 - mean_a[c], b[c] as f64 - mean_b[c]);
-            ab += x * y;
-            aa += x * x;
-            bb += y * y;
+
+    /// The correlation, 0 with too few samples or a flat patch on either side.
+    fn ncc(&self) -> f32 {
+        if self.n < MIN_APPEARANCE_PIXELS {
+            return 0.0;
         }
+        let n = self.n as f64;
+        let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
+        for c in 0..3 {
+            let (sa, sb) = (self.a[c] as f64, self.b[c] as f64);
+            ab += self.ab[c] as f64 - sa * sb / n;
+            aa += self.aa[c] as f64 - sa * sa / n;
+            bb += self.bb[c] as f64 - sb * sb / n;
+        }
+        // A flat patch (no texture, no shading) says nothing either way.
+        let floor = n * 3.0 * 4.0;
+        if aa < floor || bb < floor {
+            return 0.0;
+        }
+        (ab / (aa * bb).sqrt()) as f32
     }
-    // A flat patch (no texture, no shading) says nothing either way.
-    let floor = n * 3.0 * 4.0;
-    if aa < floor || bb < floor {
-        return 0.0;
-    }
-    (ab / (aa * bb).sqrt()) as f32
 }
 
 /// Compares a rendering with the observed depth and the target segment (`target_mask`, one flag
@@ -260,12 +141,63 @@ pub fn score_rendering(
     tolerance_m: Real,
     appearance: Option<Appearance<'_>>,
 ) -> PoseScore {
+    score_view(&rendered.view(), observed, target, tolerance_m, appearance)
+}
+
+thread_local! {
+    /// Render buffers reused by every [`render_and_score`] call on this thread.
+    static SCRATCH: RefCell<RenderScratch> = RefCell::new(RenderScratch::default());
+}
+
+/// Renders `input` under `camera_from_object` at `stride` and scores it against the frame
+/// (see [`render_depth`] and [`score_rendering`], whose result this equals): the fast path of
+/// pose scoring, rendering only the covered box into reused per-thread buffers.
+#[allow(clippy::too_many_arguments)]
+pub fn render_and_score(
+    input: &RenderInput<'_>,
+    camera_from_object: &Iso3,
+    intrinsics: &Intrinsics,
+    stride: u32,
+    observed: &DepthMm,
+    target: Option<&TargetMask<'_>>,
+    tolerance_m: Real,
+    appearance: Option<Appearance<'_>>,
+) -> PoseScore {
+    SCRATCH.with(|cell| {
+        let mut scratch = cell.borrow_mut();
+        let view = render_box(
+            input,
+            camera_from_object,
+            intrinsics,
+            (observed.width, observed.height),
+            stride,
+            &mut scratch,
+        );
+        score_view(&view, observed, target, tolerance_m, appearance)
+    })
+}
+
+/// The scorer behind [`score_rendering`] and [`render_and_score`].
+fn score_view(
+    rendered: &RenderView<'_>,
+    observed: &DepthMm,
+    target: Option<&TargetMask<'_>>,
+    tolerance_m: Real,
+    appearance: Option<Appearance<'_>>,
+) -> PoseScore {
     let s = rendered.stride;
     let (fw, fh) = (observed.width, observed.height);
     let target_mask = target.map(|t| t.mask);
     let mut out = PoseScore::default();
     let (mut inter, mut union) = (0u32, 0u32);
-    let mut colour_pairs: Vec<([u8; 3], [u8; 3])> = Vec::new();
+    let mut colours = ColourSums::default();
+    let rgb = appearance.map(|a| {
+        (
+            a.observed_rgb.width(),
+            a.observed_rgb.height(),
+            a.observed_rgb.as_raw(),
+        )
+    });
     // Only the union of the rendered box and the segment's box (in coarse pixels) can count.
     let mut region = rendered.bounds;
     if let Some(t) = target {
@@ -289,33 +221,36 @@ pub fn score_rendering(
         region[3].min(rendered.height),
     );
     for y in region[1]..y_end {
+        let v = (y * s + s / 2).min(fh - 1);
         for x in region[0]..x_end {
-            let (u, v) = ((x * s + s / 2).min(fw - 1), (y * s + s / 2).min(fh - 1));
+            let u = (x * s + s / 2).min(fw - 1);
             let idx = (v * fw + u) as usize;
             let in_mask = target_mask.is_some_and(|m| m[idx]);
-            let r = rendered.depth_m[(y * rendered.width + x) as usize];
-            let obs_m = observed.data[idx] * 1e-3;
+            let (r, point) = rendered.at(x, y);
             let mut visible = false;
-            if r > 0.0 && obs_m > 0.0 {
-                let diff = obs_m - r;
-                if diff.abs() <= tolerance_m {
-                    out.consistent += 1;
-                    visible = true;
-                    if let Some(a) = &appearance {
-                        let i = rendered.point_index[(y * rendered.width + x) as usize];
-                        if let Some(pc) = a.point_colors.get(i as usize) {
-                            if u < a.observed_rgb.width() && v < a.observed_rgb.height() {
-                                colour_pairs.push((*pc, a.observed_rgb.get_pixel(u, v).0));
+            if r > 0.0 {
+                let obs_m = observed.data[idx] * 1e-3;
+                if obs_m > 0.0 {
+                    let diff = obs_m - r;
+                    if diff.abs() <= tolerance_m {
+                        out.consistent += 1;
+                        visible = true;
+                        if let (Some(a), Some((rw, rh, raw))) = (&appearance, rgb) {
+                            if let Some(pc) = a.point_colors.get(point as usize) {
+                                if u < rw && v < rh {
+                                    let k = (v as usize * rw as usize + u as usize) * 3;
+                                    colours.add(*pc, [raw[k], raw[k + 1], raw[k + 2]]);
+                                }
                             }
                         }
+                    } else if diff > 0.0 || in_mask {
+                        // Seeing through the object is free space; the target's own segment in
+                        // front of the rendered surface means the pose sits too far back.
+                        out.violations += 1;
+                        visible = true;
+                    } else {
+                        out.occluded += 1;
                     }
-                } else if diff > 0.0 || in_mask {
-                    // Seeing through the object is free space; the target's own segment in
-                    // front of the rendered surface means the pose sits too far back.
-                    out.violations += 1;
-                    visible = true;
-                } else {
-                    out.occluded += 1;
                 }
             }
             if visible && in_mask {
@@ -338,7 +273,7 @@ pub fn score_rendering(
         None => 1.0,
     };
     out.score = if appearance.is_some() {
-        out.appearance = colour_ncc(&colour_pairs);
+        out.appearance = colours.ncc();
         combined_score(out.depth_agreement, out.silhouette_iou, out.appearance)
     } else {
         out.depth_agreement * out.silhouette_iou
@@ -355,6 +290,7 @@ pub fn depth_tolerance_m(diameter_m: Real) -> Real {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::math::{Point3, Vec3};
 
     /// Points on the surface of an axis-aligned box centred at the origin, `step_m` apart, with
     /// outward normals: a deterministic stand-in object.
@@ -510,6 +446,73 @@ pub(crate) mod tests {
             "{good:?} vs {bad:?}"
         );
         assert!(good.score > bad.score + 0.3, "{good:?} vs {bad:?}");
+    }
+
+    /// The fast path (box render into reused buffers, running colour sums) gives exactly the
+    /// figures of rendering the whole image and scoring it, pose after pose on one thread.
+    #[test]
+    fn render_and_score_equals_whole_image_scoring() {
+        let half = Vec3::new(0.05, 0.03, 0.02);
+        let truth = Iso3::new(Vec3::new(0.01, 0.0, 0.5), Vec3::new(0.3, 0.2, 0.1));
+        let observed = depth_of_box(&truth, half);
+        let mask: Vec<bool> = observed.data.iter().map(|&d| d < 900.0).collect();
+        let (pts, nrm) = box_surface(half, 0.004);
+        let colors: Vec<[u8; 3]> = pts
+            .iter()
+            .map(|p| {
+                [
+                    (p.x * 2000.0 + 128.0) as u8,
+                    (p.y * 3000.0 + 100.0) as u8,
+                    60,
+                ]
+            })
+            .collect();
+        let rgb = image::RgbImage::from_fn(320, 240, |x, y| {
+            image::Rgb([(x % 200) as u8 + 20, (y % 150) as u8 + 40, 90])
+        });
+        let target = TargetMask::new(&mask, 320);
+        let input = RenderInput {
+            points_in_object: &pts,
+            normals_in_object: Some(&nrm),
+            point_spacing_m: 0.005,
+        };
+        for (i, pose) in [
+            truth,
+            Iso3::new(Vec3::new(0.03, -0.01, 0.52), Vec3::new(0.3, 1.2, 0.1)),
+            Iso3::new(Vec3::new(-0.3, 0.0, 0.5), Vec3::new(0.0, 0.0, 0.0)),
+            Iso3::new(Vec3::new(0.0, 0.0, -0.5), Vec3::new(0.0, 0.0, 0.0)),
+        ]
+        .iter()
+        .enumerate()
+        {
+            for stride in [1, 2, 5] {
+                let a = Appearance {
+                    point_colors: &colors,
+                    observed_rgb: &rgb,
+                };
+                let r = render_depth(
+                    &pts,
+                    Some(&nrm),
+                    pose,
+                    &intrinsics(),
+                    (320, 240),
+                    stride,
+                    0.005,
+                );
+                let whole = score_rendering(&r, &observed, Some(&target), 0.008, Some(a));
+                let fast = render_and_score(
+                    &input,
+                    pose,
+                    &intrinsics(),
+                    stride,
+                    &observed,
+                    Some(&target),
+                    0.008,
+                    Some(a),
+                );
+                assert_eq!(fast, whole, "pose {i} stride {stride}");
+            }
+        }
     }
 
     #[test]

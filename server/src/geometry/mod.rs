@@ -16,4 +16,5 @@ pub mod normals;
 pub mod pipeline;
 pub mod ply;
 pub mod ransac;
+pub mod render;
 pub mod synthetic;

@@ -7,6 +7,8 @@
 //! rotation is searched: translation is what ICP measures well, and the score's optimum in
 //! depth is biased by mixed pixels at the silhouette.
 
+use rayon::prelude::*;
+
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
 use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
@@ -37,9 +39,10 @@ pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined, centre: &Point3
     let mut best = *start;
     for rot_deg in STEPS_DEG {
         for _ in 0..MOVES_PER_STEP {
-            let winner = neighbours(&best.camera_from_object, centre, rot_deg)
+            let poses = neighbours(&best.camera_from_object, centre, rot_deg);
+            let winner = poses
                 .into_iter()
-                .map(|p| (p, ctx.score(&p)))
+                .zip(ctx.score_all(&poses))
                 .max_by(|a, b| a.1.score.total_cmp(&b.1.score));
             match winner {
                 Some((pose, score)) if score.score > best.score.score => {
@@ -81,20 +84,25 @@ fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
 /// The best-scoring of a pose and its quarter/half turns about the cloud's principal axes:
 /// catches the end-for-end flips of boxes and cans that no local search reaches.
 fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &(Point3, [Vec3; 3])) -> Refined {
+    let poses: Vec<Iso3> = axes
+        .1
+        .iter()
+        .flat_map(|axis| {
+            (1..4).map(move |quarter| {
+                turned(
+                    &start.camera_from_object,
+                    &axes.0,
+                    axis,
+                    quarter as Real * std::f32::consts::FRAC_PI_2,
+                )
+            })
+        })
+        .collect();
     let mut best = *start;
-    for axis in &axes.1 {
-        for quarter in 1..4 {
-            let pose = turned(
-                &start.camera_from_object,
-                &axes.0,
-                axis,
-                quarter as Real * std::f32::consts::FRAC_PI_2,
-            );
-            let score = ctx.score(&pose);
-            if score.score > best.score.score {
-                best.camera_from_object = pose;
-                best.score = score;
-            }
+    for (pose, score) in poses.iter().zip(ctx.score_all(&poses)) {
+        if score.score > best.score.score {
+            best.camera_from_object = *pose;
+            best.score = score;
         }
     }
     best
@@ -110,28 +118,32 @@ pub fn polish_top(
     top: usize,
 ) -> Result<()> {
     let n = top.min(refined.len());
-    let axes = principal_axes(&ctx.canonical.cloud.points);
-    for r in refined.iter_mut().take(n) {
-        let Some(a) = &axes else {
-            continue;
-        };
-        let turned = best_turn(ctx, r, a);
-        let climbed = climb_rotation(ctx, &turned, &a.0);
-        if climbed.camera_from_object == r.camera_from_object {
-            continue;
-        }
-        let (pose, icp_fitness) =
-            icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
-        let score = ctx.score(&pose);
-        if score.score > r.score.score {
-            *r = Refined {
-                camera_from_object: pose,
-                source: r.source,
-                score,
-                icp_fitness,
-            };
-        }
-    }
+    let Some(axes) = principal_axes(&ctx.canonical.cloud.points) else {
+        refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
+        return Ok(());
+    };
+    // Each of the top poses is polished on its own: all of them at once, over all cores.
+    refined[..n]
+        .par_iter_mut()
+        .try_for_each(|r| -> Result<()> {
+            let turned = best_turn(ctx, r, &axes);
+            let climbed = climb_rotation(ctx, &turned, &axes.0);
+            if climbed.camera_from_object == r.camera_from_object {
+                return Ok(());
+            }
+            let (pose, icp_fitness) =
+                icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
+            let score = ctx.score(&pose);
+            if score.score > r.score.score {
+                *r = Refined {
+                    camera_from_object: pose,
+                    source: r.source,
+                    score,
+                    icp_fitness,
+                };
+            }
+            Ok(())
+        })?;
     refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
     Ok(())
 }

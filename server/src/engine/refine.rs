@@ -1,8 +1,10 @@
 //! Refinement (RFM): robust point-to-plane ICP from each pose hypothesis against the canonical
 //! cloud, then a render-and-compare score (depth agreement × silhouette IoU) picks the answer.
 
+use rayon::prelude::*;
+
 use crate::engine::score::{
-    depth_tolerance_m, render_depth, score_rendering, Appearance, PoseScore, TargetMask,
+    depth_tolerance_m, render_and_score, Appearance, PoseScore, RenderInput, TargetMask,
 };
 use crate::error::Result;
 use crate::frame::RgbdFrame;
@@ -106,26 +108,30 @@ impl<'a> ScoringContext<'a> {
         let z = camera_from_object.translation.vector.z.max(0.05);
         let spacing_px = self.spacing_m as f64 * self.frame.intrinsics.fx / z as f64;
         let stride = (spacing_px.ceil() as u32).clamp(1, self.max_stride.max(1));
-        let r = render_depth(
-            &c.points,
-            c.normals.as_deref(),
-            camera_from_object,
-            &self.frame.intrinsics,
-            (self.frame.width(), self.frame.height()),
-            stride,
-            self.spacing_m,
-        );
+        let input = RenderInput {
+            points_in_object: &c.points,
+            normals_in_object: c.normals.as_deref(),
+            point_spacing_m: self.spacing_m,
+        };
         let appearance = c.colors.as_deref().map(|point_colors| Appearance {
             point_colors,
             observed_rgb: &self.frame.rgb,
         });
-        score_rendering(
-            &r,
+        render_and_score(
+            &input,
+            camera_from_object,
+            &self.frame.intrinsics,
+            stride,
             &self.frame.depth_mm,
             Some(&self.target),
             depth_tolerance_m(self.diameter_m),
             appearance,
         )
+    }
+
+    /// Scores several poses on all cores; the scores come back in the poses' order.
+    pub fn score_all(&self, poses: &[Iso3]) -> Vec<PoseScore> {
+        poses.par_iter().map(|p| self.score(p)).collect()
     }
 }
 
@@ -194,7 +200,8 @@ fn icp_stages(
 }
 
 /// Refines (when `icp`) and scores every hypothesis; returns them best first. Hypotheses that
-/// converge within `merge` of an earlier one are dropped, so the list stays short.
+/// converge within `merge` of an earlier one are dropped, so the list stays short. The ICP runs
+/// and the scoring each go over all cores; the result does not depend on the thread count.
 pub fn refine_all(
     hypotheses: &[Hypothesis],
     local: &PreparedCloud,
@@ -202,34 +209,49 @@ pub fn refine_all(
     icp: bool,
     voxel_m: Real,
 ) -> Result<Vec<Refined>> {
-    let mut out: Vec<Refined> = Vec::with_capacity(hypotheses.len());
-    for h in hypotheses {
-        let (pose, icp_fitness) = if icp {
-            icp_refine(
-                local,
-                ctx.canonical,
-                &h.camera_from_object,
-                ctx.diameter_m,
-                voxel_m,
-            )?
-        } else {
-            (h.camera_from_object, 0.0)
-        };
-        let duplicate = out.iter().any(|o| {
-            let dt = (o.camera_from_object.translation.vector - pose.translation.vector).norm();
-            let dr = o.camera_from_object.rotation.angle_to(&pose.rotation);
+    let converged: Vec<(Iso3, f64)> = if icp {
+        hypotheses
+            .par_iter()
+            .map(|h| {
+                icp_refine(
+                    local,
+                    ctx.canonical,
+                    &h.camera_from_object,
+                    ctx.diameter_m,
+                    voxel_m,
+                )
+            })
+            .collect::<Result<_>>()?
+    } else {
+        hypotheses
+            .iter()
+            .map(|h| (h.camera_from_object, 0.0))
+            .collect()
+    };
+    // Duplicates are judged in the hypotheses' order, as one at a time would.
+    let mut kept: Vec<(usize, Iso3, f64)> = Vec::with_capacity(hypotheses.len());
+    for (i, &(pose, icp_fitness)) in converged.iter().enumerate() {
+        let duplicate = kept.iter().any(|(_, o, _)| {
+            let dt = (o.translation.vector - pose.translation.vector).norm();
+            let dr = o.rotation.angle_to(&pose.rotation);
             dt < 0.01 * ctx.diameter_m && dr < 2f32.to_radians()
         });
-        if duplicate {
-            continue;
+        if !duplicate {
+            kept.push((i, pose, icp_fitness));
         }
-        out.push(Refined {
-            camera_from_object: pose,
-            source: h.source,
-            score: ctx.score(&pose),
-            icp_fitness,
-        });
     }
+    let poses: Vec<Iso3> = kept.iter().map(|k| k.1).collect();
+    let scores = ctx.score_all(&poses);
+    let mut out: Vec<Refined> = kept
+        .iter()
+        .zip(scores)
+        .map(|(&(i, pose, icp_fitness), score)| Refined {
+            camera_from_object: pose,
+            source: hypotheses[i].source,
+            score,
+            icp_fitness,
+        })
+        .collect();
     out.sort_by(|a, b| {
         b.score
             .score

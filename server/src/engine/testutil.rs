@@ -91,10 +91,12 @@ pub fn frozen_state() -> crate::vision::AdaptedState {
         SegmentCells {
             segment_id: 1,
             cells: vec![(0, 1.0)],
+            area_mm2: 0.0,
         },
         SegmentCells {
             segment_id: 2,
             cells: vec![(1, 1.0)],
+            area_mm2: 0.0,
         },
     ];
     let r = crate::vision::Reference {

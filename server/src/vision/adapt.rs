@@ -22,15 +22,17 @@ use serde::{Deserialize, Serialize};
 mod head;
 mod loss;
 mod robust;
+mod size;
 mod state;
 
 use robust::{depth_suspects, occluded_weights, suspects};
 
 pub use head::Head;
 pub use loss::info_nce;
+pub use size::SizePrior;
 
 /// Version of the serialised [`AdaptedState`]; bump when its meaning changes.
-pub const STATE_VERSION: u32 = 1;
+pub const STATE_VERSION: u32 = 2;
 
 /// One posed reference frame, prepared for adaptation.
 #[derive(Debug, Clone)]
@@ -116,8 +118,28 @@ pub struct AdaptConfig {
     /// step's gradient, so the head also matches partly occluded views; 0 = off.
     #[serde(default)]
     pub augment_occlusion: f32,
+    /// Score lost per unit of log visible-area ratio outside the positives' range
+    /// ([`SizePrior`]); 0 = rank by cosine alone.
+    #[serde(default = "default_size_weight")]
+    pub size_weight: f32,
+    /// Lower end of the plausible area: this × the positives' 10th percentile (occlusion).
+    #[serde(default = "default_size_lo_slack")]
+    pub size_lo_slack: f32,
+    /// Upper end of the plausible area: this × the positives' 90th percentile.
+    #[serde(default = "default_size_hi_slack")]
+    pub size_hi_slack: f32,
     /// Seed of the head's initial weights.
     pub seed: u64,
+}
+
+fn default_size_weight() -> f32 {
+    AdaptConfig::default().size_weight
+}
+fn default_size_lo_slack() -> f32 {
+    AdaptConfig::default().size_lo_slack
+}
+fn default_size_hi_slack() -> f32 {
+    AdaptConfig::default().size_hi_slack
 }
 
 impl Default for AdaptConfig {
@@ -135,6 +157,9 @@ impl Default for AdaptConfig {
             check_iteration: 5,
             gap_outlier_mm: 25.0,
             augment_occlusion: 0.5,
+            size_weight: 0.3,
+            size_lo_slack: 0.3,
+            size_hi_slack: 1.3,
             seed: 0,
         }
     }
@@ -190,8 +215,11 @@ pub struct AdaptedState {
     pub representation: Representation,
     /// r*: the normalised mean of the positive representations.
     pub target: Vec<f32>,
-    /// Cosine to `target` below which the object is reported as not present.
+    /// Score (cosine to `target` minus the size penalty) below which the object is reported
+    /// as not present.
     pub present_threshold: f32,
+    /// Visible-area plausibility applied at query time ([`SizePrior::off`] for none).
+    pub size_prior: SizePrior,
     /// Statistics of the run.
     pub stats: AdaptStats,
 }
@@ -224,6 +252,8 @@ struct Batch {
     cell_xy: Vec<[f32; 2]>,
     /// Per segment: `(reference, segment index, first column, end column)`.
     segments: Vec<(usize, usize, usize, usize)>,
+    /// Per segment: visible area, mm² (0 = unknown).
+    area_mm2: Vec<f32>,
 }
 
 fn build_batch<'a>(
@@ -235,6 +265,7 @@ fn build_batch<'a>(
     let mut weight = Vec::new();
     let mut cell_xy = Vec::new();
     let mut segments = Vec::new();
+    let mut area_mm2 = Vec::new();
     for (r, re) in refs.enumerate() {
         for (s, sc) in re.segments.iter().enumerate() {
             if sc.cells.is_empty() {
@@ -251,6 +282,7 @@ fn build_batch<'a>(
                 cell_xy.push([(cell % gw) as f32, (cell / gw) as f32]);
             }
             segments.push((r, s, start, weight.len()));
+            area_mm2.push(sc.area_mm2);
         }
     }
     let n = weight.len();
@@ -259,6 +291,7 @@ fn build_batch<'a>(
         weight,
         cell_xy,
         segments,
+        area_mm2,
     }
 }
 
@@ -400,19 +433,23 @@ fn threshold_from(pos_sims: &[f32], neg_sims: &[f32]) -> (f32, f32, f32) {
     (thr, hi, lo)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn finish(
     representation: Representation,
     r: &DMatrix<f32>,
+    batch: &Batch,
     pos: &[usize],
     neg: &[usize],
     dim: usize,
+    size_prior: SizePrior,
     mut stats: AdaptStats,
 ) -> AdaptedState {
     let target = mean_direction(r, pos);
     let t = DVector::from_vec(target.clone());
+    // The threshold sees the scores the query will see: cosine minus the size penalty.
     let sims = |cols: &[usize]| {
         cols.iter()
-            .map(|&c| r.column(c).dot(&t))
+            .map(|&c| r.column(c).dot(&t) - size_prior.penalty(batch.area_mm2[c]))
             .collect::<Vec<_>>()
     };
     let (thr, hi, lo) = threshold_from(&sims(pos), &sims(neg));
@@ -426,6 +463,7 @@ fn finish(
         representation,
         target,
         present_threshold: thr,
+        size_prior,
         stats,
     }
 }
@@ -454,9 +492,11 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
     let mut state = finish(
         Representation::Frozen { mean, inv_std },
         &r,
+        &batch,
         &pos,
         &neg,
         dim,
+        SizePrior::off(),
         stats,
     );
     // NaN does not survive JSON; the frozen state has no loss.
@@ -610,12 +650,21 @@ pub fn adapt_with_negatives(
             negative_similarity_p99: 0.0,
         };
         tracing::debug!(iterations = total_iters, loss = loss_now, "adapted head");
+        let areas: Vec<f32> = pos.iter().map(|&k| batch.area_mm2[k]).collect();
+        let prior = SizePrior::from_areas(
+            &areas,
+            cfg.size_weight,
+            cfg.size_lo_slack,
+            cfg.size_hi_slack,
+        );
         return Ok(finish(
             Representation::Head(head),
             &r,
+            &batch,
             &pos,
             &neg,
             dim,
+            prior,
             stats,
         ));
     }

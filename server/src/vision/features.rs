@@ -353,6 +353,9 @@ pub struct SegmentCells {
     pub segment_id: u32,
     /// `(cell index, weight)`; weights sum to 1.
     pub cells: Vec<(u32, f32)>,
+    /// The segment's visible area, mm² ([`crate::vision::segment::SegmentStats::area_mm2`];
+    /// 0 = unknown).
+    pub area_mm2: f32,
 }
 
 /// Cell weights of every segment of `seg` on `grid` (index `id - 1`).
@@ -378,6 +381,7 @@ pub fn segment_cells(
             let total: u32 = c.items.iter().map(|(_, n)| n).sum();
             SegmentCells {
                 segment_id: k as u32 + 1,
+                area_mm2: seg.segments[k].area_mm2,
                 cells: c
                     .items
                     .into_iter()

@@ -14,13 +14,13 @@ pub const CONF_SEG_CAP: f32 = 100.0;
 pub struct Identification {
     /// Best-scoring segment id (present or not); `None` when the frame has no segment.
     pub segment_id: Option<u32>,
-    /// Cosine of the best segment to r*.
+    /// Score of the best segment: its cosine to r* minus the state's size penalty.
     pub conf: f32,
     /// Best over second-best cosine (capped at [`CONF_SEG_CAP`]; 1 with a single segment).
     pub conf_seg: f32,
     /// `conf` reached the state's threshold: the object is in the frame.
     pub present: bool,
-    /// `(segment id, cosine)` of every segment, best first.
+    /// `(segment id, score)` of every segment, best first.
     pub scores: Vec<(u32, f32)>,
 }
 
@@ -50,7 +50,7 @@ pub fn identify(
         .filter(|(_, c)| !c.cells.is_empty())
         .map(|(r, c)| {
             let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-            (c.segment_id, cos)
+            (c.segment_id, cos - state.size_prior.penalty(c.area_mm2))
         })
         .collect();
     scores.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));

@@ -73,6 +73,16 @@ pub struct Args {
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
+    /// Identification: score lost per unit of log visible-area ratio outside the positives'
+    /// range (0 = rank by cosine alone).
+    #[arg(long)]
+    pub size_weight: Option<f32>,
+    /// Identification: lower end of the plausible area, × the positives' 10th percentile.
+    #[arg(long)]
+    pub size_lo: Option<f32>,
+    /// Identification: upper end of the plausible area, × the positives' 90th percentile.
+    #[arg(long)]
+    pub size_hi: Option<f32>,
     /// Adaptation: add the other objects' reference positives as negatives (as an engine with
     /// several registered objects could).
     #[arg(long)]
@@ -80,6 +90,9 @@ pub struct Args {
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
     #[arg(long)]
     pub xfeat: bool,
+    /// Print one line per failed adapted query (chosen vs best segment: object, area, cosine).
+    #[arg(long)]
+    pub explain: bool,
     /// Where the models are (used with --xfeat).
     #[command(flatten)]
     pub infer: sa6d::infer::InferConfig,

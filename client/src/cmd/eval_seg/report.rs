@@ -30,6 +30,9 @@ impl Tally {
 pub struct IdentReport {
     pub adapted: Tally,
     pub frozen: Tally,
+    /// Frozen features ranked with the adapted state's size prior: what the size prior alone
+    /// gives, so the adaptation's own share can be told apart.
+    pub frozen_size: Tally,
     pub wrong: Tally,
     pub objects: usize,
     pub refs_used: Vec<usize>,
@@ -39,7 +42,7 @@ pub struct IdentReport {
     pub adapt_iters: Vec<f64>,
     pub dropped_wrong: usize,
     pub planted_wrong: usize,
-    pub per_object: Vec<(u32, usize, f64, f64, f64)>,
+    pub per_object: Vec<(u32, usize, f64, f64, f64, f64)>,
     pub targets_file: bool,
     /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
     /// the chosen segment lies mostly on the target (a part of it), or on something else.
@@ -81,6 +84,9 @@ pub fn identification(
         max_iterations: args.max_iterations,
         seed: args.seed,
         augment_occlusion: args.augment_occlusion.unwrap_or(defaults.augment_occlusion),
+        size_weight: args.size_weight.unwrap_or(defaults.size_weight),
+        size_lo_slack: args.size_lo.unwrap_or(defaults.size_lo_slack),
+        size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),
         ..defaults
     };
     let rng_of =
@@ -139,6 +145,8 @@ pub fn identification(
             }
         };
         let wrong = adapt::adapt_with_negatives(&refs_wrong, &negatives, &cfg)?;
+        let mut frozen_size = frozen.clone();
+        frozen_size.size_prior = adapted.size_prior.clone();
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong
             .stats
@@ -150,7 +158,7 @@ pub fn identification(
         rep.adapt_iters.push(adapted.stats.iterations as f64);
         rep.refs_used.push(chosen.len());
         rep.objects += 1;
-        let (mut na, mut nf, mut nw, mut nq) = (0, 0, 0, 0);
+        let (mut na, mut nf, mut nfs, mut nw, mut nq) = (0, 0, 0, 0, 0);
         for p in query_pool {
             let ks: Vec<usize> = (0..p.gt.len()).filter(|&k| p.gt[k].obj_id == obj).collect();
             if ks.is_empty() {
@@ -158,6 +166,7 @@ pub fn identification(
                 for (t, s) in [
                     (&mut rep.adapted, &adapted),
                     (&mut rep.frozen, &frozen),
+                    (&mut rep.frozen_size, &frozen_size),
                     (&mut rep.wrong, &wrong),
                 ] {
                     let id = sa6d::vision::identify::identify(s, &p.seg, &p.features, None)?;
@@ -174,6 +183,7 @@ pub fn identification(
                 for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
                     (&mut rep.frozen, &frozen, &mut nf),
+                    (&mut rep.frozen_size, &frozen_size, &mut nfs),
                     (&mut rep.wrong, &wrong, &mut nw),
                 ]
                 .into_iter()
@@ -194,6 +204,9 @@ pub fn identification(
                         } else {
                             rep.fail_other += 1;
                         }
+                        if args.explain {
+                            explain(s, p, k, chosen)?;
+                        }
                     }
                 }
             }
@@ -205,7 +218,7 @@ pub fn identification(
             "object done"
         );
         let r = |n: usize| n as f64 / nq.max(1) as f64;
-        rep.per_object.push((obj, nq, r(na), r(nf), r(nw)));
+        rep.per_object.push((obj, nq, r(na), r(nf), r(nfs), r(nw)));
     }
     Ok(rep)
 }
@@ -226,6 +239,7 @@ pub fn print_identification(rep: &IdentReport) {
     for (name, t) in [
         ("adapted", &rep.adapted),
         ("frozen", &rep.frozen),
+        ("frozen+sz", &rep.frozen_size),
         ("wrong-pos", &rep.wrong),
     ] {
         println!(
@@ -251,9 +265,9 @@ pub fn print_identification(rep: &IdentReport) {
         super::mean(&rep.adapt_iters),
         refs
     );
-    println!("  per object (id, queries, adapted, frozen, wrong-pos):");
-    for (o, n, a, f, w) in &rep.per_object {
-        println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {w:.3}");
+    println!("  per object (id, queries, adapted, frozen, frozen+size, wrong-pos):");
+    for (o, n, a, f, fs, w) in &rep.per_object {
+        println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {fs:.3} {w:.3}");
     }
 }
 
@@ -290,5 +304,59 @@ pub fn dump_labels(
         }
     }
     img.save(dir.join(format!("{:06}_{:06}.png", f.scene_id, f.im_id)))?;
+    Ok(())
+}
+
+/// One diagnostic line for a failed query: the chosen and the best-IoU segment with their
+/// metric area, cosine and rank, and which GT object the chosen segment mostly covers.
+fn explain(
+    state: &sa6d::vision::AdaptedState,
+    p: &Processed,
+    k: usize,
+    chosen: Option<u32>,
+) -> Result<()> {
+    let id = sa6d::vision::identify::identify(state, &p.seg, &p.features, None)?;
+    let g = &p.gt[k];
+    let (best, best_iou) = p.seg.best_iou(&g.mask_visib)?;
+    let f2 = p.intrinsics.fx * p.intrinsics.fy;
+    let area = |s: u32| -> f64 {
+        let st = &p.seg.segments[s as usize - 1];
+        st.pixel_count as f64 * (st.mean_depth_mm as f64).powi(2) / f2 as f64 / 100.0
+    };
+    let cos_rank = |s: u32| {
+        id.scores
+            .iter()
+            .position(|x| x.0 == s)
+            .map(|r| (id.scores[r].1, r))
+            .unwrap_or((f32::NAN, 99))
+    };
+    let on_obj = |s: u32| -> String {
+        let mut best = (0.0, "bg".to_string());
+        for h in &p.gt {
+            let sh = on_mask_share(&p.seg, s, &h.mask_visib);
+            if sh > best.0 {
+                best = (sh, format!("{}({:.2})", h.obj_id, sh));
+            }
+        }
+        best.1
+    };
+    let c = chosen.unwrap_or(0);
+    let (cc, _) = if c > 0 { cos_rank(c) } else { (f32::NAN, 0) };
+    let (bc, br) = if best > 0 { cos_rank(best) } else { (f32::NAN, 99) };
+    println!(
+        "  fail obj {} scene {} visib {:.2}: chosen {} area {:.0} cm2 cos {:.3} on {} | best iou {:.2} area {:.0} cm2 cos {:.3} rank {} | segs {}",
+        g.obj_id,
+        p.scene_id,
+        g.visib_fract.unwrap_or(f64::NAN),
+        c,
+        if c > 0 { area(c) } else { 0.0 },
+        cc,
+        if c > 0 { on_obj(c) } else { "-".into() },
+        best_iou,
+        if best > 0 { area(best) } else { 0.0 },
+        bc,
+        br,
+        p.seg.segments.len()
+    );
     Ok(())
 }

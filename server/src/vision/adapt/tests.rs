@@ -55,6 +55,7 @@ fn synthetic_frame(
         segments.push(SegmentCells {
             segment_id: s as u32 + 1,
             cells,
+            area_mm2: 0.0,
         });
     }
     let grid = FeatureGrid::new((SEGS * CELLS_PER_SEG) as u32, 1, 8, DIM, data).unwrap();

@@ -214,11 +214,19 @@ pub(super) fn merge_attached(
         return;
     }
     let mut heights: Vec<Vec<f32>> = vec![Vec::new(); n + 1];
+    // Centroids (half resolution) only name the segments in trace logs.
+    let mut centre = vec![[0f32; 3]; n + 1];
     for (i, &l) in labels.iter().enumerate() {
         if l != 0 && half.z_smooth[i] > 0.0 {
             heights[l as usize].push(plane.signed_distance_mm(half.point(i)));
+            let c = &mut centre[l as usize];
+            *c = [c[0] + (i % w) as f32, c[1] + (i / w) as f32, c[2] + 1.0];
         }
     }
+    let at = |l: u32| {
+        let c = centre[l as usize];
+        [c[0] / c[2].max(1.0), c[1] / c[2].max(1.0)].map(|v| (2.0 * v) as u32)
+    };
     let low: Vec<f32> = heights
         .iter_mut()
         .map(|v| {
@@ -282,6 +290,20 @@ pub(super) fn merge_attached(
         .filter(|&((a, b), [c, flat_a, flat_b])| {
             let (la, lb) = (low[a as usize], low[b as usize]);
             let short = perimeter[a as usize].min(perimeter[b as usize]) as f32;
+            tracing::trace!(
+                a,
+                b,
+                ?at_a = at(a),
+                ?at_b = at(b),
+                border = c,
+                perim_a = perimeter[a as usize],
+                perim_b = perimeter[b as usize],
+                low_a = la,
+                low_b = lb,
+                flat_a,
+                flat_b,
+                "part joining candidate"
+            );
             // A separate object set on another rests on a flat top face; a part of a compound
             // object joins its support at the side.
             let flat_below = if la < lb { flat_a } else { flat_b };

@@ -36,6 +36,10 @@ pub struct SegmentStats {
     pub centroid_px: [f32; 2],
     /// Median-free mean depth of the segment's valid pixels, mm (0 when it has none).
     pub mean_depth_mm: f32,
+    /// Visible surface area seen face-on, mm² (pixel count × (z/f)² at the mean depth): how big
+    /// the segment is in the world, whatever its distance; 0 when unknown (no depth or camera).
+    #[serde(default)]
+    pub area_mm2: f32,
 }
 
 /// The output of a segmentor: one label per full-resolution pixel plus per-segment statistics.
@@ -146,6 +150,7 @@ impl Segmentation {
                 } else {
                     0.0
                 },
+                area_mm2: 0.0,
             })
             .collect();
         Ok(Self {
@@ -155,6 +160,16 @@ impl Segmentation {
             segments,
             support_plane,
         })
+    }
+
+    /// Fills [`SegmentStats::area_mm2`] from the camera's focal lengths.
+    pub fn set_metric_areas(&mut self, intrinsics: &crate::math::Intrinsics) {
+        let f2 = (intrinsics.fx * intrinsics.fy) as f32;
+        if f2.is_finite() && f2 > 0.0 {
+            for s in &mut self.segments {
+                s.area_mm2 = s.pixel_count as f32 * s.mean_depth_mm * s.mean_depth_mm / f2;
+            }
+        }
     }
 
     /// The label at pixel (u, v); [`NO_SEGMENT`] outside the image.
@@ -360,7 +375,9 @@ impl Segmentor for GeometricSegmentor {
         merge::merge_small(&half, &mut labels_half, &self.config);
         let labels = merge::upsample(frame, &half, &labels_half);
         let plane_mm = plane.map(|p| p.plane);
-        let seg = Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?;
+        let mut seg =
+            Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?;
+        seg.set_metric_areas(&frame.intrinsics);
         tracing::trace!(segments = seg.segments.len(), "segmented frame");
         Ok(seg)
     }

@@ -10,7 +10,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use sa6d::vision::adapt::{self, AdaptConfig, AdaptedState, Reference};
 use sa6d::vision::features::{frozen_features, FeatureGrid};
-use sa6d::vision::identify::identify;
+use sa6d::vision::identify::{identify_with, IdentifyOptions};
 use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -83,6 +83,18 @@ pub struct Args {
     /// Identification: upper end of the plausible area, × the positives' 90th percentile.
     #[arg(long)]
     pub size_hi: Option<f32>,
+    /// Identification: a two-segment union is chosen when its score plus this beats every
+    /// single segment (negative = unions off).
+    #[arg(long)]
+    pub union_margin: Option<f32>,
+    /// Identification: also score the adapted states under these size priors and union
+    /// margins (`weight:lo:hi[:margin]`, comma-separated), each printed as its own row.
+    #[arg(long, value_delimiter = ',')]
+    pub size_grid: Vec<String>,
+    /// Identification: also rank by `a × adapted score + (1 − a) × frozen score` for these `a`
+    /// (comma-separated), each printed as its own row.
+    #[arg(long, value_delimiter = ',')]
+    pub fuse_grid: Vec<f32>,
     /// Adaptation: add the other objects' reference positives as negatives (as an engine with
     /// several registered objects could).
     #[arg(long)]
@@ -402,15 +414,35 @@ pub(crate) fn build_references(
 /// the chosen segment.
 pub(crate) fn query_outcome(
     state: &AdaptedState,
+    opts: &IdentifyOptions,
     p: &Processed,
     k: usize,
 ) -> Result<(f64, bool, Option<u32>)> {
-    let id = identify(state, &p.seg, &p.features, None)?;
-    let iou = match id.segment_id {
-        Some(s) => p.seg.iou_with(s, &p.gt[k].mask_visib)?,
+    let id = identify_with(state, &p.seg, &p.features, opts)?;
+    let iou = match id.chosen_mask(&p.seg) {
+        Some(m) => mask_iou(&m, &p.gt[k].mask_visib),
         None => 0.0,
     };
     Ok((iou, id.present, id.segment_id))
+}
+
+/// Intersection over union of two masks of the same size.
+fn mask_iou(a: &[bool], b: &[bool]) -> f64 {
+    let (mut i, mut u) = (0u64, 0u64);
+    for (&x, &y) in a.iter().zip(b) {
+        i += (x && y) as u64;
+        u += (x || y) as u64;
+    }
+    i as f64 / u.max(1) as f64
+}
+
+/// The identification options `eval-seg` runs with (defaults unless flags override).
+pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
+    let d = IdentifyOptions::default();
+    IdentifyOptions {
+        union_margin: args.union_margin.unwrap_or(d.union_margin),
+        ..d
+    }
 }
 
 /// Convenience for tests and the report: the adapted and frozen states of one reference set.

@@ -1,6 +1,8 @@
 //! The identification experiment of `eval-seg` and its printing, plus label dumps.
 
-use super::{build_references, pick_references, query_outcome, states, Args, Processed};
+use super::{
+    build_references, identify_options, pick_references, query_outcome, states, Args, Processed,
+};
 use anyhow::Result;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -34,6 +36,8 @@ pub struct IdentReport {
     /// gives, so the adaptation's own share can be told apart.
     pub frozen_size: Tally,
     pub wrong: Tally,
+    /// `--size-grid` rows: the adapted states under other size priors.
+    pub grid: Vec<(String, Tally)>,
     pub objects: usize,
     pub refs_used: Vec<usize>,
     pub positive_ok: usize,
@@ -89,6 +93,25 @@ pub fn identification(
         size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),
         ..defaults
     };
+    let opts = identify_options(args);
+    let mut grid: Vec<(String, [f32; 3], f32)> = Vec::new();
+    for g in &args.size_grid {
+        let v: Vec<f32> = g
+            .split(':')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("--size-grid `{g}`: {e}"))?;
+        let (w, lo, hi, m) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, opts.union_margin),
+            [w, lo, hi, m] => (w, lo, hi, m),
+            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin]"),
+        };
+        grid.push((g.clone(), [w, lo, hi], m));
+        rep.grid.push((g.clone(), Tally::default()));
+    }
+    for a in &args.fuse_grid {
+        rep.grid.push((format!("fused a={a}"), Tally::default()));
+    }
     let rng_of =
         |obj: u32| ChaCha8Rng::seed_from_u64(args.seed ^ (obj as u64).wrapping_mul(0x9E37_79B9));
     // Each object's reference positives, as negatives for the others (--cross-negatives).
@@ -147,6 +170,27 @@ pub fn identification(
         let wrong = adapt::adapt_with_negatives(&refs_wrong, &negatives, &cfg)?;
         let mut frozen_size = frozen.clone();
         frozen_size.size_prior = adapted.size_prior.clone();
+        // The positives' area percentiles, recovered from the adapted prior.
+        let (p10, p90) = (
+            adapted.size_prior.min_area_mm2 / cfg.size_lo_slack.max(1e-6),
+            adapted.size_prior.max_area_mm2 / cfg.size_hi_slack.max(1.0),
+        );
+        let grid_states: Vec<_> = grid
+            .iter()
+            .map(|(_, [w, lo, hi], m)| {
+                let mut s = adapted.clone();
+                s.size_prior = adapt::SizePrior {
+                    min_area_mm2: p10 * lo,
+                    max_area_mm2: p90 * hi.max(1.0),
+                    weight: *w,
+                };
+                let o = sa6d::vision::identify::IdentifyOptions {
+                    union_margin: *m,
+                    ..opts.clone()
+                };
+                (s, o)
+            })
+            .collect();
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong
             .stats
@@ -169,7 +213,7 @@ pub fn identification(
                     (&mut rep.frozen_size, &frozen_size),
                     (&mut rep.wrong, &wrong),
                 ] {
-                    let id = sa6d::vision::identify::identify(s, &p.seg, &p.features, None)?;
+                    let id = sa6d::vision::identify::identify_with(s, &p.seg, &p.features, &opts)?;
                     t.absent_queries += 1;
                     t.absent_rejected += (!id.present) as usize;
                 }
@@ -180,6 +224,44 @@ pub fn identification(
                     continue;
                 }
                 nq += 1;
+                for ((_, t), (s, o)) in rep.grid.iter_mut().zip(&grid_states) {
+                    t.queries += 1;
+                    t.correct += (query_outcome(s, o, p, k)?.0 >= 0.5) as usize;
+                }
+                if !args.fuse_grid.is_empty() {
+                    let single = sa6d::vision::identify::IdentifyOptions {
+                        union_margin: -1.0,
+                        ..opts.clone()
+                    };
+                    let sa = sa6d::vision::identify::identify_with(
+                        &adapted,
+                        &p.seg,
+                        &p.features,
+                        &single,
+                    )?
+                    .scores;
+                    let sf = sa6d::vision::identify::identify_with(
+                        &frozen_size,
+                        &p.seg,
+                        &p.features,
+                        &single,
+                    )?
+                    .scores;
+                    let rows = rep.grid.len() - args.fuse_grid.len();
+                    for (a, (_, t)) in args.fuse_grid.iter().zip(&mut rep.grid[rows..]) {
+                        let best = sa
+                            .iter()
+                            .filter_map(|&(id, x)| {
+                                let y = sf.iter().find(|f| f.0 == id)?.1;
+                                Some((id, a * x + (1.0 - a) * y))
+                            })
+                            .max_by(|x, y| x.1.total_cmp(&y.1));
+                        t.queries += 1;
+                        if let Some((id, _)) = best {
+                            t.correct += (p.seg.iou_with(id, &p.gt[k].mask_visib)? >= 0.5) as usize;
+                        }
+                    }
+                }
                 for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
                     (&mut rep.frozen, &frozen, &mut nf),
@@ -189,7 +271,7 @@ pub fn identification(
                 .into_iter()
                 .enumerate()
                 {
-                    let (iou, present, chosen) = query_outcome(s, p, k)?;
+                    let (iou, present, chosen) = query_outcome(s, &opts, p, k)?;
                     t.queries += 1;
                     t.present += present as usize;
                     if iou >= 0.5 {
@@ -205,7 +287,7 @@ pub fn identification(
                             rep.fail_other += 1;
                         }
                         if args.explain {
-                            explain(s, p, k, chosen)?;
+                            explain(s, &opts, p, k, chosen)?;
                         }
                     }
                 }
@@ -249,6 +331,9 @@ pub fn print_identification(rep: &IdentReport) {
             t.absent_rejected,
             t.absent_queries
         );
+    }
+    for (g, t) in &rep.grid {
+        println!("  size prior {g}: adapted correct {:.3}", t.rate());
     }
     println!(
         "  adapted failures: {} no segment with IoU >= 0.5, {} chose a part of the target, {} chose another segment",
@@ -311,11 +396,12 @@ pub fn dump_labels(
 /// metric area, cosine and rank, and which GT object the chosen segment mostly covers.
 fn explain(
     state: &sa6d::vision::AdaptedState,
+    opts: &sa6d::vision::identify::IdentifyOptions,
     p: &Processed,
     k: usize,
     chosen: Option<u32>,
 ) -> Result<()> {
-    let id = sa6d::vision::identify::identify(state, &p.seg, &p.features, None)?;
+    let id = sa6d::vision::identify::identify_with(state, &p.seg, &p.features, opts)?;
     let g = &p.gt[k];
     let (best, best_iou) = p.seg.best_iou(&g.mask_visib)?;
     let f2 = p.intrinsics.fx * p.intrinsics.fy;

@@ -293,8 +293,8 @@ pub(super) fn merge_attached(
             tracing::trace!(
                 a,
                 b,
-                ?at_a = at(a),
-                ?at_b = at(b),
+                at_a = ?at(a),
+                at_b = ?at(b),
                 border = c,
                 perim_a = perimeter[a as usize],
                 perim_b = perimeter[b as usize],

@@ -226,19 +226,15 @@ mod tests {
     /// 3; the object is segments 1 and 2 together (each half of its appearance).
     fn query(depth_of_2_mm: f32) -> (Segmentation, FeatureGrid) {
         let (w, h) = (32u32, 8u32);
-        let labels: Vec<u32> = (0..w * h).map(|i| [1, 1, 2, 3][(i % w / 8) as usize]).collect();
+        let labels: Vec<u32> = (0..w * h)
+            .map(|i| [1, 1, 2, 3][(i % w / 8) as usize])
+            .collect();
         let depth: Vec<f32> = (0..w * h)
             .map(|i| if i % w / 8 == 2 { depth_of_2_mm } else { 500.0 })
             .collect();
         let seg = Segmentation::from_labels(w, h, labels, Some(&depth), None).unwrap();
-        let grid = FeatureGrid::new(
-            4,
-            1,
-            8,
-            2,
-            vec![1.0, 0.0, 1.0, 0.0, 0.0, 1.0, -1.0, -1.0],
-        )
-        .unwrap();
+        let grid =
+            FeatureGrid::new(4, 1, 8, 2, vec![1.0, 0.0, 1.0, 0.0, 0.0, 1.0, -1.0, -1.0]).unwrap();
         (seg, grid)
     }
 

@@ -404,11 +404,7 @@ fn explain(
     let id = sa6d::vision::identify::identify_with(state, &p.seg, &p.features, opts)?;
     let g = &p.gt[k];
     let (best, best_iou) = p.seg.best_iou(&g.mask_visib)?;
-    let f2 = p.intrinsics.fx * p.intrinsics.fy;
-    let area = |s: u32| -> f64 {
-        let st = &p.seg.segments[s as usize - 1];
-        st.pixel_count as f64 * (st.mean_depth_mm as f64).powi(2) / f2 as f64 / 100.0
-    };
+    let area = |s: u32| -> f64 { p.seg.segments[s as usize - 1].area_mm2 as f64 / 100.0 };
     let cos_rank = |s: u32| {
         id.scores
             .iter()
@@ -428,7 +424,11 @@ fn explain(
     };
     let c = chosen.unwrap_or(0);
     let (cc, _) = if c > 0 { cos_rank(c) } else { (f32::NAN, 0) };
-    let (bc, br) = if best > 0 { cos_rank(best) } else { (f32::NAN, 99) };
+    let (bc, br) = if best > 0 {
+        cos_rank(best)
+    } else {
+        (f32::NAN, 99)
+    };
     println!(
         "  fail obj {} scene {} visib {:.2}: chosen {} area {:.0} cm2 cos {:.3} on {} | best iou {:.2} area {:.0} cm2 cos {:.3} rank {} | segs {}",
         g.obj_id,

@@ -49,7 +49,7 @@ impl SizePrior {
 
     /// Score penalty of a segment of `area_mm2` (0 inside the range, or when either is unknown).
     pub fn penalty(&self, area_mm2: f32) -> f32 {
-        if self.weight <= 0.0 || self.max_area_mm2 <= 0.0 || !(area_mm2 > 0.0) {
+        if self.weight <= 0.0 || self.max_area_mm2 <= 0.0 || area_mm2.is_nan() || area_mm2 <= 0.0 {
             return 0.0;
         }
         let over = (area_mm2 / self.max_area_mm2).ln().max(0.0);
@@ -76,7 +76,10 @@ mod tests {
         let twice = p.penalty(390.0);
         assert!((twice - 0.5 * 2f32.ln()).abs() < 1e-5, "{twice}");
         assert!(p.penalty(25.0) > 0.3);
-        assert_eq!(SizePrior::from_areas(&[100.0], 0.5, 0.5, 1.5), SizePrior::off());
+        assert_eq!(
+            SizePrior::from_areas(&[100.0], 0.5, 0.5, 1.5),
+            SizePrior::off()
+        );
         assert_eq!(SizePrior::off().penalty(1e9), 0.0);
     }
 }

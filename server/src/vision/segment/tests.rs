@@ -281,3 +281,42 @@ fn real_frames_mean_best_iou_floor() {
         ious.len()
     );
 }
+
+#[test]
+fn metric_area_does_not_depend_on_distance() {
+    // The same 10×10 px square at 500 mm and a 5×5 px one at 1000 mm cover the same surface.
+    let (w, h) = (32u32, 16u32);
+    let labels: Vec<u32> = (0..w * h)
+        .map(|i| {
+            let (u, v) = (i % w, i / w);
+            if u < 10 && v < 10 {
+                1
+            } else if (20..25).contains(&u) && v < 5 {
+                2
+            } else {
+                0
+            }
+        })
+        .collect();
+    let depth: Vec<f32> = (0..w * h)
+        .map(|i| if i % w < 16 { 500.0 } else { 1000.0 })
+        .collect();
+    let mut seg = Segmentation::from_labels(w, h, labels, Some(&depth), None).unwrap();
+    assert_eq!(
+        seg.segments[0].area_mm2, 0.0,
+        "unknown before the camera is given"
+    );
+    let k =
+        crate::math::Intrinsics::from_cam_k(&[500.0, 0.0, 16.0, 0.0, 500.0, 8.0, 0.0, 0.0, 1.0]);
+    seg.set_metric_areas(&k);
+    assert!(
+        (seg.segments[0].area_mm2 - 100.0).abs() < 1e-3,
+        "{:?}",
+        seg.segments[0]
+    );
+    assert!(
+        (seg.segments[1].area_mm2 - 100.0).abs() < 1e-3,
+        "{:?}",
+        seg.segments[1]
+    );
+}

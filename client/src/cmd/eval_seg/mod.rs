@@ -91,6 +91,10 @@ pub struct Args {
     /// margins (`weight:lo:hi[:margin]`, comma-separated), each printed as its own row.
     #[arg(long, value_delimiter = ',')]
     pub size_grid: Vec<String>,
+    /// Positives: when the projected object centre falls on no segment, the nearest segment
+    /// within this many pixels is the positive (the engine uses 12).
+    #[arg(long, default_value_t = 12)]
+    pub positive_radius: u32,
     /// Identification: also rank by `a × adapted score + (1 − a) × frozen score` for these `a`
     /// (comma-separated), each printed as its own row.
     #[arg(long, value_delimiter = ',')]
@@ -371,6 +375,7 @@ pub(crate) fn pick_references<'a>(
 pub(crate) fn build_references(
     chosen: &[(&Processed, usize)],
     wrong: &[usize],
+    radius_px: u32,
 ) -> Result<Vec<Reference>> {
     let mut out = Vec::new();
     for (i, (p, k)) in chosen.iter().enumerate() {
@@ -380,7 +385,7 @@ pub(crate) fn build_references(
             p.features.clone(),
             &g.camera_from_object,
             &p.intrinsics,
-            12,
+            radius_px,
         )?;
         if wrong.contains(&i) {
             let t = g.camera_from_object.translation.vector;

@@ -119,7 +119,7 @@ pub fn identification(
     if args.cross_negatives {
         for &obj in &objects {
             let chosen = pick_references(ref_pool, obj, args.refs, &mut rng_of(obj));
-            let refs = build_references(&chosen, &[])?;
+            let refs = build_references(&chosen, &[], args.positive_radius)?;
             let only_pos = refs
                 .into_iter()
                 .filter_map(|r| {
@@ -146,7 +146,7 @@ pub fn identification(
         if chosen.len() < 2 {
             continue;
         }
-        let refs = build_references(&chosen, &[])?;
+        let refs = build_references(&chosen, &[], args.positive_radius)?;
         for (r, (p, k)) in refs.iter().zip(&chosen) {
             rep.positive_total += 1;
             if let Some(s) = r.positive {
@@ -159,7 +159,7 @@ pub fn identification(
         let mut idx: Vec<usize> = (0..chosen.len()).collect();
         idx.shuffle(&mut rng);
         let wrong_idx: Vec<usize> = idx[..n_wrong].to_vec();
-        let refs_wrong = build_references(&chosen, &wrong_idx)?;
+        let refs_wrong = build_references(&chosen, &wrong_idx, args.positive_radius)?;
         let (adapted, frozen) = match states(&refs, &negatives, &cfg) {
             Ok(s) => s,
             Err(e) => {

@@ -1,6 +1,8 @@
 //! The identification experiment of `eval-seg` and its printing, plus label dumps.
 
-use super::{build_references, pick_references, query_outcome, states, Args, Processed};
+use super::{
+    build_references, identify_options, pick_references, query_outcome, states, Args, Processed,
+};
 use anyhow::Result;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -30,7 +32,12 @@ impl Tally {
 pub struct IdentReport {
     pub adapted: Tally,
     pub frozen: Tally,
+    /// Frozen features ranked with the adapted state's size prior: what the size prior alone
+    /// gives, so the adaptation's own share can be told apart.
+    pub frozen_size: Tally,
     pub wrong: Tally,
+    /// `--size-grid` rows: the adapted states under other size priors.
+    pub grid: Vec<(String, Tally)>,
     pub objects: usize,
     pub refs_used: Vec<usize>,
     pub positive_ok: usize,
@@ -39,7 +46,7 @@ pub struct IdentReport {
     pub adapt_iters: Vec<f64>,
     pub dropped_wrong: usize,
     pub planted_wrong: usize,
-    pub per_object: Vec<(u32, usize, f64, f64, f64)>,
+    pub per_object: Vec<(u32, usize, f64, f64, f64, f64)>,
     pub targets_file: bool,
     /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
     /// the chosen segment lies mostly on the target (a part of it), or on something else.
@@ -81,8 +88,30 @@ pub fn identification(
         max_iterations: args.max_iterations,
         seed: args.seed,
         augment_occlusion: args.augment_occlusion.unwrap_or(defaults.augment_occlusion),
+        size_weight: args.size_weight.unwrap_or(defaults.size_weight),
+        size_lo_slack: args.size_lo.unwrap_or(defaults.size_lo_slack),
+        size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),
         ..defaults
     };
+    let opts = identify_options(args);
+    let mut grid: Vec<(String, [f32; 3], f32)> = Vec::new();
+    for g in &args.size_grid {
+        let v: Vec<f32> = g
+            .split(':')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("--size-grid `{g}`: {e}"))?;
+        let (w, lo, hi, m) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, opts.union_margin),
+            [w, lo, hi, m] => (w, lo, hi, m),
+            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin]"),
+        };
+        grid.push((g.clone(), [w, lo, hi], m));
+        rep.grid.push((g.clone(), Tally::default()));
+    }
+    for a in &args.fuse_grid {
+        rep.grid.push((format!("fused a={a}"), Tally::default()));
+    }
     let rng_of =
         |obj: u32| ChaCha8Rng::seed_from_u64(args.seed ^ (obj as u64).wrapping_mul(0x9E37_79B9));
     // Each object's reference positives, as negatives for the others (--cross-negatives).
@@ -90,7 +119,7 @@ pub fn identification(
     if args.cross_negatives {
         for &obj in &objects {
             let chosen = pick_references(ref_pool, obj, args.refs, &mut rng_of(obj));
-            let refs = build_references(&chosen, &[])?;
+            let refs = build_references(&chosen, &[], args.positive_radius)?;
             let only_pos = refs
                 .into_iter()
                 .filter_map(|r| {
@@ -117,7 +146,7 @@ pub fn identification(
         if chosen.len() < 2 {
             continue;
         }
-        let refs = build_references(&chosen, &[])?;
+        let refs = build_references(&chosen, &[], args.positive_radius)?;
         for (r, (p, k)) in refs.iter().zip(&chosen) {
             rep.positive_total += 1;
             if let Some(s) = r.positive {
@@ -130,7 +159,7 @@ pub fn identification(
         let mut idx: Vec<usize> = (0..chosen.len()).collect();
         idx.shuffle(&mut rng);
         let wrong_idx: Vec<usize> = idx[..n_wrong].to_vec();
-        let refs_wrong = build_references(&chosen, &wrong_idx)?;
+        let refs_wrong = build_references(&chosen, &wrong_idx, args.positive_radius)?;
         let (adapted, frozen) = match states(&refs, &negatives, &cfg) {
             Ok(s) => s,
             Err(e) => {
@@ -139,6 +168,29 @@ pub fn identification(
             }
         };
         let wrong = adapt::adapt_with_negatives(&refs_wrong, &negatives, &cfg)?;
+        let mut frozen_size = frozen.clone();
+        frozen_size.size_prior = adapted.size_prior.clone();
+        // The positives' area percentiles, recovered from the adapted prior.
+        let (p10, p90) = (
+            adapted.size_prior.min_area_mm2 / cfg.size_lo_slack.max(1e-6),
+            adapted.size_prior.max_area_mm2 / cfg.size_hi_slack.max(1.0),
+        );
+        let grid_states: Vec<_> = grid
+            .iter()
+            .map(|(_, [w, lo, hi], m)| {
+                let mut s = adapted.clone();
+                s.size_prior = adapt::SizePrior {
+                    min_area_mm2: p10 * lo,
+                    max_area_mm2: p90 * hi.max(1.0),
+                    weight: *w,
+                };
+                let o = sa6d::vision::identify::IdentifyOptions {
+                    union_margin: *m,
+                    ..opts.clone()
+                };
+                (s, o)
+            })
+            .collect();
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong
             .stats
@@ -150,7 +202,7 @@ pub fn identification(
         rep.adapt_iters.push(adapted.stats.iterations as f64);
         rep.refs_used.push(chosen.len());
         rep.objects += 1;
-        let (mut na, mut nf, mut nw, mut nq) = (0, 0, 0, 0);
+        let (mut na, mut nf, mut nfs, mut nw, mut nq) = (0, 0, 0, 0, 0);
         for p in query_pool {
             let ks: Vec<usize> = (0..p.gt.len()).filter(|&k| p.gt[k].obj_id == obj).collect();
             if ks.is_empty() {
@@ -158,9 +210,10 @@ pub fn identification(
                 for (t, s) in [
                     (&mut rep.adapted, &adapted),
                     (&mut rep.frozen, &frozen),
+                    (&mut rep.frozen_size, &frozen_size),
                     (&mut rep.wrong, &wrong),
                 ] {
-                    let id = sa6d::vision::identify::identify(s, &p.seg, &p.features, None)?;
+                    let id = sa6d::vision::identify::identify_with(s, &p.seg, &p.features, &opts)?;
                     t.absent_queries += 1;
                     t.absent_rejected += (!id.present) as usize;
                 }
@@ -171,15 +224,54 @@ pub fn identification(
                     continue;
                 }
                 nq += 1;
+                for ((_, t), (s, o)) in rep.grid.iter_mut().zip(&grid_states) {
+                    t.queries += 1;
+                    t.correct += (query_outcome(s, o, p, k)?.0 >= 0.5) as usize;
+                }
+                if !args.fuse_grid.is_empty() {
+                    let single = sa6d::vision::identify::IdentifyOptions {
+                        union_margin: -1.0,
+                        ..opts.clone()
+                    };
+                    let sa = sa6d::vision::identify::identify_with(
+                        &adapted,
+                        &p.seg,
+                        &p.features,
+                        &single,
+                    )?
+                    .scores;
+                    let sf = sa6d::vision::identify::identify_with(
+                        &frozen_size,
+                        &p.seg,
+                        &p.features,
+                        &single,
+                    )?
+                    .scores;
+                    let rows = rep.grid.len() - args.fuse_grid.len();
+                    for (a, (_, t)) in args.fuse_grid.iter().zip(&mut rep.grid[rows..]) {
+                        let best = sa
+                            .iter()
+                            .filter_map(|&(id, x)| {
+                                let y = sf.iter().find(|f| f.0 == id)?.1;
+                                Some((id, a * x + (1.0 - a) * y))
+                            })
+                            .max_by(|x, y| x.1.total_cmp(&y.1));
+                        t.queries += 1;
+                        if let Some((id, _)) = best {
+                            t.correct += (p.seg.iou_with(id, &p.gt[k].mask_visib)? >= 0.5) as usize;
+                        }
+                    }
+                }
                 for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
                     (&mut rep.frozen, &frozen, &mut nf),
+                    (&mut rep.frozen_size, &frozen_size, &mut nfs),
                     (&mut rep.wrong, &wrong, &mut nw),
                 ]
                 .into_iter()
                 .enumerate()
                 {
-                    let (iou, present, chosen) = query_outcome(s, p, k)?;
+                    let (iou, present, chosen) = query_outcome(s, &opts, p, k)?;
                     t.queries += 1;
                     t.present += present as usize;
                     if iou >= 0.5 {
@@ -194,6 +286,9 @@ pub fn identification(
                         } else {
                             rep.fail_other += 1;
                         }
+                        if args.explain {
+                            explain(s, &opts, p, k, chosen)?;
+                        }
                     }
                 }
             }
@@ -205,7 +300,7 @@ pub fn identification(
             "object done"
         );
         let r = |n: usize| n as f64 / nq.max(1) as f64;
-        rep.per_object.push((obj, nq, r(na), r(nf), r(nw)));
+        rep.per_object.push((obj, nq, r(na), r(nf), r(nfs), r(nw)));
     }
     Ok(rep)
 }
@@ -226,6 +321,7 @@ pub fn print_identification(rep: &IdentReport) {
     for (name, t) in [
         ("adapted", &rep.adapted),
         ("frozen", &rep.frozen),
+        ("frozen+sz", &rep.frozen_size),
         ("wrong-pos", &rep.wrong),
     ] {
         println!(
@@ -235,6 +331,9 @@ pub fn print_identification(rep: &IdentReport) {
             t.absent_rejected,
             t.absent_queries
         );
+    }
+    for (g, t) in &rep.grid {
+        println!("  size prior {g}: adapted correct {:.3}", t.rate());
     }
     println!(
         "  adapted failures: {} no segment with IoU >= 0.5, {} chose a part of the target, {} chose another segment",
@@ -251,9 +350,9 @@ pub fn print_identification(rep: &IdentReport) {
         super::mean(&rep.adapt_iters),
         refs
     );
-    println!("  per object (id, queries, adapted, frozen, wrong-pos):");
-    for (o, n, a, f, w) in &rep.per_object {
-        println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {w:.3}");
+    println!("  per object (id, queries, adapted, frozen, frozen+size, wrong-pos):");
+    for (o, n, a, f, fs, w) in &rep.per_object {
+        println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {fs:.3} {w:.3}");
     }
 }
 
@@ -290,5 +389,60 @@ pub fn dump_labels(
         }
     }
     img.save(dir.join(format!("{:06}_{:06}.png", f.scene_id, f.im_id)))?;
+    Ok(())
+}
+
+/// One diagnostic line for a failed query: the chosen and the best-IoU segment with their
+/// metric area, cosine and rank, and which GT object the chosen segment mostly covers.
+fn explain(
+    state: &sa6d::vision::AdaptedState,
+    opts: &sa6d::vision::identify::IdentifyOptions,
+    p: &Processed,
+    k: usize,
+    chosen: Option<u32>,
+) -> Result<()> {
+    let id = sa6d::vision::identify::identify_with(state, &p.seg, &p.features, opts)?;
+    let g = &p.gt[k];
+    let (best, best_iou) = p.seg.best_iou(&g.mask_visib)?;
+    let area = |s: u32| -> f64 { p.seg.segments[s as usize - 1].area_mm2 as f64 / 100.0 };
+    let cos_rank = |s: u32| {
+        id.scores
+            .iter()
+            .position(|x| x.0 == s)
+            .map(|r| (id.scores[r].1, r))
+            .unwrap_or((f32::NAN, 99))
+    };
+    let on_obj = |s: u32| -> String {
+        let mut best = (0.0, "bg".to_string());
+        for h in &p.gt {
+            let sh = on_mask_share(&p.seg, s, &h.mask_visib);
+            if sh > best.0 {
+                best = (sh, format!("{}({:.2})", h.obj_id, sh));
+            }
+        }
+        best.1
+    };
+    let c = chosen.unwrap_or(0);
+    let (cc, _) = if c > 0 { cos_rank(c) } else { (f32::NAN, 0) };
+    let (bc, br) = if best > 0 {
+        cos_rank(best)
+    } else {
+        (f32::NAN, 99)
+    };
+    println!(
+        "  fail obj {} scene {} visib {:.2}: chosen {} area {:.0} cm2 cos {:.3} on {} | best iou {:.2} area {:.0} cm2 cos {:.3} rank {} | segs {}",
+        g.obj_id,
+        p.scene_id,
+        g.visib_fract.unwrap_or(f64::NAN),
+        c,
+        if c > 0 { area(c) } else { 0.0 },
+        cc,
+        if c > 0 { on_obj(c) } else { "-".into() },
+        best_iou,
+        if best > 0 { area(best) } else { 0.0 },
+        bc,
+        br,
+        p.seg.segments.len()
+    );
     Ok(())
 }

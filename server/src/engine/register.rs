@@ -20,6 +20,7 @@ use crate::engine::select::viewing_direction_in_object;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::cloud::from_rgbd;
+use crate::geometry::fusion::segments::{select_object_segments, SegmentedView, SelectionParams};
 use crate::geometry::fusion::{fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::Iso3;
@@ -30,6 +31,8 @@ use crate::vision::segment::{Segmentation, Segmentor};
 
 /// Pixels around the projected centre searched for the positive segment.
 const POSITIVE_RADIUS_PX: u32 = 12;
+/// A target mask with fewer pixels is treated as no target in that reference.
+const MIN_MASK_PX: usize = 10;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -114,24 +117,52 @@ pub fn register(
     timings.adapt_ms = ms(t1);
     cancel.check("fusion")?;
 
-    // Target segment per reference: the positive unless the adaptation rejected it, else the
-    // adapted identification (it survives a wrong positive), else nothing.
+    // Seed segment per reference: the positive unless the adaptation rejected it, else the
+    // adapted identification (it survives a wrong positive), else none. The seeds are then made
+    // consistent across views (parts split off, missing positives, fused-in neighbours).
     let t2 = Instant::now();
-    let masks: Vec<Option<Vec<bool>>> = segmented
+    let seeds: Vec<Vec<u32>> = segmented
         .iter()
         .zip(&adapt_refs)
         .enumerate()
         .map(|(i, ((seg, feat), ar))| {
             let dropped = state.stats.dropped_references.contains(&i);
             match (ar.positive, dropped) {
-                (Some(p), false) => Ok(Some(seg.mask(ar.segments[p].segment_id))),
+                (Some(p), false) => Ok(vec![ar.segments[p].segment_id]),
                 _ => {
                     let id = identify(&state, seg, feat, None)?;
-                    Ok(id.mask(seg))
+                    Ok(match (id.present, id.segment_id) {
+                        (true, Some(s)) => vec![s],
+                        _ => Vec::new(),
+                    })
                 }
             }
         })
         .collect::<Result<_>>()?;
+    let segmented_views: Vec<SegmentedView<'_>> = refs
+        .iter()
+        .zip(&segmented)
+        .map(|(r, (seg, _))| SegmentedView {
+            depth_mm: &r.frame.depth_mm,
+            intrinsics: r.frame.intrinsics,
+            camera_from_object: r.camera_from_object,
+            labels: &seg.labels,
+        })
+        .collect();
+    let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
+    tracing::debug!(
+        added_segments = selection.added,
+        removed_px = selection.removed_px,
+        ?seeds,
+        segments = ?selection.segments,
+        ms = ms(t2),
+        "target segments made consistent across references"
+    );
+    let masks: Vec<Option<Vec<bool>>> = selection
+        .masks
+        .into_iter()
+        .map(|m| (m.iter().filter(|x| **x).count() >= MIN_MASK_PX).then_some(m))
+        .collect();
     let clouds: Vec<Option<crate::geometry::cloud::PointCloud>> = refs
         .iter()
         .zip(&masks)

@@ -297,5 +297,7 @@ pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
     Ok(sorted[(k - 1).min(sorted.len() - 1)].sqrt())
 }
 
+pub mod segments;
+
 #[cfg(test)]
 mod tests;

@@ -56,8 +56,7 @@ fn sample_surface(vertices_mm: &[Point3], faces: &[[u32; 3]], seed: u64) -> Vec<
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
         )
         .init();
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -118,7 +117,11 @@ fn main() -> anyhow::Result<()> {
             for (k, &i) in picked.iter().enumerate() {
                 let (sc, im, pose_mm) = candidates[i];
                 let scene = ds.scene("ref", sc)?;
-                let gi = scene.gt_of(im).iter().position(|g| g.obj_id == obj).context("gt")?;
+                let gi = scene
+                    .gt_of(im)
+                    .iter()
+                    .position(|g| g.obj_id == obj)
+                    .context("gt")?;
                 let gt: Vec<bool> = scene
                     .load_mask_visib(im, gi)?
                     .context("mask_visib")?
@@ -134,7 +137,12 @@ fn main() -> anyhow::Result<()> {
                     .and_then(|(u, v)| seg.segment_near(u, v, 12));
                 let mut overl: Vec<(u32, usize, usize)> = (1..=seg.segments.len() as u32)
                     .map(|id| {
-                        let m = seg.labels.iter().zip(&gt).filter(|(l, g)| **l == id && **g).count();
+                        let m = seg
+                            .labels
+                            .iter()
+                            .zip(&gt)
+                            .filter(|(l, g)| **l == id && **g)
+                            .count();
                         let a = seg.labels.iter().filter(|l| **l == id).count();
                         (id, m, a)
                     })
@@ -156,7 +164,11 @@ fn main() -> anyhow::Result<()> {
         for (k, &i) in picked.iter().enumerate() {
             let (sc, im, _) = candidates[i];
             let scene = ds.scene("ref", sc)?;
-            let gi = scene.gt_of(im).iter().position(|g| g.obj_id == obj).context("gt")?;
+            let gi = scene
+                .gt_of(im)
+                .iter()
+                .position(|g| g.obj_id == obj)
+                .context("gt")?;
             let gt: Vec<bool> = scene
                 .load_mask_visib(im, gi)?
                 .context("mask_visib")?
@@ -166,7 +178,13 @@ fn main() -> anyhow::Result<()> {
             let (frame, camera_from_object) = &frames[k];
             let cloud = sa6d::geometry::cloud::from_rgbd(frame, Some(&gt))?;
             let object_from_camera = camera_from_object.inverse();
-            oracle.extend(cloud.points.iter().step_by(4).map(|p| object_from_camera * p));
+            oracle.extend(
+                cloud
+                    .points
+                    .iter()
+                    .step_by(4)
+                    .map(|p| object_from_camera * p),
+            );
         }
         let t0 = Instant::now();
         let reg = register(&inputs, &segmentor, &nets, &adapt, 12, &cancel)?;

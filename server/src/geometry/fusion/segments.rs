@@ -210,7 +210,12 @@ fn masks_of(views: &[SegmentedView<'_>], selected: &[Vec<u32>]) -> Vec<Vec<bool>
     views
         .iter()
         .zip(selected)
-        .map(|(v, s)| v.labels.iter().map(|l| s.binary_search(l).is_ok()).collect())
+        .map(|(v, s)| {
+            v.labels
+                .iter()
+                .map(|l| s.binary_search(l).is_ok())
+                .collect()
+        })
         .collect()
 }
 
@@ -222,7 +227,10 @@ pub fn select_object_segments(
     params: &SelectionParams,
 ) -> Result<SegmentSelection> {
     check(views, seeds)?;
-    let object_from_camera: Vec<Iso3> = views.iter().map(|v| v.camera_from_object.inverse()).collect();
+    let object_from_camera: Vec<Iso3> = views
+        .iter()
+        .map(|v| v.camera_from_object.inverse())
+        .collect();
     let tol = params.depth_tolerance_m;
     // Sampled points per view: (label, point_in_object).
     let step = params.sample_step_px.max(1) as usize;
@@ -273,6 +281,42 @@ pub fn select_object_segments(
         .unwrap_or(0.0);
     let search_r2 = (seed_extent * params.search_extent).powi(2);
     let ball_r2 = (seed_extent * params.ball_extent).powi(2);
+    // Per view: the segments that could ever be added (enough points, enough of them near
+    // enough), as label → (points, inside the ball), and their points near enough to test.
+    type Candidates = (
+        std::collections::BTreeMap<u32, (usize, usize)>,
+        Vec<(u32, Point3)>,
+    );
+    let candidates: Vec<Candidates> = samples
+        .par_iter()
+        .map(|s| {
+            let mut stats: std::collections::BTreeMap<u32, (usize, usize, usize)> =
+                Default::default();
+            for (l, p) in s {
+                let e = stats.entry(*l).or_default();
+                let d2 = p.coords.norm_squared();
+                e.0 += 1;
+                e.1 += usize::from(d2 <= search_r2);
+                e.2 += usize::from(d2 <= ball_r2);
+            }
+            stats.retain(|_, &mut (n, near, inside)| {
+                let n_f = n as f32;
+                n >= params.min_segment_samples
+                    && (near as f32 >= params.grow_fraction * n_f
+                        || inside as f32 >= params.ball_share * n_f)
+            });
+            let near: Vec<(u32, Point3)> = s
+                .iter()
+                .filter(|(l, p)| stats.contains_key(l) && p.coords.norm_squared() <= search_r2)
+                .copied()
+                .collect();
+            let stats = stats
+                .into_iter()
+                .map(|(l, (n, _, inside))| (l, (n, inside)))
+                .collect();
+            (stats, near)
+        })
+        .collect();
     let mut added = 0usize;
     for _round in 0..params.max_rounds {
         let masks = masks_of(views, &selected);
@@ -298,39 +342,30 @@ pub fn select_object_segments(
         let tree = KdTree::new(&surface)?;
         let r2 = params.match_radius_m * params.match_radius_m;
         // Per view, the unselected segments with enough of their points on that surface.
-        let grown: Vec<Vec<u32>> = samples
+        let grown: Vec<Vec<u32>> = candidates
             .par_iter()
             .enumerate()
-            .map(|(vi, s)| {
+            .map(|(vi, (stats, near))| {
                 let sel = &selected[vi];
-                // Per segment: (points, on the surface, inside the ball).
-                let mut counts: std::collections::BTreeMap<u32, (usize, usize, usize)> =
-                    Default::default();
-                for (l, p) in s {
-                    if sel.binary_search(l).is_ok() {
-                        continue;
-                    }
-                    let e = counts.entry(*l).or_default();
-                    e.0 += 1;
-                    let d2 = p.coords.norm_squared();
-                    if d2 <= ball_r2 {
-                        e.2 += 1;
-                    }
-                    if d2 <= search_r2 && tree.nearest(p).1 <= r2 {
-                        e.1 += 1;
+                let mut on: std::collections::BTreeMap<u32, usize> = Default::default();
+                for (l, p) in near {
+                    if sel.binary_search(l).is_err() && tree.nearest(p).1 <= r2 {
+                        *on.entry(*l).or_default() += 1;
                     }
                 }
-                counts
-                    .into_iter()
-                    .filter(|&(_, (n, on, inside))| {
+                stats
+                    .iter()
+                    .filter(|(l, _)| sel.binary_search(l).is_err())
+                    .filter(|&(l, &(n, inside))| {
+                        let on = on.get(l).copied().unwrap_or(0);
                         let (n_f, on_f) = (n as f32, on as f32);
                         let overlaps = on_f >= params.grow_fraction * n_f;
                         let attached = on >= 3
                             && on_f >= params.touch_fraction * n_f
                             && inside as f32 >= params.ball_share * n_f;
-                        n >= params.min_segment_samples && (overlaps || attached)
+                        overlaps || attached
                     })
-                    .map(|(l, _)| l)
+                    .map(|(l, _)| *l)
                     .collect()
             })
             .collect();
@@ -403,14 +438,17 @@ mod tests {
             // keep the scene a depth map of a height field: object and neighbour are 4 cm tall
             // blocks on a plane).
             let shift = Vec3::new(0.01 * (i as f32 - n as f32 / 2.0), 0.005 * i as f32, 0.0);
-            let camera_from_object =
-                Iso3::translation(shift.x, shift.y, 0.5 + shift.z);
+            let camera_from_object = Iso3::translation(shift.x, shift.y, 0.5 + shift.z);
             let mut d = vec![0f32; (w * h) as usize];
             let mut l = vec![0u32; (w * h) as usize];
             for y in 0..h {
                 for x in 0..w {
                     // Ray through the pixel, in object coordinates (no rotation).
-                    let dir = Vec3::new((x as f32 - k.cx as f32) / k.fx as f32, (y as f32 - k.cy as f32) / k.fy as f32, 1.0);
+                    let dir = Vec3::new(
+                        (x as f32 - k.cx as f32) / k.fx as f32,
+                        (y as f32 - k.cy as f32) / k.fy as f32,
+                        1.0,
+                    );
                     let origin = -shift - Vec3::new(0.0, 0.0, 0.5);
                     // Top faces at z = -0.02 (object, |x|,|y| < 0.02) and the neighbour at x in
                     // [0.03, 0.07]; plane at z = 0.02.
@@ -458,16 +496,28 @@ mod tests {
                 labels: &labels[i],
             })
             .collect();
-        select_object_segments(&vs, &seeds, &SelectionParams::default()).unwrap()
+        // Every pixel: at f = 200 px a 3-pixel stride is 7 mm, wider than the match radius.
+        let params = SelectionParams {
+            sample_step_px: 1,
+            ..Default::default()
+        };
+        select_object_segments(&vs, &seeds, &params).unwrap()
     }
 
     #[test]
     fn grows_split_parts_from_other_views_seeds() {
         // Half the views' positive is the left half, the others' the right half.
-        let seeds: Vec<Vec<u32>> = (0..6).map(|i| vec![if i % 2 == 0 { 1 } else { 2 }]).collect();
+        let seeds: Vec<Vec<u32>> = (0..6)
+            .map(|i| vec![if i % 2 == 0 { 1 } else { 2 }])
+            .collect();
         let sel = run(seeds, &[]);
         for s in &sel.segments {
-            assert_eq!(s, &vec![1, 2], "both halves in every view: {:?}", sel.segments);
+            assert_eq!(
+                s,
+                &vec![1, 2],
+                "both halves in every view: {:?}",
+                sel.segments
+            );
         }
     }
 
@@ -488,12 +538,26 @@ mod tests {
         // View 2's mask keeps the object and drops (almost all of) the neighbour.
         let _ = (&depths, &poses, &k);
         let m = &sel.masks[2];
-        let neighbour = labels[2].iter().zip(m).filter(|(l, m)| **l == 3 && **m).count();
+        let neighbour = labels[2]
+            .iter()
+            .zip(m)
+            .filter(|(l, m)| **l == 3 && **m)
+            .count();
         let neighbour_px = labels[2].iter().filter(|l| **l == 3).count();
-        let object_kept = labels[2].iter().zip(m).filter(|(l, m)| (**l == 1 || **l == 2) && **m).count();
+        let object_kept = labels[2]
+            .iter()
+            .zip(m)
+            .filter(|(l, m)| (**l == 1 || **l == 2) && **m)
+            .count();
         let object_px = labels[2].iter().filter(|l| **l == 1 || **l == 2).count();
-        assert!(neighbour * 10 < neighbour_px, "{neighbour} of {neighbour_px} neighbour px kept");
-        assert!(object_kept * 10 > object_px * 9, "{object_kept} of {object_px} object px kept");
+        assert!(
+            neighbour * 10 < neighbour_px,
+            "{neighbour} of {neighbour_px} neighbour px kept"
+        );
+        assert!(
+            object_kept * 10 > object_px * 9,
+            "{object_kept} of {object_px} object px kept"
+        );
     }
 
     #[test]

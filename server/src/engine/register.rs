@@ -1,6 +1,8 @@
 //! Registration of one object from posed references (design: registration steps 1–5):
-//! segment every reference → positives/negatives → self-adaptation → target segments → fused
-//! canonical cloud and d̂ → reference crops (embeddings over in-plane rolls, 3D keypoints).
+//! segment every reference → positives/negatives → self-adaptation → target segments, made
+//! consistent across references (`geometry::fusion::segments`: split-off parts and missing
+//! positives added, fused-in neighbours cut) → fused canonical cloud and d̂ → reference crops
+//! (embeddings over in-plane rolls, 3D keypoints).
 //!
 //! Poses arrive here in metres (the engine converts at the contract boundary).
 

@@ -318,38 +318,62 @@ pub fn select_object_segments(
         })
         .collect();
     let mut added = 0usize;
+    // Labels only ever grow, so a point's confirmations only rise and its contradictions only
+    // fall: the cleaned surface and the set of points on it only grow. Each round therefore tests
+    // only the points not yet on the surface, against the surface points new in that round.
+    let mut in_surface: Vec<Vec<bool>> = samples.iter().map(|s| vec![false; s.len()]).collect();
+    let mut on_surface: Vec<Vec<bool>> =
+        candidates.iter().map(|c| vec![false; c.1.len()]).collect();
+    let mut surface_len = 0usize;
+    let r2 = params.match_radius_m * params.match_radius_m;
     for _round in 0..params.max_rounds {
         let masks = masks_of(views, &selected);
         // Cleaned object surface: selected samples that the other views do not contradict.
-        let surface: Vec<Point3> = samples
+        let fresh: Vec<Vec<usize>> = samples
             .par_iter()
             .enumerate()
-            .flat_map_iter(|(vi, s)| {
+            .map(|(vi, s)| {
                 let sel = &selected[vi];
-                let masks = &masks;
-                s.iter().filter_map(move |(l, p)| {
-                    if sel.binary_search(l).is_err() {
-                        return None;
-                    }
-                    let (yes, no) = votes(p, vi, views, masks, tol);
-                    params.keeps(yes, no).then_some(*p)
-                })
+                s.iter()
+                    .enumerate()
+                    .filter(|&(k, (l, p))| {
+                        !in_surface[vi][k] && sel.binary_search(l).is_ok() && {
+                            let (yes, no) = votes(p, vi, views, &masks, tol);
+                            params.keeps(yes, no)
+                        }
+                    })
+                    .map(|(k, _)| k)
+                    .collect()
             })
             .collect();
-        if surface.len() < 3 {
+        let mut fresh_points = Vec::new();
+        for (vi, f) in fresh.iter().enumerate() {
+            for &k in f {
+                in_surface[vi][k] = true;
+                fresh_points.push(samples[vi][k].1);
+            }
+        }
+        surface_len += fresh_points.len();
+        if surface_len < 3 || fresh_points.is_empty() {
             break;
         }
-        let tree = KdTree::new(&surface)?;
-        let r2 = params.match_radius_m * params.match_radius_m;
+        let tree = KdTree::new(&fresh_points)?;
         // Per view, the unselected segments with enough of their points on that surface.
         let grown: Vec<Vec<u32>> = candidates
             .par_iter()
+            .zip(on_surface.par_iter_mut())
             .enumerate()
-            .map(|(vi, (stats, near))| {
+            .map(|(vi, ((stats, near), on_flags))| {
                 let sel = &selected[vi];
                 let mut on: std::collections::BTreeMap<u32, usize> = Default::default();
-                for (l, p) in near {
-                    if sel.binary_search(l).is_err() && tree.nearest(p).1 <= r2 {
+                for ((l, p), flag) in near.iter().zip(on_flags.iter_mut()) {
+                    if sel.binary_search(l).is_ok() {
+                        continue;
+                    }
+                    if !*flag && tree.nearest(p).1 <= r2 {
+                        *flag = true;
+                    }
+                    if *flag {
                         *on.entry(*l).or_default() += 1;
                     }
                 }

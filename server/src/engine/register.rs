@@ -18,6 +18,7 @@ use crate::engine::initial_pose::{
 use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VERSION};
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
+use crate::engine::sa6d::pose_m_to_mm;
 use crate::engine::select::viewing_direction_in_object;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
@@ -102,10 +103,12 @@ pub fn register(
         .iter()
         .zip(refs)
         .map(|((seg, feat), r)| {
+            // The vision module works in mm (its centre-gap check compares the pose's depth
+            // with the segment's mean depth in mm); the pipeline's poses are in metres.
             Reference::from_segmentation(
                 seg,
                 feat.clone(),
-                &r.camera_from_object,
+                &pose_m_to_mm(&r.camera_from_object),
                 &r.frame.intrinsics,
                 POSITIVE_RADIUS_PX,
             )

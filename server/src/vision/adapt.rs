@@ -51,8 +51,9 @@ pub struct Reference {
 
 impl Reference {
     /// Builds a reference from its segmentation: the positive is the segment containing the
-    /// projection of the object centre (translation of `camera_from_object`), or the nearest
-    /// segment within `radius_px` when the centre lands on a hole.
+    /// projection of the object centre (translation of `camera_from_object`, **in mm**, as the
+    /// centre-gap check compares it with segment depths in mm), or the nearest segment within
+    /// `radius_px` when the centre lands on a hole.
     pub fn from_segmentation(
         seg: &Segmentation,
         features: FeatureGrid,

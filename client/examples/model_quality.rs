@@ -17,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sa6d::dataset::Dataset;
 use sa6d::engine::contract::CancelFlag;
-use sa6d::engine::protocol::views_of;
+use sa6d::engine::protocol::{gt_visible_mask, views_of};
 use sa6d::engine::register::{register, RefInput};
 use sa6d::engine::sa6d::pose_mm_to_m;
 use sa6d::engine::{EngineConfig, RefSelect};
@@ -116,18 +116,7 @@ fn main() -> anyhow::Result<()> {
         if std::env::var_os("MQ_SEGMENTS").is_some() {
             for (k, &i) in picked.iter().enumerate() {
                 let (sc, im, pose_mm) = candidates[i];
-                let scene = ds.scene("ref", sc)?;
-                let gi = scene
-                    .gt_of(im)
-                    .iter()
-                    .position(|g| g.obj_id == obj)
-                    .context("gt")?;
-                let gt: Vec<bool> = scene
-                    .load_mask_visib(im, gi)?
-                    .context("mask_visib")?
-                    .pixels()
-                    .map(|p| p.0[0] > 0)
-                    .collect();
+                let gt = gt_visible_mask(&ds, "ref", sc, im, obj)?;
                 let frame = &frames[k].0;
                 let seg = sa6d::vision::Segmentor::segment(&segmentor, frame, None)?;
                 let t = pose_mm_to_m(&pose_mm).translation.vector;
@@ -163,18 +152,7 @@ fn main() -> anyhow::Result<()> {
         let mut oracle: Vec<Point3> = Vec::new();
         for (k, &i) in picked.iter().enumerate() {
             let (sc, im, _) = candidates[i];
-            let scene = ds.scene("ref", sc)?;
-            let gi = scene
-                .gt_of(im)
-                .iter()
-                .position(|g| g.obj_id == obj)
-                .context("gt")?;
-            let gt: Vec<bool> = scene
-                .load_mask_visib(im, gi)?
-                .context("mask_visib")?
-                .pixels()
-                .map(|p| p.0[0] > 0)
-                .collect();
+            let gt = gt_visible_mask(&ds, "ref", sc, im, obj)?;
             let (frame, camera_from_object) = &frames[k];
             let cloud = sa6d::geometry::cloud::from_rgbd(frame, Some(&gt))?;
             let object_from_camera = camera_from_object.inverse();

@@ -110,15 +110,7 @@ pub fn run(
         }
     );
     let run = run_protocol(ds, &engine, &cfg, &mut |o| {
-        eprintln!(
-            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
-            o.obj_id,
-            o.register_ms,
-            o.model_bytes as f64 / 1e6,
-            o.diameter_mm,
-            o.queries,
-            o.not_present
-        );
+        eprintln!("{}", o.summary());
     })?;
     print_figures(&run);
     write_results(&args.results_csv, &run.estimates)?;

@@ -330,15 +330,7 @@ pub fn run(
         .await?;
         for p in &plans {
             let o = run_object(ds, split, p, pipeline, remote, &mut client, &mut run).await?;
-            eprintln!(
-                "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
-                o.obj_id,
-                o.register_ms,
-                o.model_bytes as f64 / 1e6,
-                o.diameter_mm,
-                o.queries,
-                o.not_present
-            );
+            eprintln!("{}", o.summary());
             run.objects.push(o);
         }
         anyhow::Ok(())

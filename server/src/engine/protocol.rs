@@ -77,6 +77,21 @@ pub struct ObjectRun {
     pub not_present: usize,
 }
 
+impl ObjectRun {
+    /// The one-line progress report both evaluation modes print per object.
+    pub fn summary(&self) -> String {
+        format!(
+            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
+            self.obj_id,
+            self.register_ms,
+            self.model_bytes as f64 / 1e6,
+            self.diameter_mm,
+            self.queries,
+            self.not_present
+        )
+    }
+}
+
 /// Everything a run produced.
 #[derive(Debug, Clone, Default)]
 pub struct ProtocolRun {
@@ -261,7 +276,7 @@ pub fn run_protocol(
 
 /// The visible mask of the first instance of `obj_id` in image `im` (the instance
 /// [`views_of`] queries), one flag per pixel.
-fn gt_visible_mask(
+pub fn gt_visible_mask(
     ds: &Dataset,
     split: &str,
     scene_id: u32,

@@ -21,13 +21,15 @@ use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;
 use crate::engine::select::viewing_direction_in_object;
 use crate::error::{Error, Result};
-use crate::frame::RgbdFrame;
+use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
-use crate::geometry::fusion::segments::{select_object_segments, SegmentedView, SelectionParams};
+use crate::geometry::fusion::segments::{
+    select_object_segments, SegmentSelection, SegmentedView, SelectionParams,
+};
 use crate::geometry::fusion::{fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
-use crate::math::Iso3;
-use crate::vision::adapt::{adapt, AdaptConfig, Reference};
+use crate::math::{Intrinsics, Iso3};
+use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
 use crate::vision::features::{colour_geometry_features, FeatureGrid};
 use crate::vision::identify::identify;
 use crate::vision::segment::{Segmentation, Segmentor};
@@ -36,6 +38,8 @@ use crate::vision::segment::{Segmentation, Segmentor};
 const POSITIVE_RADIUS_PX: u32 = 12;
 /// A target mask with fewer pixels is treated as no target in that reference.
 const MIN_MASK_PX: usize = 10;
+/// Millimetres per metre (the vision module's depths are in mm).
+const MM_PER_M: f32 = 1000.0;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -44,7 +48,7 @@ pub const FEATURE_CELL_PX: u32 = 8;
 pub struct RegistrationTimings {
     /// Segmentation and frozen features of all references.
     pub segment_ms: f64,
-    /// Self-adaptation.
+    /// Self-adaptation (both rounds) and the cross-view target selection between them.
     pub adapt_ms: f64,
     /// Back-projection, fusion, diameter, descriptors of the canonical cloud.
     pub fuse_ms: f64,
@@ -71,6 +75,125 @@ pub struct RefInput<'a> {
     pub frame: &'a RgbdFrame,
     /// camera_from_object, metres.
     pub camera_from_object: Iso3,
+}
+
+/// One segmented reference as the target selection sees it.
+#[derive(Clone, Copy)]
+pub struct TargetView<'a> {
+    /// Its segmentation.
+    pub seg: &'a Segmentation,
+    /// Its frozen features (as given to [`Reference::from_segmentation`]).
+    pub features: &'a FeatureGrid,
+    /// Its depth, mm.
+    pub depth_mm: &'a DepthMm,
+    /// Its intrinsics.
+    pub intrinsics: Intrinsics,
+    /// camera_from_object, metres.
+    pub camera_from_object: Iso3,
+}
+
+/// What [`adapt_to_whole_object`] found: the final state and the whole-object target segments.
+pub struct WholeObjectTargets {
+    /// The adapted state the query uses (whole-object positives, unless the config turned
+    /// that off).
+    pub state: AdaptedState,
+    /// The first adaptation, with the projected centre's segment as the positive.
+    pub centre_state: AdaptedState,
+    /// The references the final state was adapted on (positive = the selected segments).
+    pub references: Vec<Reference>,
+    /// The references' target segments made consistent across views.
+    pub selection: SegmentSelection,
+}
+
+/// Registration steps 3–4: adapt with the projected centre's segment as the positive, seed each
+/// reference's target with it (or, where the adaptation set it aside, with the adapted
+/// identification), make the targets consistent across the posed views
+/// ([`select_object_segments`]: split-off parts added, fused-in neighbours cut), then adapt
+/// again with those whole-object targets as the positives (`cfg.whole_object_positives`), so
+/// that r* and the size prior describe the whole object rather than whichever part the centre
+/// fell on. `eval-seg` runs this same path.
+pub fn adapt_to_whole_object(
+    views: &[TargetView<'_>],
+    centre_refs: &[Reference],
+    cfg: &AdaptConfig,
+    cancel: &CancelFlag,
+) -> Result<WholeObjectTargets> {
+    if views.len() != centre_refs.len() {
+        return Err(Error::invalid(
+            "references",
+            format!("{} views for {} references", views.len(), centre_refs.len()),
+        ));
+    }
+    let t0 = Instant::now();
+    let centre_state = adapt(centre_refs, cfg)?;
+    cancel.check("target selection")?;
+    // Seed segment per reference: the positive unless the adaptation rejected it, else the
+    // adapted identification (it survives a wrong positive), else none.
+    let seeds: Vec<Vec<u32>> = views
+        .iter()
+        .zip(centre_refs)
+        .enumerate()
+        .map(|(i, (v, ar))| {
+            let dropped = centre_state.stats.dropped_references.contains(&i);
+            match (ar.positive, dropped) {
+                (Some(p), false) => Ok(vec![ar.segments[p].segment_id]),
+                _ => {
+                    let id = identify(&centre_state, v.seg, v.features, None)?;
+                    Ok(match (id.present, id.segment_id) {
+                        (true, Some(s)) => vec![s],
+                        _ => Vec::new(),
+                    })
+                }
+            }
+        })
+        .collect::<Result<_>>()?;
+    let segmented_views: Vec<SegmentedView<'_>> = views
+        .iter()
+        .map(|v| SegmentedView {
+            depth_mm: v.depth_mm,
+            intrinsics: v.intrinsics,
+            camera_from_object: v.camera_from_object,
+            labels: &v.seg.labels,
+        })
+        .collect();
+    let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
+    tracing::debug!(
+        added_segments = selection.added,
+        removed_px = selection.removed_px,
+        ?seeds,
+        segments = ?selection.segments,
+        ms = ms(t0),
+        "target segments made consistent across references"
+    );
+    if !cfg.whole_object_positives {
+        return Ok(WholeObjectTargets {
+            state: centre_state.clone(),
+            centre_state,
+            references: centre_refs.to_vec(),
+            selection,
+        });
+    }
+    cancel.check("adaptation to whole objects")?;
+    let references: Vec<Reference> = views
+        .iter()
+        .zip(centre_refs)
+        .zip(&selection.segments)
+        .map(|((v, r), ids)| {
+            let centre_z_mm = v.camera_from_object.translation.vector.z * MM_PER_M;
+            r.with_positive_segments(v.seg, ids, Some(centre_z_mm))
+        })
+        .collect::<Result<_>>()?;
+    let state = if references.iter().any(|r| r.positive.is_some()) {
+        adapt(&references, cfg)?
+    } else {
+        centre_state.clone()
+    };
+    Ok(WholeObjectTargets {
+        state,
+        centre_state,
+        references,
+        selection,
+    })
 }
 
 fn ms(t: Instant) -> f64 {
@@ -118,51 +241,22 @@ pub fn register(
     cancel.check("adaptation")?;
 
     let t1 = Instant::now();
-    let state = adapt(&adapt_refs, adapt_config)?;
-    timings.adapt_ms = ms(t1);
-    cancel.check("fusion")?;
-
-    // Seed segment per reference: the positive unless the adaptation rejected it, else the
-    // adapted identification (it survives a wrong positive), else none. The seeds are then made
-    // consistent across views (parts split off, missing positives, fused-in neighbours).
-    let t2 = Instant::now();
-    let seeds: Vec<Vec<u32>> = segmented
-        .iter()
-        .zip(&adapt_refs)
-        .enumerate()
-        .map(|(i, ((seg, feat), ar))| {
-            let dropped = state.stats.dropped_references.contains(&i);
-            match (ar.positive, dropped) {
-                (Some(p), false) => Ok(vec![ar.segments[p].segment_id]),
-                _ => {
-                    let id = identify(&state, seg, feat, None)?;
-                    Ok(match (id.present, id.segment_id) {
-                        (true, Some(s)) => vec![s],
-                        _ => Vec::new(),
-                    })
-                }
-            }
-        })
-        .collect::<Result<_>>()?;
-    let segmented_views: Vec<SegmentedView<'_>> = refs
+    let views: Vec<TargetView<'_>> = refs
         .iter()
         .zip(&segmented)
-        .map(|(r, (seg, _))| SegmentedView {
+        .map(|(r, (seg, feat))| TargetView {
+            seg,
+            features: feat,
             depth_mm: &r.frame.depth_mm,
             intrinsics: r.frame.intrinsics,
             camera_from_object: r.camera_from_object,
-            labels: &seg.labels,
         })
         .collect();
-    let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
-    tracing::debug!(
-        added_segments = selection.added,
-        removed_px = selection.removed_px,
-        ?seeds,
-        segments = ?selection.segments,
-        ms = ms(t2),
-        "target segments made consistent across references"
-    );
+    let targets = adapt_to_whole_object(&views, &adapt_refs, adapt_config, cancel)?;
+    let (state, selection) = (targets.state, targets.selection);
+    timings.adapt_ms = ms(t1);
+    cancel.check("fusion")?;
+    let t2 = Instant::now();
     let masks: Vec<Option<Vec<bool>>> = selection
         .masks
         .into_iter()

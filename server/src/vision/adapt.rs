@@ -10,9 +10,6 @@
 //! Gradients are written by hand (checked against finite differences in the tests); Adam.
 
 use crate::error::{Error, Result};
-use crate::math::{Intrinsics, Iso3, Point3};
-use crate::vision::features::{segment_cells, FeatureGrid, SegmentCells};
-use crate::vision::segment::Segmentation;
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -21,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 mod head;
 mod loss;
+mod reference;
 mod robust;
 mod size;
 mod state;
@@ -29,62 +27,11 @@ use robust::{depth_suspects, occluded_weights, suspects};
 
 pub use head::Head;
 pub use loss::info_nce;
+pub use reference::Reference;
 pub use size::SizePrior;
 
 /// Version of the serialised [`AdaptedState`]; bump when its meaning changes.
 pub const STATE_VERSION: u32 = 2;
-
-/// One posed reference frame, prepared for adaptation.
-#[derive(Debug, Clone)]
-pub struct Reference {
-    /// Frozen per-cell features of the frame.
-    pub features: FeatureGrid,
-    /// Cell weights of each segment of the frame.
-    pub segments: Vec<SegmentCells>,
-    /// Index into `segments` of the positive; `None` when the centre fell on no segment.
-    pub positive: Option<usize>,
-    /// Depth of the object centre minus the positive's mean depth, mm (how far the visible
-    /// surface lies in front of the centre); an occluder hit by the projected centre lies much
-    /// further in front than the object's own surface does in the other references.
-    pub centre_gap_mm: Option<f32>,
-}
-
-impl Reference {
-    /// Builds a reference from its segmentation: the positive is the segment containing the
-    /// projection of the object centre (translation of `camera_from_object`, **in mm**, as the
-    /// centre-gap check compares it with segment depths in mm), or the nearest segment within
-    /// `radius_px` when the centre lands on a hole.
-    pub fn from_segmentation(
-        seg: &Segmentation,
-        features: FeatureGrid,
-        camera_from_object: &Iso3,
-        intrinsics: &Intrinsics,
-        radius_px: u32,
-    ) -> Result<Self> {
-        let t = camera_from_object.translation.vector;
-        if !t.iter().all(|v| v.is_finite()) {
-            return Err(Error::invalid(
-                "camera_from_object",
-                "translation is not finite",
-            ));
-        }
-        let segments = segment_cells(seg, &features)?;
-        let positive = intrinsics
-            .project(&Point3::from(t))
-            .and_then(|(u, v)| seg.segment_near(u, v, radius_px))
-            .map(|id| id as usize - 1);
-        let centre_gap_mm = positive
-            .map(|p| seg.segments[p].mean_depth_mm)
-            .filter(|&z| z > 0.0)
-            .map(|z| t.z - z);
-        Ok(Self {
-            features,
-            segments,
-            positive,
-            centre_gap_mm,
-        })
-    }
-}
 
 /// Knobs of the adaptation; defaults follow the paper where it says (τ, stop loss).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -129,8 +76,17 @@ pub struct AdaptConfig {
     /// Upper end of the plausible area: this × the positives' 90th percentile.
     #[serde(default = "default_size_hi_slack")]
     pub size_hi_slack: f32,
+    /// Registration adapts a second time with each reference's whole-object target (the
+    /// segments made consistent across the posed views) as the positive, instead of keeping
+    /// the projected centre's segment (often a part).
+    #[serde(default = "default_whole_object_positives")]
+    pub whole_object_positives: bool,
     /// Seed of the head's initial weights.
     pub seed: u64,
+}
+
+fn default_whole_object_positives() -> bool {
+    AdaptConfig::default().whole_object_positives
 }
 
 fn default_size_weight() -> f32 {
@@ -161,6 +117,7 @@ impl Default for AdaptConfig {
             size_weight: 0.3,
             size_lo_slack: 0.3,
             size_hi_slack: 1.3,
+            whole_object_positives: true,
             seed: 0,
         }
     }

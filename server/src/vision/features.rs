@@ -392,6 +392,40 @@ pub fn segment_cells(
         .collect())
 }
 
+/// Cells of the union of segments `ids` (index `id - 1` into `cells`), each weighted by its
+/// pixel share, with the summed area: one object the segmentor split into parts is
+/// represented as a whole. The union takes the first id; unknown ids are skipped.
+pub fn union_cells(
+    seg: &crate::vision::segment::Segmentation,
+    cells: &[SegmentCells],
+    ids: &[u32],
+) -> SegmentCells {
+    let known: Vec<u32> = ids
+        .iter()
+        .copied()
+        .filter(|&id| id >= 1 && (id as usize) <= seg.segments.len().min(cells.len()))
+        .collect();
+    let px = |id: u32| seg.segments[id as usize - 1].pixel_count as f32;
+    let total: f32 = known.iter().map(|&id| px(id)).sum::<f32>().max(1.0);
+    let mut out = Vec::new();
+    let mut area_mm2 = 0.0;
+    for &id in &known {
+        let share = px(id) / total;
+        out.extend(
+            cells[id as usize - 1]
+                .cells
+                .iter()
+                .map(|&(c, w)| (c, w * share)),
+        );
+        area_mm2 += seg.segments[id as usize - 1].area_mm2;
+    }
+    SegmentCells {
+        segment_id: known.first().copied().unwrap_or(0),
+        cells: out,
+        area_mm2,
+    }
+}
+
 /// Per-segment cell counts; pixels arrive in scan order so the last few cells are checked first.
 #[derive(Clone, Default)]
 struct HashMapCounts {
@@ -435,5 +469,33 @@ mod fast_math_tests {
             assert!(d < 2e-3, "atan2 at {ang}: off by {d}");
         }
         assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+    }
+}
+
+#[cfg(test)]
+mod union_tests {
+    use super::*;
+    use crate::vision::segment::Segmentation;
+
+    #[test]
+    fn union_cells_weights_parts_by_pixels_and_sums_areas() {
+        // 24×8: segment 1 = first 16 columns (two cells), segment 2 = the last cell.
+        let (w, h) = (24u32, 8u32);
+        let labels: Vec<u32> = (0..w * h).map(|i| if i % w < 16 { 1 } else { 2 }).collect();
+        let mut seg = Segmentation::from_labels(w, h, labels, None, None).unwrap();
+        seg.segments[0].area_mm2 = 200.0;
+        seg.segments[1].area_mm2 = 50.0;
+        let grid = FeatureGrid::new(3, 1, 8, 1, vec![0.0, 1.0, 2.0]).unwrap();
+        let cells = segment_cells(&seg, &grid).unwrap();
+        let u = union_cells(&seg, &cells, &[2, 1, 7]);
+        assert_eq!(u.segment_id, 2, "the first known id names the union");
+        assert_eq!(u.area_mm2, 250.0);
+        let total: f32 = u.cells.iter().map(|c| c.1).sum();
+        assert!((total - 1.0).abs() < 1e-5, "{u:?}");
+        let w2 = u.cells.iter().find(|c| c.0 == 2).unwrap().1;
+        assert!(
+            (w2 - 1.0 / 3.0).abs() < 1e-5,
+            "segment 2 holds a third of the pixels: {u:?}"
+        );
     }
 }

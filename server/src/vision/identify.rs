@@ -1,13 +1,15 @@
 //! Query step 1: score every segment of a query frame against r* and pick the target.
 //!
-//! Candidates are the segments and, optionally, unions of two touching segments at a similar
-//! depth: the segmentor sometimes splits one object into parts (a drill's body and battery), and
-//! the union of the parts is then the object. A union wins only when its score, plus a margin,
-//! beats every single segment.
+//! Candidates are the segments and, optionally, unions of touching segments at a similar depth:
+//! the segmentor sometimes splits one object into parts (a drill's body and battery), and the
+//! union of the parts is then the object. From each of the best few segments a union is grown
+//! greedily (the neighbour that scores best joins while the score, plus a margin, rises and the
+//! area stays plausible); a union wins only when its score, plus the margin, beats every single
+//! segment. This pays off when r* describes whole objects (positives made whole at registration).
 
 use crate::error::Result;
 use crate::vision::adapt::AdaptedState;
-use crate::vision::features::{segment_cells, FeatureGrid, SegmentCells};
+use crate::vision::features::{segment_cells, union_cells, FeatureGrid, SegmentCells};
 use crate::vision::segment::{Segmentation, NO_SEGMENT};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -28,6 +30,11 @@ pub struct IdentifyOptions {
     pub union_max_depth_rel: f32,
     /// Shared border (full-resolution pixel pairs) below which two segments do not touch.
     pub union_min_border_px: u32,
+    /// Segments at most in one union (the best single segment and the touching ones added to
+    /// it one by one while the score rises).
+    pub union_max_segments: usize,
+    /// Unions are grown from this many of the best single segments.
+    pub union_starts: usize,
 }
 
 impl Default for IdentifyOptions {
@@ -37,6 +44,8 @@ impl Default for IdentifyOptions {
             union_margin: -1.0,
             union_max_depth_rel: 0.1,
             union_min_border_px: 20,
+            union_max_segments: 4,
+            union_starts: 3,
         }
     }
 }
@@ -171,17 +180,21 @@ pub fn identify_with(
     let (mut chosen, mut joined, mut conf) = (best_id, Vec::new(), best);
     if opts.union_margin >= 0.0 {
         let pairs = touching_pairs(seg, opts);
-        let unions: Vec<SegmentCells> = pairs
-            .iter()
-            .map(|&(a, b)| union_cells(seg, &cells, a, b))
-            .collect();
-        let union_reps = state.represent(features, &unions)?;
         let mut ranked = best;
-        for ((&(a, b), u), r) in pairs.iter().zip(&unions).zip(&union_reps) {
-            let s = score_of(r, u.area_mm2);
-            if s + opts.union_margin > ranked {
+        for &(start, start_score) in scores.iter().take(opts.union_starts.max(1)) {
+            let (members, s) = grow_union(
+                state,
+                seg,
+                features,
+                &cells,
+                &pairs,
+                opts,
+                start,
+                start_score,
+            )?;
+            if members.len() > 1 && s + opts.union_margin > ranked {
                 ranked = s + opts.union_margin;
-                (chosen, joined, conf) = (a, vec![b], s);
+                (chosen, joined, conf) = (members[0], members[1..].to_vec(), s);
             }
         }
     }
@@ -196,25 +209,78 @@ pub fn identify_with(
     })
 }
 
-/// Cells of the union of segments `a` and `b`, weighted by their pixel counts.
-fn union_cells(seg: &Segmentation, cells: &[SegmentCells], a: u32, b: u32) -> SegmentCells {
-    let (sa, sb) = (&seg.segments[a as usize - 1], &seg.segments[b as usize - 1]);
-    let total = (sa.pixel_count + sb.pixel_count).max(1) as f32;
-    let mut out = Vec::new();
-    for (id, px) in [(a, sa.pixel_count), (b, sb.pixel_count)] {
-        let share = px as f32 / total;
-        out.extend(
-            cells[id as usize - 1]
-                .cells
-                .iter()
-                .map(|&(c, w)| (c, w * share)),
-        );
+/// Greedy growth from `start`: the touching segment (at a similar depth) whose addition scores
+/// best is added while that score plus `union_margin` beats the union without it and the union
+/// stays within the size prior's largest plausible area. Returns the members (start first) and
+/// the score.
+#[allow(clippy::too_many_arguments)]
+fn grow_union(
+    state: &AdaptedState,
+    seg: &Segmentation,
+    features: &FeatureGrid,
+    cells: &[SegmentCells],
+    pairs: &[(u32, u32)],
+    opts: &IdentifyOptions,
+    start: u32,
+    start_score: f32,
+) -> Result<(Vec<u32>, f32)> {
+    let mut members = vec![start];
+    let mut score = start_score;
+    let max_area = state.size_prior.max_area_mm2;
+    let area_of = |ids: &[u32]| -> f32 {
+        ids.iter()
+            .map(|&id| seg.segments[id as usize - 1].area_mm2)
+            .sum()
+    };
+    while members.len() < opts.union_max_segments.max(1) {
+        let mut neighbours: Vec<u32> = pairs
+            .iter()
+            .filter_map(
+                |&(a, b)| match (members.contains(&a), members.contains(&b)) {
+                    (true, false) => Some(b),
+                    (false, true) => Some(a),
+                    _ => None,
+                },
+            )
+            .filter(|&n| !cells[n as usize - 1].cells.is_empty())
+            .collect();
+        neighbours.sort_unstable();
+        neighbours.dedup();
+        let candidates: Vec<Vec<u32>> = neighbours
+            .iter()
+            .map(|&n| {
+                let mut m = members.clone();
+                m.push(n);
+                m
+            })
+            .filter(|m| max_area <= 0.0 || area_of(m) <= max_area)
+            .collect();
+        if candidates.is_empty() {
+            break;
+        }
+        let unions: Vec<SegmentCells> = candidates
+            .iter()
+            .map(|m| union_cells(seg, cells, m))
+            .collect();
+        let reps = state.represent(features, &unions)?;
+        let best = unions
+            .iter()
+            .zip(&reps)
+            .map(|(u, r)| {
+                let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
+                cos - state.size_prior.penalty(u.area_mm2)
+            })
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        match best {
+            Some((k, s)) if s + opts.union_margin > score => {
+                members = candidates[k].clone();
+                score = s;
+            }
+            _ => break,
+        }
     }
-    SegmentCells {
-        segment_id: a,
-        cells: out,
-        area_mm2: sa.area_mm2 + sb.area_mm2,
-    }
+    Ok((members, score))
 }
 
 #[cfg(test)]
@@ -290,5 +356,90 @@ mod tests {
         };
         let id = identify_with(&state(), &seg, &grid, &opts).unwrap();
         assert!(id.joined.is_empty(), "{id:?}");
+    }
+    /// A 40×8 frame of five 8-px cells: segments 1, 2, 3 are three parts of one object (each a
+    /// third of its appearance), segment 4 (two cells) is background; all at one depth.
+    fn three_parts() -> (Segmentation, FeatureGrid) {
+        let (w, h) = (40u32, 8u32);
+        let labels: Vec<u32> = (0..w * h)
+            .map(|i| [1, 2, 3, 4, 4][(i % w / 8) as usize])
+            .collect();
+        let depth = vec![500.0; (w * h) as usize];
+        let mut seg = Segmentation::from_labels(w, h, labels, Some(&depth), None).unwrap();
+        for s in &mut seg.segments {
+            s.area_mm2 = 100.0 * s.pixel_count as f32 / 64.0;
+        }
+        #[rustfmt::skip]
+        let data = vec![
+            1.0, 0.0, 0.0,
+            0.0, 1.0, 0.0,
+            0.0, 0.0, 1.0,
+            -1.0, -1.0, -1.0,
+            -1.0, -1.0, -0.9,
+        ];
+        let grid = FeatureGrid::new(5, 1, 8, 3, data).unwrap();
+        (seg, grid)
+    }
+
+    /// r* from the whole object (the three parts' union as each reference's positive).
+    fn whole_object_state() -> AdaptedState {
+        let (seg, grid) = three_parts();
+        let cells = segment_cells(&seg, &grid).unwrap();
+        let base = Reference {
+            features: grid,
+            segments: cells,
+            positive: Some(0),
+            centre_gap_mm: None,
+        };
+        assert!(base.with_positive_segments(&seg, &[9], None).is_err());
+        let none = base.with_positive_segments(&seg, &[], None).unwrap();
+        assert_eq!((none.positive, none.segments.len()), (None, 4));
+        let whole = base.with_positive_segments(&seg, &[1, 2, 3], None).unwrap();
+        assert_eq!(whole.segments.len(), 2, "the union plus the background");
+        assert_eq!(whole.positive, Some(1));
+        frozen(&[whole.clone(), whole]).unwrap()
+    }
+
+    #[test]
+    fn a_union_of_three_parts_is_grown_from_the_best_part() {
+        let (seg, grid) = three_parts();
+        let state = whole_object_state();
+        let opts = IdentifyOptions {
+            union_margin: 0.0,
+            union_min_border_px: 4,
+            ..IdentifyOptions::default()
+        };
+        let id = identify_with(&state, &seg, &grid, &opts).unwrap();
+        let mut members = vec![id.segment_id.unwrap()];
+        members.extend(&id.joined);
+        members.sort_unstable();
+        assert_eq!(members, vec![1, 2, 3], "{id:?}");
+        assert!(id.conf > 0.99, "{id:?}");
+        assert_eq!(
+            id.chosen_mask(&seg).unwrap().iter().filter(|&&m| m).count(),
+            24 * 8
+        );
+        // Unions off: one part, scoring far lower.
+        let single = identify(&state, &seg, &grid, None).unwrap();
+        assert!(single.joined.is_empty() && single.conf < 0.8, "{single:?}");
+    }
+
+    #[test]
+    fn a_union_never_outgrows_the_size_prior() {
+        let (seg, grid) = three_parts();
+        let mut state = whole_object_state();
+        // Two parts' area at most (100 mm² each).
+        state.size_prior = crate::vision::adapt::SizePrior {
+            min_area_mm2: 0.0,
+            max_area_mm2: 210.0,
+            weight: 0.3,
+        };
+        let opts = IdentifyOptions {
+            union_margin: 0.0,
+            union_min_border_px: 4,
+            ..IdentifyOptions::default()
+        };
+        let id = identify_with(&state, &seg, &grid, &opts).unwrap();
+        assert_eq!(id.joined.len(), 1, "{id:?}");
     }
 }

@@ -8,7 +8,7 @@ mod report;
 use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use sa6d::vision::adapt::{self, AdaptConfig, AdaptedState, Reference};
+use sa6d::vision::adapt::{AdaptConfig, AdaptedState, Reference};
 use sa6d::vision::features::{frozen_features, FeatureGrid};
 use sa6d::vision::identify::{identify_with, IdentifyOptions};
 use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
@@ -100,12 +100,16 @@ pub struct Args {
     #[arg(long, value_delimiter = ',')]
     pub fuse_grid: Vec<f32>,
     /// Adaptation: add the other objects' reference positives as negatives (as an engine with
-    /// several registered objects could).
+    /// several registered objects could); only the centre-positive row uses them.
     #[arg(long)]
     pub cross_negatives: bool,
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
     #[arg(long)]
     pub xfeat: bool,
+    /// Adapt once with the projected centre's segment as the positive (as before the
+    /// whole-object targets), instead of the registration path's second, whole-object round.
+    #[arg(long)]
+    pub centre_positives: bool,
     /// Print one line per failed adapted query (chosen vs best segment: object, area, cosine).
     #[arg(long)]
     pub explain: bool,
@@ -121,6 +125,8 @@ pub(crate) struct Processed {
     pub features: FeatureGrid,
     pub gt: Vec<load::GtInstance>,
     pub intrinsics: sa6d::math::Intrinsics,
+    /// Depth, mm (the cross-view target selection of the references needs it).
+    pub depth_mm: sa6d::frame::DepthMm,
 }
 
 impl Processed {
@@ -204,6 +210,7 @@ pub fn run(args: Args) -> Result<()> {
                 features,
                 gt: f.gt,
                 intrinsics: f.frame.intrinsics,
+                depth_mm: f.frame.depth_mm,
             });
         }
         Ok(out)
@@ -450,14 +457,29 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
     }
 }
 
-/// Convenience for tests and the report: the adapted and frozen states of one reference set.
-pub(crate) fn states(
+/// The registration path's adaptation of one reference set
+/// ([`sa6d::engine::register::adapt_to_whole_object`]: centre positives → cross-view target
+/// selection → whole-object positives), on the GT poses of the chosen references.
+pub(crate) fn whole_object_targets(
+    chosen: &[(&Processed, usize)],
     refs: &[Reference],
-    negatives: &[Reference],
     cfg: &AdaptConfig,
-) -> Result<(AdaptedState, AdaptedState)> {
-    Ok((
-        adapt::adapt_with_negatives(refs, negatives, cfg)?,
-        adapt::frozen(refs)?,
-    ))
+) -> Result<sa6d::engine::register::WholeObjectTargets> {
+    let views: Vec<sa6d::engine::register::TargetView<'_>> = chosen
+        .iter()
+        .map(|(p, k)| sa6d::engine::register::TargetView {
+            seg: &p.seg,
+            features: &p.features,
+            depth_mm: &p.depth_mm,
+            intrinsics: p.intrinsics,
+            // BOP poses are in mm; the engine's in metres.
+            camera_from_object: sa6d::engine::sa6d::pose_mm_to_m(&p.gt[*k].camera_from_object),
+        })
+        .collect();
+    Ok(sa6d::engine::register::adapt_to_whole_object(
+        &views,
+        refs,
+        cfg,
+        &sa6d::engine::contract::CancelFlag::new(),
+    )?)
 }

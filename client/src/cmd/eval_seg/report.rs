@@ -1,7 +1,8 @@
 //! The identification experiment of `eval-seg` and its printing, plus label dumps.
 
 use super::{
-    build_references, identify_options, pick_references, query_outcome, states, Args, Processed,
+    build_references, identify_options, pick_references, query_outcome, whole_object_targets, Args,
+    Processed,
 };
 use anyhow::Result;
 use rand::seq::SliceRandom;
@@ -31,6 +32,8 @@ impl Tally {
 #[derive(Default)]
 pub struct IdentReport {
     pub adapted: Tally,
+    /// Adapted once on the projected centres' segments (no whole-object round).
+    pub centre: Tally,
     pub frozen: Tally,
     /// Frozen features ranked with the adapted state's size prior: what the size prior alone
     /// gives, so the adaptation's own share can be told apart.
@@ -42,11 +45,13 @@ pub struct IdentReport {
     pub refs_used: Vec<usize>,
     pub positive_ok: usize,
     pub positive_total: usize,
+    /// References whose whole-object target (selected segments) has IoU >= 0.5 with the GT.
+    pub whole_ok: usize,
     pub adapt_ms: Vec<f64>,
     pub adapt_iters: Vec<f64>,
     pub dropped_wrong: usize,
     pub planted_wrong: usize,
-    pub per_object: Vec<(u32, usize, f64, f64, f64, f64)>,
+    pub per_object: Vec<(u32, usize, f64, f64, f64, f64, f64)>,
     pub targets_file: bool,
     /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
     /// the chosen segment lies mostly on the target (a part of it), or on something else.
@@ -160,14 +165,36 @@ pub fn identification(
         idx.shuffle(&mut rng);
         let wrong_idx: Vec<usize> = idx[..n_wrong].to_vec();
         let refs_wrong = build_references(&chosen, &wrong_idx, args.positive_radius)?;
-        let (adapted, frozen) = match states(&refs, &negatives, &cfg) {
-            Ok(s) => s,
+        let centre_cfg = AdaptConfig {
+            whole_object_positives: !args.centre_positives,
+            ..cfg.clone()
+        };
+        let targets = match whole_object_targets(&chosen, &refs, &centre_cfg) {
+            Ok(t) => t,
             Err(e) => {
                 eprintln!("object {obj}: adaptation failed: {e}");
                 continue;
             }
         };
-        let wrong = adapt::adapt_with_negatives(&refs_wrong, &negatives, &cfg)?;
+        for ((p, k), m) in chosen.iter().zip(&targets.selection.masks) {
+            let g = &p.gt[*k].mask_visib;
+            let (mut i, mut u) = (0u64, 0u64);
+            for (&a, &b) in m.iter().zip(g) {
+                i += (a && b) as u64;
+                u += (a || b) as u64;
+            }
+            rep.whole_ok += (i as f64 >= 0.5 * u.max(1) as f64) as usize;
+        }
+        let centre = if negatives.is_empty() {
+            targets.centre_state.clone()
+        } else {
+            adapt::adapt_with_negatives(&refs, &negatives, &cfg)?
+        };
+        // The baseline sees the same positives as the adapted state.
+        let frozen = adapt::frozen(&targets.references)?;
+        let adapted = targets.state;
+        let wrong_targets = whole_object_targets(&chosen, &refs_wrong, &centre_cfg)?;
+        let wrong = wrong_targets.state;
         let mut frozen_size = frozen.clone();
         frozen_size.size_prior = adapted.size_prior.clone();
         // The positives' area percentiles, recovered from the adapted prior.
@@ -192,7 +219,8 @@ pub fn identification(
             })
             .collect();
         rep.planted_wrong += n_wrong;
-        rep.dropped_wrong += wrong
+        rep.dropped_wrong += wrong_targets
+            .centre_state
             .stats
             .dropped_references
             .iter()
@@ -202,13 +230,14 @@ pub fn identification(
         rep.adapt_iters.push(adapted.stats.iterations as f64);
         rep.refs_used.push(chosen.len());
         rep.objects += 1;
-        let (mut na, mut nf, mut nfs, mut nw, mut nq) = (0, 0, 0, 0, 0);
+        let (mut na, mut nc, mut nf, mut nfs, mut nw, mut nq) = (0, 0, 0, 0, 0, 0);
         for p in query_pool {
             let ks: Vec<usize> = (0..p.gt.len()).filter(|&k| p.gt[k].obj_id == obj).collect();
             if ks.is_empty() {
                 // The object is absent: a good state says so.
                 for (t, s) in [
                     (&mut rep.adapted, &adapted),
+                    (&mut rep.centre, &centre),
                     (&mut rep.frozen, &frozen),
                     (&mut rep.frozen_size, &frozen_size),
                     (&mut rep.wrong, &wrong),
@@ -264,6 +293,7 @@ pub fn identification(
                 }
                 for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
+                    (&mut rep.centre, &centre, &mut nc),
                     (&mut rep.frozen, &frozen, &mut nf),
                     (&mut rep.frozen_size, &frozen_size, &mut nfs),
                     (&mut rep.wrong, &wrong, &mut nw),
@@ -300,7 +330,8 @@ pub fn identification(
             "object done"
         );
         let r = |n: usize| n as f64 / nq.max(1) as f64;
-        rep.per_object.push((obj, nq, r(na), r(nf), r(nfs), r(nw)));
+        rep.per_object
+            .push((obj, nq, r(na), r(nc), r(nf), r(nfs), r(nw)));
     }
     Ok(rep)
 }
@@ -318,8 +349,13 @@ pub fn print_identification(rep: &IdentReport) {
         "  reference positives (projected centre) with IoU >= 0.5: {}/{}",
         rep.positive_ok, rep.positive_total
     );
+    println!(
+        "  reference whole-object targets (cross-view selection) with IoU >= 0.5: {}/{}",
+        rep.whole_ok, rep.positive_total
+    );
     for (name, t) in [
         ("adapted", &rep.adapted),
+        ("centre", &rep.centre),
         ("frozen", &rep.frozen),
         ("frozen+sz", &rep.frozen_size),
         ("wrong-pos", &rep.wrong),
@@ -350,9 +386,9 @@ pub fn print_identification(rep: &IdentReport) {
         super::mean(&rep.adapt_iters),
         refs
     );
-    println!("  per object (id, queries, adapted, frozen, frozen+size, wrong-pos):");
-    for (o, n, a, f, fs, w) in &rep.per_object {
-        println!("    {o:>3} {n:>4}  {a:.3} {f:.3} {fs:.3} {w:.3}");
+    println!("  per object (id, queries, adapted, centre, frozen, frozen+size, wrong-pos):");
+    for (o, n, a, c, f, fs, w) in &rep.per_object {
+        println!("    {o:>3} {n:>4}  {a:.3} {c:.3} {f:.3} {fs:.3} {w:.3}");
     }
 }
 

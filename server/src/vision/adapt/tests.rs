@@ -2,7 +2,10 @@
 //! frozen features miss, robustness to wrong positives, presence threshold, serialisation.
 
 use super::*;
+use crate::math::{Intrinsics, Iso3};
+use crate::vision::features::{FeatureGrid, SegmentCells};
 use crate::vision::identify::identify;
+use crate::vision::segment::Segmentation;
 use rand::seq::SliceRandom;
 use rand::Rng;
 

@@ -35,6 +35,10 @@ pub struct IdentifyOptions {
     pub union_max_segments: usize,
     /// Unions are grown from this many of the best single segments.
     pub union_starts: usize,
+    /// A touching segment also joins when its own score is within this of the starting
+    /// segment's (it looks like the object itself), even if the union scores a little lower;
+    /// negative = only a rising union score admits a segment.
+    pub union_close: f32,
 }
 
 impl Default for IdentifyOptions {
@@ -46,6 +50,7 @@ impl Default for IdentifyOptions {
             union_min_border_px: 20,
             union_max_segments: 4,
             union_starts: 3,
+            union_close: -1.0,
         }
     }
 }
@@ -188,12 +193,15 @@ pub fn identify_with(
                 features,
                 &cells,
                 &pairs,
+                &scores,
                 opts,
                 start,
                 start_score,
             )?;
-            if members.len() > 1 && s + opts.union_margin > ranked {
-                ranked = s + opts.union_margin;
+            // A union admitted by closeness may score up to `union_close` below its parts.
+            let bonus = opts.union_margin + opts.union_close.max(0.0);
+            if members.len() > 1 && s + bonus > ranked {
+                ranked = s + bonus;
                 (chosen, joined, conf) = (members[0], members[1..].to_vec(), s);
             }
         }
@@ -209,10 +217,11 @@ pub fn identify_with(
     })
 }
 
-/// Greedy growth from `start`: the touching segment (at a similar depth) whose addition scores
-/// best is added while that score plus `union_margin` beats the union without it and the union
-/// stays within the size prior's largest plausible area. Returns the members (start first) and
-/// the score.
+/// Greedy growth from `start`: among the touching segments (at a similar depth) that keep the
+/// union within the size prior's largest plausible area and either raise its score (plus
+/// `union_margin`) or score within `union_close` of `start` on their own, the one whose union
+/// scores best joins; repeated up to `union_max_segments`. Returns the members (start first)
+/// and the union's score.
 #[allow(clippy::too_many_arguments)]
 fn grow_union(
     state: &AdaptedState,
@@ -220,6 +229,7 @@ fn grow_union(
     features: &FeatureGrid,
     cells: &[SegmentCells],
     pairs: &[(u32, u32)],
+    singles: &[(u32, f32)],
     opts: &IdentifyOptions,
     start: u32,
     start_score: f32,
@@ -263,21 +273,34 @@ fn grow_union(
             .map(|m| union_cells(seg, cells, m))
             .collect();
         let reps = state.represent(features, &unions)?;
+        let single = |id: u32| {
+            singles
+                .iter()
+                .find(|x| x.0 == id)
+                .map_or(f32::NEG_INFINITY, |x| x.1)
+        };
         let best = unions
             .iter()
             .zip(&reps)
-            .map(|(u, r)| {
+            .zip(&candidates)
+            .map(|((u, r), m)| {
                 let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-                cos - state.size_prior.penalty(u.area_mm2)
+                let s = cos - state.size_prior.penalty(u.area_mm2);
+                let added = m[m.len() - 1];
+                let rises = s + opts.union_margin > score;
+                let close =
+                    opts.union_close >= 0.0 && single(added) >= start_score - opts.union_close;
+                (s, rises || close)
             })
             .enumerate()
-            .max_by(|a, b| a.1.total_cmp(&b.1));
+            .filter(|(_, (_, ok))| *ok)
+            .max_by(|a, b| a.1 .0.total_cmp(&b.1 .0));
         match best {
-            Some((k, s)) if s + opts.union_margin > score => {
+            Some((k, (s, _))) => {
                 members = candidates[k].clone();
                 score = s;
             }
-            _ => break,
+            None => break,
         }
     }
     Ok((members, score))

@@ -87,8 +87,15 @@ pub struct Args {
     /// single segment (negative = unions off).
     #[arg(long)]
     pub union_margin: Option<f32>,
-    /// Identification: also score the adapted states under these size priors and union
-    /// margins (`weight:lo:hi[:margin]`, comma-separated), each printed as its own row.
+    /// Identification: a touching segment whose own score is within this of the union's first
+    /// segment joins it (negative = only a rising union score admits one).
+    #[arg(long)]
+    pub union_close: Option<f32>,
+    /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
+    #[arg(long)]
+    pub union_border: Option<u32>,
+    /// Identification: also score the adapted states under these size priors, union margins
+    /// and closeness (`weight:lo:hi[:margin[:close]]`, comma-separated), each its own row.
     #[arg(long, value_delimiter = ',')]
     pub size_grid: Vec<String>,
     /// Positives: when the projected object centre falls on no segment, the nearest segment
@@ -453,6 +460,8 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
     let d = IdentifyOptions::default();
     IdentifyOptions {
         union_margin: args.union_margin.unwrap_or(d.union_margin),
+        union_close: args.union_close.unwrap_or(d.union_close),
+        union_min_border_px: args.union_border.unwrap_or(d.union_min_border_px),
         ..d
     }
 }

@@ -99,19 +99,20 @@ pub fn identification(
         ..defaults
     };
     let opts = identify_options(args);
-    let mut grid: Vec<(String, [f32; 3], f32)> = Vec::new();
+    let mut grid: Vec<(String, [f32; 3], [f32; 2])> = Vec::new();
     for g in &args.size_grid {
         let v: Vec<f32> = g
             .split(':')
             .map(|x| x.trim().parse::<f32>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| anyhow::anyhow!("--size-grid `{g}`: {e}"))?;
-        let (w, lo, hi, m) = match v[..] {
-            [w, lo, hi] => (w, lo, hi, opts.union_margin),
-            [w, lo, hi, m] => (w, lo, hi, m),
-            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin]"),
+        let (w, lo, hi, m, close) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, opts.union_margin, opts.union_close),
+            [w, lo, hi, m] => (w, lo, hi, m, opts.union_close),
+            [w, lo, hi, m, c] => (w, lo, hi, m, c),
+            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin[:close]]"),
         };
-        grid.push((g.clone(), [w, lo, hi], m));
+        grid.push((g.clone(), [w, lo, hi], [m, close]));
         rep.grid.push((g.clone(), Tally::default()));
     }
     for a in &args.fuse_grid {
@@ -169,6 +170,7 @@ pub fn identification(
             whole_object_positives: !args.centre_positives,
             ..cfg.clone()
         };
+        let started = std::time::Instant::now();
         let targets = match whole_object_targets(&chosen, &refs, &centre_cfg) {
             Ok(t) => t,
             Err(e) => {
@@ -192,6 +194,14 @@ pub fn identification(
         };
         // The baseline sees the same positives as the adapted state.
         let frozen = adapt::frozen(&targets.references)?;
+        // Both adaptation rounds and the selection between them, as registration runs them.
+        let whole_ms = started.elapsed().as_secs_f64() * 1e3;
+        let whole_iters = targets.centre_state.stats.iterations
+            + if args.centre_positives {
+                0
+            } else {
+                targets.state.stats.iterations
+            };
         let adapted = targets.state;
         let wrong_targets = whole_object_targets(&chosen, &refs_wrong, &centre_cfg)?;
         let wrong = wrong_targets.state;
@@ -204,7 +214,7 @@ pub fn identification(
         );
         let grid_states: Vec<_> = grid
             .iter()
-            .map(|(_, [w, lo, hi], m)| {
+            .map(|(_, [w, lo, hi], [m, close])| {
                 let mut s = adapted.clone();
                 s.size_prior = adapt::SizePrior {
                     min_area_mm2: p10 * lo,
@@ -213,6 +223,7 @@ pub fn identification(
                 };
                 let o = sa6d::vision::identify::IdentifyOptions {
                     union_margin: *m,
+                    union_close: *close,
                     ..opts.clone()
                 };
                 (s, o)
@@ -226,8 +237,8 @@ pub fn identification(
             .iter()
             .filter(|r| wrong_idx.contains(r))
             .count();
-        rep.adapt_ms.push(adapted.stats.elapsed_ms);
-        rep.adapt_iters.push(adapted.stats.iterations as f64);
+        rep.adapt_ms.push(whole_ms);
+        rep.adapt_iters.push(whole_iters as f64);
         rep.refs_used.push(chosen.len());
         rep.objects += 1;
         let (mut na, mut nc, mut nf, mut nfs, mut nw, mut nq) = (0, 0, 0, 0, 0, 0);
@@ -380,7 +391,7 @@ pub fn print_identification(rep: &IdentReport) {
         rep.planted_wrong, rep.dropped_wrong
     );
     println!(
-        "adaptation: mean {:.0} ms (max {:.0} ms), mean {:.1} iterations, for {:.1} references",
+        "adaptation (both rounds and the target selection): mean {:.0} ms (max {:.0} ms), mean {:.1} iterations, for {:.1} references",
         super::mean(&rep.adapt_ms),
         rep.adapt_ms.iter().copied().fold(0.0, f64::max),
         super::mean(&rep.adapt_iters),
@@ -465,12 +476,34 @@ fn explain(
     } else {
         (f32::NAN, 99)
     };
+    // Whether the chosen and the best-IoU segment touch (full-resolution border pairs) and
+    // how their union scores: why a union was or was not formed.
+    let (mut border, w) = (0u32, p.seg.width as usize);
+    if c > 0 && best > 0 && c != best {
+        for (i, &a) in p.seg.labels.iter().enumerate() {
+            let right = (i % w + 1 < w).then(|| p.seg.labels[i + 1]);
+            let down = p.seg.labels.get(i + w).copied();
+            for b in [right, down].into_iter().flatten() {
+                border += ((a == c && b == best) || (a == best && b == c)) as u32;
+            }
+        }
+    }
+    let union_score = if c > 0 && best > 0 && c != best {
+        let cells = sa6d::vision::features::segment_cells(&p.seg, &p.features)?;
+        let u = sa6d::vision::features::union_cells(&p.seg, &cells, &[c, best]);
+        let r = state.represent(&p.features, std::slice::from_ref(&u))?;
+        let cos: f32 = r[0].iter().zip(&state.target).map(|(a, b)| a * b).sum();
+        cos - state.size_prior.penalty(u.area_mm2)
+    } else {
+        f32::NAN
+    };
     println!(
-        "  fail obj {} scene {} visib {:.2}: chosen {} area {:.0} cm2 cos {:.3} on {} | best iou {:.2} area {:.0} cm2 cos {:.3} rank {} | segs {}",
+        "  fail obj {} scene {} visib {:.2}: chosen {}+{:?} area {:.0} cm2 cos {:.3} on {} | best iou {:.2} area {:.0} cm2 cos {:.3} rank {} | border {border} union {union_score:.3} | prior {:.0}..{:.0} cm2 | segs {}",
         g.obj_id,
         p.scene_id,
         g.visib_fract.unwrap_or(f64::NAN),
         c,
+        id.joined,
         if c > 0 { area(c) } else { 0.0 },
         cc,
         if c > 0 { on_obj(c) } else { "-".into() },
@@ -478,6 +511,8 @@ fn explain(
         if best > 0 { area(best) } else { 0.0 },
         bc,
         br,
+        state.size_prior.min_area_mm2 / 100.0,
+        state.size_prior.max_area_mm2 / 100.0,
         p.seg.segments.len()
     );
     Ok(())

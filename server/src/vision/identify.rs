@@ -45,12 +45,12 @@ impl Default for IdentifyOptions {
     fn default() -> Self {
         Self {
             threshold: None,
-            union_margin: -1.0,
-            union_max_depth_rel: 0.1,
-            union_min_border_px: 20,
+            union_margin: 0.0,
+            union_max_depth_rel: 0.25,
+            union_min_border_px: 8,
             union_max_segments: 4,
             union_starts: 3,
-            union_close: -1.0,
+            union_close: 0.05,
         }
     }
 }
@@ -363,7 +363,11 @@ mod tests {
         let mask = id.chosen_mask(&seg).unwrap();
         assert_eq!(mask.iter().filter(|&&m| m).count(), 24 * 8);
         // Without unions only a half is found, with a lower score.
-        let single = identify(&state(), &seg, &grid, None).unwrap();
+        let off = IdentifyOptions {
+            union_margin: -1.0,
+            ..IdentifyOptions::default()
+        };
+        let single = identify_with(&state(), &seg, &grid, &off).unwrap();
         assert!(single.joined.is_empty());
         assert!(matches!(single.segment_id, Some(1) | Some(2)));
         assert!(single.conf < 0.8, "{single:?}");
@@ -443,7 +447,11 @@ mod tests {
             24 * 8
         );
         // Unions off: one part, scoring far lower.
-        let single = identify(&state, &seg, &grid, None).unwrap();
+        let off = IdentifyOptions {
+            union_margin: -1.0,
+            ..IdentifyOptions::default()
+        };
+        let single = identify_with(&state, &seg, &grid, &off).unwrap();
         assert!(single.joined.is_empty() && single.conf < 0.8, "{single:?}");
     }
 

@@ -94,8 +94,13 @@ pub struct Args {
     /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
     #[arg(long)]
     pub union_border: Option<u32>,
+    /// Identification: touching segments whose mean depths differ by more than this share of
+    /// the nearer one are not joined.
+    #[arg(long)]
+    pub union_depth: Option<f32>,
     /// Identification: also score the adapted states under these size priors, union margins
-    /// and closeness (`weight:lo:hi[:margin[:close]]`, comma-separated), each its own row.
+    /// closeness and depth share (`weight:lo:hi[:margin[:close[:depth]]]`, comma-separated),
+    /// each its own row.
     #[arg(long, value_delimiter = ',')]
     pub size_grid: Vec<String>,
     /// Positives: when the projected object centre falls on no segment, the nearest segment
@@ -462,6 +467,7 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
         union_margin: args.union_margin.unwrap_or(d.union_margin),
         union_close: args.union_close.unwrap_or(d.union_close),
         union_min_border_px: args.union_border.unwrap_or(d.union_min_border_px),
+        union_max_depth_rel: args.union_depth.unwrap_or(d.union_max_depth_rel),
         ..d
     }
 }

@@ -99,20 +99,26 @@ pub fn identification(
         ..defaults
     };
     let opts = identify_options(args);
-    let mut grid: Vec<(String, [f32; 3], [f32; 2])> = Vec::new();
+    let mut grid: Vec<(String, [f32; 3], [f32; 3])> = Vec::new();
     for g in &args.size_grid {
         let v: Vec<f32> = g
             .split(':')
             .map(|x| x.trim().parse::<f32>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| anyhow::anyhow!("--size-grid `{g}`: {e}"))?;
-        let (w, lo, hi, m, close) = match v[..] {
-            [w, lo, hi] => (w, lo, hi, opts.union_margin, opts.union_close),
-            [w, lo, hi, m] => (w, lo, hi, m, opts.union_close),
-            [w, lo, hi, m, c] => (w, lo, hi, m, c),
-            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin[:close]]"),
+        let (m, c, d) = (
+            opts.union_margin,
+            opts.union_close,
+            opts.union_max_depth_rel,
+        );
+        let (w, lo, hi, m, close, depth) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, m, c, d),
+            [w, lo, hi, m] => (w, lo, hi, m, c, d),
+            [w, lo, hi, m, c] => (w, lo, hi, m, c, d),
+            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d),
+            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth]]]"),
         };
-        grid.push((g.clone(), [w, lo, hi], [m, close]));
+        grid.push((g.clone(), [w, lo, hi], [m, close, depth]));
         rep.grid.push((g.clone(), Tally::default()));
     }
     for a in &args.fuse_grid {
@@ -214,7 +220,7 @@ pub fn identification(
         );
         let grid_states: Vec<_> = grid
             .iter()
-            .map(|(_, [w, lo, hi], [m, close])| {
+            .map(|(_, [w, lo, hi], [m, close, depth])| {
                 let mut s = adapted.clone();
                 s.size_prior = adapt::SizePrior {
                     min_area_mm2: p10 * lo,
@@ -224,6 +230,7 @@ pub fn identification(
                 let o = sa6d::vision::identify::IdentifyOptions {
                     union_margin: *m,
                     union_close: *close,
+                    union_max_depth_rel: *depth,
                     ..opts.clone()
                 };
                 (s, o)

@@ -22,8 +22,8 @@ pub const CONF_SEG_CAP: f32 = 100.0;
 pub struct IdentifyOptions {
     /// Presence threshold; `None` = the state's own.
     pub threshold: Option<f32>,
-    /// Added to a two-segment union's score when ranking it against single segments;
-    /// negative = unions are not considered.
+    /// Added to a union's score when growing it and when ranking it against single segments;
+    /// negative = unions are not considered (nor are they without a size prior).
     pub union_margin: f32,
     /// Touching segments whose mean depths differ by more than this share of the nearer one
     /// are not joined (one in front of the other is occlusion, not parts).
@@ -183,7 +183,9 @@ pub fn identify_with(
         Some(_) => CONF_SEG_CAP,
     };
     let (mut chosen, mut joined, mut conf) = (best_id, Vec::new(), best);
-    if opts.union_margin >= 0.0 {
+    // Unions need a size bound: without one (a frozen state, `size_weight` 0) they would grow
+    // over anything similar.
+    if opts.union_margin >= 0.0 && state.size_prior.max_area_mm2 > 0.0 {
         let pairs = touching_pairs(seg, opts);
         let mut ranked = best;
         for &(start, start_score) in scores.iter().take(opts.union_starts.max(1)) {
@@ -263,7 +265,7 @@ fn grow_union(
                 m.push(n);
                 m
             })
-            .filter(|m| max_area <= 0.0 || area_of(m) <= max_area)
+            .filter(|m| area_of(m) <= max_area)
             .collect();
         if candidates.is_empty() {
             break;
@@ -346,7 +348,14 @@ mod tests {
             positive: Some(0),
             centre_gap_mm: None,
         };
-        frozen(&[r.clone(), r]).unwrap()
+        let mut s = frozen(&[r.clone(), r]).unwrap();
+        // Unions need a size bound; the areas here are unknown (0), so any bound passes.
+        s.size_prior = crate::vision::adapt::SizePrior {
+            min_area_mm2: 0.0,
+            max_area_mm2: 1e9,
+            weight: 0.3,
+        };
+        s
     }
 
     #[test]
@@ -424,7 +433,13 @@ mod tests {
         let whole = base.with_positive_segments(&seg, &[1, 2, 3], None).unwrap();
         assert_eq!(whole.segments.len(), 2, "the union plus the background");
         assert_eq!(whole.positive, Some(1));
-        frozen(&[whole.clone(), whole]).unwrap()
+        let mut s = frozen(&[whole.clone(), whole]).unwrap();
+        s.size_prior = crate::vision::adapt::SizePrior {
+            min_area_mm2: 0.0,
+            max_area_mm2: 1e4,
+            weight: 0.3,
+        };
+        s
     }
 
     #[test]
@@ -472,5 +487,9 @@ mod tests {
         };
         let id = identify_with(&state, &seg, &grid, &opts).unwrap();
         assert_eq!(id.joined.len(), 1, "{id:?}");
+        // No size prior, no bound: no unions at all.
+        state.size_prior = crate::vision::adapt::SizePrior::off();
+        let id = identify_with(&state, &seg, &grid, &opts).unwrap();
+        assert!(id.joined.is_empty(), "{id:?}");
     }
 }

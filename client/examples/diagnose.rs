@@ -3,7 +3,10 @@
 //! render-and-compare score, and every refined hypothesis (source, ADD(-S)/d error, score), so a
 //! wrong answer can be blamed on identification, on hypothesis generation or on the scorer.
 //!
-//! `cargo run --release -p sa6d-client --example diagnose -- DATASET [OBJ,..] [REFS] [QUERIES]`
+//! `cargo run --release -p sa6d-client --example diagnose -- DATASET [OBJ,..] [REFS] [QUERIES] [--gt-masks]`
+//!
+//! `--gt-masks` hands the ground-truth visible mask to the engine in place of segmentation and
+//! identification (as `sa6d eval --gt-masks` does), so only the pose stages are examined.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -19,10 +22,12 @@ use sa6d::eval::metrics::{add_mm, adds_mm};
 use sa6d::infer::{InferConfig, Inference};
 
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+    let all: Vec<String> = std::env::args().skip(1).collect();
+    let gt_masks = all.iter().any(|a| a == "--gt-masks");
+    let args: Vec<String> = all.into_iter().filter(|a| a != "--gt-masks").collect();
     let root = PathBuf::from(
         args.first()
-            .context("usage: diagnose DATASET [OBJS] [REFS] [Q]")?,
+            .context("usage: diagnose DATASET [OBJS] [REFS] [Q] [--gt-masks]")?,
     );
     let ds = Dataset::open(&root)?;
     let objs: Vec<u32> = match args.get(1) {
@@ -104,7 +109,11 @@ fn main() -> anyhow::Result<()> {
                 min_confidence: Some(f32::MIN),
                 ..Default::default()
             };
-            let out = engine.query_detailed(&model, &frame, &opts, &cancel)?;
+            let out = if gt_masks {
+                engine.query_detailed_with_mask(&model, &frame, &gt_mask, &opts, &cancel)?
+            } else {
+                engine.query_detailed(&model, &frame, &opts, &cancel)?
+            };
             n += 1;
             let Some(mask) = out.mask.as_ref() else {
                 println!("  s{s} im{im}: no segment");
@@ -187,8 +196,12 @@ fn main() -> anyhow::Result<()> {
                 .iter()
                 .zip(&errs)
                 .map(|(c, e)| {
+                    let rot = pose_m_to_mm(&c.camera_from_object)
+                        .rotation
+                        .angle_to(&gt_mm.rotation)
+                        .to_degrees();
                     format!(
-                        "{}:{e:.2}/{:.2}/{:.2}",
+                        "{}:{e:.2}/{rot:.0}deg/{:.2}/{:.2}",
                         c.source.name(),
                         c.score.score,
                         c.score.appearance

@@ -56,8 +56,10 @@ pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined, centre: &Point3
     best
 }
 
-/// Principal axes and centroid of a cloud (object frame): the axes about which a shape is
-/// most likely to look the same when turned.
+/// Principal axes and centre of a cloud (object frame): the axes about which a shape is most
+/// likely to look the same when turned. The centre is the middle of the cloud's extent along
+/// each axis (2nd to 98th percentile), not its centroid: a box or can whose canonical cloud
+/// misses a face keeps its true middle, so a half turn about it lands on the same silhouette.
 pub fn principal_axes(points: &[Point3]) -> Option<(Point3, [Vec3; 3])> {
     if points.len() < 3 {
         return None;
@@ -71,7 +73,15 @@ pub fn principal_axes(points: &[Point3]) -> Option<(Point3, [Vec3; 3])> {
     }
     let eig = (cov / n).symmetric_eigen();
     let axes = [0, 1, 2].map(|i| eig.eigenvectors.column(i).into_owned());
-    Some((Point3::from(c), axes))
+    let mut centre = c;
+    for axis in &axes {
+        let mut t: Vec<Real> = points.iter().map(|p| (p.coords - c).dot(axis)).collect();
+        t.sort_by(|a, b| a.total_cmp(b));
+        let lo = t[(t.len() - 1) / 50];
+        let hi = t[t.len() - 1 - (t.len() - 1) / 50];
+        centre += axis * (0.5 * (lo + hi));
+    }
+    Some((Point3::from(centre), axes))
 }
 
 /// The pose turned by `angle_rad` about `axis` through `centre` (both in the object frame).
@@ -81,19 +91,27 @@ fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
     pose * to_centre * r * to_centre.inverse()
 }
 
-/// The best-scoring of a pose and its quarter/half turns about the cloud's principal axes:
-/// catches the end-for-end flips of boxes and cans that no local search reaches.
+/// Turn step of the sweep about each principal axis, degrees: coarse enough to stay cheap (33
+/// scored poses per polished hypothesis), fine enough that the rotation climb's first step
+/// (16°) reaches the optimum from the nearest turn.
+const SWEEP_STEP_DEG: Real = 30.0;
+
+/// The best-scoring of a pose and its turns about the cloud's principal axes (a sweep in
+/// [`SWEEP_STEP_DEG`] steps, which includes the quarter and half turns): catches the turn about
+/// a can's or bottle's axis that only the print tells, and the end-for-end flips of boxes, which
+/// no local search reaches.
 fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &(Point3, [Vec3; 3])) -> Refined {
+    let turns = (360.0 / SWEEP_STEP_DEG).round() as usize;
     let poses: Vec<Iso3> = axes
         .1
         .iter()
         .flat_map(|axis| {
-            (1..4).map(move |quarter| {
+            (1..turns).map(move |k| {
                 turned(
                     &start.camera_from_object,
                     &axes.0,
                     axis,
-                    quarter as Real * std::f32::consts::FRAC_PI_2,
+                    k as Real * std::f32::consts::TAU / turns as Real,
                 )
             })
         })
@@ -146,4 +164,140 @@ pub fn polish_top(
         })?;
     refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::refine::Source;
+    use crate::frame::{DepthMm, RgbdFrame};
+    use crate::geometry::cloud::PointCloud;
+    use crate::geometry::kdtree::KdTree;
+    use crate::geometry::render::{render_depth, NO_POINT};
+    use crate::math::{Intrinsics, Vec3};
+
+    /// A closed cylinder (axis z, centred at the origin) whose side is printed with hue sectors
+    /// around the axis: geometry cannot tell its roll, the print can.
+    fn printed_can(radius: Real, half_height: Real, step: Real) -> PointCloud {
+        let (mut points, mut normals, mut colors) = (Vec::new(), Vec::new(), Vec::new());
+        let around = (std::f32::consts::TAU * radius / step).round() as usize;
+        let sector = |a: Real| -> [u8; 3] {
+            match ((a.rem_euclid(std::f32::consts::TAU)) / 1.2) as usize {
+                0 => [210, 40, 40],
+                1 => [40, 180, 60],
+                2 => [40, 70, 210],
+                3 => [220, 200, 40],
+                4 => [200, 60, 200],
+                _ => [230, 230, 230],
+            }
+        };
+        for i in 0..around {
+            let a = i as Real * std::f32::consts::TAU / around as Real;
+            let (c, s) = (a.cos(), a.sin());
+            let mut z = -half_height;
+            while z <= half_height {
+                points.push(Point3::new(radius * c, radius * s, z));
+                normals.push(Vec3::new(c, s, 0.0));
+                colors.push(sector(a));
+                z += step;
+            }
+        }
+        for sign in [-1.0, 1.0] {
+            let mut x = -radius;
+            while x <= radius {
+                let mut y = -radius;
+                while y <= radius {
+                    if x * x + y * y <= radius * radius {
+                        points.push(Point3::new(x, y, sign * half_height));
+                        normals.push(Vec3::new(0.0, 0.0, sign));
+                        colors.push([128, 128, 128]);
+                    }
+                    y += step;
+                }
+                x += step;
+            }
+        }
+        PointCloud {
+            points,
+            normals: Some(normals),
+            colors: Some(colors),
+        }
+    }
+
+    /// The sweep about the principal axes and the climb find a printed can's roll from a start
+    /// turned 110° about its axis, where ICP would stay.
+    #[test]
+    fn sweep_and_climb_recover_the_roll_of_a_printed_can() {
+        let k = Intrinsics {
+            fx: 300.0,
+            fy: 300.0,
+            cx: 159.5,
+            cy: 119.5,
+        };
+        let fine = printed_can(0.035, 0.05, 0.0015);
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let r = render_depth(
+            &fine.points,
+            fine.normals.as_deref(),
+            &truth,
+            &k,
+            (320, 240),
+            1,
+            0.002,
+        );
+        let colors = fine.colors.as_ref().unwrap();
+        let mut rgb = image::RgbImage::from_pixel(320, 240, image::Rgb([60, 60, 60]));
+        let mut depth = vec![900.0f32; 320 * 240];
+        for (i, &idx) in r.point_index.iter().enumerate() {
+            if idx != NO_POINT {
+                let u = i as u32 % 320;
+                // Shading the canonical colours never saw.
+                let shade = 0.5 + 0.5 * u as f32 / 320.0;
+                let c = colors[idx as usize].map(|x| (x as f32 * shade) as u8);
+                rgb.put_pixel(u, i as u32 / 320, image::Rgb(c));
+                depth[i] = r.depth_m[i] * 1e3;
+            }
+        }
+        let mask: Vec<bool> = depth.iter().map(|&d| d < 800.0).collect();
+        let depth = DepthMm {
+            width: 320,
+            height: 240,
+            data: depth,
+        };
+        let frame = RgbdFrame::new(rgb, depth, k).unwrap();
+        let coarse = printed_can(0.035, 0.05, 0.004);
+        let canonical = PreparedCloud {
+            tree: KdTree::new(&coarse.points).unwrap(),
+            features: Vec::new(),
+            cloud: coarse,
+        };
+        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 8);
+        let axes = principal_axes(&canonical.cloud.points).unwrap();
+        assert!(axes.0.coords.norm() < 0.002, "centre {:?}", axes.0);
+        let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 110f32.to_radians()));
+        let start = Refined {
+            camera_from_object: start_pose,
+            source: Source::Rpm,
+            score: ctx.score(&start_pose),
+            icp_fitness: 0.0,
+        };
+        let turned = best_turn(&ctx, &start, &axes);
+        let climbed = climb_rotation(&ctx, &turned, &axes.0);
+        let err = climbed
+            .camera_from_object
+            .rotation
+            .angle_to(&truth.rotation);
+        assert!(err < 8f32.to_radians(), "{} deg", err.to_degrees());
+        assert!(climbed.score.score > start.score.score + 0.1, "{climbed:?}");
+    }
+
+    /// The turning centre is the middle of the extent, not the centroid: a box missing one face
+    /// (as a canonical cloud may) keeps its true middle.
+    #[test]
+    fn principal_axes_centre_is_the_middle_of_the_extent() {
+        let (pts, _) = crate::engine::score::tests::box_surface(Vec3::new(0.06, 0.03, 0.02), 0.002);
+        let open: Vec<Point3> = pts.into_iter().filter(|p| p.x < 0.0599).collect();
+        let (centre, _) = principal_axes(&open).unwrap();
+        assert!(centre.coords.norm() < 0.002, "{centre:?}");
+    }
 }

@@ -113,6 +113,29 @@ impl Sa6dEngine {
         )
     }
 
+    /// [`Self::query_detailed`] from a target mask the caller already has (one flag per frame
+    /// pixel): the outcome behind [`Self::estimate_with_mask`], for diagnostics.
+    pub fn query_detailed_with_mask(
+        &self,
+        model: &ObjectModel,
+        frame: &RgbdFrame,
+        target_mask: &[bool],
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<QueryOutcome> {
+        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        query(
+            model,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &self.config.query,
+            prior.as_ref(),
+            Some(target_mask),
+            cancel,
+        )
+    }
+
     /// An estimate from a target mask the caller already has (one flag per frame pixel), which
     /// replaces segmentation and identification: the evaluation's ground-truth-mask rows.
     pub fn estimate_with_mask(
@@ -123,17 +146,7 @@ impl Sa6dEngine {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
-        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
-        let out = query(
-            model,
-            frame,
-            self.segmentor.as_ref(),
-            self.nets.as_ref(),
-            &self.config.query,
-            prior.as_ref(),
-            Some(target_mask),
-            cancel,
-        )?;
+        let out = self.query_detailed_with_mask(model, frame, target_mask, options, cancel)?;
         to_estimate(model, frame, out)
     }
 }

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
+use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::plot::{write_accuracy_vs_refs, Series};
 use sa6d::eval::report::{
@@ -197,6 +198,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 pub fn print_report(ds: &Dataset, results: &[TargetResult], title: &str) {
     let rows = per_object(ds, results);
     println!("## {title}\n");
+    for line in confidence_report(results).lines() {
+        println!("{line}");
+    }
+    println!();
     println!("{}", markdown_table(&rows, &object_kinds(ds.root())));
     println!("{}", mean_line(&rows));
 }

@@ -6,7 +6,9 @@
 //! - [`report`]: per-object table, mean line, family means, accuracy vs references.
 //! - [`plot`]: PNG line plots; [`overlay`]: boxes and masks drawn on frames.
 //! - [`metrics`]: the distance functions themselves.
+//! - [`confidence`]: whether the reported confidence separates right from wrong answers.
 
+pub mod confidence;
 pub mod metrics;
 pub mod overlay;
 pub mod plot;

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
     RegisterOptions, RegisterReport,
@@ -150,7 +151,8 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
         Some(pose_m) => Estimate {
             status: Presence::Found,
             camera_from_object: Some(pose_m_to_mm(&pose_m)),
-            confidence: confidence(out.segment_confidence, out.pose_score),
+            confidence: confidence_cues(&out, &model.canonical.points_in_object, model.diameter_m)
+                .map_or(0.0, |c| pose_confidence(&c)),
             conf_seg: out.conf_seg,
             mask,
             roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
@@ -230,10 +232,4 @@ impl PoseEngine for Sa6dEngine {
     fn model_size_bytes(&self, model: &ObjectModel) -> usize {
         model.size_bytes()
     }
-}
-
-/// The reported confidence: geometric mean of the segment cosine and the pose's
-/// render-and-compare score, so a pose is only confident when both agree.
-pub fn confidence(segment_cosine: f32, pose_score: f32) -> f32 {
-    (segment_cosine.max(0.0) * pose_score.max(0.0)).sqrt()
 }

@@ -76,8 +76,75 @@ pub fn confidence_cues(
     })
 }
 
-/// The reported confidence: geometric mean of the segment cosine and the pose's
-/// render-and-compare score, so a pose is only confident when both agree.
+/// The reported confidence, in [0, 1]: the geometric mean of how well the segment matched r*
+/// and how well the pose explains the frame, times how far the winner's score stands above the
+/// best clearly different pose (its margin), under a square root to keep the spread.
+///
+/// Fitted by ranking, not by value: on generated seeds 2 and 3 (96 queries each) the area under
+/// the ROC curve for "correct at ADD-0.1d" was 0.71 / 0.66 for the geometric mean alone and
+/// 0.87 / 0.85 with the margin (`client/examples/confidence_cues.rs` dumps the cues).
 pub fn pose_confidence(cues: &ConfidenceCues) -> f32 {
-    (cues.segment_cosine.max(0.0) * cues.pose_score.max(0.0)).sqrt()
+    let agreement = (cues.segment_cosine.max(0.0) * cues.pose_score.max(0.0)).sqrt();
+    let margin = (cues.pose_score - cues.rival_score).clamp(0.0, 1.0);
+    (agreement * margin).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::refine::{Refined, Source};
+    use crate::engine::score::PoseScore;
+    use crate::math::Vec3;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    fn refined(score: f32, yaw_rad: f32) -> Refined {
+        Refined {
+            camera_from_object: Iso3::from_parts(
+                Translation3::new(0.0, 0.0, 0.5),
+                UnitQuaternion::from_axis_angle(&Vec3::z_axis(), yaw_rad),
+            ),
+            source: Source::Rpm,
+            score: PoseScore {
+                score,
+                ..PoseScore::default()
+            },
+            icp_fitness: 0.0,
+        }
+    }
+
+    fn outcome(candidates: Vec<Refined>) -> QueryOutcome {
+        QueryOutcome {
+            camera_from_object: candidates.first().map(|c| c.camera_from_object),
+            segment_confidence: 0.9,
+            conf_seg: 2.0,
+            pose_score: candidates.first().map_or(0.0, |c| c.score.score),
+            mask: None,
+            winner: None,
+            timings: Vec::new(),
+            candidates,
+        }
+    }
+
+    #[test]
+    fn a_clearly_different_pose_that_scores_almost_as_well_lowers_the_confidence() {
+        // An elongated object: turning it half about z moves its points far.
+        let points: Vec<Point3> = (0..50)
+            .map(|i| Point3::new(i as f32 * 0.004 - 0.1, 0.01, 0.0))
+            .collect();
+        let d = 0.2;
+        let alone = outcome(vec![refined(0.8, 0.0), refined(0.7, 0.01)]);
+        let cues = confidence_cues(&alone, &points, d).unwrap();
+        assert_eq!((cues.rival_score, cues.support), (0.0, 1.0));
+        let ambiguous = outcome(vec![
+            refined(0.8, 0.0),
+            refined(0.7, 0.01),
+            refined(0.75, std::f32::consts::PI),
+        ]);
+        let amb = confidence_cues(&ambiguous, &points, d).unwrap();
+        assert_eq!(amb.rival_score, 0.75);
+        assert!((amb.support - 2.0 / 3.0).abs() < 1e-6);
+        assert!(pose_confidence(&amb) < 0.5 * pose_confidence(&cues));
+        assert!(pose_confidence(&cues) <= 1.0);
+        assert!(confidence_cues(&outcome(Vec::new()), &points, d).is_none());
+    }
 }

@@ -157,7 +157,8 @@ pub struct RegisterReport {
 /// Knobs of one query.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EstimateOptions {
-    /// Below this confidence the answer is `NotPresent`; `None` uses the engine's own threshold.
+    /// Presence threshold on the target segment's score against r* (cosine): below it the answer
+    /// is `NotPresent`; `None` uses the engine's own threshold.
     pub min_confidence: Option<f32>,
     /// A pose expected to be close (e.g. the previous frame's in a stream); the engine may start
     /// from it but must check it against the frame rather than trust it.
@@ -269,7 +270,8 @@ pub struct Estimate {
     pub status: Presence,
     /// Pose (translation mm); `Some` exactly when `status` is `Found`.
     pub camera_from_object: Option<Iso3>,
-    /// Cosine of the best segment to the target representation (or the refined score).
+    /// Found: how sure the pose is, in [0, 1] (`engine::confidence::pose_confidence`); not
+    /// present: the best segment's score against r*.
     pub confidence: f32,
     /// Best over second-best segment score.
     pub conf_seg: f32,

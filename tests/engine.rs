@@ -51,6 +51,8 @@ pub struct CentroidTestEngine {
     pub cancelled: Arc<AtomicUsize>,
     /// Estimates that ran to the end.
     pub completed: Arc<AtomicUsize>,
+    /// Added to the model version (1), to play an engine upgrade that changes the model layout.
+    pub version_bump: u32,
 }
 
 impl CentroidTestEngine {
@@ -123,7 +125,7 @@ impl PoseEngine for CentroidTestEngine {
     }
 
     fn model_version(&self) -> u32 {
-        1
+        1 + self.version_bump
     }
 
     fn register(

@@ -127,3 +127,39 @@ async fn an_interrupted_write_never_damages_a_stored_object() {
     );
     h.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_engine_upgrade_keeps_the_references_and_asks_to_register_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
+    let mut c = client(&h, None).await;
+    register_sphere(&mut c, "a", 4, 20).await;
+    h.shutdown().await.unwrap();
+
+    let upgraded = CentroidTestEngine {
+        version_bump: 1,
+        ..CentroidTestEngine::default()
+    };
+    let h = boot(config(dir.path()), upgraded.clone()).await;
+    let mut c = client(&h, None).await;
+    let a = c.get_object("a").await.unwrap();
+    assert_eq!(a.reference_count, 4, "references lost in the upgrade");
+    assert_eq!(a.state, pb::ObjectState::Collecting as i32, "{a:?}");
+    let err = c
+        .estimate(&["a"], fixtures::query_frame())
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("regist"), "{}", err.message());
+    // The kept references register under the new engine, and that survives the next restart.
+    assert_eq!(c.register("a").await.unwrap().reference_count, 4);
+    h.shutdown().await.unwrap();
+    let h = boot(config(dir.path()), upgraded).await;
+    let mut c = client(&h, None).await;
+    assert_eq!(
+        c.get_object("a").await.unwrap().state,
+        pb::ObjectState::Registered as i32
+    );
+    c.estimate(&["a"], fixtures::query_frame()).await.unwrap();
+    h.shutdown().await.unwrap();
+}

@@ -9,6 +9,7 @@ use anyhow::Context;
 use sa6d::dataset::{csv::write_results, Dataset};
 use sa6d::engine::protocol::{run_protocol, ProtocolConfig, RefSource};
 use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
+use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::{evaluate, EvalOptions};
@@ -116,8 +117,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         csv.display(),
         overlays.display()
     );
+    for line in confidence_report(&results).lines() {
+        println!("{line}");
+    }
     let rows = per_object(&ds, &results);
-    println!("{}", markdown_table(&rows, &object_kinds(ds.root())));
+    println!("\n{}", markdown_table(&rows, &object_kinds(ds.root())));
     println!("{}", mean_line(&rows));
     Ok(())
 }

@@ -10,6 +10,11 @@ use super::kdtree::KdTree;
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3, Vec3};
 
+/// Source points per parallel work item (fixed, so sums do not depend on the thread count).
+const CHUNK: usize = 256;
+/// Marks a source point without a previous neighbour.
+const NO_GUESS: u32 = u32::MAX;
+
 /// One chunk's normal equations, pair count, inlier count and sum of squared distances.
 type Partial = (Matrix6<f64>, Vector6<f64>, usize, usize, f64);
 
@@ -116,23 +121,28 @@ pub fn icp_point_to_plane(
     let mut t = *init;
     let mut prev: Option<(f64, f64)> = None;
     let mut iterations = 0;
+    // Each source point's last neighbour: points move little between iterations, so it is a
+    // tight start bound for the next search (the answer stays exact).
+    let mut last_nn = vec![NO_GUESS; source.len()];
     for _ in 0..params.max_iterations {
         iterations += 1;
         let m = t;
         // Fixed-size chunks, summed in order: identical results for any thread count.
         let partial: Vec<Partial> = source
-            .par_chunks(256)
-            .map(|chunk| {
+            .par_chunks(CHUNK)
+            .zip(last_nn.par_chunks_mut(CHUNK))
+            .map(|(chunk, guesses)| {
                 let mut a = Matrix6::<f64>::zeros();
                 let mut b = Vector6::<f64>::zeros();
                 let mut n = 0usize;
                 let (mut inl, mut sd2) = (0usize, 0f64);
-                for s in chunk {
+                for (s, guess) in chunk.iter().zip(guesses) {
                     let ps = m * s;
-                    let (j, d2) = target_tree.nearest(&ps);
-                    if d2 > max2 {
+                    let hint = (*guess != NO_GUESS).then_some(*guess as usize);
+                    let Some((j, d2)) = target_tree.nearest_within(&ps, max2, hint) else {
                         continue;
-                    }
+                    };
+                    *guess = j as u32;
                     inl += 1;
                     sd2 += d2 as f64;
                     let nt = target_normals[j].cast::<f64>();

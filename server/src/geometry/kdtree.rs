@@ -1,5 +1,7 @@
 //! A thin wrapper over kiddo's immutable kd-tree for 3D points, so the rest of the geometry code
-//! speaks `Point3` and squared metres and never touches kiddo's generic query builder.
+//! speaks `Point3` and squared metres and never touches kiddo's generic query builder. Nearest
+//! queries (ICP's correspondence search, fitness) go to a flat tree of our own that knows the
+//! caller's distance bound and a start guess ([`KdTree::nearest_within`]).
 
 use std::num::NonZeroUsize;
 
@@ -8,11 +10,14 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use crate::error::{Error, Result};
 use crate::math::Point3;
 
+mod flat;
+
 type Sq = SquaredEuclidean<f32>;
 
 /// Nearest-neighbour index over a fixed set of points; items are indices into the input slice.
 pub struct KdTree {
     tree: ImmutableKdTree<f32, 3>,
+    flat: flat::FlatTree,
     len: usize,
 }
 
@@ -36,6 +41,7 @@ impl KdTree {
             .map_err(|e| Error::Internal(format!("kd-tree construction: {e:?}")))?;
         Ok(Self {
             tree,
+            flat: flat::FlatTree::new(points),
             len: points.len(),
         })
     }
@@ -53,9 +59,28 @@ impl KdTree {
     /// Index of and squared distance to the nearest indexed point.
     #[inline]
     pub fn nearest(&self, query: &Point3) -> (usize, f32) {
-        let q = [query.x, query.y, query.z];
-        let r = self.tree.query(&q).nearest_one::<Sq>().execute();
-        (r.item as usize, r.distance)
+        self.flat
+            .nearest_within(query, f32::MAX, None)
+            .unwrap_or_else(|| {
+                // Unreachable for finite queries; a NaN query falls back to kiddo's answer.
+                let q = [query.x, query.y, query.z];
+                let r = self.tree.query(&q).nearest_one::<Sq>().execute();
+                (r.item as usize, r.distance)
+            })
+    }
+
+    /// Index of and squared distance to the nearest indexed point if it lies within
+    /// `max_dist2` (squared metres, inclusive), else `None`. `guess` is any index, e.g. the
+    /// previous answer for a point that moved a little: it only makes the search faster, the
+    /// answer is exact either way.
+    #[inline]
+    pub fn nearest_within(
+        &self,
+        query: &Point3,
+        max_dist2: f32,
+        guess: Option<usize>,
+    ) -> Option<(usize, f32)> {
+        self.flat.nearest_within(query, max_dist2, guess)
     }
 
     /// The `k` nearest points (index, squared distance), nearest first, appended to `out` after

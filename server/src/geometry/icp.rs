@@ -132,7 +132,9 @@ pub fn icp_point_to_plane(
             .par_chunks(CHUNK)
             .zip(last_nn.par_chunks_mut(CHUNK))
             .map(|(chunk, guesses)| {
-                let mut a = Matrix6::<f64>::zeros();
+                // Lower triangle of JᵀWJ, row by row: the matrix is symmetric and Cholesky
+                // reads only this half.
+                let mut lower = [0f64; 21];
                 let mut b = Vector6::<f64>::zeros();
                 let mut n = 0usize;
                 let (mut inl, mut sd2) = (0usize, 0f64);
@@ -155,11 +157,18 @@ pub fn icp_point_to_plane(
                     }
                     let c = p.cross(&nt);
                     let jrow = Vector6::new(c.x, c.y, c.z, nt.x, nt.y, nt.z);
-                    a += w * jrow * jrow.transpose();
-                    b -= w * jrow * r;
+                    let wj = w * jrow;
+                    let mut k = 0;
+                    for row in 0..6 {
+                        for col in 0..=row {
+                            lower[k] += wj[row] * jrow[col];
+                            k += 1;
+                        }
+                    }
+                    b -= wj * r;
                     n += 1;
                 }
-                (a, b, n, inl, sd2)
+                (symmetric_from_lower(&lower), b, n, inl, sd2)
             })
             .collect();
         let mut a = Matrix6::<f64>::zeros();
@@ -214,6 +223,20 @@ pub fn icp_point_to_plane(
         inlier_rmse_m,
         iterations,
     })
+}
+
+/// The symmetric 6×6 matrix whose lower triangle is `lower` (row by row).
+fn symmetric_from_lower(lower: &[f64; 21]) -> Matrix6<f64> {
+    let mut m = Matrix6::<f64>::zeros();
+    let mut k = 0;
+    for row in 0..6 {
+        for col in 0..=row {
+            m[(row, col)] = lower[k];
+            m[(col, row)] = lower[k];
+            k += 1;
+        }
+    }
+    m
 }
 
 fn rel(a: f64, b: f64) -> f64 {

@@ -370,7 +370,7 @@ pub fn select_object_segments(
                     if sel.binary_search(l).is_ok() {
                         continue;
                     }
-                    if !*flag && tree.nearest(p).1 <= r2 {
+                    if !*flag && tree.nearest_within(p, r2, None).is_some() {
                         *flag = true;
                     }
                     if *flag {

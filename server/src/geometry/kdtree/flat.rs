@@ -111,8 +111,7 @@ impl FlatTree {
                 best = (*g, d2);
             }
         }
-        let mut off = [0f32; 3];
-        self.search(0, 0, &q, &mut off, 0.0, &mut best);
+        self.search(&q, &mut best);
         (best.0 != u32::MAX).then(|| (self.ids[best.0 as usize] as usize, best.1))
     }
 
@@ -124,19 +123,39 @@ impl FlatTree {
         dx * dx + dy * dy + dz * dz
     }
 
-    /// Depth-first search with the incremental distance to the node's cell (`rd`, built from the
-    /// per-axis offsets `off`), which bounds every point below the node from beneath.
-    fn search(
-        &self,
-        node: usize,
-        level: u32,
-        q: &[f32; 3],
-        off: &mut [f32; 3],
-        rd: f32,
-        best: &mut (u32, f32),
-    ) {
-        if level == self.depth {
-            let leaf = node - ((1usize << self.depth) - 1);
+    /// Depth-first search with the incremental distance to each node's cell (`rd`, built from
+    /// the per-axis offsets `off`), a lower bound for every point below the node. Iterative:
+    /// the far children met on the way down wait on a small stack, nearest last.
+    #[inline]
+    fn search(&self, q: &[f32; 3], best: &mut (u32, f32)) {
+        let inner = self.split.len();
+        let mut stack = [(0u32, 0f32, [0f32; 3]); 64];
+        let mut top = 1usize;
+        while top > 0 {
+            top -= 1;
+            let (node, rd, off) = stack[top];
+            if rd >= best.1 {
+                continue;
+            }
+            let mut node = node as usize;
+            while node < inner {
+                let a = self.axis[node] as usize;
+                let d = q[a] - self.split[node];
+                let (near, far) = if d <= 0.0 {
+                    (2 * node + 1, 2 * node + 2)
+                } else {
+                    (2 * node + 2, 2 * node + 1)
+                };
+                let far_rd = rd - off[a] * off[a] + d * d;
+                if far_rd < best.1 {
+                    let mut far_off = off;
+                    far_off[a] = d;
+                    stack[top] = (far as u32, far_rd, far_off);
+                    top += 1;
+                }
+                node = near;
+            }
+            let leaf = node - inner;
             let (s, e) = (
                 self.leaf_start[leaf] as usize,
                 self.leaf_start[leaf + 1] as usize,
@@ -155,22 +174,6 @@ impl FlatTree {
                     *best = ((s + k) as u32, d2);
                 }
             }
-            return;
-        }
-        let a = self.axis[node] as usize;
-        let d = q[a] - self.split[node];
-        let (near, far) = if d <= 0.0 {
-            (2 * node + 1, 2 * node + 2)
-        } else {
-            (2 * node + 2, 2 * node + 1)
-        };
-        self.search(near, level + 1, q, off, rd, best);
-        let old = off[a];
-        let far_rd = rd - old * old + d * d;
-        if far_rd < best.1 {
-            off[a] = d;
-            self.search(far, level + 1, q, off, far_rd, best);
-            off[a] = old;
         }
     }
 }

@@ -10,7 +10,7 @@ use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::geometry::icp::{icp_point_to_plane, IcpParams, RobustKernel};
 use crate::geometry::pipeline::PreparedCloud;
-use crate::math::{Iso3, Real};
+use crate::math::{Iso3, Point3, Real};
 
 /// Where a hypothesis came from (bounded set, for logs and the ablation report).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -135,6 +135,12 @@ impl<'a> ScoringContext<'a> {
     }
 }
 
+/// Source stride of the coarse ICP stages of [`icp_refine`] (seed 2, mean ADD-0.1d: 0.551
+/// with every point, 0.576 with every second; the refine stage takes about 0.7× the time).
+const COARSE_STRIDE: usize = 2;
+/// A stage keeps every local point when striding would leave fewer than this many.
+const MIN_STRIDED: usize = 64;
+
 /// ICP of the local cloud (camera frame) onto the canonical cloud, coarse then fine, from
 /// `camera_from_object`; returns the refined pose and the fine fitness.
 pub fn icp_refine(
@@ -144,7 +150,13 @@ pub fn icp_refine(
     diameter_m: Real,
     voxel_m: Real,
 ) -> Result<(Iso3, f64)> {
-    let stages = [(0.12 * diameter_m, 15), (2.0 * voxel_m, 15), (voxel_m, 10)];
+    // The two coarse stages only have to bring the pose into the fine basin: every second
+    // local point is enough for that; the last stage (and its fitness) uses all of them.
+    let stages = [
+        (0.12 * diameter_m, 15, COARSE_STRIDE),
+        (2.0 * voxel_m, 15, COARSE_STRIDE),
+        (voxel_m, 10, 1),
+    ];
     icp_stages(local, canonical, camera_from_object, &stages)
 }
 
@@ -160,16 +172,17 @@ pub fn icp_fine(
         local,
         canonical,
         camera_from_object,
-        &[(2.0 * voxel_m, 8), (voxel_m, 6)],
+        &[(2.0 * voxel_m, 8, 1), (voxel_m, 6, 1)],
     )
 }
 
-/// Runs ICP stages of (correspondence distance, iterations) in order.
+/// Runs ICP stages of (correspondence distance, iterations, source stride) in order: a stride
+/// of k uses every k-th local point.
 fn icp_stages(
     local: &PreparedCloud,
     canonical: &PreparedCloud,
     camera_from_object: &Iso3,
-    stages: &[(Real, usize)],
+    stages: &[(Real, usize, usize)],
 ) -> Result<(Iso3, f64)> {
     let normals = canonical
         .cloud
@@ -178,15 +191,23 @@ fn icp_stages(
         .ok_or_else(|| crate::Error::invalid("canonical.normals", "missing"))?;
     let mut object_from_camera = camera_from_object.inverse();
     let mut fitness = 0.0;
-    for &(dist, iters) in stages {
+    let mut strided: Vec<Point3> = Vec::new();
+    for &(dist, iters, stride) in stages {
         let params = IcpParams {
             max_correspondence_m: dist,
             max_iterations: iters,
             kernel: RobustKernel::Tukey(dist as f64),
             ..Default::default()
         };
+        let source: &[Point3] = if stride > 1 && local.cloud.points.len() >= MIN_STRIDED * stride {
+            strided.clear();
+            strided.extend(local.cloud.points.iter().step_by(stride).copied());
+            &strided
+        } else {
+            &local.cloud.points
+        };
         let r = icp_point_to_plane(
-            &local.cloud.points,
+            source,
             &canonical.cloud.points,
             normals,
             &canonical.tree,

@@ -22,10 +22,14 @@ pub fn registration_voxel_m(diameter_m: Real) -> Real {
 }
 
 /// Registration parameters for an object of diameter `diameter_m`, with a RANSAC budget that
-/// fits the query latency.
+/// fits the query latency. RANSAC stops at 10 000 draws (its confidence exit usually ends it
+/// earlier) and the final ICP at 15 iterations: refinement runs ICP again from T_init and from
+/// every raw RANSAC / FGR candidate, so a longer budget here buys no accuracy (seed 2: mean
+/// ADD-0.1d 0.551 at 20 000 / 30, 0.560 at 10 000 / 15).
 pub fn registration_params(diameter_m: Real, seed: u64) -> PipelineParams {
     let mut p = PipelineParams::for_voxel(registration_voxel_m(diameter_m));
-    p.ransac.max_iterations = 20_000;
+    p.ransac.max_iterations = 10_000;
+    p.icp.max_iterations = 15;
     p.ransac.seed = seed;
     p.fgr.seed = seed;
     p

@@ -51,8 +51,8 @@ impl FlatTree {
         };
         tree.build(points, &mut perm, 0, 0, 0);
         tree.leaf_start[1usize << depth] = n as u32;
-        for a in 0..3 {
-            tree.coords[a] = perm.iter().map(|&i| points[i as usize][a]).collect();
+        for (a, coords) in tree.coords.iter_mut().enumerate() {
+            *coords = perm.iter().map(|&i| points[i as usize][a]).collect();
         }
         for (slot, &i) in perm.iter().enumerate() {
             tree.slot_of[i as usize] = slot as u32;
@@ -61,7 +61,14 @@ impl FlatTree {
         tree
     }
 
-    fn build(&mut self, points: &[Point3], perm: &mut [u32], offset: usize, node: usize, level: u32) {
+    fn build(
+        &mut self,
+        points: &[Point3],
+        perm: &mut [u32],
+        offset: usize,
+        node: usize,
+        level: u32,
+    ) {
         if level == self.depth {
             let leaf = node - ((1usize << self.depth) - 1);
             self.leaf_start[leaf] = offset as u32;

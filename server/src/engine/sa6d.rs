@@ -4,6 +4,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
     RegisterOptions, RegisterReport,
@@ -113,6 +114,29 @@ impl Sa6dEngine {
         )
     }
 
+    /// [`Self::query_detailed`] from a target mask the caller already has (one flag per frame
+    /// pixel): the outcome behind [`Self::estimate_with_mask`], for diagnostics.
+    pub fn query_detailed_with_mask(
+        &self,
+        model: &ObjectModel,
+        frame: &RgbdFrame,
+        target_mask: &[bool],
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<QueryOutcome> {
+        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        query(
+            model,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            &self.config.query,
+            prior.as_ref(),
+            Some(target_mask),
+            cancel,
+        )
+    }
+
     /// An estimate from a target mask the caller already has (one flag per frame pixel), which
     /// replaces segmentation and identification: the evaluation's ground-truth-mask rows.
     pub fn estimate_with_mask(
@@ -123,17 +147,7 @@ impl Sa6dEngine {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
-        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
-        let out = query(
-            model,
-            frame,
-            self.segmentor.as_ref(),
-            self.nets.as_ref(),
-            &self.config.query,
-            prior.as_ref(),
-            Some(target_mask),
-            cancel,
-        )?;
+        let out = self.query_detailed_with_mask(model, frame, target_mask, options, cancel)?;
         to_estimate(model, frame, out)
     }
 }
@@ -150,7 +164,8 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
         Some(pose_m) => Estimate {
             status: Presence::Found,
             camera_from_object: Some(pose_m_to_mm(&pose_m)),
-            confidence: confidence(out.segment_confidence, out.pose_score),
+            confidence: confidence_cues(&out, &model.canonical.points_in_object, model.diameter_m)
+                .map_or(0.0, |c| pose_confidence(&c)),
             conf_seg: out.conf_seg,
             mask,
             roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
@@ -230,10 +245,4 @@ impl PoseEngine for Sa6dEngine {
     fn model_size_bytes(&self, model: &ObjectModel) -> usize {
         model.size_bytes()
     }
-}
-
-/// The reported confidence: geometric mean of the segment cosine and the pose's
-/// render-and-compare score, so a pose is only confident when both agree.
-pub fn confidence(segment_cosine: f32, pose_score: f32) -> f32 {
-    (segment_cosine.max(0.0) * pose_score.max(0.0)).sqrt()
 }

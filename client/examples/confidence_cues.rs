@@ -11,30 +11,11 @@ use anyhow::Context;
 use sa6d::dataset::Dataset;
 use sa6d::engine::confidence::{confidence_cues, pose_confidence};
 use sa6d::engine::contract::{CancelFlag, EstimateOptions, PoseEngine, ReferenceFrame};
+use sa6d::engine::protocol::views_of;
 use sa6d::engine::sa6d::pose_m_to_mm;
 use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::eval::metrics::{add_mm, adds_mm};
 use sa6d::infer::{InferConfig, Inference};
-use sa6d::math::Iso3;
-
-/// (scene, image, gt index, camera_from_object in mm) of every view of `obj` in `split`.
-fn views_of(ds: &Dataset, split: &str, obj: u32) -> anyhow::Result<Vec<(u32, u32, usize, Iso3)>> {
-    let mut out = Vec::new();
-    for s in ds.scene_ids(split)? {
-        let sc = ds.scene(split, s)?;
-        for im in sc.image_ids() {
-            let gts = sc.gt_of(im);
-            let Some((k, g)) = gts.iter().enumerate().find(|(_, g)| g.obj_id == obj) else {
-                continue;
-            };
-            let vis = g.info.and_then(|i| i.visib_fract).unwrap_or(1.0);
-            if split == "ref" || vis >= 0.1 {
-                out.push((s, im, k, g.camera_from_object));
-            }
-        }
-    }
-    Ok(out)
-}
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -59,18 +40,19 @@ fn main() -> anyhow::Result<()> {
         let info = ds.model_info(obj)?.clone();
         let mesh = ds.load_model(obj)?;
         let pts: Vec<_> = mesh.vertices_mm.iter().step_by(7).copied().collect();
-        let cands = views_of(&ds, "ref", obj)?;
-        let tests = views_of(&ds, "test", obj)?;
+        // The protocol's own candidates: every reference view, queries at least 10 % visible.
+        let cands = views_of(&ds, "ref", obj, 0.0)?;
+        let tests = views_of(&ds, "test", obj, 0.1)?;
         if cands.is_empty() || tests.is_empty() {
             continue;
         }
-        let poses: Vec<_> = cands.iter().map(|c| c.3).collect();
+        let poses: Vec<_> = cands.iter().map(|c| c.2).collect();
         let picked =
             sa6d::engine::select::select_references(&poses, refs, RefSelect::Random, obj as u64)?;
         let frames = picked
             .iter()
             .map(|&i| {
-                let (s, im, _, p) = cands[i];
+                let (s, im, p) = cands[i];
                 Ok(ReferenceFrame::new(ds.scene("ref", s)?.load_frame(im)?, p)?)
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
@@ -78,7 +60,7 @@ fn main() -> anyhow::Result<()> {
         eprintln!("obj {obj}: registered, {} queries", tests.len().min(max_q));
         let step = (tests.len() as f64 / max_q as f64).max(1.0);
         for q in 0..tests.len().min(max_q) {
-            let (s, im, _, gt_mm) = tests[(q as f64 * step) as usize];
+            let (s, im, gt_mm) = tests[(q as f64 * step) as usize];
             let frame = ds.scene("test", s)?.load_frame(im)?;
             let opts = EstimateOptions {
                 min_confidence: Some(f32::MIN),

@@ -145,7 +145,7 @@ pub fn query(
         last: Instant::now(),
         timings: Vec::new(),
     };
-    let (mask, conf, conf_seg) = match given_mask {
+    let (mask, conf, conf_seg, mut fallbacks) = match given_mask {
         Some(m) => {
             let pixels = frame.width() as usize * frame.height() as usize;
             if m.len() != pixels {
@@ -154,13 +154,23 @@ pub fn query(
                     format!("has {} flags, the frame {pixels} pixels", m.len()),
                 ));
             }
-            (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0)
+            (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0, None)
         }
         None => {
             let features = colour_geometry_features(frame, FEATURE_CELL_PX)?;
             let seg = segmentor.segment(frame, None)?;
             let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
-            (id.mask(&seg), id.conf, id.conf_seg)
+            // Present, but the chosen segment may lack depth: the next plausible ones follow.
+            let thr = config
+                .min_confidence
+                .unwrap_or(model.adapted.present_threshold);
+            let mut next = if id.present {
+                id.next_candidates(thr)
+            } else {
+                Vec::new()
+            };
+            next.reverse();
+            (id.mask(&seg), id.conf, id.conf_seg, Some((seg, next)))
         }
     };
     clock.lap("segment");
@@ -174,18 +184,13 @@ pub fn query(
         timings: clock.timings,
         candidates: Vec::new(),
     };
-    let Some(mask) = mask else {
+    let Some(mut mask) = mask else {
         return Ok(not_found(clock));
     };
     cancel.check("region proposal")?;
 
     let d = model.diameter_m;
     let params = registration_params(d, 0);
-    let local = match local_cloud(frame, &mask, d) {
-        Ok(c) => c,
-        Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
-        Err(e) => return Err(e),
-    };
     let geometry_only = config.ablation == Ablation::GeometryOnly;
     let mut canonical = canonical_index(&model.canonical)?;
     if geometry_only {
@@ -195,10 +200,22 @@ pub fn query(
         config.ablation,
         Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
     );
-    let prepared = match prepare_local(&local, &params, use_rpm) {
-        Ok(p) => p,
-        Err(Error::InvalidInput { .. }) => return Ok(not_found(clock)),
-        Err(e) => return Err(e),
+    let (local, prepared) = loop {
+        let ready = local_cloud(frame, &mask, d)
+            .and_then(|l| prepare_local(&l, &params, use_rpm).map(|p| (l, p)));
+        match ready {
+            Ok(v) => break v,
+            Err(Error::InvalidInput { .. }) => {
+                match fallbacks
+                    .as_mut()
+                    .and_then(|(seg, next)| Some(seg.mask(next.pop()?)))
+                {
+                    Some(next) => mask = next,
+                    None => return Ok(not_found(clock)),
+                }
+            }
+            Err(e) => return Err(e),
+        }
     };
     let mut hypotheses: Vec<Hypothesis> = Vec::new();
     // Centre estimate: T_init's translation, else the local cloud's centroid pushed back by a

@@ -85,6 +85,19 @@ impl Identification {
         }
     }
 
+    /// Single segments after the chosen candidate, best first, that still score at least
+    /// `threshold`: what a caller who knows the object is there tries next when the chosen
+    /// segment is unusable (too few depth pixels to register).
+    pub fn next_candidates(&self, threshold: f32) -> Vec<u32> {
+        self.scores
+            .iter()
+            .filter(|&&(id, score)| {
+                score >= threshold && Some(id) != self.segment_id && !self.joined.contains(&id)
+            })
+            .map(|&(id, _)| id)
+            .collect()
+    }
+
     /// The best candidate's full-resolution mask, present or not (for evaluation).
     pub fn chosen_mask(&self, seg: &Segmentation) -> Option<Vec<bool>> {
         let id = self.segment_id?;

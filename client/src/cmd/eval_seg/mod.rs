@@ -70,6 +70,12 @@ pub struct Args {
     /// Segmentor part joining: largest flat share of the lower side of the border.
     #[arg(long)]
     pub attach_flat: Option<f32>,
+    /// Segmentor: colour-edge strength (ΔE) that growth never crosses directly (0 = off).
+    #[arg(long)]
+    pub colour_split: Option<f32>,
+    /// Segmentor: smooth share of the shorter perimeter for colour-split regions to rejoin.
+    #[arg(long)]
+    pub rejoin_share: Option<f32>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -184,6 +190,12 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(f) = args.attach_flat {
         seg_cfg.attach_max_flat = f;
+    }
+    if let Some(c) = args.colour_split {
+        seg_cfg.colour_split_delta_e = c;
+    }
+    if let Some(r) = args.rejoin_share {
+        seg_cfg.colour_rejoin_share = r;
     }
     let segmentor = GeometricSegmentor::new(seg_cfg);
     let xfeat = if args.xfeat {

@@ -306,6 +306,14 @@ impl UnionFind {
         }
         a
     }
+    /// Makes `into`'s root the root of `from`'s set (the caller keeps labels by that root).
+    pub fn union_into(&mut self, from: u32, into: u32) {
+        let (rf, ri) = (self.find(from), self.find(into));
+        if rf != ri {
+            self.parent[rf as usize] = ri;
+            self.size[ri as usize] += self.size[rf as usize];
+        }
+    }
     pub fn union(&mut self, a: u32, b: u32) -> u32 {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra == rb {
@@ -359,10 +367,11 @@ pub(super) fn grow_regions(
         let (a, b) = (cell(i), cell(j));
         a != b && 1.0 - fg.cosine(a, b) > cfg.feature_edge_distance
     };
-    let mut uf = UnionFind::new(w * h);
-    let try_join = |uf: &mut UnionFind, i: usize, j: usize| {
+    // Whether growth may cross from i to j: both free, no depth step and no crease between
+    // them (both thresholds lowered across appearance edges).
+    let continuous = |i: usize, j: usize| -> bool {
         if role[i] != Role::Free || role[j] != Role::Free {
-            return;
+            return false;
         }
         let appearance = half.colour_edge[i].max(half.colour_edge[j]) > cfg.colour_edge_delta_e
             || feature_edge(i, j);
@@ -373,32 +382,41 @@ pub(super) fn grow_regions(
         };
         let (zi, zj) = (half.z[i], half.z[j]);
         if (zi - zj).abs() > cfg.depth_step_rel * f * zi.min(zj) {
-            return;
+            return false;
         }
-        if crease(i, f) || crease(j, f) {
-            return;
-        }
-        uf.union(i as u32, j as u32);
+        !(crease(i, f) || crease(j, f))
     };
+    let split = cfg.colour_split_delta_e > 0.0;
+    let band = |i: usize| split && half.colour_edge[i] > cfg.colour_split_delta_e;
+    let mut uf = UnionFind::new(w * h);
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
-            if x + 1 < w {
-                try_join(&mut uf, i, i + 1);
+            if band(i) {
+                continue;
             }
-            if y + 1 < h {
-                try_join(&mut uf, i, i + w);
+            for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
+                .into_iter()
+                .flatten()
+            {
+                if !band(j) && continuous(i, j) {
+                    uf.union(i as u32, j as u32);
+                }
             }
         }
     }
-    let labels = (0..w * h)
+    let mut labels: Vec<u32> = (0..w * h)
         .map(|i| {
-            if role[i] == Role::Free {
+            if role[i] == Role::Free && !band(i) {
                 uf.find(i as u32) + 1
             } else {
                 0
             }
         })
         .collect();
+    if split {
+        super::colour::attach_band(half, &role, &mut labels, &continuous);
+        super::colour::rejoin(half, &mut labels, &continuous, cfg.colour_rejoin_share);
+    }
     (labels, role)
 }

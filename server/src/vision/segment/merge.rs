@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 
 /// Renumbers labels densely `1..=n` (0 stays 0); returns n.
-fn compact(labels: &mut [u32]) -> usize {
+pub(super) fn compact(labels: &mut [u32]) -> usize {
     let mut map: HashMap<u32, u32> = HashMap::new();
     for l in labels.iter_mut() {
         if *l != 0 {

@@ -9,6 +9,7 @@
 //! (a part resting on another above the support plane), and upsamples the labels to full
 //! resolution with a depth-guided choice at boundaries.
 
+mod colour;
 mod grow;
 mod merge;
 mod plane;
@@ -298,6 +299,17 @@ pub struct SegmentorConfig {
     pub feature_edge_distance: f32,
     /// Factor (< 1) applied to the depth and concavity thresholds across appearance edges.
     pub appearance_factor: f32,
+    /// Colour-edge strength (ΔE) above which growth never crosses directly: such pixels join
+    /// the colour-closest neighbouring region, and regions split this way rejoin only along a
+    /// geometrically smooth border (see `colour_rejoin_share`). 0 turns the split off.
+    #[serde(default)]
+    pub colour_split_delta_e: f32,
+    /// Two regions split by a colour edge rejoin when the border where depth and surface are
+    /// continuous (no step, no crease) is at least this share of the shorter perimeter: a
+    /// print on one face passes, an object resting on another (crease pixels along the
+    /// contact, a few noisy bridges) does not.
+    #[serde(default)]
+    pub colour_rejoin_share: f32,
     /// Segments smaller than this many full-resolution pixels are merged or dropped.
     pub min_segment_px: u32,
     /// Part joining: a segment whose lowest points are this much higher (mm above the support
@@ -327,6 +339,8 @@ impl Default for SegmentorConfig {
             colour_edge_delta_e: 22.0,
             feature_edge_distance: 0.5,
             appearance_factor: 0.4,
+            colour_split_delta_e: 22.0,
+            colour_rejoin_share: 0.15,
             min_segment_px: 400,
             attach_drop_mm: 10.0,
             attach_min_share: 0.05,

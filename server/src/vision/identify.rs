@@ -39,6 +39,11 @@ pub struct IdentifyOptions {
     /// segment's (it looks like the object itself), even if the union scores a little lower;
     /// negative = only a rising union score admits a segment.
     pub union_close: f32,
+    /// Score lost per unit of |ln(area / typical area)|, the typical area being the geometric
+    /// centre of the size prior's plausible range: among near-equal cosines, the candidate
+    /// of the object's usual size (the whole animal) beats a fragment (one leg) that the
+    /// range alone allows. 0 = off.
+    pub size_pull: f32,
 }
 
 impl Default for IdentifyOptions {
@@ -51,6 +56,7 @@ impl Default for IdentifyOptions {
             union_max_segments: 4,
             union_starts: 3,
             union_close: 0.05,
+            size_pull: 0.0,
         }
     }
 }
@@ -108,6 +114,18 @@ impl Identification {
                 .collect(),
         )
     }
+}
+
+/// The size penalty of a candidate of `area_mm2`: the prior's out-of-range cost plus the
+/// options' pull towards the range's geometric centre.
+fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32) -> f32 {
+    let p = &state.size_prior;
+    let mut cost = p.penalty(area_mm2);
+    if opts.size_pull > 0.0 && p.min_area_mm2 > 0.0 && p.max_area_mm2 > 0.0 && area_mm2 > 0.0 {
+        let typical = (p.min_area_mm2 * p.max_area_mm2).sqrt();
+        cost += opts.size_pull * (area_mm2 / typical).ln().abs();
+    }
+    cost
 }
 
 /// Scores the segments of a segmented query with `state` (threshold: the state's own unless
@@ -170,7 +188,7 @@ pub fn identify_with(
     let reps = state.represent(features, &cells)?;
     let score_of = |r: &[f32], area_mm2: f32| {
         let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-        cos - state.size_prior.penalty(area_mm2)
+        cos - size_cost(state, opts, area_mm2)
     };
     let mut scores: Vec<(u32, f32)> = reps
         .iter()
@@ -300,7 +318,7 @@ fn grow_union(
             .zip(&candidates)
             .map(|((u, r), m)| {
                 let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-                let s = cos - state.size_prior.penalty(u.area_mm2);
+                let s = cos - size_cost(state, opts, u.area_mm2);
                 let added = m[m.len() - 1];
                 let rises = s + opts.union_margin > score;
                 let close =
@@ -369,6 +387,21 @@ mod tests {
             weight: 0.3,
         };
         s
+    }
+
+    #[test]
+    fn next_candidates_skip_the_chosen_and_joined_segments_and_the_implausible() {
+        let id = Identification {
+            segment_id: Some(4),
+            joined: vec![2],
+            conf: 0.9,
+            conf_seg: 1.2,
+            present: true,
+            scores: vec![(4, 0.9), (2, 0.8), (7, 0.5), (1, 0.1), (3, -0.4)],
+        };
+        assert_eq!(id.next_candidates(0.0), vec![7, 1]);
+        assert_eq!(id.next_candidates(f32::MIN), vec![7, 1, 3]);
+        assert!(id.next_candidates(0.95).is_empty());
     }
 
     #[test]

@@ -76,6 +76,16 @@ pub struct Args {
     /// Segmentor: smooth share of the shorter perimeter for colour-split regions to rejoin.
     #[arg(long)]
     pub rejoin_share: Option<f32>,
+    /// Segmentor part joining: largest mean-colour difference (ΔE) of the parts.
+    #[arg(long)]
+    pub attach_colour: Option<f32>,
+    /// Segmentor enclosure joining: share of the inner segment's border behind the outer
+    /// one (0 = off).
+    #[arg(long)]
+    pub enclose_share: Option<f32>,
+    /// Segmentor enclosure joining: largest mean-colour difference (ΔE).
+    #[arg(long)]
+    pub enclose_colour: Option<f32>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -97,6 +107,9 @@ pub struct Args {
     /// segment joins it (negative = only a rising union score admits one).
     #[arg(long)]
     pub union_close: Option<f32>,
+    /// Identification: score lost per unit of |ln(area / typical area)| (0 = off).
+    #[arg(long)]
+    pub size_pull: Option<f32>,
     /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
     #[arg(long)]
     pub union_border: Option<u32>,
@@ -105,8 +118,8 @@ pub struct Args {
     #[arg(long)]
     pub union_depth: Option<f32>,
     /// Identification: also score the adapted states under these size priors, union margins
-    /// closeness and depth share (`weight:lo:hi[:margin[:close[:depth]]]`, comma-separated),
-    /// each its own row.
+    /// closeness, depth share and size pull (`weight:lo:hi[:margin[:close[:depth[:pull]]]]`,
+    /// comma-separated), each its own row.
     #[arg(long, value_delimiter = ',')]
     pub size_grid: Vec<String>,
     /// Positives: when the projected object centre falls on no segment, the nearest segment
@@ -190,6 +203,15 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(f) = args.attach_flat {
         seg_cfg.attach_max_flat = f;
+    }
+    if let Some(c) = args.attach_colour {
+        seg_cfg.attach_max_colour_de = c;
+    }
+    if let Some(c) = args.enclose_share {
+        seg_cfg.enclose_min_share = c;
+    }
+    if let Some(c) = args.enclose_colour {
+        seg_cfg.enclose_max_colour_de = c;
     }
     if let Some(c) = args.colour_split {
         seg_cfg.colour_split_delta_e = c;
@@ -480,6 +502,7 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
         union_close: args.union_close.unwrap_or(d.union_close),
         union_min_border_px: args.union_border.unwrap_or(d.union_min_border_px),
         union_max_depth_rel: args.union_depth.unwrap_or(d.union_max_depth_rel),
+        size_pull: args.size_pull.unwrap_or(d.size_pull),
         ..d
     }
 }

@@ -99,7 +99,7 @@ pub fn identification(
         ..defaults
     };
     let opts = identify_options(args);
-    let mut grid: Vec<(String, [f32; 3], [f32; 3])> = Vec::new();
+    let mut grid: Vec<(String, [f32; 3], [f32; 4])> = Vec::new();
     for g in &args.size_grid {
         let v: Vec<f32> = g
             .split(':')
@@ -111,14 +111,18 @@ pub fn identification(
             opts.union_close,
             opts.union_max_depth_rel,
         );
-        let (w, lo, hi, m, close, depth) = match v[..] {
-            [w, lo, hi] => (w, lo, hi, m, c, d),
-            [w, lo, hi, m] => (w, lo, hi, m, c, d),
-            [w, lo, hi, m, c] => (w, lo, hi, m, c, d),
-            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d),
-            _ => anyhow::bail!("--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth]]]"),
+        let p = opts.size_pull;
+        let (w, lo, hi, m, close, depth, pull) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, m, c, d, p),
+            [w, lo, hi, m] => (w, lo, hi, m, c, d, p),
+            [w, lo, hi, m, c] => (w, lo, hi, m, c, d, p),
+            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d, p),
+            [w, lo, hi, m, c, d, p] => (w, lo, hi, m, c, d, p),
+            _ => anyhow::bail!(
+                "--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth[:pull]]]]"
+            ),
         };
-        grid.push((g.clone(), [w, lo, hi], [m, close, depth]));
+        grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull]));
         rep.grid.push((g.clone(), Tally::default()));
     }
     for a in &args.fuse_grid {
@@ -220,7 +224,7 @@ pub fn identification(
         );
         let grid_states: Vec<_> = grid
             .iter()
-            .map(|(_, [w, lo, hi], [m, close, depth])| {
+            .map(|(_, [w, lo, hi], [m, close, depth, pull])| {
                 let mut s = adapted.clone();
                 s.size_prior = adapt::SizePrior {
                     min_area_mm2: p10 * lo,
@@ -231,6 +235,7 @@ pub fn identification(
                     union_margin: *m,
                     union_close: *close,
                     union_max_depth_rel: *depth,
+                    size_pull: *pull,
                     ..opts.clone()
                 };
                 (s, o)

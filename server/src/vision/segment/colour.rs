@@ -175,9 +175,10 @@ where
             let into_a = adj[a as usize].entry(c).or_default();
             into_a.smooth += e.smooth;
             into_a.total += e.total;
+            let merged = *into_a;
             let at_c = &mut adj[c as usize];
             at_c.remove(&b);
-            *at_c.entry(a).or_default() = *into_a;
+            at_c.insert(a, merged);
         }
         uf.union_into(b, a);
         stamp[a as usize] += 1;

@@ -213,6 +213,7 @@ pub(super) fn merge_attached(
     if n < 2 || cfg.attach_min_share <= 0.0 {
         return;
     }
+    let mean_lab = super::join::mean_lab(half, labels, n);
     let mut heights: Vec<Vec<f32>> = vec![Vec::new(); n + 1];
     // Centroids (half resolution) only name the segments in trace logs.
     let mut centre = vec![[0f32; 3]; n + 1];
@@ -307,7 +308,9 @@ pub(super) fn merge_attached(
             // A separate object set on another rests on a flat top face; a part of a compound
             // object joins its support at the side.
             let flat_below = if la < lb { flat_a } else { flat_b };
+            let colour_de = super::join::delta_e(mean_lab[a as usize], mean_lab[b as usize]);
             c >= 3
+                && colour_de <= cfg.attach_max_colour_de
                 && c as f32 >= cfg.attach_min_share * short
                 && (la - lb).abs() >= cfg.attach_drop_mm
                 && flat_below as f32 <= cfg.attach_max_flat * c as f32

@@ -11,6 +11,7 @@
 
 mod colour;
 mod grow;
+mod join;
 mod merge;
 mod plane;
 
@@ -301,7 +302,9 @@ pub struct SegmentorConfig {
     pub appearance_factor: f32,
     /// Colour-edge strength (ΔE) above which growth never crosses directly: such pixels join
     /// the colour-closest neighbouring region, and regions split this way rejoin only along a
-    /// geometrically smooth border (see `colour_rejoin_share`). 0 turns the split off.
+    /// geometrically smooth border (see `colour_rejoin_share`). 0 turns the split off (the
+    /// default: it separates a box stacked on a block in ycbv-real-dev only when part joining
+    /// is off, and costs best-IoU on the generated sets; README, fifth session).
     #[serde(default)]
     pub colour_split_delta_e: f32,
     /// Two regions split by a colour edge rejoin when the border where depth and surface are
@@ -323,6 +326,18 @@ pub struct SegmentorConfig {
     /// 1 = no such limit (the default: the limit also kept drills off their bases, which cost
     /// more on the generated set than it saved on stacked real objects).
     pub attach_max_flat: f32,
+    /// Part joining: largest difference (CIE76 ΔE) of the two segments' mean colours; no
+    /// limit (1000) by default.
+    #[serde(default = "unlimited")]
+    pub attach_max_colour_de: f32,
+    /// Enclosure joining: a segment seen through an opening of another (its border at least
+    /// this share behind that one, similar colour, within the front one's size behind it)
+    /// joins it, as a mug's inside joins its outside. 0 turns it off.
+    #[serde(default)]
+    pub enclose_min_share: f32,
+    /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
+    #[serde(default)]
+    pub enclose_max_colour_de: f32,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -339,15 +354,23 @@ impl Default for SegmentorConfig {
             colour_edge_delta_e: 22.0,
             feature_edge_distance: 0.5,
             appearance_factor: 0.4,
-            colour_split_delta_e: 22.0,
+            colour_split_delta_e: 0.0,
             colour_rejoin_share: 0.15,
             min_segment_px: 400,
             attach_drop_mm: 10.0,
             attach_min_share: 0.05,
             attach_max_flat: 1.0,
+            attach_max_colour_de: unlimited(),
+            enclose_min_share: 0.0,
+            enclose_max_colour_de: 25.0,
             seed: 7,
         }
     }
+}
+
+/// Above any CIE76 difference of real colours: no limit.
+fn unlimited() -> f32 {
+    1000.0
 }
 
 /// The default training-free RGB-D segmentor (see the module docs).
@@ -385,6 +408,7 @@ impl Segmentor for GeometricSegmentor {
         if let Some(p) = &plane {
             merge::merge_attached(&half, &mut labels_half, &p.plane, &self.config);
         }
+        join::join_enclosed(&half, &mut labels_half, &self.config);
         // Fragments that only the fill created stay as they are; a second merge drops slivers.
         merge::merge_small(&half, &mut labels_half, &self.config);
         let labels = merge::upsample(frame, &half, &labels_half);

@@ -320,3 +320,49 @@ fn metric_area_does_not_depend_on_distance() {
         seg.segments[1]
     );
 }
+
+/// A box whose front face carries a bold print: stripes of very different colour.
+fn printed_box(u: u32, v: u32) -> [u8; 3] {
+    if (40..150).contains(&u) && (30..110).contains(&v) {
+        match (u / 12) % 3 {
+            0 => [200, 30, 30],
+            1 => [240, 240, 240],
+            _ => [20, 40, 160],
+        }
+    } else {
+        [120, 120, 120]
+    }
+}
+
+#[test]
+fn a_printed_face_stays_one_segment_and_the_split_can_be_seen_without_rejoining() {
+    let depth = |u: u32, v: u32| {
+        if (40..150).contains(&u) && (30..110).contains(&v) {
+            800.0
+        } else {
+            table_z(u, v)
+        }
+    };
+    let f = frame_from(depth, printed_box, 1.0, 4);
+    let truth = region(40, 150, 30, 110);
+    let split_on = SegmentorConfig {
+        colour_split_delta_e: 22.0,
+        ..SegmentorConfig::default()
+    };
+    let seg = GeometricSegmentor::new(split_on.clone())
+        .segment(&f, None)
+        .unwrap();
+    let whole = iou(&seg, &truth);
+    assert!(whole > 0.9, "printed face best IoU {whole:.3}");
+    // The stripes are split while growing: with rejoining made impossible they stay apart.
+    let no_rejoin = SegmentorConfig {
+        colour_rejoin_share: 1e6,
+        attach_min_share: 0.0,
+        ..split_on
+    };
+    let seg = GeometricSegmentor::new(no_rejoin)
+        .segment(&f, None)
+        .unwrap();
+    let split = iou(&seg, &truth);
+    assert!(split < 0.6, "without rejoining best IoU {split:.3}");
+}

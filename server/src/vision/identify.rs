@@ -44,6 +44,10 @@ pub struct IdentifyOptions {
     /// of the object's usual size (the whole animal) beats a fragment (one leg) that the
     /// range alone allows. 0 = off.
     pub size_pull: f32,
+    /// The closeness allowance (`union_close`) helps a union win over the best single segment
+    /// only when the union contains that segment: parts that look like the object extend the
+    /// best match, they do not displace it.
+    pub union_close_needs_best: bool,
 }
 
 impl Default for IdentifyOptions {
@@ -56,7 +60,8 @@ impl Default for IdentifyOptions {
             union_max_segments: 4,
             union_starts: 3,
             union_close: 0.05,
-            size_pull: 0.0,
+            size_pull: 0.04,
+            union_close_needs_best: true,
         }
     }
 }
@@ -232,7 +237,12 @@ pub fn identify_with(
                 start_score,
             )?;
             // A union admitted by closeness may score up to `union_close` below its parts.
-            let bonus = opts.union_margin + opts.union_close.max(0.0);
+            let close = if opts.union_close_needs_best && !members.contains(&best_id) {
+                0.0
+            } else {
+                opts.union_close.max(0.0)
+            };
+            let bonus = opts.union_margin + close;
             if members.len() > 1 && s + bonus > ranked {
                 ranked = s + bonus;
                 (chosen, joined, conf) = (members[0], members[1..].to_vec(), s);

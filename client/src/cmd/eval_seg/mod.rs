@@ -118,8 +118,9 @@ pub struct Args {
     #[arg(long)]
     pub union_depth: Option<f32>,
     /// Identification: also score the adapted states under these size priors, union margins
-    /// closeness, depth share and size pull (`weight:lo:hi[:margin[:close[:depth[:pull]]]]`,
-    /// comma-separated), each its own row.
+    /// closeness, depth share, size pull and whether closeness needs the best segment in the
+    /// union (`weight:lo:hi[:margin[:close[:depth[:pull[:needs_best 0|1]]]]]`, comma-separated),
+    /// each its own row.
     #[arg(long, value_delimiter = ',')]
     pub size_grid: Vec<String>,
     /// Positives: when the projected object centre falls on no segment, the nearest segment

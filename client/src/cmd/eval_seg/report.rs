@@ -99,7 +99,7 @@ pub fn identification(
         ..defaults
     };
     let opts = identify_options(args);
-    let mut grid: Vec<(String, [f32; 3], [f32; 4])> = Vec::new();
+    let mut grid: Vec<(String, [f32; 3], [f32; 5])> = Vec::new();
     for g in &args.size_grid {
         let v: Vec<f32> = g
             .split(':')
@@ -111,18 +111,19 @@ pub fn identification(
             opts.union_close,
             opts.union_max_depth_rel,
         );
-        let p = opts.size_pull;
-        let (w, lo, hi, m, close, depth, pull) = match v[..] {
-            [w, lo, hi] => (w, lo, hi, m, c, d, p),
-            [w, lo, hi, m] => (w, lo, hi, m, c, d, p),
-            [w, lo, hi, m, c] => (w, lo, hi, m, c, d, p),
-            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d, p),
-            [w, lo, hi, m, c, d, p] => (w, lo, hi, m, c, d, p),
+        let (p, b) = (opts.size_pull, opts.union_close_needs_best as u8 as f32);
+        let (w, lo, hi, m, close, depth, pull, best) = match v[..] {
+            [w, lo, hi] => (w, lo, hi, m, c, d, p, b),
+            [w, lo, hi, m] => (w, lo, hi, m, c, d, p, b),
+            [w, lo, hi, m, c] => (w, lo, hi, m, c, d, p, b),
+            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d, p, b),
+            [w, lo, hi, m, c, d, p] => (w, lo, hi, m, c, d, p, b),
+            [w, lo, hi, m, c, d, p, b] => (w, lo, hi, m, c, d, p, b),
             _ => anyhow::bail!(
-                "--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth[:pull]]]]"
+                "--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth[:pull[:needs_best]]]]]"
             ),
         };
-        grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull]));
+        grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull, best]));
         rep.grid.push((g.clone(), Tally::default()));
     }
     for a in &args.fuse_grid {
@@ -224,7 +225,7 @@ pub fn identification(
         );
         let grid_states: Vec<_> = grid
             .iter()
-            .map(|(_, [w, lo, hi], [m, close, depth, pull])| {
+            .map(|(_, [w, lo, hi], [m, close, depth, pull, best])| {
                 let mut s = adapted.clone();
                 s.size_prior = adapt::SizePrior {
                     min_area_mm2: p10 * lo,
@@ -236,6 +237,7 @@ pub fn identification(
                     union_close: *close,
                     union_max_depth_rel: *depth,
                     size_pull: *pull,
+                    union_close_needs_best: *best > 0.0,
                     ..opts.clone()
                 };
                 (s, o)

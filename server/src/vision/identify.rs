@@ -46,7 +46,8 @@ pub struct IdentifyOptions {
     pub size_pull: f32,
     /// The closeness allowance (`union_close`) helps a union win over the best single segment
     /// only when the union contains that segment: parts that look like the object extend the
-    /// best match, they do not displace it.
+    /// best match, they do not displace it. Off by default (seed 2: 0.916 → 0.915, seed 3
+    /// 0.897 → 0.897 with the size pull on).
     pub union_close_needs_best: bool,
 }
 
@@ -61,7 +62,7 @@ impl Default for IdentifyOptions {
             union_starts: 3,
             union_close: 0.05,
             size_pull: 0.04,
-            union_close_needs_best: true,
+            union_close_needs_best: false,
         }
     }
 }

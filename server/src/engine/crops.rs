@@ -10,6 +10,7 @@
 //! Units: the distance and diameter only enter as a ratio, so any one unit works (metres here).
 
 use image::{Rgb, RgbImage};
+use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3, Mat3, Point3, Real, Vec3};
@@ -143,23 +144,34 @@ impl CropWindow {
         let side = self.side_px;
         let mut out = RgbImage::from_pixel(side, side, Rgb(CROP_FILL));
         let raw = rgb.as_raw();
-        for y in 0..side {
-            for x in 0..side {
-                let Some((u, v)) = self.to_image(x as f64, y as f64) else {
-                    continue;
-                };
-                if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
-                    continue;
-                }
-                if let Some(m) = mask {
-                    let (ui, vi) = (u.round() as usize, v.round() as usize);
-                    if !m[vi * w as usize + ui] {
+        // What `to_image` computes per pixel, with its per-column and per-row parts and the
+        // transposed rotation hoisted out of the loops (the same operations, so the same bits).
+        let c = self.center_px();
+        let ray = |i: u32| ((i as f64 - c) / self.focal_px) as Real;
+        let ray_x: Vec<Real> = (0..side).map(ray).collect();
+        let camera_from_virtual = self.virtual_from_camera.transpose();
+        // Rows are independent: cut them on all cores (the same pixels as one at a time).
+        out.par_chunks_mut(3 * side as usize)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let ray_y = ray(y as u32);
+                for (px, &rx) in row.chunks_exact_mut(3).zip(&ray_x) {
+                    let ray_camera = camera_from_virtual * Vec3::new(rx, ray_y, 1.0);
+                    let Some((u, v)) = self.intrinsics.project(&Point3::from(ray_camera)) else {
+                        continue;
+                    };
+                    if !(u >= 0.0 && v >= 0.0 && u <= (w - 1) as f64 && v <= (h - 1) as f64) {
                         continue;
                     }
+                    if let Some(m) = mask {
+                        let (ui, vi) = (u.round() as usize, v.round() as usize);
+                        if !m[vi * w as usize + ui] {
+                            continue;
+                        }
+                    }
+                    px.copy_from_slice(&bilinear(raw, w, h, u, v));
                 }
-                out.put_pixel(x, y, Rgb(bilinear(raw, w, h, u, v)));
-            }
-        }
+            });
         Ok(out)
     }
 }
@@ -264,6 +276,39 @@ mod tests {
         let masked = win.cut(&img, Some(&mask)).unwrap();
         assert!(masked.pixels().all(|p| p.0 == CROP_FILL));
         assert!(win.cut(&img, Some(&mask[1..])).is_err());
+    }
+
+    /// The hoisted, row-parallel cut is pixel for pixel the plain per-pixel definition.
+    #[test]
+    fn cut_equals_the_per_pixel_definition() {
+        let img = gradient_image();
+        let k = intrinsics();
+        let mask: Vec<bool> = (0..320 * 240).map(|i| (i / 7) % 3 != 0).collect();
+        for (centre, roll) in [
+            (Point3::new(0.01, -0.02, 0.4), 0.7),
+            (Point3::new(-0.15, 0.1, 0.3), -2.0),
+        ] {
+            let win = CropWindow::looking_at(&k, &centre, 0.1, roll, 48).unwrap();
+            for m in [None, Some(mask.as_slice())] {
+                let crop = win.cut(&img, m).unwrap();
+                for y in 0..48 {
+                    for x in 0..48 {
+                        let mut want = CROP_FILL;
+                        if let Some((u, v)) = win.to_image(x as f64, y as f64) {
+                            let inside = u >= 0.0 && v >= 0.0 && u <= 319.0 && v <= 239.0;
+                            let kept = inside
+                                && m.is_none_or(|m| {
+                                    m[v.round() as usize * 320 + u.round() as usize]
+                                });
+                            if kept {
+                                want = bilinear(img.as_raw(), 320, 240, u, v);
+                            }
+                        }
+                        assert_eq!(crop.get_pixel(x, y).0, want, "pixel ({x}, {y})");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

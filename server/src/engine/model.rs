@@ -3,9 +3,12 @@
 //!
 //! Units: metres in the object frame (the engine converts to mm only at the contract boundary).
 
+use std::sync::{Arc, OnceLock};
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Layout version of [`ObjectModel`]; bump whenever a field changes meaning or type.
@@ -62,6 +65,38 @@ pub struct ObjectModel {
     pub descriptor_dim: u32,
     /// The self-adapted segment representation (the vision module's state).
     pub adapted: crate::vision::AdaptedState,
+    /// The canonical cloud's registration index, built on the first query (not serialised).
+    #[serde(skip)]
+    pub canonical_index: CanonicalIndexCache,
+}
+
+/// The canonical cloud made ready for registration ([`crate::engine::rpm::canonical_index`]),
+/// built once per model instead of once per query, and shared by every query of the model.
+///
+/// It is derived data: equality ignores it, a clone starts empty (the clone's cloud may be
+/// changed), and it is rebuilt when its size no longer matches the cloud.
+#[derive(Default)]
+pub struct CanonicalIndexCache(OnceLock<Arc<PreparedCloud>>);
+
+impl Clone for CanonicalIndexCache {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl PartialEq for CanonicalIndexCache {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for CanonicalIndexCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let built = self.0.get().map(|p| p.cloud.len());
+        f.debug_struct("CanonicalIndexCache")
+            .field("points", &built)
+            .finish()
+    }
 }
 
 /// Where a model's bytes go, for the size report.
@@ -164,6 +199,21 @@ impl ObjectModel {
         Ok(())
     }
 
+    /// The canonical cloud's registration index (points, normals, colours, kd-tree, FPFH),
+    /// built on the first call and then shared: queries no longer rebuild the kd-tree.
+    pub fn canonical_index(&self) -> Result<Arc<PreparedCloud>> {
+        let n = self.canonical.points_in_object.len();
+        if let Some(index) = self.canonical_index.0.get().filter(|p| p.cloud.len() == n) {
+            return Ok(Arc::clone(index));
+        }
+        let index = Arc::new(crate::engine::rpm::canonical_index(&self.canonical)?);
+        // A racing query may have set it first; both built the same index from the same cloud.
+        if self.canonical_index.0.set(Arc::clone(&index)).is_err() {
+            tracing::trace!("canonical index built concurrently");
+        }
+        Ok(index)
+    }
+
     /// Embedding `k` of reference `r`.
     pub fn embedding(&self, r: usize, k: usize) -> &[f32] {
         let e = self.embedding_dim as usize;
@@ -174,5 +224,48 @@ impl ObjectModel {
     pub fn descriptor(&self, r: usize, k: usize) -> &[f32] {
         let d = self.descriptor_dim as usize;
         &self.references[r].keypoint_descriptors[k * d..(k + 1) * d]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::testutil::{canonical, frozen_state};
+
+    fn model() -> ObjectModel {
+        let voxel = crate::engine::rpm::registration_voxel_m(0.15);
+        ObjectModel {
+            version: MODEL_VERSION,
+            diameter_m: 0.15,
+            canonical: canonical(voxel),
+            references: Vec::new(),
+            embedding_dim: 2,
+            descriptor_dim: 1,
+            adapted: frozen_state(),
+            canonical_index: CanonicalIndexCache::default(),
+        }
+    }
+
+    #[test]
+    fn canonical_index_is_built_once_and_never_goes_stale() {
+        let m = model();
+        let a = m.canonical_index().unwrap();
+        let b = m.canonical_index().unwrap();
+        assert!(Arc::ptr_eq(&a, &b), "the second query must reuse the index");
+        assert_eq!(a.cloud.len(), m.canonical.points_in_object.len());
+        assert_eq!(a.features.len(), a.cloud.len());
+        // A clone is equal but starts without an index, so changing its cloud is safe.
+        let mut c = m.clone();
+        assert_eq!(c, m);
+        c.canonical.points_in_object.truncate(100);
+        c.canonical.normals_in_object.truncate(100);
+        c.canonical.colors.truncate(100);
+        c.canonical.fpfh.truncate(100 * 33);
+        assert_eq!(c.canonical_index().unwrap().cloud.len(), 100);
+        // The serialised model does not carry the index.
+        let json = serde_json::to_string(&m).unwrap();
+        let back: ObjectModel = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, m);
+        assert!(back.canonical_index.0.get().is_none());
     }
 }

@@ -187,10 +187,14 @@ pub fn query(
         Err(e) => return Err(e),
     };
     let geometry_only = config.ablation == Ablation::GeometryOnly;
-    let mut canonical = canonical_index(&model.canonical)?;
-    if geometry_only {
-        canonical.cloud.colors = None;
-    }
+    let canonical = if geometry_only {
+        // Scored by geometry alone: a colourless copy, outside the model's shared index.
+        let mut c = canonical_index(&model.canonical)?;
+        c.cloud.colors = None;
+        std::sync::Arc::new(c)
+    } else {
+        model.canonical_index()?
+    };
     let use_rpm = matches!(
         config.ablation,
         Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly

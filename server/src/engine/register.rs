@@ -370,6 +370,7 @@ pub fn register(
         embedding_dim: nets.embedding_dim() as u32,
         descriptor_dim: nets.descriptor_dim() as u32,
         adapted: state,
+        canonical_index: Default::default(),
     };
     model.validate()?;
     Ok(Registered {

@@ -152,10 +152,12 @@ pub fn icp_refine(
 ) -> Result<(Iso3, f64)> {
     // The two coarse stages only have to bring the pose into the fine basin: every second
     // local point is enough for that; the last stage (and its fitness) uses all of them.
+    // Iterations 10 / 10 / 8 (were 15 / 15 / 10): the same mean ADD-0.1d on seed 2 (80
+    // queries), about a sixth off the refine stage.
     let stages = [
-        (0.12 * diameter_m, 15, COARSE_STRIDE),
-        (2.0 * voxel_m, 15, COARSE_STRIDE),
-        (voxel_m, 10, 1),
+        (0.12 * diameter_m, 10, COARSE_STRIDE),
+        (2.0 * voxel_m, 10, COARSE_STRIDE),
+        (voxel_m, 8, 1),
     ];
     icp_stages(local, canonical, camera_from_object, &stages)
 }

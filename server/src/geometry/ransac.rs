@@ -36,6 +36,10 @@ pub struct RansacParams {
     pub batch_size: usize,
     /// Seed of every batch's RNG (batch b uses stream b); default 0.
     pub seed: u64,
+    /// Batches drawn between two early-exit checks; default 16. Fewer let the confidence exit
+    /// end the search sooner (a check costs one pass over the sampled head); the result still
+    /// does not depend on the thread count.
+    pub round_batches: usize,
 }
 
 impl Default for RansacParams {
@@ -50,6 +54,7 @@ impl Default for RansacParams {
             keep_top: 1,
             batch_size: 512,
             seed: 0,
+            round_batches: 16,
         }
     }
 }
@@ -153,9 +158,6 @@ mod sampler;
 
 use sampler::{run_batch, BatchCtx, Probes, TopK};
 
-/// Batches run per round; fixed so that early exit happens at the same point on any machine.
-const ROUND_BATCHES: usize = 16;
-
 /// Estimates `target_from_source` from candidate correspondences (source index, target index).
 pub fn ransac(
     source: &[Point3],
@@ -199,7 +201,8 @@ pub fn ransac(
         centre,
     };
     while batch0 < total_batches {
-        let round_end = (batch0 + ROUND_BATCHES).min(total_batches);
+        // Rounds of a fixed size, so the early exit happens at the same point on any machine.
+        let round_end = (batch0 + params.round_batches.max(1)).min(total_batches);
         let round: Vec<(TopK, Probes)> = (batch0..round_end)
             .into_par_iter()
             .map(|b| {

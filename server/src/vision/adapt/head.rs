@@ -2,7 +2,59 @@
 
 use crate::error::{Error, Result};
 use nalgebra::DMatrix;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Products narrower than this many columns per core run on one core.
+const MIN_PAR_COLS: usize = 1024;
+
+/// `a · b` with the product's columns split over the cores. Each element is still one
+/// matrix-multiply kernel's sum over the same k in the same order (the column split does not
+/// touch the k loop), so the result is bit for bit the serial product's, for any thread count.
+pub(crate) fn par_mul(a: &DMatrix<f32>, b: &DMatrix<f32>) -> DMatrix<f32> {
+    let (m, n) = (a.nrows(), b.ncols());
+    let parts = rayon::current_num_threads().min(n / MIN_PAR_COLS);
+    if parts < 2 || m == 0 {
+        return a * b;
+    }
+    let cols = n.div_ceil(parts);
+    let mut out = DMatrix::<f32>::zeros(m, n);
+    out.as_mut_slice()
+        .par_chunks_mut(m * cols)
+        .enumerate()
+        .for_each(|(k, chunk)| {
+            let c0 = k * cols;
+            let width = chunk.len() / m;
+            let mut view = nalgebra::DMatrixViewMut::from_slice(chunk, m, width);
+            view.gemm(1.0, a, &b.columns(c0, width), 0.0);
+        });
+    out
+}
+
+/// `a · bᵀ` for a long shared dimension (a gradient's sum over every column), with the
+/// product's rows split over the cores: again each element is the serial kernel's sum.
+pub(crate) fn par_mul_transposed(a: &DMatrix<f32>, b: &DMatrix<f32>) -> DMatrix<f32> {
+    let bt = b.transpose();
+    let m = a.nrows();
+    let parts = rayon::current_num_threads()
+        .min(m / 8)
+        .min(a.ncols() / MIN_PAR_COLS);
+    if parts < 2 {
+        return a * bt;
+    }
+    let rows = m.div_ceil(parts);
+    let blocks: Vec<DMatrix<f32>> = (0..m)
+        .step_by(rows)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|r0| a.rows(r0, rows.min(m - r0)) * &bt)
+        .collect();
+    let mut out = DMatrix::<f32>::zeros(m, bt.ncols());
+    for (block, r0) in blocks.iter().zip((0..m).step_by(rows)) {
+        out.rows_mut(r0, block.nrows()).copy_from(block);
+    }
+    out
+}
 
 /// Two-layer MLP over standardised frozen features; weights column-major (nalgebra order).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -112,14 +164,14 @@ impl Head {
     /// Forward pass over already standardised columns (`d_in × n`).
     pub(crate) fn forward_standardised(&self, x: &DMatrix<f32>) -> Forward {
         let (w1, w2) = self.mats();
-        let mut z1 = &w1 * x;
+        let mut z1 = par_mul(&w1, x);
         for mut col in z1.column_iter_mut() {
             for (v, b) in col.iter_mut().zip(&self.b1) {
                 *v += b;
             }
         }
         let h1 = z1.map(|v| v.max(0.0));
-        let mut y = &w2 * &h1;
+        let mut y = par_mul(&w2, &h1);
         for mut col in y.column_iter_mut() {
             for (v, b) in col.iter_mut().zip(&self.b2) {
                 *v += b;
@@ -155,15 +207,15 @@ impl Head {
             let (s, w) = seg_of(c);
             d_y.column_mut(c).axpy(w, &d_m.column(s), 0.0);
         }
-        let g_w2 = &d_y * fw.h1.transpose();
+        let g_w2 = par_mul_transposed(&d_y, &fw.h1);
         let g_b2 = d_y.column_sum();
-        let mut d_h = w2.transpose() * &d_y;
+        let mut d_h = par_mul(&w2.transpose(), &d_y);
         d_h.zip_apply(&fw.z1, |g, z| {
             if z <= 0.0 {
                 *g = 0.0
             }
         });
-        let g_w1 = &d_h * x.transpose();
+        let g_w1 = par_mul_transposed(&d_h, x);
         let g_b1 = d_h.column_sum();
         Grads {
             w1: g_w1,
@@ -216,6 +268,43 @@ impl Adam {
                 self.v[k][i] = b2 * self.v[k][i] + (1.0 - b2) * gi * gi;
                 *w -= self.lr * (self.m[k][i] / c1) / ((self.v[k][i] / c2).sqrt() + eps);
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random(rows: usize, cols: usize, rng: &mut ChaCha8Rng) -> DMatrix<f32> {
+        DMatrix::from_fn(rows, cols, |_, _| rng.gen_range(-1.0f32..1.0))
+    }
+
+    /// The split products are the serial ones bit for bit, on any number of threads.
+    #[test]
+    fn parallel_products_equal_the_serial_ones_exactly() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (w, x) = (random(64, 80, &mut rng), random(80, 5003, &mut rng));
+        let (d, h) = (random(32, 5003, &mut rng), random(64, 5003, &mut rng));
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                assert_eq!(par_mul(&w, &x), &w * &x, "{threads} threads");
+                assert_eq!(
+                    par_mul_transposed(&d, &h),
+                    &d * h.transpose(),
+                    "{threads} threads"
+                );
+                assert_eq!(
+                    par_mul(&w, &x.columns(0, 10).into_owned()),
+                    &w * x.columns(0, 10)
+                );
+            });
         }
     }
 }

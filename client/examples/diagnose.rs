@@ -92,6 +92,20 @@ fn main() -> anyhow::Result<()> {
             report.canonical_points,
             info.is_symmetric()
         );
+        println!(
+            "   canonical vs true surface: {}",
+            canonical_quality(&model, &mesh)?
+        );
+        if let Ok(dir) = std::env::var("DUMP_PLY") {
+            let c = &model.canonical;
+            let cloud = sa6d::geometry::cloud::PointCloud {
+                points: c.points_in_object.clone(),
+                normals: Some(c.normals_in_object.clone()),
+                colors: Some(c.colors.clone()),
+            };
+            let path = PathBuf::from(dir).join(format!("canonical_obj{obj}_refs{refs}.ply"));
+            sa6d::geometry::ply::write_ply(&path, &cloud, sa6d::geometry::ply::PlyFormat::Ascii)?;
+        }
         let canonical = canonical_index(&model.canonical)?;
         let tests = views("test")?;
         let step = (tests.len() as f64 / max_q as f64).max(1.0);
@@ -224,4 +238,48 @@ fn main() -> anyhow::Result<()> {
         "queries {n}: correct {ok}, segment iou>=0.5 {seg_ok}, some candidate correct {cand_ok}, gt scores above winner {gt_better}"
     );
     Ok(())
+}
+
+/// How far the canonical cloud lies from the true surface (object frame): the median and 90th
+/// percentile distance of its points to a dense sampling of the ground-truth mesh, and the share
+/// of points more than 5 and 10 mm off (fused-in neighbours, registration errors, thickness).
+fn canonical_quality(
+    model: &sa6d::engine::ObjectModel,
+    mesh: &sa6d::dataset::ply::ModelMesh,
+) -> anyhow::Result<String> {
+    use sa6d::math::Point3;
+    let v = &mesh.vertices_mm;
+    let mut surface: Vec<Point3> = Vec::new();
+    for f in &mesh.faces {
+        let [a, b, c] = f.map(|i| v[i as usize].coords * 1e-3);
+        let edge = (b - a).norm().max((c - a).norm()).max((c - b).norm());
+        let n = (edge / 0.001).ceil().max(1.0) as usize;
+        for i in 0..=n {
+            for j in 0..=(n - i) {
+                let (s, t) = (i as f32 / n as f32, j as f32 / n as f32);
+                surface.push(Point3::from(a + (b - a) * s + (c - a) * t));
+            }
+        }
+    }
+    if surface.is_empty() {
+        surface = v.iter().map(|p| Point3::from(p.coords * 1e-3)).collect();
+    }
+    let tree = sa6d::geometry::kdtree::KdTree::new(&surface)?;
+    let mut d: Vec<f32> = model
+        .canonical
+        .points_in_object
+        .iter()
+        .map(|p| tree.nearest(p).1.sqrt() * 1e3)
+        .collect();
+    d.sort_by(|a, b| a.total_cmp(b));
+    let q = |f: f64| d[((d.len() - 1) as f64 * f) as usize];
+    let share = |mm: f32| d.iter().filter(|x| **x > mm).count() as f64 / d.len() as f64;
+    Ok(format!(
+        "median {:.1} mm, p90 {:.1} mm, >5 mm {:.1} %, >10 mm {:.1} % ({} points)",
+        q(0.5),
+        q(0.9),
+        100.0 * share(5.0),
+        100.0 * share(10.0),
+        d.len()
+    ))
 }

@@ -5,6 +5,7 @@
 //! [`rpm`] → [`initial_pose`] → [`refine`] with [`score`]); [`crops`] and [`select`] are shared
 //! helpers, [`nets`] the networks' interface.
 
+pub mod appearance;
 pub mod confidence;
 pub mod contract;
 pub mod crops;

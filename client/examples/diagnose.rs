@@ -41,6 +41,9 @@ fn main() -> anyhow::Result<()> {
     if let Ok(v) = std::env::var("POLISH_TOP") {
         config.query.polish_top = v.parse()?;
     }
+    if let Ok(v) = std::env::var("RETRIEVAL_SEP") {
+        config.query.retrieval_separation_deg = v.parse()?;
+    }
     let engine = Sa6dEngine::new(Arc::new(nets), config);
     let cancel = CancelFlag::new();
     let (mut n, mut ok, mut seg_ok, mut cand_ok, mut gt_better) = (0, 0, 0, 0, 0);
@@ -96,6 +99,12 @@ fn main() -> anyhow::Result<()> {
             "   canonical vs true surface: {}",
             canonical_quality(&model, &mesh)?
         );
+        {
+            let c = &model.canonical;
+            let axis =
+                sa6d::engine::polish::revolution_axis(&c.points_in_object, &c.normals_in_object);
+            println!("   axis of revolution (object frame, m): {axis:?}");
+        }
         if let Ok(dir) = std::env::var("DUMP_PLY") {
             let c = &model.canonical;
             let cloud = sa6d::geometry::cloud::PointCloud {

@@ -91,25 +91,127 @@ fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
     pose * to_centre * r * to_centre.inverse()
 }
 
-/// Turn step of the sweep about each principal axis, degrees: coarse enough to stay cheap (33
-/// scored poses per polished hypothesis), fine enough that the rotation climb's first step
-/// (16°) reaches the optimum from the nearest turn.
+/// The turn axes of the sweep: lines (a point and a unit direction, object frame) about which
+/// a shape most likely looks the same when turned. The cloud's principal axes through the
+/// middle of its extent, except that the one closest to a fitted axis of revolution (see
+/// [`revolution_axis`]) gives way to it: a mug's handle pulls the principal axes and their
+/// centre off the body's axis, so turns about them move the body and lose to the wrong roll,
+/// while turns about the body's own axis keep it in place and let the handle decide.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TurnAxes {
+    /// `(point on the axis, unit direction)`, object frame.
+    pub lines: [(Point3, Vec3); 3],
+    /// Centre of the rotation climb (the middle of the cloud's extent).
+    pub centre: Point3,
+}
+
+/// Largest angle between a principal axis and the axis of revolution for the latter to take
+/// its place, degrees.
+const REVOLUTION_AXIS_MATCH_DEG: Real = 30.0;
+
+impl TurnAxes {
+    /// The sweep axes of a canonical cloud (points and, when known, normals).
+    pub fn of_cloud(points: &[Point3], normals: Option<&[Vec3]>) -> Option<Self> {
+        let (centre, axes) = principal_axes(points)?;
+        let mut lines = axes.map(|a| (centre, a));
+        if let Some((point, dir)) = normals.and_then(|n| revolution_axis(points, n)) {
+            let (k, cos) = (0..3)
+                .map(|k| (k, axes[k].dot(&dir).abs()))
+                .max_by(|a, b| a.1.total_cmp(&b.1))?;
+            if cos >= REVOLUTION_AXIS_MATCH_DEG.to_radians().cos() {
+                lines[k] = (point, dir);
+            }
+        }
+        Some(Self { lines, centre })
+    }
+}
+
+/// Side-wall normals whose component across the axis is shorter than this are caps (ignored).
+const MIN_SIDE_NORMAL: Real = 0.7;
+/// Largest smallest-eigenvalue of the normals' second moment for a cloud to count as a surface
+/// of revolution (its side normals all lie across the axis; a cube has 1/3).
+const MAX_AXIAL_NORMAL_MOMENT: Real = 0.2;
+
+/// The axis of a surface of revolution fitted to a cloud with normals: the direction that the
+/// normals are most nearly perpendicular to (smallest eigenvector of their second moment), and
+/// the point where the side-wall normal lines meet, by iteratively reweighted least squares so
+/// that a handle's or a spout's normals (which meet elsewhere) fall out. `None` when the normals
+/// do not look like a surface of revolution's.
+pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, Vec3)> {
+    if points.len() < 10 || normals.len() != points.len() {
+        return None;
+    }
+    let mut moment = crate::math::Mat3::zeros();
+    for n in normals {
+        moment += n * n.transpose();
+    }
+    let eig = (moment / normals.len() as Real).symmetric_eigen();
+    let k = (0..3).min_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))?;
+    if !(eig.eigenvalues[k] <= MAX_AXIAL_NORMAL_MOMENT) {
+        return None;
+    }
+    let axis = eig.eigenvectors.column(k).into_owned().normalize();
+    let across = |v: &Vec3| v - axis * v.dot(&axis);
+    // Side points with their normals' direction across the axis.
+    let side: Vec<(Vec3, Vec3)> = points
+        .iter()
+        .zip(normals)
+        .filter_map(|(p, n)| {
+            let m = across(n);
+            let len = m.norm();
+            (len >= MIN_SIDE_NORMAL).then(|| (across(&p.coords), m / len))
+        })
+        .collect();
+    if side.len() < 10 {
+        return None;
+    }
+    let extent = side
+        .iter()
+        .map(|(q, _)| q.norm())
+        .fold(0.0 as Real, Real::max)
+        .max(1e-3);
+    let mut centre = side.iter().fold(Vec3::zeros(), |a, (q, _)| a + q) / side.len() as Real;
+    let mut scale = extent;
+    for _ in 0..6 {
+        // Minimise the weighted squared distances of the centre from the normal lines; the
+        // `axis axisᵀ` term pins the component along the axis (which a turn ignores) to 0.
+        let (mut lhs, mut rhs) = (axis * axis.transpose(), Vec3::zeros());
+        for (q, m) in &side {
+            let off = across(&(q - centre));
+            let r = (off - m * off.dot(m)).norm();
+            let w = 1.0 / (1.0 + (r / scale).powi(2));
+            let proj = crate::math::Mat3::identity() - m * m.transpose() - axis * axis.transpose();
+            lhs += proj * w;
+            rhs += proj * q * w;
+        }
+        centre = lhs.try_inverse()? * rhs;
+        scale = (scale * 0.5).max(0.05 * extent);
+    }
+    centre
+        .iter()
+        .all(|c| c.is_finite())
+        .then(|| (Point3::from(centre), axis))
+}
+
+/// Turn step of the sweep about each axis, degrees: coarse enough to stay cheap (33 scored
+/// poses per polished hypothesis), fine enough that the rotation climb's first step (16°)
+/// reaches the optimum from the nearest turn.
 const SWEEP_STEP_DEG: Real = 30.0;
 
-/// The best-scoring of a pose and its turns about the cloud's principal axes (a sweep in
-/// [`SWEEP_STEP_DEG`] steps, which includes the quarter and half turns): catches the turn about
-/// a can's or bottle's axis that only the print tells, and the end-for-end flips of boxes, which
-/// no local search reaches.
-fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &(Point3, [Vec3; 3])) -> Refined {
+/// The best-scoring of a pose and its turns about the sweep axes (in [`SWEEP_STEP_DEG`] steps,
+/// which include the quarter and half turns): catches the turn about a can's or bottle's axis
+/// that only the print tells, a mug's turn that only the handle tells, and the end-for-end
+/// flips of boxes, which no local search reaches.
+fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes) -> Refined {
     let turns = (360.0 / SWEEP_STEP_DEG).round() as usize;
     let poses: Vec<Iso3> = axes
-        .1
+        .lines
         .iter()
-        .flat_map(|axis| {
+        .flat_map(|(point, axis)| {
             (1..turns).map(move |k| {
                 turned(
                     &start.camera_from_object,
-                    &axes.0,
+                    point,
                     axis,
                     k as Real * std::f32::consts::TAU / turns as Real,
                 )
@@ -136,7 +238,8 @@ pub fn polish_top(
     top: usize,
 ) -> Result<()> {
     let n = top.min(refined.len());
-    let Some(axes) = principal_axes(&ctx.canonical.cloud.points) else {
+    let cloud = &ctx.canonical.cloud;
+    let Some(axes) = TurnAxes::of_cloud(&cloud.points, cloud.normals.as_deref()) else {
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
@@ -145,7 +248,7 @@ pub fn polish_top(
         .par_iter_mut()
         .try_for_each(|r| -> Result<()> {
             let turned = best_turn(ctx, r, &axes);
-            let climbed = climb_rotation(ctx, &turned, &axes.0);
+            let climbed = climb_rotation(ctx, &turned, &axes.centre);
             if climbed.camera_from_object == r.camera_from_object {
                 return Ok(());
             }
@@ -272,8 +375,13 @@ mod tests {
             cloud: coarse,
         };
         let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 8);
-        let axes = principal_axes(&canonical.cloud.points).unwrap();
-        assert!(axes.0.coords.norm() < 0.002, "centre {:?}", axes.0);
+        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
+            .unwrap();
+        assert!(
+            axes.centre.coords.norm() < 0.002,
+            "centre {:?}",
+            axes.centre
+        );
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 110f32.to_radians()));
         let start = Refined {
             camera_from_object: start_pose,
@@ -282,7 +390,7 @@ mod tests {
             icp_fitness: 0.0,
         };
         let turned = best_turn(&ctx, &start, &axes);
-        let climbed = climb_rotation(&ctx, &turned, &axes.0);
+        let climbed = climb_rotation(&ctx, &turned, &axes.centre);
         let err = climbed
             .camera_from_object
             .rotation
@@ -299,5 +407,52 @@ mod tests {
         let open: Vec<Point3> = pts.into_iter().filter(|p| p.x < 0.0599).collect();
         let (centre, _) = principal_axes(&open).unwrap();
         assert!(centre.coords.norm() < 0.002, "{centre:?}");
+    }
+
+    /// A mug: an open cylinder (axis z through the origin) with a handle, a half torus on its
+    /// +x side. The handle pulls the principal axes' centre off the body's axis; the fitted
+    /// axis of revolution stays on it and replaces the principal axis along z.
+    #[test]
+    fn revolution_axis_of_a_mug_ignores_the_handle() {
+        let (radius, half_height, step) = (0.04, 0.05, 0.002);
+        let (mut points, mut normals) = (Vec::new(), Vec::new());
+        let around = (std::f32::consts::TAU * radius / step).round() as usize;
+        for i in 0..around {
+            let a = i as Real * std::f32::consts::TAU / around as Real;
+            let mut z = -half_height;
+            while z <= half_height {
+                points.push(Point3::new(radius * a.cos(), radius * a.sin(), z));
+                normals.push(Vec3::new(a.cos(), a.sin(), 0.0));
+                z += step;
+            }
+        }
+        // Handle: a tube of radius 8 mm along a half circle of radius 30 mm in the x–z plane,
+        // centred on the wall at x = radius.
+        let (big, small) = (0.03, 0.008);
+        for i in 0..60 {
+            let t = -std::f32::consts::FRAC_PI_2 + i as Real * std::f32::consts::PI / 59.0;
+            let spine = Vec3::new(radius + big * t.cos(), 0.0, big * t.sin());
+            let (e1, e2) = (Vec3::new(t.cos(), 0.0, t.sin()), Vec3::new(0.0, 1.0, 0.0));
+            for j in 0..24 {
+                let u = j as Real * std::f32::consts::TAU / 24.0;
+                let n = e1 * u.cos() + e2 * u.sin();
+                points.push(Point3::from(spine + n * small));
+                normals.push(n);
+            }
+        }
+        let (centre, _) = principal_axes(&points).unwrap();
+        assert!(centre.x > 0.008, "principal centre {centre:?}");
+        let (point, axis) = revolution_axis(&points, &normals).unwrap();
+        assert!(axis.z.abs() > 0.995, "axis {axis:?}");
+        assert!(point.x.abs() < 0.002 && point.y.abs() < 0.002, "{point:?}");
+        let axes = TurnAxes::of_cloud(&points, Some(&normals)).unwrap();
+        assert!(axes
+            .lines
+            .iter()
+            .any(|(p, a)| a.z.abs() > 0.995 && p.x.abs() < 0.002));
+        // A box has no axis of revolution.
+        let (pts, nrm) =
+            crate::engine::score::tests::box_surface(Vec3::new(0.05, 0.04, 0.03), 0.003);
+        assert!(revolution_axis(&pts, &nrm).is_none());
     }
 }

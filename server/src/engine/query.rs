@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::contract::{CancelFlag, StageTiming};
 use crate::engine::crops::virtual_from_camera;
-use crate::engine::initial_pose::{keypoint_pose, pose_from_retrieval, query_window, retrieve};
+use crate::engine::initial_pose::{
+    keypoint_pose, pose_from_retrieval, query_window, retrieve, Retrieved,
+};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
 use crate::engine::polish::polish_top;
@@ -75,6 +77,9 @@ pub struct QueryConfig {
     pub min_confidence: Option<f32>,
     /// Refined poses whose score is climbed by [`crate::engine::polish`] (0 turns it off).
     pub polish_top: usize,
+    /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
+    /// see `diverse_hits`.
+    pub retrieval_separation_deg: f32,
 }
 
 impl Default for QueryConfig {
@@ -85,6 +90,7 @@ impl Default for QueryConfig {
             keypoint_references: 2,
             min_confidence: None,
             polish_top: 3,
+            retrieval_separation_deg: 20.0,
         }
     }
 }
@@ -124,6 +130,53 @@ impl Clock {
         });
         self.last = now;
     }
+}
+
+/// Retrieved references considered per kept hit by [`diverse_hits`].
+const RETRIEVAL_POOL_FACTOR: usize = 4;
+
+/// The `top` best retrieval hits whose implied rotations differ pairwise by at least
+/// `separation_deg` (best first, greedily), topped up with the best of the rest. With
+/// many references the best few are often neighbouring views implying the same rotation, so
+/// plain top-k spends every hypothesis on one (possibly wrong) answer; 64 references scored
+/// below 20 largely for that reason.
+fn diverse_hits(
+    model: &ObjectModel,
+    embedding: &[f32],
+    top: usize,
+    center: &Point3,
+    separation_deg: f32,
+) -> Result<Vec<Retrieved>> {
+    if separation_deg <= 0.0 {
+        return Ok(retrieve(model, embedding, top));
+    }
+    let pool = retrieve(model, embedding, top * RETRIEVAL_POOL_FACTOR);
+    let rotations: Vec<_> = pool
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
+        .collect::<Result<_>>()?;
+    let min_sep = separation_deg.to_radians();
+    let mut kept: Vec<usize> = Vec::with_capacity(top);
+    for i in 0..pool.len() {
+        if kept.len() == top {
+            break;
+        }
+        if kept
+            .iter()
+            .all(|&k| rotations[k].angle_to(&rotations[i]) >= min_sep)
+        {
+            kept.push(i);
+        }
+    }
+    for i in 0..pool.len() {
+        if kept.len() == top {
+            break;
+        }
+        if !kept.contains(&i) {
+            kept.push(i);
+        }
+    }
+    Ok(kept.into_iter().map(|i| pool[i]).collect())
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -265,7 +318,13 @@ pub fn query(
             .first()
             .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
         let top = config.retrieval_hypotheses.max(config.keypoint_references);
-        let hits = retrieve(model, embedding, top);
+        let hits = diverse_hits(
+            model,
+            embedding,
+            top,
+            &center,
+            config.retrieval_separation_deg,
+        )?;
         for c in &centres {
             for h in hits.iter().take(config.retrieval_hypotheses) {
                 hypotheses.push(Hypothesis {

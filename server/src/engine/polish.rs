@@ -147,7 +147,8 @@ pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, V
     }
     let eig = (moment / normals.len() as Real).symmetric_eigen();
     let k = (0..3).min_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))?;
-    if !(eig.eigenvalues[k] <= MAX_AXIAL_NORMAL_MOMENT) {
+    let axial = eig.eigenvalues[k];
+    if axial.is_nan() || axial > MAX_AXIAL_NORMAL_MOMENT {
         return None;
     }
     let axis = eig.eigenvectors.column(k).into_owned().normalize();

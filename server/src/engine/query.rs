@@ -384,3 +384,65 @@ pub fn query(
         candidates: refined.clone(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::model::{CanonicalCloud, ReferenceView, MODEL_VERSION};
+    use crate::math::Vec3;
+
+    /// References 0 and 1 are neighbouring views (5° apart), reference 2 a quarter turn away;
+    /// the query's embedding ranks them 0 > 1 > 2.
+    fn three_reference_model() -> ObjectModel {
+        let view = |ry: f32, embedding: [f32; 2]| ReferenceView {
+            camera_from_object: Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(0.0, ry, 0.0)),
+            viewing_direction_in_object: Vec3::z(),
+            crop_rolls_rad: vec![0.0],
+            crop_embeddings: embedding.to_vec(),
+            keypoints_in_object: vec![],
+            keypoint_descriptors: vec![],
+            positive_kept: true,
+        };
+        ObjectModel {
+            version: MODEL_VERSION,
+            diameter_m: 0.1,
+            canonical: CanonicalCloud {
+                points_in_object: vec![Point3::origin(); 3],
+                normals_in_object: vec![Vec3::z(); 3],
+                colors: vec![[0; 3]; 3],
+                fpfh: vec![],
+                voxel_m: 0.005,
+            },
+            references: vec![
+                view(0.0, [1.0, 0.0]),
+                view(5f32.to_radians(), [0.99, 0.141]),
+                view(90f32.to_radians(), [0.9, 0.436]),
+            ],
+            embedding_dim: 2,
+            descriptor_dim: 1,
+            adapted: crate::engine::testutil::frozen_state(),
+        }
+    }
+
+    #[test]
+    fn retrieval_hits_skip_neighbouring_views_of_the_same_rotation() {
+        let model = three_reference_model();
+        let centre = Point3::new(0.0, 0.0, 0.5);
+        let refs = |sep: f32| -> Vec<usize> {
+            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep)
+                .unwrap()
+                .iter()
+                .map(|h| h.reference)
+                .collect()
+        };
+        assert_eq!(refs(0.0), vec![0, 1]);
+        assert_eq!(refs(20.0), vec![0, 2]);
+        // Too few distinct rotations: topped up with the best of the rest.
+        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0)
+            .unwrap()
+            .iter()
+            .map(|h| h.reference)
+            .collect();
+        assert_eq!(all, vec![0, 1, 2]);
+    }
+}

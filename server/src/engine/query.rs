@@ -10,7 +10,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::contract::{CancelFlag, StageTiming};
 use crate::engine::crops::virtual_from_camera;
-use crate::engine::initial_pose::{keypoint_pose, pose_from_retrieval, query_window, retrieve};
+use crate::engine::initial_pose::{
+    keypoint_pose, pose_from_retrieval, query_window, retrieve, Retrieved,
+};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
 use crate::engine::polish::polish_top;
@@ -75,6 +77,9 @@ pub struct QueryConfig {
     pub min_confidence: Option<f32>,
     /// Refined poses whose score is climbed by [`crate::engine::polish`] (0 turns it off).
     pub polish_top: usize,
+    /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
+    /// see `diverse_hits`.
+    pub retrieval_separation_deg: f32,
 }
 
 impl Default for QueryConfig {
@@ -85,6 +90,7 @@ impl Default for QueryConfig {
             keypoint_references: 2,
             min_confidence: None,
             polish_top: 3,
+            retrieval_separation_deg: 20.0,
         }
     }
 }
@@ -124,6 +130,53 @@ impl Clock {
         });
         self.last = now;
     }
+}
+
+/// Retrieved references considered per kept hit by [`diverse_hits`].
+const RETRIEVAL_POOL_FACTOR: usize = 4;
+
+/// The `top` best retrieval hits whose implied rotations differ pairwise by at least
+/// `separation_deg` (best first, greedily), topped up with the best of the rest. With
+/// many references the best few are often neighbouring views implying the same rotation, so
+/// plain top-k spends every hypothesis on one (possibly wrong) answer; 64 references scored
+/// below 20 largely for that reason.
+fn diverse_hits(
+    model: &ObjectModel,
+    embedding: &[f32],
+    top: usize,
+    center: &Point3,
+    separation_deg: f32,
+) -> Result<Vec<Retrieved>> {
+    if separation_deg <= 0.0 {
+        return Ok(retrieve(model, embedding, top));
+    }
+    let pool = retrieve(model, embedding, top * RETRIEVAL_POOL_FACTOR);
+    let rotations: Vec<_> = pool
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
+        .collect::<Result<_>>()?;
+    let min_sep = separation_deg.to_radians();
+    let mut kept: Vec<usize> = Vec::with_capacity(top);
+    for i in 0..pool.len() {
+        if kept.len() == top {
+            break;
+        }
+        if kept
+            .iter()
+            .all(|&k| rotations[k].angle_to(&rotations[i]) >= min_sep)
+        {
+            kept.push(i);
+        }
+    }
+    for i in 0..pool.len() {
+        if kept.len() == top {
+            break;
+        }
+        if !kept.contains(&i) {
+            kept.push(i);
+        }
+    }
+    Ok(kept.into_iter().map(|i| pool[i]).collect())
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -269,7 +322,13 @@ pub fn query(
             .first()
             .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
         let top = config.retrieval_hypotheses.max(config.keypoint_references);
-        let hits = retrieve(model, embedding, top);
+        let hits = diverse_hits(
+            model,
+            embedding,
+            top,
+            &center,
+            config.retrieval_separation_deg,
+        )?;
         for c in &centres {
             for h in hits.iter().take(config.retrieval_hypotheses) {
                 hypotheses.push(Hypothesis {
@@ -328,4 +387,66 @@ pub fn query(
         timings: clock.timings,
         candidates: refined.clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::model::{CanonicalCloud, ReferenceView, MODEL_VERSION};
+    use crate::math::Vec3;
+
+    /// References 0 and 1 are neighbouring views (5° apart), reference 2 a quarter turn away;
+    /// the query's embedding ranks them 0 > 1 > 2.
+    fn three_reference_model() -> ObjectModel {
+        let view = |ry: f32, embedding: [f32; 2]| ReferenceView {
+            camera_from_object: Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(0.0, ry, 0.0)),
+            viewing_direction_in_object: Vec3::z(),
+            crop_rolls_rad: vec![0.0],
+            crop_embeddings: embedding.to_vec(),
+            keypoints_in_object: vec![],
+            keypoint_descriptors: vec![],
+            positive_kept: true,
+        };
+        ObjectModel {
+            version: MODEL_VERSION,
+            diameter_m: 0.1,
+            canonical: CanonicalCloud {
+                points_in_object: vec![Point3::origin(); 3],
+                normals_in_object: vec![Vec3::z(); 3],
+                colors: vec![[0; 3]; 3],
+                fpfh: vec![],
+                voxel_m: 0.005,
+            },
+            references: vec![
+                view(0.0, [1.0, 0.0]),
+                view(5f32.to_radians(), [0.99, 0.141]),
+                view(90f32.to_radians(), [0.9, 0.436]),
+            ],
+            embedding_dim: 2,
+            descriptor_dim: 1,
+            adapted: crate::engine::testutil::frozen_state(),
+        }
+    }
+
+    #[test]
+    fn retrieval_hits_skip_neighbouring_views_of_the_same_rotation() {
+        let model = three_reference_model();
+        let centre = Point3::new(0.0, 0.0, 0.5);
+        let refs = |sep: f32| -> Vec<usize> {
+            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep)
+                .unwrap()
+                .iter()
+                .map(|h| h.reference)
+                .collect()
+        };
+        assert_eq!(refs(0.0), vec![0, 1]);
+        assert_eq!(refs(20.0), vec![0, 2]);
+        // Too few distinct rotations: topped up with the best of the rest.
+        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0)
+            .unwrap()
+            .iter()
+            .map(|h| h.reference)
+            .collect();
+        assert_eq!(all, vec![0, 1, 2]);
+    }
 }

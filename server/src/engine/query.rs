@@ -442,6 +442,7 @@ mod tests {
             embedding_dim: 2,
             descriptor_dim: 1,
             adapted: crate::engine::testutil::frozen_state(),
+            canonical_index: Default::default(),
         }
     }
 

@@ -210,8 +210,12 @@ pub fn query(
             (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0, None)
         }
         None => {
-            let features = colour_geometry_features(frame, FEATURE_CELL_PX)?;
-            let seg = segmentor.segment(frame, None)?;
+            // Independent of each other: the two cores compute them side by side.
+            let (features, seg) = rayon::join(
+                || colour_geometry_features(frame, FEATURE_CELL_PX),
+                || segmentor.segment(frame, None),
+            );
+            let (features, seg) = (features?, seg?);
             let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
             // Present, but the chosen segment may lack depth: the next plausible ones follow.
             let thr = config

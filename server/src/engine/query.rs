@@ -231,18 +231,24 @@ pub fn query(
         }
     };
     clock.lap("segment");
-    let not_found = |clock: Clock| QueryOutcome {
-        camera_from_object: None,
-        segment_confidence: conf,
-        conf_seg,
-        pose_score: 0.0,
-        mask: None,
-        winner: None,
-        timings: clock.timings,
-        candidates: Vec::new(),
+    let not_found = |clock: Clock, why: &str| {
+        tracing::debug!(segment_confidence = conf, why, "query answered not present");
+        QueryOutcome {
+            camera_from_object: None,
+            segment_confidence: conf,
+            conf_seg,
+            pose_score: 0.0,
+            mask: None,
+            winner: None,
+            timings: clock.timings,
+            candidates: Vec::new(),
+        }
     };
     let Some(mut mask) = mask else {
-        return Ok(not_found(clock));
+        return Ok(not_found(
+            clock,
+            "no segment reached the presence threshold",
+        ));
     };
     cancel.check("region proposal")?;
 
@@ -272,7 +278,12 @@ pub fn query(
                     .and_then(|(seg, next)| Some(seg.mask(next.pop()?)))
                 {
                     Some(next) => mask = next,
-                    None => return Ok(not_found(clock)),
+                    None => {
+                        return Ok(not_found(
+                            clock,
+                            "no candidate segment has enough depth to register",
+                        ))
+                    }
                 }
             }
             Err(e) => return Err(e),
@@ -390,7 +401,7 @@ pub fn query(
     }
     clock.lap("refine");
     let Some(best) = refined.first() else {
-        return Ok(not_found(clock));
+        return Ok(not_found(clock, "every pose hypothesis failed refinement"));
     };
     tracing::debug!(
         winner = best.source.name(),

@@ -5,6 +5,11 @@
 //!
 //! `cargo run --release -p sa6d-client --example diagnose -- DATASET [OBJ,..] [REFS] [QUERIES] [--gt-masks]`
 //!
+//! Environment: `REF_SELECT=fps` draws the references as `sa6d eval --ref-select fps` does;
+//! `MODEL_CACHE=DIR` saves each registered model there and reuses it on the next run;
+//! `POLISH_TOP`, `RETRIEVAL_SEP` override the query configuration; `DUMP_PLY=DIR` writes the
+//! canonical clouds.
+//!
 //! `--gt-masks` hands the ground-truth visible mask to the engine in place of segmentation and
 //! identification (as `sa6d eval --gt-masks` does), so only the pose stages are examined.
 
@@ -36,6 +41,10 @@ fn main() -> anyhow::Result<()> {
     };
     let refs: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(20);
     let max_q: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(10);
+    let select: RefSelect = match std::env::var("REF_SELECT") {
+        Ok(v) => v.parse()?,
+        Err(_) => RefSelect::Random,
+    };
     let nets = Inference::start(&InferConfig::default())?;
     let mut config = EngineConfig::default();
     if let Ok(v) = std::env::var("POLISH_TOP") {
@@ -81,18 +90,34 @@ fn main() -> anyhow::Result<()> {
         };
         let cands = views("ref")?;
         let poses: Vec<_> = cands.iter().map(|c| c.3).collect();
-        let picked =
-            sa6d::engine::select::select_references(&poses, refs, RefSelect::Random, obj as u64)?;
-        let mut frames = Vec::new();
-        for &i in &picked {
-            let (s, im, _, p) = cands[i];
-            frames.push(ReferenceFrame::new(ds.scene("ref", s)?.load_frame(im)?, p)?);
-        }
-        let (model, report) = engine.register(&frames, &Default::default(), &cancel)?;
+        let picked = sa6d::engine::select::select_references(&poses, refs, select, obj as u64)?;
+        // MODEL_CACHE=dir keeps registered models between runs (query-side experiments only:
+        // delete the folder after changing registration).
+        let cached = std::env::var("MODEL_CACHE").ok().map(|dir| {
+            PathBuf::from(dir).join(format!(
+                "{}_obj{obj}_refs{refs}_{select:?}.json",
+                root.file_name().and_then(|n| n.to_str()).unwrap_or("ds")
+            ))
+        });
+        let model: sa6d::engine::ObjectModel = match cached.as_ref().filter(|p| p.is_file()) {
+            Some(path) => serde_json::from_slice(&std::fs::read(path)?)?,
+            None => {
+                let mut frames = Vec::new();
+                for &i in &picked {
+                    let (s, im, _, p) = cands[i];
+                    frames.push(ReferenceFrame::new(ds.scene("ref", s)?.load_frame(im)?, p)?);
+                }
+                let (model, _) = engine.register(&frames, &Default::default(), &cancel)?;
+                if let Some(path) = &cached {
+                    std::fs::write(path, serde_json::to_vec(&model)?)?;
+                }
+                model
+            }
+        };
         println!(
             "== obj {obj}: d {:.0} mm (true {d_mm:.0}), {} canonical points, symmetric {}",
-            report.diameter_mm,
-            report.canonical_points,
+            model.diameter_m * 1e3,
+            model.canonical.points_in_object.len(),
             info.is_symmetric()
         );
         println!(

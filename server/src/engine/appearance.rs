@@ -25,7 +25,8 @@ pub const APPEARANCE_WEIGHT: f32 = 0.7;
 /// mostly breaks ties between geometrically similar poses and cannot rescue a geometrically
 /// wrong one.
 pub fn combined_score(depth_agreement: f32, silhouette_iou: f32, appearance: f32) -> f32 {
-    let w = APPEARANCE_WEIGHT;
+    static W: std::sync::OnceLock<f32> = std::sync::OnceLock::new();
+    let w = *W.get_or_init(|| crate::engine::polish::knob("APP_W", APPEARANCE_WEIGHT));
     depth_agreement * silhouette_iou * (1.0 - w + w * appearance.max(0.0))
 }
 

@@ -7,6 +7,7 @@ use std::sync::{Arc, OnceLock};
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::polish::TurnAxes;
 use crate::error::{Error, Result};
 use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
@@ -75,8 +76,14 @@ pub struct ObjectModel {
 ///
 /// It is derived data: equality ignores it, a clone starts empty (the clone's cloud may be
 /// changed), and it is rebuilt when its size no longer matches the cloud.
+///
+/// It also holds the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]), which
+/// depend only on the canonical cloud too.
 #[derive(Default)]
-pub struct CanonicalIndexCache(OnceLock<Arc<PreparedCloud>>);
+pub struct CanonicalIndexCache(
+    OnceLock<Arc<PreparedCloud>>,
+    OnceLock<(usize, Option<TurnAxes>)>,
+);
 
 impl Clone for CanonicalIndexCache {
     fn clone(&self) -> Self {
@@ -214,6 +221,22 @@ impl ObjectModel {
         Ok(index)
     }
 
+    /// The polish's turn axes of the canonical cloud (`None` when it has too few points),
+    /// computed on the first call and then reused: they depend only on the cloud.
+    pub fn turn_axes(&self) -> Option<TurnAxes> {
+        let c = &self.canonical;
+        let n = c.points_in_object.len();
+        let compute = || {
+            let normals = (c.normals_in_object.len() == n).then_some(&c.normals_in_object[..]);
+            TurnAxes::of_cloud(&c.points_in_object, normals)
+        };
+        match self.canonical_index.1.get() {
+            Some((m, axes)) if *m == n => *axes,
+            Some(_) => compute(),
+            None => self.canonical_index.1.get_or_init(|| (n, compute())).1,
+        }
+    }
+
     /// Embedding `k` of reference `r`.
     pub fn embedding(&self, r: usize, k: usize) -> &[f32] {
         let e = self.embedding_dim as usize;
@@ -262,6 +285,24 @@ mod tests {
         c.canonical.colors.truncate(100);
         c.canonical.fpfh.truncate(100 * 33);
         assert_eq!(c.canonical_index().unwrap().cloud.len(), 100);
+        // The turn axes are computed once and follow a changed cloud.
+        assert_eq!(m.turn_axes(), m.turn_axes());
+        assert!(m.canonical_index.1.get().is_some());
+        let axes = TurnAxes::of_cloud(
+            &m.canonical.points_in_object,
+            Some(&m.canonical.normals_in_object),
+        );
+        assert_eq!(m.turn_axes(), axes);
+        let _ = c.turn_axes();
+        c.canonical.points_in_object.truncate(50);
+        c.canonical.normals_in_object.truncate(50);
+        c.canonical.colors.truncate(50);
+        c.canonical.fpfh.truncate(50 * 33);
+        let small = TurnAxes::of_cloud(
+            &c.canonical.points_in_object,
+            Some(&c.canonical.normals_in_object),
+        );
+        assert_eq!(c.turn_axes(), small);
         // The serialised model does not carry the index.
         let json = serde_json::to_string(&m).unwrap();
         let back: ObjectModel = serde_json::from_str(&json).unwrap();

@@ -14,6 +14,14 @@ use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
+/// EXPERIMENT (to be removed): a numeric knob from the environment.
+pub fn knob(name: &str, default: f32) -> f32 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 /// Rotation steps of the search, degrees, coarse to fine.
 const STEPS_DEG: [Real; 4] = [16.0, 8.0, 4.0, 2.0];
 /// Accepted moves per step size before the step shrinks.
@@ -148,10 +156,15 @@ pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, V
     let eig = (moment / normals.len() as Real).symmetric_eigen();
     let k = (0..3).min_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))?;
     let axial = eig.eigenvalues[k];
-    if axial.is_nan() || axial > MAX_AXIAL_NORMAL_MOMENT {
+    let axis = eig.eigenvectors.column(k).into_owned().normalize();
+    if axial.is_nan() {
         return None;
     }
-    let axis = eig.eigenvectors.column(k).into_owned().normalize();
+    if axial > MAX_AXIAL_NORMAL_MOMENT
+        && !(knob("REV_RELAX", 0.0) > 0.5 && capped_revolution(normals, &axis))
+    {
+        return None;
+    }
     let across = |v: &Vec3| v - axis * v.dot(&axis);
     // Side points with their normals' direction across the axis.
     let side: Vec<(Vec3, Vec3)> = points
@@ -194,6 +207,53 @@ pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, V
         .then(|| (Point3::from(centre), axis))
 }
 
+/// Whether normals whose axial moment is too large for [`revolution_axis`] still describe a
+/// capped surface of revolution about `axis` (a can, a bottle: flat ends add axial normals).
+/// Without the caps (normals within 45° of the axis) the side normals must lie across the axis
+/// (axial moment ≤ [`MAX_SIDE_AXIAL_MOMENT`]), make up most of the cloud, and point evenly all
+/// around it: the second and fourth circular harmonics of their directions stay small, which a
+/// box (four directions) fails.
+fn capped_revolution(normals: &[Vec3], axis: &Vec3) -> bool {
+    let (u, v) = {
+        let t = if axis.x.abs() < 0.9 {
+            Vec3::x()
+        } else {
+            Vec3::y()
+        };
+        let u = (t - axis * t.dot(axis)).normalize();
+        (u, axis.cross(&u))
+    };
+    let (mut n_side, mut axial, mut h2, mut h4) = (0usize, 0.0f64, [0.0f64; 2], [0.0f64; 2]);
+    for n in normals {
+        let a = n.dot(axis);
+        if a.abs() > std::f32::consts::FRAC_1_SQRT_2 {
+            continue;
+        }
+        n_side += 1;
+        axial += (a * a) as f64;
+        let theta = (n.dot(&v) as f64).atan2(n.dot(&u) as f64);
+        h2[0] += (2.0 * theta).cos();
+        h2[1] += (2.0 * theta).sin();
+        h4[0] += (4.0 * theta).cos();
+        h4[1] += (4.0 * theta).sin();
+    }
+    if n_side < 10 || (n_side as f64) < MIN_SIDE_SHARE * normals.len() as f64 {
+        return false;
+    }
+    let m = n_side as f64;
+    let harmonic = |h: [f64; 2]| (h[0] * h[0] + h[1] * h[1]).sqrt() / m;
+    axial / m <= MAX_SIDE_AXIAL_MOMENT as f64
+        && harmonic(h2) <= MAX_SIDE_HARMONIC
+        && harmonic(h4) <= MAX_SIDE_HARMONIC
+}
+
+/// Share of side normals (away from the caps) a capped surface of revolution needs.
+const MIN_SIDE_SHARE: f64 = 0.5;
+/// Largest axial moment of the side normals of a capped surface of revolution.
+const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
+/// Largest magnitude of the side normals' second and fourth circular harmonics.
+const MAX_SIDE_HARMONIC: f64 = 0.35;
+
 /// Turn step of the sweep about each axis, degrees: coarse enough to stay cheap (33 scored
 /// poses per polished hypothesis), fine enough that the rotation climb's first step (16°)
 /// reaches the optimum from the nearest turn.
@@ -229,7 +289,8 @@ fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes) -> Refi
     best
 }
 
-/// Polishes the first `top` refined poses (best first on input): rotation climb, fine ICP of
+/// Polishes the first `top` refined poses (best first on input): turn sweep about `axes` (the
+/// canonical cloud's [`TurnAxes`]; without them only a re-sort), rotation climb, fine ICP of
 /// the local cloud, re-score; keeps whichever of before/after scores higher, then re-sorts.
 pub fn polish_top(
     ctx: &ScoringContext<'_>,
@@ -237,10 +298,10 @@ pub fn polish_top(
     voxel_m: Real,
     refined: &mut [Refined],
     top: usize,
+    axes: Option<&TurnAxes>,
 ) -> Result<()> {
     let n = top.min(refined.len());
-    let cloud = &ctx.canonical.cloud;
-    let Some(axes) = TurnAxes::of_cloud(&cloud.points, cloud.normals.as_deref()) else {
+    let Some(axes) = axes else {
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
@@ -248,7 +309,11 @@ pub fn polish_top(
     refined[..n]
         .par_iter_mut()
         .try_for_each(|r| -> Result<()> {
-            let turned = best_turn(ctx, r, &axes);
+            let mut turned = best_turn(ctx, r, axes);
+            if knob("SWEEP_ROUNDS", 1.0) > 1.5 && turned.camera_from_object != r.camera_from_object
+            {
+                turned = best_turn(ctx, &turned, axes);
+            }
             let climbed = climb_rotation(ctx, &turned, &axes.centre);
             if climbed.camera_from_object == r.camera_from_object {
                 return Ok(());

@@ -397,6 +397,7 @@ pub fn query(
             params.voxel_m,
             &mut refined,
             config.polish_top,
+            model.turn_axes().as_ref(),
         )?;
     }
     clock.lap("refine");

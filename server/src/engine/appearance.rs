@@ -15,20 +15,28 @@ pub struct Appearance<'a> {
 /// Consistent pixels needed before the appearance term counts.
 const MIN_APPEARANCE_PIXELS: u64 = 24;
 
-/// Weight of the appearance factor in [`combined_score`]: tuned on generated seeds 2 (0.5
-/// before); high enough that a turn about a printed can's axis, which changes the geometry by
-/// about a percent, loses to the right one by several.
-pub const APPEARANCE_WEIGHT: f32 = 0.7;
+/// Weight of the appearance factor in [`combined_score`]: high enough that a turn about a
+/// printed can's axis, which changes the geometry by about a percent, loses to the right one by
+/// several. 0.5 → 0.7 (fourth session, seed 2); 0.7 → 0.85 with [`CHROMA_SHARE`] 0.75 (sixth
+/// session, seeds 2 and 3, 10 queries per object: mean ADD-0.1d 0.750 → 0.825 and
+/// 0.662 → 0.712, no object lower).
+pub const APPEARANCE_WEIGHT: f32 = 0.85;
 
 /// The combined score: geometry (`depth_agreement · silhouette_iou`) weighted by how well the
 /// colours agree, `1 − w + w · max(ncc, 0)` with `w` = [`APPEARANCE_WEIGHT`], so appearance
 /// mostly breaks ties between geometrically similar poses and cannot rescue a geometrically
 /// wrong one.
 pub fn combined_score(depth_agreement: f32, silhouette_iou: f32, appearance: f32) -> f32 {
-    static W: std::sync::OnceLock<f32> = std::sync::OnceLock::new();
-    let w = *W.get_or_init(|| crate::engine::polish::knob("APP_W", APPEARANCE_WEIGHT));
+    let w = APPEARANCE_WEIGHT;
     depth_agreement * silhouette_iou * (1.0 - w + w * appearance.max(0.0))
 }
+
+/// Share of the chromaticity correlation in the appearance figure (the rest is raw colour).
+/// 0.5 before; the shading baked into the canonical colours correlates with the query's
+/// shading under a wrong roll of a bottle or can (its raw-colour NCC favoured turns of
+/// 60–110°), and on seed 2 (objects 4 and 6, 40 queries at 20 and 64 references) 0.75 got
+/// 33 right against 28 at 0.5 and 28 at 1.0 (chromaticity alone loses grey print).
+pub const CHROMA_SHARE: f32 = 0.75;
 
 /// Running sums of paired colour samples, from which the normalised cross-correlations follow
 /// without keeping the samples: over the three raw channels (exact integers) and over
@@ -135,12 +143,13 @@ impl ColourSums {
         (ab / (aa * bb).sqrt()) as f32
     }
 
-    /// The appearance figure of [`PoseScore::appearance`]: the mean of the raw-colour and the
-    /// chromaticity correlations. Raw colour keeps achromatic print (black on white) and fine
-    /// brightness detail; chromaticity is blind to the query's shading, which differs from the
-    /// references' and, on a cylinder, varies with the surface normal rather than the print.
+    /// The appearance figure of [`PoseScore::appearance`]: a blend of the raw-colour and the
+    /// chromaticity correlations, [`CHROMA_SHARE`] of it chromaticity. Raw colour keeps
+    /// achromatic print (black on white) and fine brightness detail; chromaticity is blind to
+    /// the query's shading, which differs from the references' and, on a cylinder, varies with
+    /// the surface normal rather than the print.
     pub(crate) fn appearance(&self) -> f32 {
-        0.5 * (self.ncc() + self.chroma_ncc())
+        (1.0 - CHROMA_SHARE) * self.ncc() + CHROMA_SHARE * self.chroma_ncc()
     }
 }
 

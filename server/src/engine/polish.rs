@@ -14,14 +14,6 @@ use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
-/// EXPERIMENT (to be removed): a numeric knob from the environment.
-pub fn knob(name: &str, default: f32) -> f32 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
 /// Rotation steps of the search, degrees, coarse to fine.
 const STEPS_DEG: [Real; 4] = [16.0, 8.0, 4.0, 2.0];
 /// Accepted moves per step size before the step shrinks.
@@ -143,8 +135,10 @@ const MAX_AXIAL_NORMAL_MOMENT: Real = 0.2;
 /// The axis of a surface of revolution fitted to a cloud with normals: the direction that the
 /// normals are most nearly perpendicular to (smallest eigenvector of their second moment), and
 /// the point where the side-wall normal lines meet, by iteratively reweighted least squares so
-/// that a handle's or a spout's normals (which meet elsewhere) fall out. `None` when the normals
-/// do not look like a surface of revolution's.
+/// that a handle's or a spout's normals (which meet elsewhere) fall out. Where flat ends push
+/// the axial share over [`MAX_AXIAL_NORMAL_MOMENT`] (a can's or a bottle's caps: ~0.26 on the
+/// generated can), the caps are left out and the side normals tested instead
+/// ([`capped_revolution`]). `None` when the normals do not look like a surface of revolution's.
 pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, Vec3)> {
     if points.len() < 10 || normals.len() != points.len() {
         return None;
@@ -156,14 +150,19 @@ pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, V
     let eig = (moment / normals.len() as Real).symmetric_eigen();
     let k = (0..3).min_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))?;
     let axial = eig.eigenvalues[k];
-    let axis = eig.eigenvectors.column(k).into_owned().normalize();
     if axial.is_nan() {
         return None;
     }
-    if axial > MAX_AXIAL_NORMAL_MOMENT
-        && !(knob("REV_RELAX", 0.0) > 0.5 && capped_revolution(normals, &axis))
-    {
-        return None;
+    let mut axis = eig.eigenvectors.column(k).into_owned().normalize();
+    if axial > MAX_AXIAL_NORMAL_MOMENT {
+        // Caps: large flat ends can make the axis any of the three eigenvectors (a squat can's
+        // is the largest), so each is tried without its caps, smallest moment first.
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        axis = order
+            .into_iter()
+            .map(|j| eig.eigenvectors.column(j).into_owned().normalize())
+            .find(|a| capped_revolution(normals, a))?;
     }
     let across = |v: &Vec3| v - axis * v.dot(&axis);
     // Side points with their normals' direction across the axis.
@@ -248,7 +247,7 @@ fn capped_revolution(normals: &[Vec3], axis: &Vec3) -> bool {
 }
 
 /// Share of side normals (away from the caps) a capped surface of revolution needs.
-const MIN_SIDE_SHARE: f64 = 0.5;
+const MIN_SIDE_SHARE: f64 = 0.3;
 /// Largest axial moment of the side normals of a capped surface of revolution.
 const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
 /// Largest magnitude of the side normals' second and fourth circular harmonics.
@@ -309,11 +308,7 @@ pub fn polish_top(
     refined[..n]
         .par_iter_mut()
         .try_for_each(|r| -> Result<()> {
-            let mut turned = best_turn(ctx, r, axes);
-            if knob("SWEEP_ROUNDS", 1.0) > 1.5 && turned.camera_from_object != r.camera_from_object
-            {
-                turned = best_turn(ctx, &turned, axes);
-            }
+            let turned = best_turn(ctx, r, axes);
             let climbed = climb_rotation(ctx, &turned, &axes.centre);
             if climbed.camera_from_object == r.camera_from_object {
                 return Ok(());
@@ -516,7 +511,20 @@ mod tests {
             .lines
             .iter()
             .any(|(p, a)| a.z.abs() > 0.995 && p.x.abs() < 0.002));
-        // A box has no axis of revolution.
+        // A closed can whose flat ends hold a quarter of its normals (axial moment above
+        // MAX_AXIAL_NORMAL_MOMENT) still has its axis, found without the caps.
+        let can = printed_can(0.035, 0.05, 0.002);
+        let (point, axis) = revolution_axis(&can.points, can.normals.as_ref().unwrap()).unwrap();
+        assert!(axis.z.abs() > 0.995, "can axis {axis:?}");
+        assert!(point.x.abs() < 0.002 && point.y.abs() < 0.002, "{point:?}");
+        // So does a squat one, whose caps make the axis the largest eigenvector.
+        let squat = printed_can(0.05, 0.02, 0.002);
+        let (_, axis) = revolution_axis(&squat.points, squat.normals.as_ref().unwrap()).unwrap();
+        assert!(axis.z.abs() > 0.995, "squat can axis {axis:?}");
+        // A box has no axis of revolution, nor a cube (caps or not: its sides face 4 ways).
+        let (pts, nrm) =
+            crate::engine::score::tests::box_surface(Vec3::new(0.03, 0.03, 0.03), 0.003);
+        assert!(revolution_axis(&pts, &nrm).is_none());
         let (pts, nrm) =
             crate::engine::score::tests::box_surface(Vec3::new(0.05, 0.04, 0.03), 0.003);
         assert!(revolution_axis(&pts, &nrm).is_none());

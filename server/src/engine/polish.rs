@@ -247,7 +247,7 @@ fn capped_revolution(normals: &[Vec3], axis: &Vec3) -> bool {
 }
 
 /// Share of side normals (away from the caps) a capped surface of revolution needs.
-const MIN_SIDE_SHARE: f64 = 0.3;
+const MIN_SIDE_SHARE: f64 = 0.5;
 /// Largest axial moment of the side normals of a capped surface of revolution.
 const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
 /// Largest magnitude of the side normals' second and fourth circular harmonics.
@@ -518,7 +518,7 @@ mod tests {
         assert!(axis.z.abs() > 0.995, "can axis {axis:?}");
         assert!(point.x.abs() < 0.002 && point.y.abs() < 0.002, "{point:?}");
         // So does a squat one, whose caps make the axis the largest eigenvector.
-        let squat = printed_can(0.05, 0.02, 0.002);
+        let squat = printed_can(0.04, 0.03, 0.002);
         let (_, axis) = revolution_axis(&squat.points, squat.normals.as_ref().unwrap()).unwrap();
         assert!(axis.z.abs() > 0.995, "squat can axis {axis:?}");
         // A box has no axis of revolution, nor a cube (caps or not: its sides face 4 ways).

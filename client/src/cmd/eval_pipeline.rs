@@ -35,8 +35,8 @@ pub struct PipelineArgs {
     /// Adaptation iteration cap.
     #[arg(long, default_value_t = 30)]
     pub adapt_iterations: u32,
-    /// In-plane rolls of the reference crops (12 = every 30°).
-    #[arg(long, default_value_t = 12)]
+    /// In-plane rolls of the reference crops (8 = every 45°, the engine's default).
+    #[arg(long, default_value_t = sa6d::engine::sa6d::DEFAULT_ROLL_STEPS)]
     pub rolls: usize,
     /// Only these object ids (comma-separated; all when absent).
     #[arg(long = "objects", value_delimiter = ',')]

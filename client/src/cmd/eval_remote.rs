@@ -306,7 +306,7 @@ pub fn run(
     remote: &RemoteArgs,
 ) -> anyhow::Result<(Vec<PoseEstimate>, Vec<Target>)> {
     let url = remote.server.clone().context("--server is required")?;
-    if pipeline.ablation != "full" || pipeline.rolls != 12 {
+    if pipeline.ablation != "full" || pipeline.rolls != sa6d::engine::sa6d::DEFAULT_ROLL_STEPS {
         bail!(
             "--ablation and --rolls are the server's engine settings; they cannot be changed with --server"
         );

@@ -164,7 +164,10 @@ impl CropWindow {
                         continue;
                     }
                     if let Some(m) = mask {
-                        let (ui, vi) = (u.round() as usize, v.round() as usize);
+                        let (ui, vi) = (
+                            round_non_negative(u) as usize,
+                            round_non_negative(v) as usize,
+                        );
                         if !m[vi * w as usize + ui] {
                             continue;
                         }
@@ -176,9 +179,24 @@ impl CropWindow {
     }
 }
 
+/// `x.round()` (halves away from zero) for `0 ≤ x < 2³²`, exactly, without a call: the
+/// baseline x86-64 target has no rounding instruction, so `f64::round`/`floor` are libm calls,
+/// and the crops make several per pixel (registration cuts 240 crops of 224² pixels).
+/// `x − trunc(x)` is exact in that range, so the comparison decides as `round` does.
+#[inline]
+fn round_non_negative(x: f64) -> f64 {
+    let t = x as u32 as f64;
+    if x - t >= 0.5 {
+        t + 1.0
+    } else {
+        t
+    }
+}
+
 /// Bilinear RGB sample at (u, v), which must lie inside the image.
 fn bilinear(raw: &[u8], w: u32, h: u32, u: f64, v: f64) -> [u8; 3] {
-    let (u0, v0) = (u.floor() as u32, v.floor() as u32);
+    // For 0 ≤ u, v the truncating conversion is the floor (and needs no libm call).
+    let (u0, v0) = (u as u32, v as u32);
     let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
     let (fu, fv) = (u - u0 as f64, v - v0 as f64);
     let at =
@@ -187,7 +205,8 @@ fn bilinear(raw: &[u8], w: u32, h: u32, u: f64, v: f64) -> [u8; 3] {
     for (c, p) in px.iter_mut().enumerate() {
         let top = at(u0, v0, c) * (1.0 - fu) + at(u1, v0, c) * fu;
         let bottom = at(u0, v1, c) * (1.0 - fu) + at(u1, v1, c) * fu;
-        *p = (top * (1.0 - fv) + bottom * fv).round().clamp(0.0, 255.0) as u8;
+        // Every term is ≥ 0, so the sum is too.
+        *p = round_non_negative(top * (1.0 - fv) + bottom * fv).clamp(0.0, 255.0) as u8;
     }
     px
 }
@@ -308,6 +327,26 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The call-free rounding is `f64::round` and the truncation `f64::floor` on the values
+    /// the crops meet (halves, near-halves, integers, the image edge, pixel values).
+    #[test]
+    fn call_free_rounding_equals_libm() {
+        let mut xs = vec![0.0, 0.5, 1.5, 2.5, 254.5, 255.0, 639.0, 639.5, 4e9];
+        for k in 0..2000u32 {
+            let base = k as f64 * 0.3217;
+            let half = k as f64 + 0.5;
+            let (up, down) = (
+                |x: f64| f64::from_bits(x.to_bits() + 1),
+                |x: f64| f64::from_bits(x.to_bits().saturating_sub(1)),
+            );
+            xs.extend([base, up(base), down(base), half, up(half), down(half)]);
+        }
+        for x in xs {
+            assert_eq!(round_non_negative(x).to_bits(), x.round().to_bits(), "{x}");
+            assert_eq!(x as u32, x.floor() as u32, "{x}");
         }
     }
 

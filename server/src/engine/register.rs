@@ -2,7 +2,10 @@
 //! segment every reference → positives/negatives → self-adaptation → target segments, made
 //! consistent across references (`geometry::fusion::segments`: split-off parts and missing
 //! positives added, fused-in neighbours cut) → fused canonical cloud and d̂ → reference crops
-//! (embeddings over in-plane rolls, 3D keypoints).
+//! (embeddings over in-plane rolls, 3D keypoints). Fusion and the crops need only the target
+//! masks, so they run beside the second adaptation round, and the references' crops are cut and
+//! embedded side by side; each reference's crops still form one batch, so the model is the same
+//! bit for bit as when the stages ran one after another.
 //!
 //! Poses arrive here in metres (the engine converts at the contract boundary).
 
@@ -48,7 +51,8 @@ pub const FEATURE_CELL_PX: u32 = 8;
 pub struct RegistrationTimings {
     /// Segmentation and frozen features of all references.
     pub segment_ms: f64,
-    /// Self-adaptation (both rounds) and the cross-view target selection between them.
+    /// Self-adaptation (both rounds) and the cross-view target selection between them; the
+    /// second round runs beside fusion and the crops.
     pub adapt_ms: f64,
     /// Back-projection, fusion, diameter, descriptors of the canonical cloud.
     pub fuse_ms: f64,
@@ -105,19 +109,25 @@ pub struct WholeObjectTargets {
     pub selection: SegmentSelection,
 }
 
-/// Registration steps 3–4: adapt with the projected centre's segment as the positive, seed each
-/// reference's target with it (or, where the adaptation set it aside, with the adapted
-/// identification), make the targets consistent across the posed views
-/// ([`select_object_segments`]: split-off parts added, fused-in neighbours cut), then adapt
-/// again with those whole-object targets as the positives (`cfg.whole_object_positives`), so
-/// that r* and the size prior describe the whole object rather than whichever part the centre
-/// fell on. `eval-seg` runs this same path.
-pub fn adapt_to_whole_object(
+/// What the first half of [`adapt_to_whole_object`] found: the centre-positive adaptation and
+/// the target segments made consistent across references (all that fusion and the crops need).
+pub struct CentreTargets {
+    /// The first adaptation, with the projected centre's segment as the positive.
+    pub centre_state: AdaptedState,
+    /// The references' target segments made consistent across views.
+    pub selection: SegmentSelection,
+}
+
+/// Registration step 3, first half: adapt with the projected centre's segment as the positive,
+/// seed each reference's target with it (or, where the adaptation set it aside, with the
+/// adapted identification), and make the targets consistent across the posed views
+/// ([`select_object_segments`]: split-off parts added, fused-in neighbours cut).
+pub fn centre_targets(
     views: &[TargetView<'_>],
     centre_refs: &[Reference],
     cfg: &AdaptConfig,
     cancel: &CancelFlag,
-) -> Result<WholeObjectTargets> {
+) -> Result<CentreTargets> {
     if views.len() != centre_refs.len() {
         return Err(Error::invalid(
             "references",
@@ -165,19 +175,44 @@ pub fn adapt_to_whole_object(
         ms = ms(t0),
         "target segments made consistent across references"
     );
+    Ok(CentreTargets {
+        centre_state,
+        selection,
+    })
+}
+
+/// Registration step 3, second half: adapt again with the whole-object targets
+/// (`segments[i]`: reference i's selected segment ids) as the positives, so that r* and the
+/// size prior describe the whole object rather than whichever part the centre fell on. Hands
+/// back the state and the references it was adapted on; with `cfg.whole_object_positives` off,
+/// or no reference left with a positive, the centre state and references.
+pub fn adapt_whole_object(
+    views: &[TargetView<'_>],
+    centre_refs: &[Reference],
+    centre_state: &AdaptedState,
+    segments: &[Vec<u32>],
+    cfg: &AdaptConfig,
+    cancel: &CancelFlag,
+) -> Result<(AdaptedState, Vec<Reference>)> {
     if !cfg.whole_object_positives {
-        return Ok(WholeObjectTargets {
-            state: centre_state.clone(),
-            centre_state,
-            references: centre_refs.to_vec(),
-            selection,
-        });
+        return Ok((centre_state.clone(), centre_refs.to_vec()));
+    }
+    if views.len() != centre_refs.len() || segments.len() != centre_refs.len() {
+        return Err(Error::invalid(
+            "references",
+            format!(
+                "{} views and {} target lists for {} references",
+                views.len(),
+                segments.len(),
+                centre_refs.len()
+            ),
+        ));
     }
     cancel.check("adaptation to whole objects")?;
     let references: Vec<Reference> = views
         .iter()
         .zip(centre_refs)
-        .zip(&selection.segments)
+        .zip(segments)
         .map(|((v, r), ids)| {
             let centre_z_mm = v.camera_from_object.translation.vector.z * MM_PER_M;
             r.with_positive_segments(v.seg, ids, Some(centre_z_mm))
@@ -188,6 +223,31 @@ pub fn adapt_to_whole_object(
     } else {
         centre_state.clone()
     };
+    Ok((state, references))
+}
+
+/// Registration steps 3–4 in one call ([`centre_targets`], then [`adapt_whole_object`]):
+/// centre positives → targets made consistent across the posed views → adaptation with those
+/// whole-object targets as the positives (`cfg.whole_object_positives`). `eval-seg` runs this
+/// path; [`register`] runs the same two halves with fusion and the crops beside the second.
+pub fn adapt_to_whole_object(
+    views: &[TargetView<'_>],
+    centre_refs: &[Reference],
+    cfg: &AdaptConfig,
+    cancel: &CancelFlag,
+) -> Result<WholeObjectTargets> {
+    let CentreTargets {
+        centre_state,
+        selection,
+    } = centre_targets(views, centre_refs, cfg, cancel)?;
+    let (state, references) = adapt_whole_object(
+        views,
+        centre_refs,
+        &centre_state,
+        &selection.segments,
+        cfg,
+        cancel,
+    )?;
     Ok(WholeObjectTargets {
         state,
         centre_state,
@@ -252,19 +312,81 @@ pub fn register(
             camera_from_object: r.camera_from_object,
         })
         .collect();
-    let targets = adapt_to_whole_object(&views, &adapt_refs, adapt_config, cancel)?;
-    let (state, selection) = (targets.state, targets.selection);
-    timings.adapt_ms = ms(t1);
-    cancel.check("fusion")?;
-    let t2 = Instant::now();
-    let masks: Vec<Option<Vec<bool>>> = selection
-        .masks
+    let CentreTargets {
+        centre_state,
+        mut selection,
+    } = centre_targets(&views, &adapt_refs, adapt_config, cancel)?;
+    let centre_ms = ms(t1);
+    let masks: Vec<Option<Vec<bool>>> = std::mem::take(&mut selection.masks)
         .into_iter()
         .map(|m| (m.iter().filter(|x| **x).count() >= MIN_MASK_PX).then_some(m))
         .collect();
+    cancel.check("fusion")?;
+    // The second adaptation needs only the selected segments; fusion and the crops need only
+    // the masks: run them side by side (the crops mostly wait for the inference thread, the
+    // adaptation is partly serial, so neither keeps both cores busy alone).
+    let (adapted, built) = rayon::join(
+        || {
+            let t = Instant::now();
+            let state = adapt_whole_object(
+                &views,
+                &adapt_refs,
+                &centre_state,
+                &selection.segments,
+                adapt_config,
+                cancel,
+            )
+            .map(|(state, _)| state);
+            (state, ms(t))
+        },
+        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
+    );
+    let (state, whole_ms) = adapted;
+    let state = state?;
+    let (diameter_m, canonical, mut references, fuse_ms, crops_ms) = built?;
+    timings.adapt_ms = centre_ms + whole_ms;
+    timings.fuse_ms = fuse_ms;
+    timings.crops_ms = crops_ms;
+    for (i, (view, mask)) in references.iter_mut().zip(&masks).enumerate() {
+        view.positive_kept = mask.is_some() && !state.stats.dropped_references.contains(&i);
+    }
+    let (loss, iterations) = (state.stats.final_loss, state.stats.iterations);
+    let model = ObjectModel {
+        version: MODEL_VERSION,
+        diameter_m,
+        canonical,
+        references,
+        embedding_dim: nets.embedding_dim() as u32,
+        descriptor_dim: nets.descriptor_dim() as u32,
+        adapted: state,
+        canonical_index: Default::default(),
+    };
+    model.validate()?;
+    Ok(Registered {
+        loss,
+        iterations,
+        model,
+        timings,
+    })
+}
+
+/// What [`fuse_and_crop`] builds: d̂ (m), the canonical cloud, the reference views (their
+/// `positive_kept` still unset) and the two stages' wall times (ms).
+type FusedAndCropped = (f32, CanonicalCloud, Vec<ReferenceView>, f64, f64);
+
+/// Registration steps 4–5 from the target masks: fused canonical cloud and d̂, then the
+/// reference crops (embeddings over `roll_steps` in-plane rolls, 3D keypoints).
+fn fuse_and_crop(
+    refs: &[RefInput<'_>],
+    masks: &[Option<Vec<bool>>],
+    nets: &dyn Networks,
+    roll_steps: usize,
+    cancel: &CancelFlag,
+) -> Result<FusedAndCropped> {
+    let t2 = Instant::now();
     let clouds: Vec<Option<crate::geometry::cloud::PointCloud>> = refs
         .iter()
-        .zip(&masks)
+        .zip(masks)
         .map(|(r, m)| match m {
             Some(m) => from_rgbd(r.frame, Some(m)).map(Some),
             None => Ok(None),
@@ -318,65 +440,65 @@ pub fn register(
         points_in_object: prepared.cloud.points,
         voxel_m: params.voxel_m,
     };
-    timings.fuse_ms = ms(t2);
+    let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
     let t3 = Instant::now();
     let rolls = roll_angles(roll_steps);
-    let mut references = Vec::with_capacity(refs.len());
-    for (i, (r, mask)) in refs.iter().zip(&masks).enumerate() {
-        cancel.check("reference crops")?;
-        let extent = CROP_EXTENT_DIAMETERS * diameter_m;
-        let windows: Vec<CropWindow> = rolls
+    // References side by side: while one waits for its embeddings, the next cuts its crops.
+    // Each reference's crops still go to the networks as one batch, as before, so the
+    // embeddings are the same numbers.
+    let references: Vec<ReferenceView> = refs
+        .par_iter()
+        .zip(masks)
+        .map(|(r, mask)| {
+            cancel.check("reference crops")?;
+            reference_view(r, mask.as_deref(), diameter_m, &rolls, nets)
+        })
+        .collect::<Result<_>>()?;
+    Ok((diameter_m, canonical, references, fuse_ms, ms(t3)))
+}
+
+/// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to
+/// the object frame; `positive_kept` is left false for the caller to set.
+fn reference_view(
+    r: &RefInput<'_>,
+    mask: Option<&[bool]>,
+    diameter_m: f32,
+    rolls: &[f32],
+    nets: &dyn Networks,
+) -> Result<ReferenceView> {
+    let extent = CROP_EXTENT_DIAMETERS * diameter_m;
+    let windows: Vec<CropWindow> = rolls
+        .iter()
+        .map(|&a| {
+            CropWindow::for_pose(
+                &r.frame.intrinsics,
+                &r.camera_from_object,
+                extent,
+                a,
+                CROP_SIDE_PX,
+            )
+        })
+        .collect::<Result<_>>()?;
+    let crops: Vec<image::RgbImage> = windows
+        .iter()
+        .map(|w| w.cut(&r.frame.rgb, mask))
+        .collect::<Result<_>>()?;
+    let embeddings = nets.embed(&crops)?;
+    let kps = nets.keypoints(&crops[0], KEYPOINTS_PER_CROP)?;
+    let lifted = lift_keypoints(&kps, &windows[0], r.frame, mask);
+    let object_from_camera = r.camera_from_object.inverse();
+    Ok(ReferenceView {
+        camera_from_object: r.camera_from_object,
+        viewing_direction_in_object: viewing_direction_in_object(&r.camera_from_object),
+        crop_rolls_rad: rolls.to_vec(),
+        crop_embeddings: embeddings.into_iter().flatten().collect(),
+        keypoints_in_object: lifted.iter().map(|(p, _)| object_from_camera * p).collect(),
+        keypoint_descriptors: lifted
             .iter()
-            .map(|&a| {
-                CropWindow::for_pose(
-                    &r.frame.intrinsics,
-                    &r.camera_from_object,
-                    extent,
-                    a,
-                    CROP_SIDE_PX,
-                )
-            })
-            .collect::<Result<_>>()?;
-        let crops: Vec<image::RgbImage> = windows
-            .iter()
-            .map(|w| w.cut(&r.frame.rgb, mask.as_deref()))
-            .collect::<Result<_>>()?;
-        let embeddings = nets.embed(&crops)?;
-        let kps = nets.keypoints(&crops[0], KEYPOINTS_PER_CROP)?;
-        let lifted = lift_keypoints(&kps, &windows[0], r.frame, mask.as_deref());
-        let object_from_camera = r.camera_from_object.inverse();
-        references.push(ReferenceView {
-            camera_from_object: r.camera_from_object,
-            viewing_direction_in_object: viewing_direction_in_object(&r.camera_from_object),
-            crop_rolls_rad: rolls.clone(),
-            crop_embeddings: embeddings.into_iter().flatten().collect(),
-            keypoints_in_object: lifted.iter().map(|(p, _)| object_from_camera * p).collect(),
-            keypoint_descriptors: lifted
-                .iter()
-                .flat_map(|(_, k)| kps[*k].descriptor.iter().copied())
-                .collect(),
-            positive_kept: mask.is_some() && !state.stats.dropped_references.contains(&i),
-        });
-    }
-    timings.crops_ms = ms(t3);
-    let (loss, iterations) = (state.stats.final_loss, state.stats.iterations);
-    let model = ObjectModel {
-        version: MODEL_VERSION,
-        diameter_m,
-        canonical,
-        references,
-        embedding_dim: nets.embedding_dim() as u32,
-        descriptor_dim: nets.descriptor_dim() as u32,
-        adapted: state,
-        canonical_index: Default::default(),
-    };
-    model.validate()?;
-    Ok(Registered {
-        loss,
-        iterations,
-        model,
-        timings,
+            .flat_map(|(_, k)| kps[*k].descriptor.iter().copied())
+            .collect(),
+        positive_kept: false,
     })
 }

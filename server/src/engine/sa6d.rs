@@ -46,16 +46,21 @@ pub struct EngineConfig {
     pub query: QueryConfig,
     /// Adaptation knobs (the per-call iteration cap, stop loss and seed override these).
     pub adapt: AdaptConfig,
-    /// In-plane rolls of the reference crop embeddings (12 = every 30°).
+    /// In-plane rolls of the reference crop embeddings ([`DEFAULT_ROLL_STEPS`] = every 45°).
     pub roll_steps: usize,
 }
+
+/// Default in-plane rolls of the reference crops. Eight (every 45°) rather than twelve: a third
+/// fewer EfficientNet runs at registration, and mean ADD-0.1d on the tuning sets did not drop
+/// (20 random references: seed 2 0.758 → 0.780, seed 3 0.636 → 0.640).
+pub const DEFAULT_ROLL_STEPS: usize = 8;
 
 impl Default for EngineConfig {
     fn default() -> Self {
         Self {
             query: QueryConfig::default(),
             adapt: AdaptConfig::default(),
-            roll_steps: 12,
+            roll_steps: DEFAULT_ROLL_STEPS,
         }
     }
 }

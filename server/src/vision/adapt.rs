@@ -26,7 +26,7 @@ mod state;
 use robust::{depth_suspects, occluded_weights, suspects};
 
 pub use head::Head;
-pub use loss::info_nce;
+pub use loss::{info_nce, info_nce_loss};
 pub use reference::Reference;
 pub use size::SizePrior;
 
@@ -543,14 +543,20 @@ pub fn adapt_with_negatives(
         let mut early: Option<DMatrix<f32>> = None;
         for it in 0..=cfg.max_iterations {
             let fw = head.forward_standardised(&batch.x);
-            if it == cfg.check_iteration {
-                let m = segment_means(&fw.y, &batch, &batch.weight);
-                early = Some(normalise_columns(&m).0);
-            }
             // The stop test sees the whole segments; the step may see occluded ones.
             let m = segment_means(&fw.y, &batch, &batch.weight);
             let (r, norms) = normalise_columns(&m);
-            let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
+            if it == cfg.check_iteration {
+                early = Some(r.clone());
+            }
+            // With augmentation the step's gradient comes from the occluded representations
+            // below, so the whole segments' gradient is not worked out.
+            let (loss, d_r) = if cfg.augment_occlusion > 0.0 {
+                (info_nce_loss(&r, &pos, &neg, cfg.tau), None)
+            } else {
+                let (loss, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
+                (loss, Some(d_r))
+            };
             if initial_loss.is_nan() {
                 initial_loss = loss;
             }
@@ -565,6 +571,7 @@ pub fn adapt_with_negatives(
                 let (_, d_r) = info_nce(&r, &pos, &neg, cfg.tau);
                 (w, r, norms, d_r)
             } else {
+                let d_r = d_r.expect("the gradient is worked out without augmentation");
                 (batch.weight.clone(), r, norms, d_r)
             };
             let d_m = d_m_from_d_r(&r, &norms, &d_r);

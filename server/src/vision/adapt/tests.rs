@@ -110,6 +110,23 @@ fn unit_columns(rows: usize, cols: usize, seed: u64) -> DMatrix<f32> {
     normalise_columns(&m).0
 }
 
+/// The loss-only path gives the very same number as the full one (the adaptation's stop test
+/// uses it), for one and for several positives.
+#[test]
+fn info_nce_loss_alone_is_the_full_loss() {
+    let r = unit_columns(7, 30, 4);
+    for (pos, neg) in [
+        (vec![3], vec![0, 1, 2, 4, 5]),
+        ((0..8).collect::<Vec<_>>(), (8..30).collect::<Vec<_>>()),
+    ] {
+        let full = info_nce(&r, &pos, &neg, 0.07).0;
+        assert_eq!(
+            info_nce_loss(&r, &pos, &neg, 0.07).to_bits(),
+            full.to_bits()
+        );
+    }
+}
+
 #[test]
 fn info_nce_gradient_matches_finite_differences() {
     let r = unit_columns(5, 9, 1);

@@ -4,6 +4,7 @@
 //! it. A box printed in several colours comes back whole; a box resting on a differently
 //! coloured block, which noisy depth bridges at a few pixels of the contact crease, stays apart.
 
+use super::border::{for_each_border_pair, neighbours};
 use super::grow::{HalfRes, Role, UnionFind};
 use super::merge::compact;
 use rayon::prelude::*;
@@ -15,20 +16,6 @@ const BAND_ROUNDS: usize = 8;
 
 /// Smallest number of smooth border pixel pairs for two split regions to rejoin.
 const MIN_SMOOTH_BORDER: u32 = 3;
-
-/// The 4-neighbours of half pixel `i`.
-#[inline]
-fn neighbours(i: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {
-    let (x, y) = (i % w, i / w);
-    [
-        (x > 0).then(|| i - 1),
-        (x + 1 < w).then(|| i + 1),
-        (y > 0).then(|| i - w),
-        (y + 1 < h).then(|| i + w),
-    ]
-    .into_iter()
-    .flatten()
-}
 
 /// Gives each unlabelled free pixel (those on strong colour edges) the label of the
 /// continuous neighbour closest in colour, ring by ring; pixels no region reaches within
@@ -115,31 +102,18 @@ where
     }
     let mut perimeter = vec![0u32; n + 1];
     let mut adj: Vec<HashMap<u32, Border>> = vec![HashMap::new(); n + 1];
-    for i in 0..w * h {
-        let a = labels[i];
-        for j in [
-            (i % w + 1 < w).then(|| i + 1),
-            (i / w + 1 < h).then(|| i + w),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            let b = labels[j];
-            if a == b {
-                continue;
-            }
-            perimeter[a as usize] += 1;
-            perimeter[b as usize] += 1;
-            if a != 0 && b != 0 {
-                let s = continuous(i, j) as u32;
-                for (x, y) in [(a, b), (b, a)] {
-                    let e = adj[x as usize].entry(y).or_default();
-                    e.smooth += s;
-                    e.total += 1;
-                }
+    for_each_border_pair(labels, w, h, |i, j, a, b| {
+        perimeter[a as usize] += 1;
+        perimeter[b as usize] += 1;
+        if a != 0 && b != 0 {
+            let s = continuous(i, j) as u32;
+            for (x, y) in [(a, b), (b, a)] {
+                let e = adj[x as usize].entry(y).or_default();
+                e.smooth += s;
+                e.total += 1;
             }
         }
-    }
+    });
     // Non-negative shares order like their bit patterns; ties go to the lower ids.
     let key = |perimeter: &[u32], a: u32, b: u32, e: Border| -> Option<u32> {
         let short = perimeter[a as usize].min(perimeter[b as usize]).max(1) as f32;

@@ -3,10 +3,14 @@
 //! can join them; it is recognised by lying behind the front segment along most of its own
 //! border, close behind it, in a similar colour.
 
+use super::border::{for_each_border_pair, step_inside};
 use super::grow::{HalfRes, UnionFind};
 use super::merge::compact;
 use super::SegmentorConfig;
 use std::collections::HashMap;
+
+/// How many pixels inside its segment a border pixel without depth looks for one with depth.
+const INWARD_STEPS: usize = 3;
 
 /// CIE76 colour difference.
 pub(super) fn delta_e(a: [f32; 3], b: [f32; 3]) -> f32 {
@@ -76,30 +80,26 @@ pub(super) fn join_enclosed(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorC
     let mut perimeter = vec![0u32; n + 1];
     // (behind, front) → border pixel pairs where `behind` lies a depth step behind `front`.
     let mut behind: HashMap<(u32, u32), u32> = HashMap::new();
-    for i in 0..w * h {
-        for j in [
-            (i % w + 1 < w).then(|| i + 1),
-            (i / w + 1 < h).then(|| i + w),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            let (a, b) = (labels[i], labels[j]);
-            if a == b {
-                continue;
-            }
-            perimeter[a as usize] += 1;
-            perimeter[b as usize] += 1;
-            let (za, zb) = (half.z[i], half.z[j]);
-            if a == 0 || b == 0 || za <= 0.0 || zb <= 0.0 {
-                continue;
-            }
-            if (za - zb).abs() > cfg.depth_step_rel * za.min(zb) {
-                let key = if za > zb { (a, b) } else { (b, a) };
-                *behind.entry(key).or_insert(0) += 1;
-            }
+    for_each_border_pair(labels, w, h, |i, j, a, b| {
+        perimeter[a as usize] += 1;
+        perimeter[b as usize] += 1;
+        if a == 0 || b == 0 {
+            return;
         }
-    }
+        // A depth hole often runs along an occluding edge: judge each side a few pixels in.
+        let valid = |k: usize| half.z[k] > 0.0;
+        let (Some(ia), Some(jb)) = (
+            step_inside(labels, w, i, j, INWARD_STEPS, valid),
+            step_inside(labels, w, j, i, INWARD_STEPS, valid),
+        ) else {
+            return;
+        };
+        let (za, zb) = (half.z[ia], half.z[jb]);
+        if (za - zb).abs() > cfg.depth_step_rel * za.min(zb) {
+            let key = if za > zb { (a, b) } else { (b, a) };
+            *behind.entry(key).or_insert(0) += 1;
+        }
+    });
     let mut pairs: Vec<((u32, u32), u32)> = behind
         .into_iter()
         .filter(|&((inner, outer), c)| {

@@ -2,6 +2,7 @@
 //! crease and hole pixels given to a neighbouring segment, parts of compound objects joined,
 //! labels upsampled to full resolution.
 
+use super::border::{for_each_border_pair, neighbours};
 use super::grow::{HalfRes, Role, UnionFind};
 use super::{Plane, SegmentorConfig};
 use crate::frame::RgbdFrame;
@@ -37,21 +38,12 @@ pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorCon
         let (a, b) = (half.z[i], half.z[j]);
         (a - b).abs() < 2.0 * cfg.depth_step_rel * a.min(b)
     };
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
-                .into_iter()
-                .flatten()
-            {
-                let (a, b) = (labels[i], labels[j]);
-                if a != 0 && b != 0 && a != b && near(i, j) {
-                    *adjacency[a as usize].entry(b).or_insert(0) += 1;
-                    *adjacency[b as usize].entry(a).or_insert(0) += 1;
-                }
-            }
+    for_each_border_pair(labels, w, h, |i, j, a, b| {
+        if a != 0 && b != 0 && near(i, j) {
+            *adjacency[a as usize].entry(b).or_insert(0) += 1;
+            *adjacency[b as usize].entry(a).or_insert(0) += 1;
         }
-    }
+    });
     let min_half = (cfg.min_segment_px / 4).max(1);
     let mut order: Vec<u32> = (1..=n as u32)
         .filter(|&s| size[s as usize] < min_half)
@@ -106,13 +98,7 @@ pub(super) fn fill_holes(half: &HalfRes, labels: &mut [u32], role: &[Role], cfg:
                     continue;
                 }
                 let mut best: Option<(f32, u32)> = None;
-                let cand = [
-                    (x > 0).then(|| i - 1),
-                    (x + 1 < w).then(|| i + 1),
-                    (y > 0).then(|| i - w),
-                    (y + 1 < h).then(|| i + w),
-                ];
-                for j in cand.into_iter().flatten() {
+                for j in neighbours(i, w, h) {
                     if prev[j] == 0 {
                         continue;
                     }
@@ -263,29 +249,17 @@ pub(super) fn merge_attached(
         let n = half.normal[k];
         (n[0] * plane.normal[0] + n[1] * plane.normal[1] + n[2] * plane.normal[2]).abs() > 0.85
     };
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
-                .into_iter()
-                .flatten()
-            {
-                let (a, b) = (labels[i], labels[j]);
-                if a == b {
-                    continue;
-                }
-                perimeter[a as usize] += 1;
-                perimeter[b as usize] += 1;
-                if a != 0 && b != 0 && near(i, j) {
-                    let (lo_px, hi_px) = if a < b { (i, j) } else { (j, i) };
-                    let e = border.entry((a.min(b), a.max(b))).or_insert([0; 3]);
-                    e[0] += 1;
-                    e[1] += flat(lo_px, hi_px) as u32;
-                    e[2] += flat(hi_px, lo_px) as u32;
-                }
-            }
+    for_each_border_pair(labels, w, h, |i, j, a, b| {
+        perimeter[a as usize] += 1;
+        perimeter[b as usize] += 1;
+        if a != 0 && b != 0 && near(i, j) {
+            let (lo_px, hi_px) = if a < b { (i, j) } else { (j, i) };
+            let e = border.entry((a.min(b), a.max(b))).or_insert([0; 3]);
+            e[0] += 1;
+            e[1] += flat(lo_px, hi_px) as u32;
+            e[2] += flat(hi_px, lo_px) as u32;
         }
-    }
+    });
     let mut pairs: Vec<((u32, u32), u32)> = border
         .into_iter()
         .filter(|&((a, b), [c, flat_a, flat_b])| {

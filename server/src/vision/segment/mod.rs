@@ -9,6 +9,7 @@
 //! (a part resting on another above the support plane), and upsamples the labels to full
 //! resolution with a depth-guided choice at boundaries.
 
+mod border;
 mod colour;
 mod grow;
 mod join;

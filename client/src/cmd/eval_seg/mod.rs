@@ -86,6 +86,10 @@ pub struct Args {
     /// Segmentor enclosure joining: largest mean-colour difference (ΔE).
     #[arg(long)]
     pub enclose_colour: Option<f32>,
+    /// Segmentor: colour difference (ΔE) from the surrounding surface that lets a depth hole
+    /// touching one segment join it (0 = off).
+    #[arg(long)]
+    pub dark_hole: Option<f32>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -213,6 +217,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(c) = args.enclose_colour {
         seg_cfg.enclose_max_colour_de = c;
+    }
+    if let Some(c) = args.dark_hole {
+        seg_cfg.dark_hole_min_de = c;
     }
     if let Some(c) = args.colour_split {
         seg_cfg.colour_split_delta_e = c;

@@ -4,7 +4,7 @@ use super::{
     build_references, identify_options, pick_references, query_outcome, whole_object_targets, Args,
     Processed,
 };
-use anyhow::Result;
+use anyhow::{Context, Result};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -429,7 +429,8 @@ fn on_mask_share(seg: &sa6d::vision::Segmentation, id: u32, mask: &[bool]) -> f6
     on as f64 / all.max(1) as f64
 }
 
-/// Writes `<scene>_<im>.png`: segments in distinct colours, unsegmented pixels dimmed.
+/// Writes `<scene>_<im>.png`: segments in distinct colours, unsegmented pixels dimmed; and
+/// `<scene>_<im>_labels.png`, the labels as 16-bit grey values.
 pub fn dump_labels(
     dir: &Path,
     f: &super::load::GtFrame,
@@ -450,6 +451,15 @@ pub fn dump_labels(
         }
     }
     img.save(dir.join(format!("{:06}_{:06}.png", f.scene_id, f.im_id)))?;
+    // The raw labels too (16-bit grey, label = value), for scripts that compare with the masks.
+    let raw: Vec<u16> = seg
+        .labels
+        .iter()
+        .map(|&l| l.min(u16::MAX as u32) as u16)
+        .collect();
+    let labels = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(seg.width, seg.height, raw)
+        .context("label image size")?;
+    labels.save(dir.join(format!("{:06}_{:06}_labels.png", f.scene_id, f.im_id)))?;
     Ok(())
 }
 

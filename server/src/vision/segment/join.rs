@@ -110,6 +110,16 @@ pub(super) fn join_enclosed(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorC
             let gap_mm = (z[bi][0] / z[bi][1] - z[bo][0] / z[bo][1]) as f32;
             let b = bounds[bo];
             let extent_mm = (b[2] - b[0]).max(b[3] - b[1]);
+            tracing::trace!(
+                inner,
+                outer,
+                border = c,
+                perim_inner = perimeter[bi],
+                gap_mm,
+                extent_mm,
+                colour_de = delta_e(lab[bi], lab[bo]),
+                "enclosure candidate"
+            );
             c as f32 >= cfg.enclose_min_share * perimeter[bi] as f32
                 && gap_mm < extent_mm
                 && delta_e(lab[bi], lab[bo]) <= cfg.enclose_max_colour_de

@@ -12,6 +12,7 @@
 mod border;
 mod colour;
 mod grow;
+mod holes;
 mod join;
 mod merge;
 mod plane;
@@ -339,6 +340,11 @@ pub struct SegmentorConfig {
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
     #[serde(default)]
     pub enclose_max_colour_de: f32,
+    /// Dark depth holes: a hole left after filling that touches one segment and differs in
+    /// colour (ΔE) by at least this from the unsegmented surface around it joins that segment
+    /// (a black cap that returns no depth). 0 turns it off.
+    #[serde(default)]
+    pub dark_hole_min_de: f32,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -364,6 +370,7 @@ impl Default for SegmentorConfig {
             attach_max_colour_de: unlimited(),
             enclose_min_share: 0.0,
             enclose_max_colour_de: 25.0,
+            dark_hole_min_de: 0.0,
             seed: 7,
         }
     }
@@ -406,6 +413,7 @@ impl Segmentor for GeometricSegmentor {
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
+        holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);
         if let Some(p) = &plane {
             merge::merge_attached(&half, &mut labels_half, &p.plane, &self.config);
         }

@@ -366,3 +366,62 @@ fn a_printed_face_stays_one_segment_and_the_split_can_be_seen_without_rejoining(
     let split = iou(&seg, &truth);
     assert!(split < 0.6, "without rejoining best IoU {split:.3}");
 }
+
+#[test]
+fn a_dark_cap_without_depth_joins_its_object_but_a_depth_shadow_does_not() {
+    // A red post standing in front of a grey table; its black cap returns no depth, and a
+    // strip of table beside it lies in the depth shadow (no depth, table colour).
+    let (post, cap, shadow) = (
+        region(80, 110, 45, 115),
+        region(80, 110, 28, 45),
+        region(110, 118, 45, 115),
+    );
+    let at = |m: &[bool], u: u32, v: u32| m[(v * W + u) as usize];
+    let depth = |u: u32, v: u32| {
+        if at(&post, u, v) {
+            800.0
+        } else if at(&cap, u, v) || at(&shadow, u, v) {
+            0.0
+        } else {
+            table_z(u, v)
+        }
+    };
+    let colour = |u: u32, v: u32| {
+        if at(&post, u, v) {
+            [200, 50, 50]
+        } else if at(&cap, u, v) {
+            [15, 15, 15]
+        } else {
+            [190, 190, 190]
+        }
+    };
+    let f = frame_from(depth, colour, 1.0, 9);
+    let whole: Vec<bool> = post.iter().zip(&cap).map(|(a, b)| *a || *b).collect();
+    let run = |min_de: f32| {
+        let cfg = SegmentorConfig {
+            dark_hole_min_de: min_de,
+            ..SegmentorConfig::default()
+        };
+        GeometricSegmentor::new(cfg).segment(&f, None).unwrap()
+    };
+    let off = run(0.0);
+    let on = run(25.0);
+    let (id, iou_on) = on.best_iou(&whole).unwrap();
+    let iou_off = iou(&off, &whole);
+    assert!(
+        iou_off < 0.85,
+        "the cap was joined without the rule: {iou_off:.3}"
+    );
+    assert!(iou_on > 0.9, "cap not joined: IoU {iou_on:.3}");
+    let shadow_px = shadow.iter().filter(|&&m| m).count();
+    let shadow_in = on
+        .labels
+        .iter()
+        .zip(&shadow)
+        .filter(|(&l, &m)| m && l == id)
+        .count();
+    assert!(
+        shadow_in * 10 < shadow_px,
+        "{shadow_in} of {shadow_px} shadow pixels joined the post"
+    );
+}

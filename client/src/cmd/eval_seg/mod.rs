@@ -86,6 +86,9 @@ pub struct Args {
     /// Segmentor enclosure joining: largest mean-colour difference (ΔE).
     #[arg(long)]
     pub enclose_colour: Option<f32>,
+    /// Segmentor enclosure joining: smallest hollowness of the segment behind (0 = no test).
+    #[arg(long)]
+    pub enclose_hollow: Option<f32>,
     /// Segmentor: colour difference (ΔE) from the surrounding surface that lets a depth hole
     /// touching one segment join it (0 = off).
     #[arg(long)]
@@ -217,6 +220,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(c) = args.enclose_colour {
         seg_cfg.enclose_max_colour_de = c;
+    }
+    if let Some(c) = args.enclose_hollow {
+        seg_cfg.enclose_min_hollow = c;
     }
     if let Some(c) = args.dark_hole {
         seg_cfg.dark_hole_min_de = c;

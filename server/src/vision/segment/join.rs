@@ -37,11 +37,65 @@ pub(super) fn mean_lab(half: &HalfRes, labels: &[u32], n: usize) -> Vec<[f32; 3]
         .collect()
 }
 
+/// Per label `0..=n`: how hollow the segment looks from the camera, the median over image rows
+/// of (depth at the row's middle − mean depth at its two ends) / chord length, from the
+/// segment's points two pixels in from each end of rows at least 9 pixels wide (NaN where no
+/// row qualifies). The inside of a cup seen over its rim is hollow (> 0), an object's outside
+/// is convex (< 0) or flat (≈ 0).
+pub(super) fn hollowness(half: &HalfRes, labels: &[u32], n: usize) -> Vec<f32> {
+    let w = half.w;
+    let mut ratios: Vec<Vec<f32>> = vec![Vec::new(); n + 1];
+    // Per label, first and last column of the current row (usize::MAX = not seen).
+    let mut span = vec![(usize::MAX, 0usize); n + 1];
+    for y in 0..half.h {
+        let row = &labels[y * w..(y + 1) * w];
+        for (x, &l) in row.iter().enumerate() {
+            if l != 0 && half.z_smooth[y * w + x] > 0.0 {
+                let s = &mut span[l as usize];
+                if s.0 == usize::MAX {
+                    s.0 = x;
+                }
+                s.1 = x;
+            }
+        }
+        for (l, s) in span.iter_mut().enumerate() {
+            let (first, last) = std::mem::replace(s, (usize::MAX, 0));
+            if first == usize::MAX || last < first + 8 {
+                continue;
+            }
+            let (a, b) = (y * w + first + 2, y * w + last - 2);
+            let m = (a + b) / 2;
+            let on = |i: usize| labels[i] as usize == l && half.z_smooth[i] > 0.0;
+            if !(on(a) && on(b) && on(m)) {
+                continue;
+            }
+            let (pa, pb, pm) = (half.point(a), half.point(b), half.point(m));
+            let chord =
+                ((pa[0] - pb[0]).powi(2) + (pa[1] - pb[1]).powi(2) + (pa[2] - pb[2]).powi(2))
+                    .sqrt();
+            if chord > 1e-3 {
+                ratios[l].push((pm[2] - 0.5 * (pa[2] + pb[2])) / chord);
+            }
+        }
+    }
+    ratios
+        .iter_mut()
+        .map(|v| {
+            if v.is_empty() {
+                return f32::NAN;
+            }
+            let k = v.len() / 2;
+            *v.select_nth_unstable_by(k, f32::total_cmp).1
+        })
+        .collect()
+}
+
 /// Joins each segment that lies behind one neighbour along at least `enclose_min_share` of
 /// its perimeter (depth step away from the camera at those border pixels), whose mean colour
 /// is within `enclose_max_colour_de` of that neighbour's and whose mean depth is less than
-/// the neighbour's own extent behind it. An object merely occluded by another borders it
-/// along part of its outline only. Labels stay dense `1..=n`.
+/// the neighbour's own extent behind it, and (with `enclose_min_hollow` > 0) that looks hollow
+/// from the camera (see [`hollowness`]): an object merely occluded by another borders it along
+/// part of its outline only, and shows its convex or flat outside. Labels stay dense `1..=n`.
 pub(super) fn join_enclosed(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorConfig) {
     if cfg.enclose_min_share <= 0.0 {
         return;
@@ -52,6 +106,7 @@ pub(super) fn join_enclosed(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorC
         return;
     }
     let lab = mean_lab(half, labels, n);
+    let hollow = hollowness(half, labels, n);
     // Per label: depth sum and count, camera x/y bounds (mm) of its points.
     let mut z = vec![[0f64; 2]; n + 1];
     let mut bounds = vec![
@@ -118,9 +173,14 @@ pub(super) fn join_enclosed(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorC
                 gap_mm,
                 extent_mm,
                 colour_de = delta_e(lab[bi], lab[bo]),
+                hollow_inner = hollow[bi],
+                hollow_outer = hollow[bo],
                 "enclosure candidate"
             );
-            c as f32 >= cfg.enclose_min_share * perimeter[bi] as f32
+            // NaN (no wide row) never passes a positive limit.
+            let hollow_ok = cfg.enclose_min_hollow <= 0.0 || hollow[bi] >= cfg.enclose_min_hollow;
+            hollow_ok
+                && c as f32 >= cfg.enclose_min_share * perimeter[bi] as f32
                 && gap_mm < extent_mm
                 && delta_e(lab[bi], lab[bo]) <= cfg.enclose_max_colour_de
         })

@@ -340,6 +340,11 @@ pub struct SegmentorConfig {
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
     #[serde(default)]
     pub enclose_max_colour_de: f32,
+    /// Enclosure joining: smallest hollowness (median row sagitta / chord, > 0 = the middle lies
+    /// further away than the ends) of the segment behind, as the inside of a cup seen over its
+    /// rim; an occluded object shows its convex or flat outside. 0 = no such test.
+    #[serde(default)]
+    pub enclose_min_hollow: f32,
     /// Dark depth holes: a hole left after filling that touches one segment and differs in
     /// colour (ΔE) by at least this from the unsegmented surface around it joins that segment
     /// (a black cap that returns no depth). 0 turns it off.
@@ -370,6 +375,7 @@ impl Default for SegmentorConfig {
             attach_max_colour_de: unlimited(),
             enclose_min_share: 0.0,
             enclose_max_colour_de: 25.0,
+            enclose_min_hollow: 0.0,
             dark_hole_min_de: 0.0,
             seed: 7,
         }

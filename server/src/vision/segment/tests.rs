@@ -425,3 +425,36 @@ fn a_dark_cap_without_depth_joins_its_object_but_a_depth_shadow_does_not() {
         "{shadow_in} of {shadow_px} shadow pixels joined the post"
     );
 }
+
+#[test]
+fn hollowness_tells_a_hollow_from_a_convex_and_a_flat_surface() {
+    // Three bands side by side at 800 mm: the middle of the first lies 40 mm further away than
+    // its ends (the inside of a cup), of the second 40 mm nearer (a can's outside), the third
+    // is flat.
+    let bands = [(10u32, 60u32, 40.0f32), (70, 120, -40.0), (130, 180, 0.0)];
+    let band_of = |u: u32, v: u32| {
+        (40..100).contains(&v).then_some(())?;
+        bands.iter().position(|&(a, b, _)| (a..b).contains(&u))
+    };
+    let depth = |u: u32, v: u32| match band_of(u, v) {
+        Some(k) => {
+            let (a, b, sag) = bands[k];
+            let t = 2.0 * (u as f32 - a as f32) / (b - a - 1) as f32 - 1.0;
+            800.0 + sag * (1.0 - t * t)
+        }
+        None => table_z(u, v),
+    };
+    let f = frame_from(depth, |_, _| [150, 150, 150], 0.5, 11);
+    let half = grow::HalfRes::from_frame(&f);
+    let labels: Vec<u32> = (0..half.w * half.h)
+        .map(|i| {
+            let (x, y) = ((2 * (i % half.w)) as u32, (2 * (i / half.w)) as u32);
+            band_of(x, y).map_or(0, |k| k as u32 + 1)
+        })
+        .collect();
+    let h = join::hollowness(&half, &labels, 3);
+    assert!(h[0].is_nan(), "label 0 has no rows: {}", h[0]);
+    assert!(h[1] > 0.15, "hollow band {:.3}", h[1]);
+    assert!(h[2] < -0.15, "convex band {:.3}", h[2]);
+    assert!(h[3].abs() < 0.03, "flat band {:.3}", h[3]);
+}

@@ -334,7 +334,8 @@ pub struct SegmentorConfig {
     pub attach_max_colour_de: f32,
     /// Enclosure joining: a segment seen through an opening of another (its border at least
     /// this share behind that one, similar colour, within the front one's size behind it)
-    /// joins it, as a mug's inside joins its outside. 0 turns it off.
+    /// joins it, as a mug's inside joins its outside. 0 turns it off; 0.05 by default, with
+    /// `enclose_min_hollow` 0.1 (sixth session: ycbv-real-dev and seeds 2/3 all gain).
     #[serde(default)]
     pub enclose_min_share: f32,
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
@@ -373,9 +374,9 @@ impl Default for SegmentorConfig {
             attach_min_share: 0.05,
             attach_max_flat: 1.0,
             attach_max_colour_de: unlimited(),
-            enclose_min_share: 0.0,
+            enclose_min_share: 0.05,
             enclose_max_colour_de: 25.0,
-            enclose_min_hollow: 0.0,
+            enclose_min_hollow: 0.1,
             dark_hole_min_de: 0.0,
             seed: 7,
         }

@@ -458,3 +458,31 @@ fn hollowness_tells_a_hollow_from_a_convex_and_a_flat_surface() {
     assert!(h[2] < -0.15, "convex band {:.3}", h[2]);
     assert!(h[3].abs() < 0.03, "flat band {:.3}", h[3]);
 }
+
+#[test]
+fn real_mug_inside_joins_its_outside_only_with_enclosure_joining() {
+    let Some(dir) = crate::dataset::ycbv_real_dev() else {
+        return;
+    };
+    // Scene 000000 holds objects 8, 14 (the mug) and 21 (a red brick in front of the mug).
+    let (f, masks) = load_ycbv(&dir, "000000", 1);
+    let on = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let off = GeometricSegmentor::new(SegmentorConfig {
+        enclose_min_share: 0.0,
+        ..SegmentorConfig::default()
+    })
+    .segment(&f, None)
+    .unwrap();
+    let (mug_on, mug_off) = (iou(&on, &masks[1]), iou(&off, &masks[1]));
+    assert!(
+        mug_off < 0.6,
+        "mug already whole without the rule: {mug_off:.3}"
+    );
+    assert!(mug_on > 0.8, "mug inside not joined: {mug_on:.3}");
+    // The mug's outside must not be joined to the brick in front of it.
+    assert!(
+        iou(&on, &masks[2]) > 0.8,
+        "brick {:.3}",
+        iou(&on, &masks[2])
+    );
+}

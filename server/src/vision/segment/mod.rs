@@ -348,7 +348,8 @@ pub struct SegmentorConfig {
     pub enclose_min_hollow: f32,
     /// Dark depth holes: a hole left after filling that touches one segment and differs in
     /// colour (ΔE) by at least this from the unsegmented surface around it joins that segment
-    /// (a black cap that returns no depth). 0 turns it off; 20 by default (sixth session).
+    /// (a black cap that returns no depth). 0 turns it off (the default: at ΔE 20 it cost seed-1
+    /// identification 0.866 → 0.856, README sixth session).
     #[serde(default)]
     pub dark_hole_min_de: f32,
     /// RNG seed of the plane RANSAC.
@@ -377,7 +378,7 @@ impl Default for SegmentorConfig {
             enclose_min_share: 0.05,
             enclose_max_colour_de: 25.0,
             enclose_min_hollow: 0.1,
-            dark_hole_min_de: 20.0,
+            dark_hole_min_de: 0.0,
             seed: 7,
         }
     }

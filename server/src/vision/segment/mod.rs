@@ -9,8 +9,10 @@
 //! (a part resting on another above the support plane), and upsamples the labels to full
 //! resolution with a depth-guided choice at boundaries.
 
+mod border;
 mod colour;
 mod grow;
+mod holes;
 mod join;
 mod merge;
 mod plane;
@@ -332,12 +334,24 @@ pub struct SegmentorConfig {
     pub attach_max_colour_de: f32,
     /// Enclosure joining: a segment seen through an opening of another (its border at least
     /// this share behind that one, similar colour, within the front one's size behind it)
-    /// joins it, as a mug's inside joins its outside. 0 turns it off.
+    /// joins it, as a mug's inside joins its outside. 0 turns it off; 0.05 by default, with
+    /// `enclose_min_hollow` 0.1 (sixth session: ycbv-real-dev and seeds 2/3 all gain).
     #[serde(default)]
     pub enclose_min_share: f32,
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
     #[serde(default)]
     pub enclose_max_colour_de: f32,
+    /// Enclosure joining: smallest hollowness (median row sagitta / chord, > 0 = the middle lies
+    /// further away than the ends) of the segment behind, as the inside of a cup seen over its
+    /// rim; an occluded object shows its convex or flat outside. 0 = no such test.
+    #[serde(default)]
+    pub enclose_min_hollow: f32,
+    /// Dark depth holes: a hole left after filling that touches one segment and differs in
+    /// colour (ΔE) by at least this from the unsegmented surface around it joins that segment
+    /// (a black cap that returns no depth). 0 turns it off (the default: at ΔE 20 it cost seed-1
+    /// identification 0.866 → 0.856, README sixth session).
+    #[serde(default)]
+    pub dark_hole_min_de: f32,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -361,8 +375,10 @@ impl Default for SegmentorConfig {
             attach_min_share: 0.05,
             attach_max_flat: 1.0,
             attach_max_colour_de: unlimited(),
-            enclose_min_share: 0.0,
+            enclose_min_share: 0.05,
             enclose_max_colour_de: 25.0,
+            enclose_min_hollow: 0.1,
+            dark_hole_min_de: 0.0,
             seed: 7,
         }
     }
@@ -405,6 +421,7 @@ impl Segmentor for GeometricSegmentor {
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
+        holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);
         if let Some(p) = &plane {
             merge::merge_attached(&half, &mut labels_half, &p.plane, &self.config);
         }

@@ -366,3 +366,123 @@ fn a_printed_face_stays_one_segment_and_the_split_can_be_seen_without_rejoining(
     let split = iou(&seg, &truth);
     assert!(split < 0.6, "without rejoining best IoU {split:.3}");
 }
+
+#[test]
+fn a_dark_cap_without_depth_joins_its_object_but_a_depth_shadow_does_not() {
+    // A red post standing in front of a grey table; its black cap returns no depth, and a
+    // strip of table beside it lies in the depth shadow (no depth, table colour).
+    let (post, cap, shadow) = (
+        region(80, 110, 45, 115),
+        region(80, 110, 28, 45),
+        region(110, 118, 45, 115),
+    );
+    let at = |m: &[bool], u: u32, v: u32| m[(v * W + u) as usize];
+    let depth = |u: u32, v: u32| {
+        if at(&post, u, v) {
+            800.0
+        } else if at(&cap, u, v) || at(&shadow, u, v) {
+            0.0
+        } else {
+            table_z(u, v)
+        }
+    };
+    let colour = |u: u32, v: u32| {
+        if at(&post, u, v) {
+            [200, 50, 50]
+        } else if at(&cap, u, v) {
+            [15, 15, 15]
+        } else {
+            [190, 190, 190]
+        }
+    };
+    let f = frame_from(depth, colour, 1.0, 9);
+    let whole: Vec<bool> = post.iter().zip(&cap).map(|(a, b)| *a || *b).collect();
+    let run = |min_de: f32| {
+        let cfg = SegmentorConfig {
+            dark_hole_min_de: min_de,
+            ..SegmentorConfig::default()
+        };
+        GeometricSegmentor::new(cfg).segment(&f, None).unwrap()
+    };
+    let off = run(0.0);
+    let on = run(25.0);
+    let (id, iou_on) = on.best_iou(&whole).unwrap();
+    let iou_off = iou(&off, &whole);
+    assert!(
+        iou_off < 0.85,
+        "the cap was joined without the rule: {iou_off:.3}"
+    );
+    assert!(iou_on > 0.9, "cap not joined: IoU {iou_on:.3}");
+    let shadow_px = shadow.iter().filter(|&&m| m).count();
+    let shadow_in = on
+        .labels
+        .iter()
+        .zip(&shadow)
+        .filter(|(&l, &m)| m && l == id)
+        .count();
+    assert!(
+        shadow_in * 10 < shadow_px,
+        "{shadow_in} of {shadow_px} shadow pixels joined the post"
+    );
+}
+
+#[test]
+fn hollowness_tells_a_hollow_from_a_convex_and_a_flat_surface() {
+    // Three bands side by side at 800 mm: the middle of the first lies 40 mm further away than
+    // its ends (the inside of a cup), of the second 40 mm nearer (a can's outside), the third
+    // is flat.
+    let bands = [(10u32, 60u32, 40.0f32), (70, 120, -40.0), (130, 180, 0.0)];
+    let band_of = |u: u32, v: u32| {
+        (40..100).contains(&v).then_some(())?;
+        bands.iter().position(|&(a, b, _)| (a..b).contains(&u))
+    };
+    let depth = |u: u32, v: u32| match band_of(u, v) {
+        Some(k) => {
+            let (a, b, sag) = bands[k];
+            let t = 2.0 * (u as f32 - a as f32) / (b - a - 1) as f32 - 1.0;
+            800.0 + sag * (1.0 - t * t)
+        }
+        None => table_z(u, v),
+    };
+    let f = frame_from(depth, |_, _| [150, 150, 150], 0.5, 11);
+    let half = grow::HalfRes::from_frame(&f);
+    let labels: Vec<u32> = (0..half.w * half.h)
+        .map(|i| {
+            let (x, y) = ((2 * (i % half.w)) as u32, (2 * (i / half.w)) as u32);
+            band_of(x, y).map_or(0, |k| k as u32 + 1)
+        })
+        .collect();
+    let h = join::hollowness(&half, &labels, 3);
+    assert!(h[0].is_nan(), "label 0 has no rows: {}", h[0]);
+    assert!(h[1] > 0.15, "hollow band {:.3}", h[1]);
+    assert!(h[2] < -0.15, "convex band {:.3}", h[2]);
+    assert!(h[3].abs() < 0.03, "flat band {:.3}", h[3]);
+}
+
+#[test]
+fn real_mug_inside_joins_its_outside_only_with_enclosure_joining() {
+    let Some(dir) = crate::dataset::ycbv_real_dev() else {
+        return;
+    };
+    // Scene 000000 holds objects 8, 14 (the mug) and 21 (a red brick in front of the mug).
+    let (f, masks) = load_ycbv(&dir, "000000", 1);
+    let on = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let off = GeometricSegmentor::new(SegmentorConfig {
+        enclose_min_share: 0.0,
+        ..SegmentorConfig::default()
+    })
+    .segment(&f, None)
+    .unwrap();
+    let (mug_on, mug_off) = (iou(&on, &masks[1]), iou(&off, &masks[1]));
+    assert!(
+        mug_off < 0.6,
+        "mug already whole without the rule: {mug_off:.3}"
+    );
+    assert!(mug_on > 0.8, "mug inside not joined: {mug_on:.3}");
+    // The mug's outside must not be joined to the brick in front of it.
+    assert!(
+        iou(&on, &masks[2]) > 0.8,
+        "brick {:.3}",
+        iou(&on, &masks[2])
+    );
+}

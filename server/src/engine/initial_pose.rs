@@ -234,20 +234,14 @@ pub fn keypoint_pose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::model::{CanonicalCloud, ReferenceView, MODEL_VERSION};
+    use crate::engine::model::{ReferenceView, MODEL_VERSION};
     use crate::math::Vec3;
 
     fn model_with_reference(camera_from_object: Iso3, rolls: &[Real]) -> ObjectModel {
         ObjectModel {
             version: MODEL_VERSION,
             diameter_m: 0.1,
-            canonical: CanonicalCloud {
-                points_in_object: vec![Point3::origin(); 3],
-                normals_in_object: vec![Vec3::z(); 3],
-                colors: vec![[0; 3]; 3],
-                fpfh: vec![],
-                voxel_m: 0.005,
-            },
+            canonical: crate::engine::testutil::placeholder_canonical(),
             references: vec![ReferenceView {
                 camera_from_object,
                 viewing_direction_in_object: Vec3::z(),

@@ -425,7 +425,7 @@ pub fn query(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::model::{CanonicalCloud, ReferenceView, MODEL_VERSION};
+    use crate::engine::model::{ReferenceView, MODEL_VERSION};
     use crate::math::Vec3;
 
     /// References 0 and 1 are neighbouring views (5° apart), reference 2 a quarter turn away;
@@ -443,13 +443,7 @@ mod tests {
         ObjectModel {
             version: MODEL_VERSION,
             diameter_m: 0.1,
-            canonical: CanonicalCloud {
-                points_in_object: vec![Point3::origin(); 3],
-                normals_in_object: vec![Vec3::z(); 3],
-                colors: vec![[0; 3]; 3],
-                fpfh: vec![],
-                voxel_m: 0.005,
-            },
+            canonical: crate::engine::testutil::placeholder_canonical(),
             references: vec![
                 view(0.0, [1.0, 0.0]),
                 view(5f32.to_radians(), [0.99, 0.141]),

@@ -83,6 +83,18 @@ pub fn pose(rx: f32, ry: f32, rz: f32) -> Iso3 {
     Iso3::new(Vec3::new(0.01, -0.01, 0.5), Vec3::new(rx, ry, rz))
 }
 
+/// A three-point placeholder canonical cloud, for model fixtures whose tests never look at
+/// the geometry (retrieval, selection).
+pub fn placeholder_canonical() -> CanonicalCloud {
+    CanonicalCloud {
+        points_in_object: vec![crate::math::Point3::origin(); 3],
+        normals_in_object: vec![Vec3::z(); 3],
+        colors: vec![[0; 3]; 3],
+        fpfh: vec![],
+        voxel_m: 0.005,
+    }
+}
+
 /// A small but real (frozen) adapted state, for tests that need a model but no identification.
 pub fn frozen_state() -> crate::vision::AdaptedState {
     use crate::vision::features::{FeatureGrid, SegmentCells};

@@ -8,6 +8,7 @@ mod report;
 use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use sa6d::engine::select::{select_references, RefSelect};
 use sa6d::vision::adapt::{AdaptConfig, AdaptedState, Reference};
 use sa6d::vision::features::{frozen_features, FeatureGrid};
 use sa6d::vision::identify::{identify_with, IdentifyOptions};
@@ -31,6 +32,10 @@ pub struct Args {
     /// References per object.
     #[arg(long, default_value_t = 20)]
     pub refs: usize,
+    /// How references are drawn: `random`, or `fps` (farthest-point sampling of the viewing
+    /// directions, seeded as `sa6d eval` seeds it, so both commands see the same references).
+    #[arg(long, default_value = "random")]
+    pub ref_select: String,
     /// Share of reference positives replaced by a wrong segment in the robustness run.
     #[arg(long, default_value_t = 0.2)]
     pub wrong_positives: f64,
@@ -191,6 +196,11 @@ pub fn run(args: Args) -> Result<()> {
             args.wrong_positives
         );
     }
+    // Checked before the frames are processed, so a typo fails fast.
+    let _: RefSelect = args
+        .ref_select
+        .parse()
+        .context("--ref-select")?;
     let ds = sa6d::dataset::Dataset::open(&args.dataset)?;
     let test_split = load::Split::open(&ds, &args.test_split)
         .with_context(|| format!("test split `{}`", args.test_split))?;
@@ -416,13 +426,17 @@ pub(crate) fn pct(v: &[f64], q: f64) -> f64 {
     s[((s.len() - 1) as f64 * q).round() as usize]
 }
 
-/// References of one object: up to `n` random frames of the pool that show it.
+/// References of one object: up to `n` frames of the pool that show it, drawn at random (from
+/// `rng`) or spread over the view sphere by farthest-point sampling (seeded with
+/// `seed ^ obj_id`, as the pose protocol does).
 pub(crate) fn pick_references<'a>(
     pool: &[&'a Processed],
     obj_id: u32,
     n: usize,
+    select: RefSelect,
+    seed: u64,
     rng: &mut ChaCha8Rng,
-) -> Vec<(&'a Processed, usize)> {
+) -> Result<Vec<(&'a Processed, usize)>> {
     let mut cands: Vec<(&Processed, usize)> = pool
         .iter()
         .flat_map(|p| {
@@ -432,9 +446,18 @@ pub(crate) fn pick_references<'a>(
                 .map(move |(k, _)| (*p, k))
         })
         .collect();
+    if select == RefSelect::Fps {
+        if cands.is_empty() || n == 0 {
+            return Ok(Vec::new());
+        }
+        let poses: Vec<sa6d::math::Iso3> =
+            cands.iter().map(|(p, k)| p.gt[*k].camera_from_object).collect();
+        let picked = select_references(&poses, n, select, seed ^ obj_id as u64)?;
+        return Ok(picked.into_iter().map(|i| cands[i]).collect());
+    }
     cands.shuffle(rng);
     cands.truncate(n);
-    cands
+    Ok(cands)
 }
 
 /// Builds the adaptation references; `wrong` lists reference indices whose positive is replaced

@@ -42,6 +42,8 @@ pub struct IdentReport {
     /// `--size-grid` rows: the adapted states under other size priors.
     pub grid: Vec<(String, Tally)>,
     pub objects: usize,
+    /// How the references were drawn (`random` or `fps`).
+    pub ref_select: String,
     pub refs_used: Vec<usize>,
     pub positive_ok: usize,
     pub positive_total: usize,
@@ -52,6 +54,9 @@ pub struct IdentReport {
     pub dropped_wrong: usize,
     pub planted_wrong: usize,
     pub per_object: Vec<(u32, usize, f64, f64, f64, f64, f64)>,
+    /// Per object: iterations and final loss of the centre and the whole-object round, and the
+    /// references whose positive was set aside (centre, whole) — how the adaptation ended.
+    pub per_object_adapt: Vec<(u32, [u32; 2], [f32; 2], [usize; 2])>,
     pub targets_file: bool,
     /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
     /// the chosen segment lies mostly on the target (a part of it), or on something else.
@@ -99,6 +104,8 @@ pub fn identification(
         ..defaults
     };
     let opts = identify_options(args);
+    let ref_select: sa6d::engine::select::RefSelect = args.ref_select.parse()?;
+    rep.ref_select = args.ref_select.clone();
     let mut grid: Vec<(String, [f32; 3], [f32; 5])> = Vec::new();
     for g in &args.size_grid {
         let v: Vec<f32> = g
@@ -135,7 +142,14 @@ pub fn identification(
     let mut positives_of: Vec<(u32, Vec<adapt::Reference>)> = Vec::new();
     if args.cross_negatives {
         for &obj in &objects {
-            let chosen = pick_references(ref_pool, obj, args.refs, &mut rng_of(obj));
+            let chosen = pick_references(
+                ref_pool,
+                obj,
+                args.refs,
+                ref_select,
+                args.seed,
+                &mut rng_of(obj),
+            )?;
             let refs = build_references(&chosen, &[], args.positive_radius)?;
             let only_pos = refs
                 .into_iter()
@@ -159,7 +173,7 @@ pub fn identification(
             .flat_map(|(_, v)| v.iter().cloned())
             .collect();
         let mut rng = rng_of(obj);
-        let chosen = pick_references(ref_pool, obj, args.refs, &mut rng);
+        let chosen = pick_references(ref_pool, obj, args.refs, ref_select, args.seed, &mut rng)?;
         if chosen.len() < 2 {
             continue;
         }
@@ -213,6 +227,21 @@ pub fn identification(
             } else {
                 targets.state.stats.iterations
             };
+        rep.per_object_adapt.push((
+            obj,
+            [
+                targets.centre_state.stats.iterations,
+                targets.state.stats.iterations,
+            ],
+            [
+                targets.centre_state.stats.final_loss,
+                targets.state.stats.final_loss,
+            ],
+            [
+                targets.centre_state.stats.dropped_references.len(),
+                targets.state.stats.dropped_references.len(),
+            ],
+        ));
         let adapted = targets.state;
         let wrong_targets = whole_object_targets(&chosen, &refs_wrong, &centre_cfg)?;
         let wrong = wrong_targets.state;
@@ -364,8 +393,8 @@ pub fn identification(
 pub fn print_identification(rep: &IdentReport) {
     let refs = rep.refs_used.iter().sum::<usize>() as f64 / rep.refs_used.len().max(1) as f64;
     println!(
-        "identification: {} objects, {:.1} references each on average, {} queries (chosen segment IoU >= 0.5 with the visible mask)",
-        rep.objects, refs, rep.adapted.queries
+        "identification: {} objects, {:.1} references each on average ({}), {} queries (chosen segment IoU >= 0.5 with the visible mask)",
+        rep.objects, refs, rep.ref_select, rep.adapted.queries
     );
     if rep.targets_file {
         println!("  objects: the targets named in test_targets_bop19.json");
@@ -414,6 +443,13 @@ pub fn print_identification(rep: &IdentReport) {
     println!("  per object (id, queries, adapted, centre, frozen, frozen+size, wrong-pos):");
     for (o, n, a, c, f, fs, w) in &rep.per_object {
         println!("    {o:>3} {n:>4}  {a:.3} {c:.3} {f:.3} {fs:.3} {w:.3}");
+    }
+    println!("  adaptation per object (id, iterations centre/whole, final loss centre/whole, positives set aside centre/whole):");
+    for (o, it, loss, dropped) in &rep.per_object_adapt {
+        println!(
+            "    {o:>3}  {}/{}  {:.4}/{:.4}  {}/{}",
+            it[0], it[1], loss[0], loss[1], dropped[0], dropped[1]
+        );
     }
 }
 

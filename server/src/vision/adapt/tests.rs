@@ -156,6 +156,45 @@ fn info_nce_gradient_matches_finite_differences() {
     assert!((loss - expect).abs() < 1e-5, "{loss} vs {expect}");
 }
 
+/// The pair sum written out term by term, as the paper states it.
+fn naive_info_nce(r: &DMatrix<f32>, pos: &[usize], neg: &[usize], tau: f32) -> f64 {
+    let sim = |a: usize, b: usize| (r.column(a).dot(&r.column(b)) / tau) as f64;
+    let pairs: Vec<(usize, usize)> = if pos.len() == 1 {
+        vec![(pos[0], pos[0])]
+    } else {
+        pos.iter()
+            .flat_map(|&i| pos.iter().filter(move |&&j| j != i).map(move |&j| (i, j)))
+            .collect()
+    };
+    let total: f64 = pairs
+        .iter()
+        .map(|&(i, j)| {
+            let z = sim(i, j).exp() + neg.iter().map(|&n| sim(i, n).exp()).sum::<f64>();
+            -(sim(i, j).exp() / z).ln()
+        })
+        .sum();
+    total / pairs.len() as f64
+}
+
+/// The factored loss (negatives' log-sum-exp shared by a positive's pairs) is the pair sum.
+#[test]
+fn info_nce_matches_the_pair_sum_written_out() {
+    let r = unit_columns(6, 40, 9);
+    for (pos, neg) in [
+        (vec![2], (3..40).collect::<Vec<_>>()),
+        ((0..12).collect::<Vec<_>>(), (12..40).collect::<Vec<_>>()),
+        (vec![0, 1], vec![]),
+    ] {
+        let got = info_nce(&r, &pos, &neg, 0.07).0 as f64;
+        let want = naive_info_nce(&r, &pos, &neg, 0.07);
+        assert!(
+            (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+            "{got} vs {want} ({} positives)",
+            pos.len()
+        );
+    }
+}
+
 #[test]
 fn head_gradient_matches_finite_differences() {
     let refs = synthetic_refs(4, 2);

@@ -81,6 +81,11 @@ pub struct AdaptConfig {
     /// the projected centre's segment (often a part).
     #[serde(default = "default_whole_object_positives")]
     pub whole_object_positives: bool,
+    /// Start the head as the frozen representation ([`Head::init_from_frozen`]) instead of a
+    /// random projection of it: when the loss is low from the start and the adaptation stops
+    /// after a step or two, the state then keeps the frozen features' ranking.
+    #[serde(default)]
+    pub head_from_frozen: bool,
     /// Seed of the head's initial weights.
     pub seed: u64,
 }
@@ -118,6 +123,7 @@ impl Default for AdaptConfig {
             size_lo_slack: 0.3,
             size_hi_slack: 1.3,
             whole_object_positives: true,
+            head_from_frozen: false,
             seed: 0,
         }
     }
@@ -529,7 +535,12 @@ pub fn adapt_with_negatives(
     for round in 0..2 {
         let (pos, neg) = split(refs, &batch, &dropped);
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let mut head = Head::init(
+        let init = if cfg.head_from_frozen {
+            Head::init_from_frozen
+        } else {
+            Head::init
+        };
+        let mut head = init(
             dim,
             cfg.hidden,
             cfg.out_dim,

@@ -98,6 +98,10 @@ pub struct Args {
     /// touching one segment join it (0 = off).
     #[arg(long)]
     pub dark_hole: Option<f32>,
+    /// Adaptation: start the head as the frozen representation (`true`) or as a random
+    /// projection of it (`false`); default: the library's.
+    #[arg(long)]
+    pub head_from_frozen: Option<bool>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -197,10 +201,7 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     // Checked before the frames are processed, so a typo fails fast.
-    let _: RefSelect = args
-        .ref_select
-        .parse()
-        .context("--ref-select")?;
+    let _: RefSelect = args.ref_select.parse().context("--ref-select")?;
     let ds = sa6d::dataset::Dataset::open(&args.dataset)?;
     let test_split = load::Split::open(&ds, &args.test_split)
         .with_context(|| format!("test split `{}`", args.test_split))?;
@@ -450,8 +451,10 @@ pub(crate) fn pick_references<'a>(
         if cands.is_empty() || n == 0 {
             return Ok(Vec::new());
         }
-        let poses: Vec<sa6d::math::Iso3> =
-            cands.iter().map(|(p, k)| p.gt[*k].camera_from_object).collect();
+        let poses: Vec<sa6d::math::Iso3> = cands
+            .iter()
+            .map(|(p, k)| p.gt[*k].camera_from_object)
+            .collect();
         let picked = select_references(&poses, n, select, seed ^ obj_id as u64)?;
         return Ok(picked.into_iter().map(|i| cands[i]).collect());
     }

@@ -262,6 +262,42 @@ fn adaptation_lowers_the_loss_and_finds_what_frozen_features_miss() {
     assert_eq!(adapt(&refs, &cfg).unwrap().target, adapted.target);
 }
 
+/// Before any step the frozen-start head passes the standardised features through (so its
+/// segment representations rank like the frozen baseline's), and adapting from it still learns
+/// what the frozen features miss.
+#[test]
+fn head_started_from_frozen_features_passes_them_through_and_still_adapts() {
+    let refs = synthetic_refs(6, 8);
+    let mut batch = build_batch(refs.iter(), DIM, 64);
+    let (mean, inv_std) = standardisation(&batch.x);
+    standardise(&mut batch.x, &mean, &inv_std);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let head = Head::init_from_frozen(DIM, 64, 32, mean, inv_std, &mut || {
+        standard_normal(&mut rng)
+    });
+    let y = head.forward_standardised(&batch.x).y;
+    let frozen_r = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight)).0;
+    let head_r = normalise_columns(&segment_means(&y, &batch, &batch.weight)).0;
+    for s in 0..frozen_r.ncols() {
+        let cos: f32 = (0..DIM).map(|k| frozen_r[(k, s)] * head_r[(k, s)]).sum();
+        assert!(
+            cos > 0.95,
+            "segment {s}: cosine {cos} to the frozen representation"
+        );
+    }
+    let cfg = AdaptConfig {
+        head_from_frozen: true,
+        ..AdaptConfig::default()
+    };
+    let refs = synthetic_refs(20, 4);
+    let adapted = adapt(&refs, &cfg).unwrap();
+    let (a, f) = (
+        hit_rate(&adapted, 99),
+        hit_rate(&frozen(&refs).unwrap(), 99),
+    );
+    assert!(a >= 0.9 && a >= f + 0.3, "adapted {a} vs frozen {f}");
+}
+
 #[test]
 fn survives_twenty_percent_wrong_positives() {
     let mut refs = synthetic_refs(20, 5);

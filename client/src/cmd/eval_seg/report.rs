@@ -28,6 +28,10 @@ impl Tally {
     }
 }
 
+/// How one object's adaptation ended: (object id, iterations, final loss, positives set aside),
+/// each pair as (centre round, whole-object round).
+pub type AdaptEnd = (u32, [u32; 2], [f32; 2], [usize; 2]);
+
 /// Everything the identification run measured.
 #[derive(Default)]
 pub struct IdentReport {
@@ -56,7 +60,7 @@ pub struct IdentReport {
     pub per_object: Vec<(u32, usize, f64, f64, f64, f64, f64)>,
     /// Per object: iterations and final loss of the centre and the whole-object round, and the
     /// references whose positive was set aside (centre, whole) — how the adaptation ended.
-    pub per_object_adapt: Vec<(u32, [u32; 2], [f32; 2], [usize; 2])>,
+    pub per_object_adapt: Vec<AdaptEnd>,
     pub targets_file: bool,
     /// Why adapted queries failed: no segment reaches IoU 0.5 with the target (segmentation),
     /// the chosen segment lies mostly on the target (a part of it), or on something else.

@@ -93,6 +93,17 @@ pub struct Args {
     /// touching one segment join it (0 = off).
     #[arg(long)]
     pub dark_hole: Option<f32>,
+    /// Segmentor: support-band pixels whose normal makes |cos| below this with the plane normal
+    /// and that continue a segment are given back to it (0 = off).
+    #[arg(long)]
+    pub band_reclaim: Option<f32>,
+    /// Segmentor: hole pixels judged against the colour their label came from (1) or against
+    /// the neighbour's own colour (0).
+    #[arg(long)]
+    pub hole_source_colour: Option<u8>,
+    /// Segmentor: support-plane inlier distance floor (mm) and share of z, `MM:REL`.
+    #[arg(long)]
+    pub plane_band: Option<String>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -226,6 +237,25 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(c) = args.dark_hole {
         seg_cfg.dark_hole_min_de = c;
+    }
+    if let Some(c) = args.band_reclaim {
+        seg_cfg.band_reclaim_cos = c;
+    }
+    if let Some(c) = args.hole_source_colour {
+        seg_cfg.hole_fill_source_colour = c != 0;
+    }
+    if let Some(b) = &args.plane_band {
+        let (mm, rel) = b
+            .split_once(':')
+            .and_then(|(a, r)| Some((a.parse::<f32>().ok()?, r.parse::<f32>().ok()?)))
+            .filter(|(a, r)| a.is_finite() && r.is_finite() && *a >= 0.0 && *r >= 0.0)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--plane-band: expected MM:REL (two non-negative numbers), got {b:?}"
+                )
+            })?;
+        seg_cfg.plane_min_dist_mm = mm;
+        seg_cfg.plane_rel_dist = rel;
     }
     if let Some(c) = args.colour_split {
         seg_cfg.colour_split_delta_e = c;

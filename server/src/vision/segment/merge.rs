@@ -82,48 +82,65 @@ pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorCon
 }
 
 /// Gives crease pixels to the depth-closest neighbouring segment and hole pixels to the
-/// colour-closest one, a few rings deep.
+/// colour-closest one, a few rings deep. With `hole_fill_source_colour`, a hole pixel is
+/// compared with the colour of the depth-bearing pixel its neighbour's label came from (carried
+/// along the fill), not with the neighbour itself: a chain of small colour steps through a hole
+/// (a black cap next to a lit wooden face) cannot carry a label across a colour edge.
 pub(super) fn fill_holes(half: &HalfRes, labels: &mut [u32], role: &[Role], cfg: &SegmentorConfig) {
     let (w, h) = (half.w, half.h);
     let de = |a: [f32; 3], b: [f32; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
+    // Colour a filled pixel is judged against: its own for pixels with depth, the source's for
+    // hole pixels filled from them.
+    let mut source = half.lab.clone();
     for _ in 0..6 {
         let prev = labels.to_vec();
+        let prev_source = cfg.hole_fill_source_colour.then(|| source.clone());
         let mut changed = 0usize;
-        labels.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (x, slot) in row.iter_mut().enumerate() {
-                let i = y * w + x;
-                if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
-                    continue;
-                }
-                let mut best: Option<(f32, u32)> = None;
-                for j in neighbours(i, w, h) {
-                    if prev[j] == 0 {
+        labels
+            .par_chunks_mut(w)
+            .zip(source.par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, (row, src_row))| {
+                for (x, slot) in row.iter_mut().enumerate() {
+                    let i = y * w + x;
+                    if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
                         continue;
                     }
-                    let cost = if role[i] == Role::Crease {
-                        let (zi, zj) = (half.z[i], half.z[j]);
-                        if zj <= 0.0 || (zi - zj).abs() > 2.0 * cfg.depth_step_rel * zi {
+                    let mut best: Option<(f32, u32, usize)> = None;
+                    for j in neighbours(i, w, h) {
+                        if prev[j] == 0 {
                             continue;
                         }
-                        (zi - zj).abs()
-                    } else {
-                        let d = de(half.lab[i], half.lab[j]);
-                        if d > 25.0 {
-                            continue;
+                        let cost = if role[i] == Role::Crease {
+                            let (zi, zj) = (half.z[i], half.z[j]);
+                            if zj <= 0.0 || (zi - zj).abs() > 2.0 * cfg.depth_step_rel * zi {
+                                continue;
+                            }
+                            (zi - zj).abs()
+                        } else {
+                            let reference = prev_source.as_ref().map_or(half.lab[j], |s| s[j]);
+                            let d = de(half.lab[i], reference);
+                            if d > 25.0 {
+                                continue;
+                            }
+                            d
+                        };
+                        if best.is_none_or(|(c, _, _)| cost < c) {
+                            best = Some((cost, prev[j], j));
                         }
-                        d
-                    };
-                    if best.is_none_or(|(c, _)| cost < c) {
-                        best = Some((cost, prev[j]));
+                    }
+                    if let Some((_, l, j)) = best {
+                        *slot = l;
+                        if role[i] == Role::Hole {
+                            if let Some(s) = &prev_source {
+                                src_row[x] = s[j];
+                            }
+                        }
                     }
                 }
-                if let Some((_, l)) = best {
-                    *slot = l;
-                }
-            }
-        });
+            });
         for (a, b) in labels.iter().zip(&prev) {
             changed += (a != b) as usize;
         }

@@ -2,13 +2,15 @@
 //! model can replace the geometric default later.
 //!
 //! The default [`GeometricSegmentor`] needs no training. At half resolution it smooths depth,
-//! estimates normals, removes the support plane (seeded RANSAC), grows regions that stop at depth
-//! steps (relative to z) and at concave creases between surfaces, lets appearance edges (colour,
-//! dense features) lower those thresholds to split touching objects, merges or drops small and
+//! estimates normals, removes the support plane (seeded RANSAC; band pixels that do not face
+//! along the plane normal are given back to the object they continue), grows regions that stop
+//! at depth steps (relative to z) and at concave creases between surfaces, lets appearance edges
+//! (colour, dense features) lower those thresholds to split touching objects, merges or drops small and
 //! flying segments, fills depth holes from their neighbours, joins the parts of compound objects
 //! (a part resting on another above the support plane), and upsamples the labels to full
 //! resolution with a depth-guided choice at boundaries.
 
+mod band;
 mod border;
 mod colour;
 mod grow;
@@ -352,6 +354,18 @@ pub struct SegmentorConfig {
     /// identification 0.866 → 0.856, README sixth session).
     #[serde(default)]
     pub dark_hole_min_de: f32,
+    /// Support band: a pixel removed with the support plane (within its inlier distance, on
+    /// the camera's side) whose normal makes |cos| below this with the plane normal, and that
+    /// continues an object segment without a depth step, is given back to that segment (an
+    /// object's lowest centimetre, a marker lying on the table). 0 turns it off; 0.7 (about
+    /// 45°) by default (seventh session: ycbv-real-dev 0.750 → 0.774, seed 2 0.861 → 0.877).
+    #[serde(default = "default_band_reclaim_cos")]
+    pub band_reclaim_cos: f32,
+    /// Hole filling: a depth hole pixel is compared with the colour of the depth-bearing pixel
+    /// its neighbour's label came from (carried along the fill) instead of with the neighbour,
+    /// so a label cannot creep across a colour edge through a hole in small steps.
+    #[serde(default)]
+    pub hole_fill_source_colour: bool,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -379,9 +393,17 @@ impl Default for SegmentorConfig {
             enclose_max_colour_de: 25.0,
             enclose_min_hollow: 0.1,
             dark_hole_min_de: 0.0,
+            band_reclaim_cos: default_band_reclaim_cos(),
+            hole_fill_source_colour: false,
             seed: 7,
         }
     }
+}
+
+/// |cos| between a pixel's normal and the plane normal below which a band pixel is not
+/// plane-like (about 45°): a serialised config without the field gets the same as `Default`.
+fn default_band_reclaim_cos() -> f32 {
+    0.7
 }
 
 /// Above any CIE76 difference of real colours: no limit.
@@ -417,8 +439,11 @@ impl Segmentor for GeometricSegmentor {
         }
         let half = grow::HalfRes::from_frame(frame);
         let plane = plane::fit_support_plane(&half, &self.config);
-        let (mut labels_half, role) =
+        let (mut labels_half, mut role) =
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
+        if let Some(p) = &plane {
+            band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config);
+        }
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
         holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);

@@ -97,6 +97,9 @@ pub struct Args {
     /// and that continue a segment are given back to it (0 = off).
     #[arg(long)]
     pub band_reclaim: Option<f32>,
+    /// Segmentor: re-claimed band pixels must lie this share of the band above the plane.
+    #[arg(long)]
+    pub band_floor: Option<f32>,
     /// Segmentor: hole pixels judged against the colour their label came from (1) or against
     /// the neighbour's own colour (0).
     #[arg(long)]
@@ -240,6 +243,9 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(c) = args.band_reclaim {
         seg_cfg.band_reclaim_cos = c;
+    }
+    if let Some(c) = args.band_floor {
+        seg_cfg.band_min_height_share = c;
     }
     if let Some(c) = args.hole_source_colour {
         seg_cfg.hole_fill_source_colour = c != 0;

@@ -361,6 +361,11 @@ pub struct SegmentorConfig {
     /// 45°) by default (seventh session: ycbv-real-dev 0.750 → 0.774, seed 2 0.861 → 0.877).
     #[serde(default = "default_band_reclaim_cos")]
     pub band_reclaim_cos: f32,
+    /// Support band: a re-claimed pixel must lie at least this share of the band's thickness
+    /// above the plane (the table right beside a contact has normals tilted by the object's
+    /// face); 0 = anywhere on the camera's side.
+    #[serde(default)]
+    pub band_min_height_share: f32,
     /// Hole filling: a depth hole pixel is compared with the colour of the depth-bearing pixel
     /// its neighbour's label came from (carried along the fill) instead of with the neighbour,
     /// so a label cannot creep across a colour edge through a hole in small steps.
@@ -394,6 +399,7 @@ impl Default for SegmentorConfig {
             enclose_min_hollow: 0.1,
             dark_hole_min_de: 0.0,
             band_reclaim_cos: default_band_reclaim_cos(),
+            band_min_height_share: 0.0,
             hole_fill_source_colour: false,
             seed: 7,
         }

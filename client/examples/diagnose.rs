@@ -7,7 +7,7 @@
 //!
 //! Environment: `REF_SELECT=fps` draws the references as `sa6d eval --ref-select fps` does;
 //! `MODEL_CACHE=DIR` saves each registered model there and reuses it on the next run;
-//! `POLISH_TOP`, `RETRIEVAL_SEP` override the query configuration; `DUMP_PLY=DIR` writes the
+//! `POLISH_TOP`, `RETRIEVAL_SEP`, `RESCORE_POOL` override the query configuration; `DUMP_PLY=DIR` writes the
 //! canonical clouds.
 //!
 //! `--gt-masks` hands the ground-truth visible mask to the engine in place of segmentation and
@@ -53,9 +53,13 @@ fn main() -> anyhow::Result<()> {
     if let Ok(v) = std::env::var("RETRIEVAL_SEP") {
         config.query.retrieval_separation_deg = v.parse()?;
     }
+    if let Ok(v) = std::env::var("RESCORE_POOL") {
+        config.query.retrieval_rescore_pool = v.parse()?;
+    }
     let engine = Sa6dEngine::new(Arc::new(nets), config);
     let cancel = CancelFlag::new();
     let (mut n, mut ok, mut seg_ok, mut cand_ok, mut gt_better) = (0, 0, 0, 0, 0);
+    let mut blame: std::collections::BTreeMap<&str, usize> = Default::default();
     for obj in objs {
         let info = ds.model_info(obj)?.clone();
         let d_mm = info.diameter_mm;
@@ -89,6 +93,10 @@ fn main() -> anyhow::Result<()> {
             Ok(out)
         };
         let cands = views("ref")?;
+        if cands.is_empty() {
+            // A distractor model: never a target.
+            continue;
+        }
         let poses: Vec<_> = cands.iter().map(|c| c.3).collect();
         let picked = sa6d::engine::select::select_references(&poses, refs, select, obj as u64)?;
         // MODEL_CACHE=dir keeps registered models between runs (query-side experiments only:
@@ -141,7 +149,13 @@ fn main() -> anyhow::Result<()> {
             sa6d::geometry::ply::write_ply(&path, &cloud, sa6d::geometry::ply::PlyFormat::Ascii)?;
         }
         let canonical = canonical_index(&model.canonical)?;
-        let tests = views("test")?;
+        let targets_file = root.join("test_targets_bop19.json");
+        let mut tests = views("test")?;
+        if targets_file.is_file() {
+            // The eval's queries: only the declared targets.
+            let wanted = sa6d::eval::protocol::read_targets(&targets_file)?;
+            tests.retain(|t| wanted.contains_key(&(t.0, t.1, obj)));
+        }
         let step = (tests.len() as f64 / max_q as f64).max(1.0);
         for q in 0..tests.len().min(max_q) {
             let (s, im, k, gt_mm) = tests[(q as f64 * step) as usize];
@@ -239,6 +253,21 @@ fn main() -> anyhow::Result<()> {
             cand_ok += any_ok as usize;
             let best_score = out.candidates.first().map_or(0.0, |c| c.score.score);
             gt_better += (gt_score.score > best_score) as usize;
+            // Where a wrong answer went wrong: the segment, the hypotheses, or the scorer.
+            let class = if win_ok {
+                "ok"
+            } else if iou < 0.5 {
+                "identification"
+            } else if any_ok {
+                "scoring"
+            } else {
+                "search"
+            };
+            *blame.entry(class).or_insert(0usize) += 1;
+            println!(
+                "T obj{obj} s{s} im{im} {class} err {:.3} iou {iou:.2}",
+                errs.first().copied().unwrap_or(f64::INFINITY)
+            );
             let list: Vec<String> = out
                 .candidates
                 .iter()
@@ -271,6 +300,7 @@ fn main() -> anyhow::Result<()> {
     println!(
         "queries {n}: correct {ok}, segment iou>=0.5 {seg_ok}, some candidate correct {cand_ok}, gt scores above winner {gt_better}"
     );
+    println!("blame (ok / identification: iou < 0.5 / search: no hypothesis within 0.1 d / scoring: one was, but lost): {blame:?}");
     Ok(())
 }
 

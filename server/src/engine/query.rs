@@ -80,6 +80,10 @@ pub struct QueryConfig {
     /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
     /// see `diverse_hits`.
     pub retrieval_separation_deg: f32,
+    /// Retrieved references whose implied poses are rendered and scored before the best few
+    /// (by that score) become hypotheses (0: ranked by embedding similarity alone); see
+    /// `diverse_hits`.
+    pub retrieval_rescore_pool: usize,
 }
 
 impl Default for QueryConfig {
@@ -91,6 +95,7 @@ impl Default for QueryConfig {
             min_confidence: None,
             polish_top: 3,
             retrieval_separation_deg: 20.0,
+            retrieval_rescore_pool: RESCORE_POOL,
         }
     }
 }
@@ -132,30 +137,56 @@ impl Clock {
     }
 }
 
-/// Retrieved references considered per kept hit by [`diverse_hits`].
+/// Retrieved references considered per kept hit by [`diverse_hits`] when they are ranked by
+/// similarity alone.
 const RETRIEVAL_POOL_FACTOR: usize = 4;
+
+/// Default of [`QueryConfig::retrieval_rescore_pool`]: rendering and scoring this many implied
+/// poses costs about 2 ms, against one ICP per kept hypothesis.
+const RESCORE_POOL: usize = 16;
 
 /// The `top` best retrieval hits whose implied rotations differ pairwise by at least
 /// `separation_deg` (best first, greedily), topped up with the best of the rest. With
 /// many references the best few are often neighbouring views implying the same rotation, so
 /// plain top-k spends every hypothesis on one (possibly wrong) answer; 64 references scored
 /// below 20 largely for that reason.
+///
+/// With `rescore` (a scorer and a pool size), "best" is the render-and-compare score of each
+/// hit's implied pose (at `center`, before any ICP) over the `pool` most similar references,
+/// not the embedding similarity: among 64 references the most similar crops are often views of
+/// the far side of a box or another turn of a printed bottle, and the more references there
+/// are the more such look-alikes crowd the top of the similarity ranking; the scorer, which
+/// sees depth, silhouette and colour under the implied pose, tells them apart.
 fn diverse_hits(
     model: &ObjectModel,
     embedding: &[f32],
     top: usize,
     center: &Point3,
     separation_deg: f32,
+    rescore: Option<(&ScoringContext<'_>, usize)>,
 ) -> Result<Vec<Retrieved>> {
-    if separation_deg <= 0.0 {
+    let rescore = rescore.filter(|(_, pool)| *pool > top);
+    if separation_deg <= 0.0 && rescore.is_none() {
         return Ok(retrieve(model, embedding, top));
     }
-    let pool = retrieve(model, embedding, top * RETRIEVAL_POOL_FACTOR);
-    let rotations: Vec<_> = pool
+    let pool_size = match rescore {
+        Some((_, pool)) => pool,
+        None => top * RETRIEVAL_POOL_FACTOR,
+    };
+    let mut pool = retrieve(model, embedding, pool_size);
+    let mut poses: Vec<Iso3> = pool
         .iter()
-        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
+        .map(|h| pose_from_retrieval(model, h, center))
         .collect::<Result<_>>()?;
-    let min_sep = separation_deg.to_radians();
+    if let Some((ctx, _)) = rescore {
+        let scores = ctx.score_all(&poses);
+        let mut order: Vec<usize> = (0..pool.len()).collect();
+        // Stable: equal scores keep the similarity order.
+        order.sort_by(|&a, &b| scores[b].score.total_cmp(&scores[a].score));
+        pool = order.iter().map(|&i| pool[i]).collect();
+        poses = order.iter().map(|&i| poses[i]).collect();
+    }
+    let min_sep = separation_deg.max(0.0).to_radians();
     let mut kept: Vec<usize> = Vec::with_capacity(top);
     for i in 0..pool.len() {
         if kept.len() == top {
@@ -163,7 +194,7 @@ fn diverse_hits(
         }
         if kept
             .iter()
-            .all(|&k| rotations[k].angle_to(&rotations[i]) >= min_sep)
+            .all(|&k| poses[k].rotation.angle_to(&poses[i].rotation) >= min_sep)
         {
             kept.push(i);
         }
@@ -354,12 +385,15 @@ pub fn query(
             .first()
             .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
         let top = config.retrieval_hypotheses.max(config.keypoint_references);
+        let rescore_ctx =
+            ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
         let hits = diverse_hits(
             model,
             embedding,
             top,
             &center,
             config.retrieval_separation_deg,
+            Some((&rescore_ctx, config.retrieval_rescore_pool)),
         )?;
         for c in &centres {
             for h in hits.iter().take(config.retrieval_hypotheses) {
@@ -461,7 +495,7 @@ mod tests {
         let model = three_reference_model();
         let centre = Point3::new(0.0, 0.0, 0.5);
         let refs = |sep: f32| -> Vec<usize> {
-            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep)
+            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep, None)
                 .unwrap()
                 .iter()
                 .map(|h| h.reference)
@@ -470,7 +504,7 @@ mod tests {
         assert_eq!(refs(0.0), vec![0, 1]);
         assert_eq!(refs(20.0), vec![0, 2]);
         // Too few distinct rotations: topped up with the best of the rest.
-        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0)
+        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0, None)
             .unwrap()
             .iter()
             .map(|h| h.reference)

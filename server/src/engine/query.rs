@@ -80,9 +80,9 @@ pub struct QueryConfig {
     /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
     /// see `diverse_hits`.
     pub retrieval_separation_deg: f32,
-    /// Retrieved references whose implied poses are rendered and scored before the best few
-    /// (by that score) become hypotheses (0: ranked by embedding similarity alone); see
-    /// `diverse_hits`.
+    /// Most similar retrieved references whose implied poses are rendered and scored, so that
+    /// the best-scoring one joins the hypotheses beside the most similar ones (0: off); see
+    /// `rescored_hits`.
     pub retrieval_rescore_pool: usize,
 }
 
@@ -142,51 +142,33 @@ impl Clock {
 const RETRIEVAL_POOL_FACTOR: usize = 4;
 
 /// Default of [`QueryConfig::retrieval_rescore_pool`]: rendering and scoring this many implied
-/// poses costs about 2 ms, against one ICP per kept hypothesis.
+/// poses costs about 2 ms.
 const RESCORE_POOL: usize = 16;
+
+/// Extra retrieval hits kept for their render-and-compare score (see [`rescored_hits`]).
+const RESCORED_EXTRA_HITS: usize = 1;
 
 /// The `top` best retrieval hits whose implied rotations differ pairwise by at least
 /// `separation_deg` (best first, greedily), topped up with the best of the rest. With
 /// many references the best few are often neighbouring views implying the same rotation, so
 /// plain top-k spends every hypothesis on one (possibly wrong) answer; 64 references scored
 /// below 20 largely for that reason.
-///
-/// With `rescore` (a scorer and a pool size), "best" is the render-and-compare score of each
-/// hit's implied pose (at `center`, before any ICP) over the `pool` most similar references,
-/// not the embedding similarity: among 64 references the most similar crops are often views of
-/// the far side of a box or another turn of a printed bottle, and the more references there
-/// are the more such look-alikes crowd the top of the similarity ranking; the scorer, which
-/// sees depth, silhouette and colour under the implied pose, tells them apart.
 fn diverse_hits(
     model: &ObjectModel,
     embedding: &[f32],
     top: usize,
     center: &Point3,
     separation_deg: f32,
-    rescore: Option<(&ScoringContext<'_>, usize)>,
 ) -> Result<Vec<Retrieved>> {
-    let rescore = rescore.filter(|(_, pool)| *pool > top);
-    if separation_deg <= 0.0 && rescore.is_none() {
+    if separation_deg <= 0.0 {
         return Ok(retrieve(model, embedding, top));
     }
-    let pool_size = match rescore {
-        Some((_, pool)) => pool,
-        None => top * RETRIEVAL_POOL_FACTOR,
-    };
-    let mut pool = retrieve(model, embedding, pool_size);
-    let mut poses: Vec<Iso3> = pool
+    let pool = retrieve(model, embedding, top * RETRIEVAL_POOL_FACTOR);
+    let rotations: Vec<_> = pool
         .iter()
-        .map(|h| pose_from_retrieval(model, h, center))
+        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
         .collect::<Result<_>>()?;
-    if let Some((ctx, _)) = rescore {
-        let scores = ctx.score_all(&poses);
-        let mut order: Vec<usize> = (0..pool.len()).collect();
-        // Stable: equal scores keep the similarity order.
-        order.sort_by(|&a, &b| scores[b].score.total_cmp(&scores[a].score));
-        pool = order.iter().map(|&i| pool[i]).collect();
-        poses = order.iter().map(|&i| poses[i]).collect();
-    }
-    let min_sep = separation_deg.max(0.0).to_radians();
+    let min_sep = separation_deg.to_radians();
     let mut kept: Vec<usize> = Vec::with_capacity(top);
     for i in 0..pool.len() {
         if kept.len() == top {
@@ -194,7 +176,7 @@ fn diverse_hits(
         }
         if kept
             .iter()
-            .all(|&k| poses[k].rotation.angle_to(&poses[i].rotation) >= min_sep)
+            .all(|&k| rotations[k].angle_to(&rotations[i]) >= min_sep)
         {
             kept.push(i);
         }
@@ -208,6 +190,56 @@ fn diverse_hits(
         }
     }
     Ok(kept.into_iter().map(|i| pool[i]).collect())
+}
+
+/// Up to `count` more retrieval hits, chosen by the render-and-compare score of their implied
+/// poses (at `center`, before any ICP) among the `pool` most similar references, each at least
+/// `separation_deg` from the rotations of `chosen` and of each other. Among 64 references the
+/// most similar crops are often views of the far side of a box or another turn of a printed
+/// bottle, and the more references there are, the more such look-alikes crowd the top of the
+/// similarity ranking and push the right view out of [`diverse_hits`]; the scorer sees depth,
+/// silhouette and colour under the implied pose and finds it again.
+#[allow(clippy::too_many_arguments)]
+fn rescored_hits(
+    model: &ObjectModel,
+    embedding: &[f32],
+    pool: usize,
+    center: &Point3,
+    ctx: &ScoringContext<'_>,
+    chosen: &[Retrieved],
+    count: usize,
+    separation_deg: f32,
+) -> Result<Vec<Retrieved>> {
+    if count == 0 || pool == 0 {
+        return Ok(Vec::new());
+    }
+    let candidates = retrieve(model, embedding, pool);
+    let poses: Vec<Iso3> = candidates
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center))
+        .collect::<Result<_>>()?;
+    let mut taken: Vec<nalgebra::UnitQuaternion<f32>> = chosen
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
+        .collect::<Result<_>>()?;
+    let scores = ctx.score_all(&poses);
+    let mut order: Vec<usize> = (0..candidates.len()).collect();
+    // Stable: equal scores keep the similarity order.
+    order.sort_by(|&a, &b| scores[b].score.total_cmp(&scores[a].score));
+    let min_sep = separation_deg.max(0.0).to_radians();
+    let mut out = Vec::with_capacity(count);
+    for i in order {
+        if out.len() == count {
+            break;
+        }
+        let r = poses[i].rotation;
+        if chosen.contains(&candidates[i]) || taken.iter().any(|t| t.angle_to(&r) < min_sep) {
+            continue;
+        }
+        taken.push(r);
+        out.push(candidates[i]);
+    }
+    Ok(out)
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -385,18 +417,27 @@ pub fn query(
             .first()
             .ok_or_else(|| Error::Internal("no embedding returned".into()))?;
         let top = config.retrieval_hypotheses.max(config.keypoint_references);
-        let rescore_ctx =
-            ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
         let hits = diverse_hits(
             model,
             embedding,
             top,
             &center,
             config.retrieval_separation_deg,
-            Some((&rescore_ctx, config.retrieval_rescore_pool)),
+        )?;
+        let rescore_ctx =
+            ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
+        let extra = rescored_hits(
+            model,
+            embedding,
+            config.retrieval_rescore_pool,
+            &center,
+            &rescore_ctx,
+            &hits[..hits.len().min(config.retrieval_hypotheses)],
+            RESCORED_EXTRA_HITS,
+            config.retrieval_separation_deg,
         )?;
         for c in &centres {
-            for h in hits.iter().take(config.retrieval_hypotheses) {
+            for h in hits.iter().take(config.retrieval_hypotheses).chain(&extra) {
                 hypotheses.push(Hypothesis {
                     camera_from_object: pose_from_retrieval(model, h, c)?,
                     source: Source::Retrieval,
@@ -495,7 +536,7 @@ mod tests {
         let model = three_reference_model();
         let centre = Point3::new(0.0, 0.0, 0.5);
         let refs = |sep: f32| -> Vec<usize> {
-            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep, None)
+            diverse_hits(&model, &[1.0, 0.0], 2, &centre, sep)
                 .unwrap()
                 .iter()
                 .map(|h| h.reference)
@@ -504,7 +545,7 @@ mod tests {
         assert_eq!(refs(0.0), vec![0, 1]);
         assert_eq!(refs(20.0), vec![0, 2]);
         // Too few distinct rotations: topped up with the best of the rest.
-        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0, None)
+        let all: Vec<usize> = diverse_hits(&model, &[1.0, 0.0], 3, &centre, 120.0)
             .unwrap()
             .iter()
             .map(|h| h.reference)

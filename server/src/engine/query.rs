@@ -218,28 +218,48 @@ fn rescored_hits(
         .iter()
         .map(|h| pose_from_retrieval(model, h, center))
         .collect::<Result<_>>()?;
-    let mut taken: Vec<nalgebra::UnitQuaternion<f32>> = chosen
+    let taken: Vec<nalgebra::UnitQuaternion<f32>> = chosen
         .iter()
         .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
         .collect::<Result<_>>()?;
-    let scores = ctx.score_all(&poses);
-    let mut order: Vec<usize> = (0..candidates.len()).collect();
-    // Stable: equal scores keep the similarity order.
-    order.sort_by(|&a, &b| scores[b].score.total_cmp(&scores[a].score));
+    let scores: Vec<f32> = ctx.score_all(&poses).iter().map(|s| s.score).collect();
+    let fresh: Vec<bool> = candidates.iter().map(|c| !chosen.contains(c)).collect();
+    Ok(
+        pick_by_score(&poses, &scores, &fresh, &taken, count, separation_deg)
+            .into_iter()
+            .map(|i| candidates[i])
+            .collect(),
+    )
+}
+
+/// Indices of up to `count` of `poses`, best `scores` first (ties in input order), skipping
+/// those not `fresh` and those within `separation_deg` of a rotation in `taken` or of one
+/// picked before: the choice of [`rescored_hits`].
+fn pick_by_score(
+    poses: &[Iso3],
+    scores: &[f32],
+    fresh: &[bool],
+    taken: &[nalgebra::UnitQuaternion<f32>],
+    count: usize,
+    separation_deg: f32,
+) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..poses.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
     let min_sep = separation_deg.max(0.0).to_radians();
+    let mut taken = taken.to_vec();
     let mut out = Vec::with_capacity(count);
     for i in order {
         if out.len() == count {
             break;
         }
         let r = poses[i].rotation;
-        if chosen.contains(&candidates[i]) || taken.iter().any(|t| t.angle_to(&r) < min_sep) {
+        if !fresh[i] || taken.iter().any(|t| t.angle_to(&r) < min_sep) {
             continue;
         }
         taken.push(r);
-        out.push(candidates[i]);
+        out.push(i);
     }
-    Ok(out)
+    out
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -529,6 +549,33 @@ mod tests {
             adapted: crate::engine::testutil::frozen_state(),
             canonical_index: Default::default(),
         }
+    }
+
+    #[test]
+    fn rescored_hits_take_the_best_score_away_from_the_chosen_rotations() {
+        let pose = |deg: f32| {
+            Iso3::new(
+                Vec3::new(0.0, 0.0, 0.5),
+                Vec3::new(0.0, deg.to_radians(), 0.0),
+            )
+        };
+        let poses = [pose(0.0), pose(5.0), pose(90.0), pose(95.0), pose(180.0)];
+        let scores = [0.9, 0.8, 0.7, 0.75, 0.2];
+        let fresh = [true; 5];
+        // Pose 0's rotation is already a hypothesis: 1 is too close to it, 3 scores best of
+        // the rest, then 2 is too close to 3, so 4 follows.
+        let taken = [pose(0.0).rotation];
+        assert_eq!(
+            pick_by_score(&poses, &scores, &fresh, &taken, 2, 20.0),
+            vec![3, 4]
+        );
+        // Without a separation the best scores win; a chosen hit never comes back.
+        let fresh = [false, true, true, true, true];
+        assert_eq!(
+            pick_by_score(&poses, &scores, &fresh, &[], 2, 0.0),
+            vec![1, 3]
+        );
+        assert!(pick_by_score(&poses, &scores, &fresh, &[], 0, 20.0).is_empty());
     }
 
     #[test]

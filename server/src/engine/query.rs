@@ -80,6 +80,10 @@ pub struct QueryConfig {
     /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
     /// see `diverse_hits`.
     pub retrieval_separation_deg: f32,
+    /// Most similar retrieved references whose implied poses are rendered and scored, so that
+    /// the best-scoring one joins the hypotheses beside the most similar ones (0: off); see
+    /// `rescored_hits`.
+    pub retrieval_rescore_pool: usize,
 }
 
 impl Default for QueryConfig {
@@ -91,6 +95,7 @@ impl Default for QueryConfig {
             min_confidence: None,
             polish_top: 3,
             retrieval_separation_deg: 20.0,
+            retrieval_rescore_pool: RESCORE_POOL,
         }
     }
 }
@@ -132,8 +137,16 @@ impl Clock {
     }
 }
 
-/// Retrieved references considered per kept hit by [`diverse_hits`].
+/// Retrieved references considered per kept hit by [`diverse_hits`] when they are ranked by
+/// similarity alone.
 const RETRIEVAL_POOL_FACTOR: usize = 4;
+
+/// Default of [`QueryConfig::retrieval_rescore_pool`]: rendering and scoring this many implied
+/// poses costs about 2 ms.
+const RESCORE_POOL: usize = 16;
+
+/// Extra retrieval hits kept for their render-and-compare score (see [`rescored_hits`]).
+const RESCORED_EXTRA_HITS: usize = 1;
 
 /// The `top` best retrieval hits whose implied rotations differ pairwise by at least
 /// `separation_deg` (best first, greedily), topped up with the best of the rest. With
@@ -177,6 +190,76 @@ fn diverse_hits(
         }
     }
     Ok(kept.into_iter().map(|i| pool[i]).collect())
+}
+
+/// Up to `count` more retrieval hits, chosen by the render-and-compare score of their implied
+/// poses (at `center`, before any ICP) among the `pool` most similar references, each at least
+/// `separation_deg` from the rotations of `chosen` and of each other. Among 64 references the
+/// most similar crops are often views of the far side of a box or another turn of a printed
+/// bottle, and the more references there are, the more such look-alikes crowd the top of the
+/// similarity ranking and push the right view out of [`diverse_hits`]; the scorer sees depth,
+/// silhouette and colour under the implied pose and finds it again.
+#[allow(clippy::too_many_arguments)]
+fn rescored_hits(
+    model: &ObjectModel,
+    embedding: &[f32],
+    pool: usize,
+    center: &Point3,
+    ctx: &ScoringContext<'_>,
+    chosen: &[Retrieved],
+    count: usize,
+    separation_deg: f32,
+) -> Result<Vec<Retrieved>> {
+    if count == 0 || pool == 0 {
+        return Ok(Vec::new());
+    }
+    let candidates = retrieve(model, embedding, pool);
+    let poses: Vec<Iso3> = candidates
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center))
+        .collect::<Result<_>>()?;
+    let taken: Vec<nalgebra::UnitQuaternion<f32>> = chosen
+        .iter()
+        .map(|h| pose_from_retrieval(model, h, center).map(|p| p.rotation))
+        .collect::<Result<_>>()?;
+    let scores: Vec<f32> = ctx.score_all(&poses).iter().map(|s| s.score).collect();
+    let fresh: Vec<bool> = candidates.iter().map(|c| !chosen.contains(c)).collect();
+    Ok(
+        pick_by_score(&poses, &scores, &fresh, &taken, count, separation_deg)
+            .into_iter()
+            .map(|i| candidates[i])
+            .collect(),
+    )
+}
+
+/// Indices of up to `count` of `poses`, best `scores` first (ties in input order), skipping
+/// those not `fresh` and those within `separation_deg` of a rotation in `taken` or of one
+/// picked before: the choice of [`rescored_hits`].
+fn pick_by_score(
+    poses: &[Iso3],
+    scores: &[f32],
+    fresh: &[bool],
+    taken: &[nalgebra::UnitQuaternion<f32>],
+    count: usize,
+    separation_deg: f32,
+) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..poses.len()).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    let min_sep = separation_deg.max(0.0).to_radians();
+    let mut taken = taken.to_vec();
+    let mut out = Vec::with_capacity(count);
+    for i in order {
+        if out.len() == count {
+            break;
+        }
+        let r = poses[i].rotation;
+        if !fresh[i] || taken.iter().any(|t| t.angle_to(&r) < min_sep) {
+            continue;
+        }
+        taken.push(r);
+        out.push(i);
+    }
+    out
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -361,8 +444,20 @@ pub fn query(
             &center,
             config.retrieval_separation_deg,
         )?;
+        let rescore_ctx =
+            ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
+        let extra = rescored_hits(
+            model,
+            embedding,
+            config.retrieval_rescore_pool,
+            &center,
+            &rescore_ctx,
+            &hits[..hits.len().min(config.retrieval_hypotheses)],
+            RESCORED_EXTRA_HITS,
+            config.retrieval_separation_deg,
+        )?;
         for c in &centres {
-            for h in hits.iter().take(config.retrieval_hypotheses) {
+            for h in hits.iter().take(config.retrieval_hypotheses).chain(&extra) {
                 hypotheses.push(Hypothesis {
                     camera_from_object: pose_from_retrieval(model, h, c)?,
                     source: Source::Retrieval,
@@ -454,6 +549,33 @@ mod tests {
             adapted: crate::engine::testutil::frozen_state(),
             canonical_index: Default::default(),
         }
+    }
+
+    #[test]
+    fn rescored_hits_take_the_best_score_away_from_the_chosen_rotations() {
+        let pose = |deg: f32| {
+            Iso3::new(
+                Vec3::new(0.0, 0.0, 0.5),
+                Vec3::new(0.0, deg.to_radians(), 0.0),
+            )
+        };
+        let poses = [pose(0.0), pose(5.0), pose(90.0), pose(95.0), pose(180.0)];
+        let scores = [0.9, 0.8, 0.7, 0.75, 0.2];
+        let fresh = [true; 5];
+        // Pose 0's rotation is already a hypothesis: 1 is too close to it, 3 scores best of
+        // the rest, then 2 is too close to 3, so 4 follows.
+        let taken = [pose(0.0).rotation];
+        assert_eq!(
+            pick_by_score(&poses, &scores, &fresh, &taken, 2, 20.0),
+            vec![3, 4]
+        );
+        // Without a separation the best scores win; a chosen hit never comes back.
+        let fresh = [false, true, true, true, true];
+        assert_eq!(
+            pick_by_score(&poses, &scores, &fresh, &[], 2, 0.0),
+            vec![1, 3]
+        );
+        assert!(pick_by_score(&poses, &scores, &fresh, &[], 0, 20.0).is_empty());
     }
 
     #[test]

@@ -357,8 +357,10 @@ pub struct SegmentorConfig {
     /// Support band: a pixel removed with the support plane (within its inlier distance, on
     /// the camera's side) whose normal makes |cos| below this with the plane normal, and that
     /// continues an object segment without a depth step, is given back to that segment (an
-    /// object's lowest centimetre, a marker lying on the table). 0 turns it off; 0.7 (about
-    /// 45°) by default (seventh session: ycbv-real-dev 0.750 → 0.774, seed 2 0.861 → 0.877).
+    /// object's lowest centimetre, a marker lying on the table). 0 (the default) turns it off;
+    /// 0.7 (about 45°) lifts ycbv-real-dev 0.750 → 0.774 but costs generated poses (seed 2
+    /// 0.805 → 0.779): about 40 % of the pixels it gives back are table, and they reach the
+    /// clouds that RPM, ICP and fusion use.
     #[serde(default = "default_band_reclaim_cos")]
     pub band_reclaim_cos: f32,
     /// Support band: a re-claimed pixel must lie at least this share of the band's thickness
@@ -406,10 +408,10 @@ impl Default for SegmentorConfig {
     }
 }
 
-/// |cos| between a pixel's normal and the plane normal below which a band pixel is not
-/// plane-like (about 45°): a serialised config without the field gets the same as `Default`.
+/// Band re-claim is off unless asked for: a serialised config without the field gets the
+/// same as `Default`.
 fn default_band_reclaim_cos() -> f32 {
-    0.7
+    0.0
 }
 
 /// Above any CIE76 difference of real colours: no limit.

@@ -141,8 +141,8 @@ impl Clock {
 /// similarity alone.
 const RETRIEVAL_POOL_FACTOR: usize = 4;
 
-/// Default of [`QueryConfig::retrieval_rescore_pool`]: rendering and scoring this many implied
-/// poses costs about 2 ms.
+/// Default of [`QueryConfig::retrieval_rescore_pool`]: this many implied poses are rendered
+/// and scored once per query, before any ICP.
 const RESCORE_POOL: usize = 16;
 
 /// Extra retrieval hits kept for their render-and-compare score (see [`rescored_hits`]).
@@ -410,6 +410,8 @@ pub fn query(
     }
     clock.lap("rpm");
     cancel.check("initial pose")?;
+    // Scores the retrieval hits' implied poses below and every refined hypothesis after.
+    let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
 
     if config.ablation == Ablation::IcpOnly {
         let r0 = &model.references[0];
@@ -444,14 +446,12 @@ pub fn query(
             &center,
             config.retrieval_separation_deg,
         )?;
-        let rescore_ctx =
-            ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
         let extra = rescored_hits(
             model,
             embedding,
             config.retrieval_rescore_pool,
             &center,
-            &rescore_ctx,
+            &ctx,
             &hits[..hits.len().min(config.retrieval_hypotheses)],
             RESCORED_EXTRA_HITS,
             config.retrieval_separation_deg,
@@ -482,7 +482,6 @@ pub fn query(
     clock.lap("initial_pose");
     cancel.check("refinement")?;
 
-    let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
     let icp = config.ablation != Ablation::NoRfm;
     let mut refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
     if icp && config.polish_top > 0 && !geometry_only {

@@ -69,6 +69,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         min_visib_fract: 0.1,
         known_present: true,
         gt_masks: false,
+        geometry_refs: None,
     };
     let run = run_protocol(&ds, &engine, &cfg, &mut |o| {
         println!(

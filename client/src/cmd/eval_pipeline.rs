@@ -56,6 +56,13 @@ pub struct PipelineArgs {
     /// main run.
     #[arg(long)]
     pub baseline: bool,
+    /// Attribution experiment: fuse the canonical cloud and d̂ from this many references
+    /// (drawn by `--geometry-ref-select`) while the crops and adaptation use `--refs`.
+    #[arg(long)]
+    pub geometry_refs: Option<usize>,
+    /// How the `--geometry-refs` draw is made: random or fps.
+    #[arg(long, default_value = "random")]
+    pub geometry_ref_select: String,
     /// Where to write the BOP result CSV of the run.
     #[arg(long, default_value = "sa6d_results.csv")]
     pub results_csv: PathBuf,
@@ -95,7 +102,14 @@ pub fn run(
         min_visib_fract: min_visib,
         known_present: !args.detect_presence,
         gt_masks: args.gt_masks,
+        geometry_refs: match args.geometry_refs {
+            Some(n) => Some((n, args.geometry_ref_select.parse()?)),
+            None => None,
+        },
     };
+    if let Some((n, select)) = cfg.geometry_refs {
+        println!("## canonical cloud and d̂ from {n} references ({select:?})");
+    }
     println!(
         "## in-process pipeline: {} refs ({:?}), ablation {:?}, {} rolls, seed {}{}\n",
         args.refs,

@@ -56,6 +56,10 @@ pub struct ProtocolConfig {
     /// Give the engine each target's ground-truth visible mask instead of its own segmentation
     /// (the geometry-only reference rows); needs the split's `mask_visib/`.
     pub gt_masks: bool,
+    /// Attribution experiment: fuse the canonical cloud and d̂ from another reference draw
+    /// (count, selection) and keep the crops, keypoints and adapted state from the main draw,
+    /// so a change with the number of references can be pinned on the model or on retrieval.
+    pub geometry_refs: Option<(usize, RefSelect)>,
 }
 
 /// Per-object figures of a run.
@@ -195,24 +199,42 @@ pub fn run_protocol(
         }
         let poses: Vec<Iso3> = candidates.iter().map(|c| c.2).collect();
         let picked = select_references(&poses, cfg.refs, cfg.ref_select, cfg.seed ^ obj_id as u64)?;
-        let mut refs = Vec::with_capacity(picked.len());
-        for &i in &picked {
-            let (s, im, pose) = candidates[i];
-            let frame = ds.scene(&ref_split, s)?.load_frame(im)?;
-            refs.push(ReferenceFrame::new(frame, pose)?);
-        }
+        let register_options = RegisterOptions {
+            max_adaptation_iterations: cfg.adapt_iterations,
+            seed: cfg.seed,
+            ..Default::default()
+        };
+        let load_refs = |picked: &[usize]| -> Result<Vec<ReferenceFrame>> {
+            picked
+                .iter()
+                .map(|&i| {
+                    let (s, im, pose) = candidates[i];
+                    let frame = ds.scene(&ref_split, s)?.load_frame(im)?;
+                    ReferenceFrame::new(frame, pose)
+                })
+                .collect()
+        };
+        let refs = load_refs(&picked)?;
         let t0 = Instant::now();
-        let (model, report) = engine.register(
-            &refs,
-            &RegisterOptions {
-                max_adaptation_iterations: cfg.adapt_iterations,
-                seed: cfg.seed,
-                ..Default::default()
-            },
-            &cancel,
-        )?;
+        let (mut model, mut report) = engine.register(&refs, &register_options, &cancel)?;
         let register_ms = t0.elapsed().as_secs_f64() * 1e3;
         drop(refs);
+        if let Some((n, select)) = cfg.geometry_refs {
+            let geo_picked = select_references(&poses, n, select, cfg.seed ^ obj_id as u64)?;
+            let geo_refs = load_refs(&geo_picked)?;
+            let (geo, geo_report) = engine.register(&geo_refs, &register_options, &cancel)?;
+            tracing::info!(
+                obj_id,
+                geometry_refs = geo_picked.len(),
+                diameter_mm = geo_report.diameter_mm,
+                main_diameter_mm = report.diameter_mm,
+                "canonical cloud and d̂ taken from the geometry draw"
+            );
+            model.canonical = geo.canonical;
+            model.diameter_m = geo.diameter_m;
+            model.canonical_index = Default::default();
+            report.diameter_mm = geo_report.diameter_mm;
+        }
         let mut obj = ObjectRun {
             obj_id,
             references: picked

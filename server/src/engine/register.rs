@@ -43,6 +43,8 @@ const POSITIVE_RADIUS_PX: u32 = 12;
 const MIN_MASK_PX: usize = 10;
 /// Millimetres per metre (the vision module's depths are in mm).
 const MM_PER_M: f32 = 1000.0;
+/// The fusion's mask vote ([`FusionParams::max_disowned_per_support`]) at registration.
+pub const FUSION_MASK_VOTE: Option<f32> = None;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -384,6 +386,47 @@ fn fuse_and_crop(
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
+    // TEMPORARY experiment override, removed before merge.
+    let vote = std::env::var("SA6D_EXP_MASK_VOTE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .or(FUSION_MASK_VOTE);
+    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, vote)?;
+    let fuse_ms = ms(t2);
+    cancel.check("reference crops")?;
+
+    let t3 = Instant::now();
+    let rolls = roll_angles(roll_steps);
+    // References side by side: while one waits for its embeddings, the next cuts its crops.
+    // Each reference's crops still go to the networks as one batch, as before, so the
+    // embeddings are the same numbers.
+    let references: Vec<ReferenceView> = refs
+        .par_iter()
+        .zip(masks)
+        .map(|(r, mask)| {
+            cancel.check("reference crops")?;
+            reference_view(r, mask.as_deref(), diameter_m, &rolls, nets)
+        })
+        .collect::<Result<_>>()?;
+    Ok((diameter_m, canonical, references, fuse_ms, ms(t3)))
+}
+
+/// Registration step 4 from the target masks (`None` = no target in that reference): the
+/// references' target clouds fused in the object frame ([`fuse_views`], 3 mm voxels, a point
+/// kept on two views' support; `max_disowned_per_support` as in [`FusionParams`]), then
+/// downsampled with normals and FPFH for registration. Hands back d̂ (m), the canonical cloud
+/// and how many references it was fused from.
+pub fn fuse_canonical(
+    refs: &[RefInput<'_>],
+    masks: &[Option<Vec<bool>>],
+    max_disowned_per_support: Option<f32>,
+) -> Result<(f32, CanonicalCloud, usize)> {
+    if refs.len() != masks.len() {
+        return Err(Error::invalid(
+            "masks",
+            format!("{} masks for {} references", masks.len(), refs.len()),
+        ));
+    }
     let clouds: Vec<Option<crate::geometry::cloud::PointCloud>> = refs
         .iter()
         .zip(masks)
@@ -395,7 +438,8 @@ fn fuse_and_crop(
     let views: Vec<PosedView<'_>> = refs
         .iter()
         .zip(&clouds)
-        .filter_map(|(r, c)| {
+        .zip(masks)
+        .filter_map(|((r, c), m)| {
             let c = c.as_ref()?;
             (c.len() >= 10).then(|| PosedView {
                 points_in_camera: &c.points,
@@ -403,6 +447,7 @@ fn fuse_and_crop(
                 object_from_camera: r.camera_from_object.inverse(),
                 depth_mm: &r.frame.depth_mm,
                 intrinsics: r.frame.intrinsics,
+                mask: m.as_deref(),
             })
         })
         .collect();
@@ -416,6 +461,7 @@ fn fuse_and_crop(
         &FusionParams {
             voxel_m: 0.003,
             min_support: if views.len() >= 3 { 2 } else { 1 },
+            max_disowned_per_support,
             ..Default::default()
         },
     )?;
@@ -440,23 +486,7 @@ fn fuse_and_crop(
         points_in_object: prepared.cloud.points,
         voxel_m: params.voxel_m,
     };
-    let fuse_ms = ms(t2);
-    cancel.check("reference crops")?;
-
-    let t3 = Instant::now();
-    let rolls = roll_angles(roll_steps);
-    // References side by side: while one waits for its embeddings, the next cuts its crops.
-    // Each reference's crops still go to the networks as one batch, as before, so the
-    // embeddings are the same numbers.
-    let references: Vec<ReferenceView> = refs
-        .par_iter()
-        .zip(masks)
-        .map(|(r, mask)| {
-            cancel.check("reference crops")?;
-            reference_view(r, mask.as_deref(), diameter_m, &rolls, nets)
-        })
-        .collect::<Result<_>>()?;
-    Ok((diameter_m, canonical, references, fuse_ms, ms(t3)))
+    Ok((diameter_m, canonical, views.len()))
 }
 
 /// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to

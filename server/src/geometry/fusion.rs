@@ -25,6 +25,10 @@ pub struct PosedView<'a> {
     pub depth_mm: &'a DepthMm,
     /// This view's intrinsics.
     pub intrinsics: Intrinsics,
+    /// This view's object mask (row-major over `depth_mm`), if it has one: a view whose depth
+    /// agrees with a point that falls outside its mask saw that surface and did not call it
+    /// the object (a vote against it; see [`FusionParams::max_disowned_per_support`]).
+    pub mask: Option<&'a [bool]>,
 }
 
 /// Fusion settings.
@@ -39,6 +43,12 @@ pub struct FusionParams {
     pub depth_tolerance_m: f32,
     /// Normal estimation on the fused cloud; default 6 mm / 30.
     pub normals: NormalParams,
+    /// A point is dropped when more than this many times as many masked views disown it (see
+    /// the masked case of [`PosedView::mask`]) as support it, and at least two do: a
+    /// neighbour fused in by a few wrong target segments is outvoted by the views that saw it
+    /// outside their masks, and the more views there are, the surer the vote. `None` = off (the
+    /// default, as without masks).
+    pub max_disowned_per_support: Option<f32>,
 }
 
 impl Default for FusionParams {
@@ -51,6 +61,7 @@ impl Default for FusionParams {
                 radius_m: 0.006,
                 max_nn: 30,
             },
+            max_disowned_per_support: None,
         }
     }
 }
@@ -93,6 +104,19 @@ fn check_view(i: usize, v: &PosedView<'_>) -> Result<()> {
             format!("{field}.depth_mm"),
             "buffer size mismatch",
         ));
+    }
+    if let Some(m) = v.mask {
+        if m.len() != d.data.len() {
+            return Err(Error::invalid(
+                format!("{field}.mask"),
+                format!(
+                    "{} values for a {}×{} depth image",
+                    m.len(),
+                    d.width,
+                    d.height
+                ),
+            ));
+        }
     }
     let k = v.intrinsics;
     if !(k.fx > 0.0
@@ -168,6 +192,7 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
             let col = [c[0] / nn, c[1] / nn, c[2] / nn].map(|v| v as u8);
             let mut support = seen.len();
             let mut violations = 0usize;
+            let mut disowned = 0usize;
             for (vi, v) in views.iter().enumerate() {
                 if seen.binary_search(&(vi as u16)).is_ok() {
                     continue;
@@ -188,13 +213,20 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
                     continue;
                 }
                 if (pc.z - z_obs).abs() <= tol {
-                    support += 1;
+                    let w = v.depth_mm.width as usize;
+                    match v.mask {
+                        Some(m) if !m[vv as usize * w + u as usize] => disowned += 1,
+                        _ => support += 1,
+                    }
                 } else if pc.z < z_obs - tol {
                     violations += 1;
                 }
             }
             // Drop what too few views back and more views contradict than support.
-            let keep = support >= params.min_support || violations <= support;
+            let mut keep = support >= params.min_support || violations <= support;
+            if let Some(ratio) = params.max_disowned_per_support {
+                keep &= disowned < 2 || disowned as f32 <= ratio * support as f32;
+            }
             (p, col, seen[0], support.min(u16::MAX as usize) as u16, keep)
         })
         .collect();

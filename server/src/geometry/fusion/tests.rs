@@ -74,6 +74,7 @@ fn fuses_views_drops_contradicted_points_and_measures_diameter() {
             object_from_camera: poses[i].inverse(),
             depth_mm: &rendered[i].0,
             intrinsics: k(),
+            mask: None,
         })
         .collect();
     let fused = fuse_views(&views, &FusionParams::default()).unwrap();
@@ -141,7 +142,72 @@ fn bad_views_are_errors() {
         object_from_camera: Iso3::identity(),
         depth_mm: &depth,
         intrinsics: k(),
+        mask: None,
     };
     let e = fuse_views(&[v], &FusionParams::default()).unwrap_err();
     assert!(e.to_string().contains("depth_mm"), "{e}");
+}
+
+#[test]
+fn masked_views_outvote_a_part_fused_in_by_two_wrong_segments() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let poses: Vec<Iso3> = (0..10)
+        .map(|_| random_camera_from_object(&mut rng))
+        .collect();
+    let rendered: Vec<(DepthMm, Vec<Point3>)> = poses.iter().map(render).collect();
+    // The sphere's top cap stands for a neighbour: only views 0 and 1 put it in their target
+    // segment; every view's depth still sees it.
+    let in_cap = |p_obj: &Point3| p_obj.z > CENTRE[2] + 0.6 * RADIUS;
+    let mut points: Vec<Vec<Point3>> = Vec::new();
+    let mut masks: Vec<Vec<bool>> = Vec::new();
+    for (i, (depth, pts)) in rendered.iter().enumerate() {
+        let object_from_camera = poses[i].inverse();
+        let mut mask = vec![false; depth.data.len()];
+        let kept: Vec<Point3> = pts
+            .iter()
+            .copied()
+            .filter(|p| i < 2 || !in_cap(&(object_from_camera * p)))
+            .collect();
+        for p in &kept {
+            let (u, v) = k().project(p).unwrap();
+            mask[v.round() as usize * depth.width as usize + u.round() as usize] = true;
+        }
+        points.push(kept);
+        masks.push(mask);
+    }
+    let views = |with_masks: bool| -> Vec<PosedView<'_>> {
+        (0..poses.len())
+            .map(|i| PosedView {
+                points_in_camera: &points[i],
+                colors: None,
+                object_from_camera: poses[i].inverse(),
+                depth_mm: &rendered[i].0,
+                intrinsics: k(),
+                mask: with_masks.then_some(masks[i].as_slice()),
+            })
+            .collect()
+    };
+    let params = FusionParams {
+        max_disowned_per_support: Some(1.0),
+        ..Default::default()
+    };
+    let cap_points = |c: &CanonicalCloud| c.cloud.points.iter().filter(|p| in_cap(p)).count();
+    let without = fuse_views(&views(false), &params).unwrap();
+    let with = fuse_views(&views(true), &params).unwrap();
+    assert!(cap_points(&without) > 20, "{}", cap_points(&without));
+    assert!(
+        cap_points(&with) * 10 < cap_points(&without),
+        "{} of {} cap points survive the vote",
+        cap_points(&with),
+        cap_points(&without)
+    );
+    // The rest of the sphere stays.
+    let rest = |c: &CanonicalCloud| c.cloud.len() - cap_points(c);
+    assert!(rest(&with) as f64 > 0.95 * rest(&without) as f64);
+    // A mask of the wrong size is an error naming it.
+    let short = vec![true; 3];
+    let mut bad = views(true);
+    bad[3].mask = Some(&short);
+    let e = fuse_views(&bad, &params).unwrap_err();
+    assert!(e.to_string().contains("views[3].mask"), "{e}");
 }

@@ -18,7 +18,9 @@ use rand_chacha::ChaCha8Rng;
 use sa6d::dataset::Dataset;
 use sa6d::engine::contract::CancelFlag;
 use sa6d::engine::protocol::{gt_visible_mask, views_of};
-use sa6d::engine::register::{centre_targets, fuse_canonical, TargetView, FEATURE_CELL_PX};
+use sa6d::engine::register::{
+    centre_targets, fuse_canonical, FuseOptions, TargetView, FEATURE_CELL_PX,
+};
 use sa6d::engine::sa6d::pose_mm_to_m;
 use sa6d::engine::{EngineConfig, RefSelect};
 use sa6d::geometry::kdtree::KdTree;
@@ -167,14 +169,15 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .map(|m| (m.iter().filter(|x| **x).count() >= 10).then(|| m.clone()))
             .collect();
-        // MS_MASK_VOTE: comma-separated fusion mask votes to compare ("none" = off).
-        let votes = std::env::var("MS_MASK_VOTE").unwrap_or_else(|_| "none".into());
-        for v in votes.split(',') {
-            let vote: Option<f32> = v.parse().ok();
-            let vote_name = match vote {
-                Some(r) => format!(" vote {r}"),
-                None => String::new(),
+        // MS_FUSE: comma-separated fusion variants to compare: `old` (no rejection, no vote),
+        // `reject` (registration's default), `vote<R>` (rejection and a mask vote of R).
+        let variants = std::env::var("MS_FUSE").unwrap_or_else(|_| "old,reject".into());
+        for v in variants.split(',') {
+            let options = FuseOptions {
+                mask_vote: v.strip_prefix("vote").and_then(|r| r.parse().ok()),
+                reject_oversized: v != "old",
             };
+            let vote_name = format!(" {v}");
             let (diameter_m, canonical, used_views) = fuse_canonical(
                 &inputs
                     .iter()
@@ -184,7 +187,7 @@ fn main() -> anyhow::Result<()> {
                     })
                     .collect::<Vec<_>>(),
                 &masks,
-                vote,
+                &options,
             )?;
             let info = ds.model_info(obj)?.clone();
             let mesh = ds.load_model(obj)?;

@@ -29,7 +29,7 @@ use crate::geometry::cloud::from_rgbd;
 use crate::geometry::fusion::segments::{
     select_object_segments, SegmentSelection, SegmentedView, SelectionParams,
 };
-use crate::geometry::fusion::{fuse_views, FusionParams, PosedView};
+use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
 use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
@@ -43,8 +43,24 @@ const POSITIVE_RADIUS_PX: u32 = 12;
 const MIN_MASK_PX: usize = 10;
 /// Millimetres per metre (the vision module's depths are in mm).
 const MM_PER_M: f32 = 1000.0;
-/// The fusion's mask vote ([`FusionParams::max_disowned_per_support`]) at registration.
-pub const FUSION_MASK_VOTE: Option<f32> = None;
+/// How [`fuse_canonical`] treats doubtful targets (the defaults are registration's).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FuseOptions {
+    /// The fusion's mask vote ([`FusionParams::max_disowned_per_support`]); default off.
+    pub mask_vote: Option<f32>,
+    /// Leave targets far larger than the other references' out of the fusion
+    /// ([`extent_consistent_views`]); default on.
+    pub reject_oversized: bool,
+}
+
+impl Default for FuseOptions {
+    fn default() -> Self {
+        Self {
+            mask_vote: None,
+            reject_oversized: true,
+        }
+    }
+}
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -386,12 +402,7 @@ fn fuse_and_crop(
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    // TEMPORARY experiment override, removed before merge.
-    let vote = std::env::var("SA6D_EXP_MASK_VOTE")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .or(FUSION_MASK_VOTE);
-    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, vote)?;
+    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, &FuseOptions::default())?;
     let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
@@ -412,14 +423,14 @@ fn fuse_and_crop(
 }
 
 /// Registration step 4 from the target masks (`None` = no target in that reference): the
-/// references' target clouds fused in the object frame ([`fuse_views`], 3 mm voxels, a point
-/// kept on two views' support; `max_disowned_per_support` as in [`FusionParams`]), then
+/// references' target clouds, less those `options` reject, fused in the object frame
+/// ([`fuse_views`], 3 mm voxels, a point kept on two views' support), then
 /// downsampled with normals and FPFH for registration. Hands back d̂ (m), the canonical cloud
 /// and how many references it was fused from.
 pub fn fuse_canonical(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],
-    max_disowned_per_support: Option<f32>,
+    options: &FuseOptions,
 ) -> Result<(f32, CanonicalCloud, usize)> {
     if refs.len() != masks.len() {
         return Err(Error::invalid(
@@ -435,12 +446,34 @@ pub fn fuse_canonical(
             None => Ok(None),
         })
         .collect::<Result<_>>()?;
+    // Targets far larger than the other views' (merged with the support or a neighbour) are
+    // left out of the fusion.
+    let in_object: Vec<Option<Vec<crate::math::Point3>>> = refs
+        .iter()
+        .zip(&clouds)
+        .map(|(r, c)| {
+            let c = c.as_ref().filter(|c| c.len() >= 10)?;
+            let object_from_camera = r.camera_from_object.inverse();
+            Some(c.points.iter().map(|p| object_from_camera * p).collect())
+        })
+        .collect();
+    let consistent = if options.reject_oversized {
+        extent_consistent_views(&in_object.iter().map(|v| v.as_deref()).collect::<Vec<_>>())?
+    } else {
+        in_object.iter().map(|v| v.is_some()).collect()
+    };
+    tracing::debug!(
+        targets = in_object.iter().flatten().count(),
+        fused = consistent.iter().filter(|c| **c).count(),
+        "oversized targets left out of the fusion"
+    );
     let views: Vec<PosedView<'_>> = refs
         .iter()
         .zip(&clouds)
         .zip(masks)
-        .filter_map(|((r, c), m)| {
-            let c = c.as_ref()?;
+        .zip(&consistent)
+        .filter_map(|(((r, c), m), ok)| {
+            let c = c.as_ref().filter(|_| *ok)?;
             (c.len() >= 10).then(|| PosedView {
                 points_in_camera: &c.points,
                 colors: c.colors.as_deref(),
@@ -461,7 +494,7 @@ pub fn fuse_canonical(
         &FusionParams {
             voxel_m: 0.003,
             min_support: if views.len() >= 3 { 2 } else { 1 },
-            max_disowned_per_support,
+            max_disowned_per_support: options.mask_vote,
             ..Default::default()
         },
     )?;

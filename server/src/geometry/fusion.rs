@@ -329,6 +329,44 @@ pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
     Ok(sorted[(k - 1).min(sorted.len() - 1)].sqrt())
 }
 
+/// A view whose target extends this many times farther from the object origin than the
+/// median view's is inconsistent with the others (see [`extent_consistent_views`]).
+pub const MAX_EXTENT_PER_MEDIAN: f32 = 1.5;
+
+/// Which views' target clouds agree in size: per view (`None` = no target), the 90th percentile
+/// of its points' distance from the object origin (the reference pose's centre) in the object
+/// frame; a view whose radius exceeds [`MAX_EXTENT_PER_MEDIAN`] × the median over the views is
+/// rejected. It exists because a target segment merged with the support or a neighbour is often
+/// wrong in a whole run of similar views (a low ring of viewpoints): too many for the per-point
+/// support vote to outvote, and enough to inflate d̂. The median holds while fewer than half of
+/// the views are wrong. With fewer than three targets every view is kept.
+pub fn extent_consistent_views(points_in_object: &[Option<&[Point3]>]) -> Result<Vec<bool>> {
+    let mut radii: Vec<Option<f32>> = Vec::with_capacity(points_in_object.len());
+    for (i, v) in points_in_object.iter().enumerate() {
+        radii.push(match v {
+            Some(pts) if !pts.is_empty() => {
+                check_points(pts, &format!("views[{i}]"))?;
+                let mut d: Vec<f32> = pts.iter().map(|p| p.coords.norm()).collect();
+                let k = ((d.len() - 1) as f32 * 0.9) as usize;
+                let (_, r, _) = d.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+                Some(*r)
+            }
+            _ => None,
+        });
+    }
+    let mut known: Vec<f32> = radii.iter().flatten().copied().collect();
+    if known.len() < 3 {
+        return Ok(radii.iter().map(|r| r.is_some()).collect());
+    }
+    let mid = known.len() / 2;
+    let (_, median, _) = known.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let limit = *median * MAX_EXTENT_PER_MEDIAN;
+    Ok(radii
+        .iter()
+        .map(|r| r.is_some_and(|r| r <= limit))
+        .collect())
+}
+
 pub mod segments;
 
 #[cfg(test)]

@@ -211,3 +211,39 @@ fn masked_views_outvote_a_part_fused_in_by_two_wrong_segments() {
     let e = fuse_views(&bad, &params).unwrap_err();
     assert!(e.to_string().contains("views[3].mask"), "{e}");
 }
+
+#[test]
+fn views_much_larger_than_the_median_are_inconsistent() {
+    // Five views see a 5 cm ball around the origin; two also take in a 30 cm plate.
+    let ball: Vec<Point3> = (0..200)
+        .map(|i| {
+            let t = i as f32 * 2.399_963;
+            let z = 1.0 - 2.0 * (i as f32 + 0.5) / 200.0;
+            let r = (1.0 - z * z).sqrt();
+            Point3::new(r * t.cos() * 0.05, r * t.sin() * 0.05, z * 0.05)
+        })
+        .collect();
+    let mut merged = ball.clone();
+    merged.extend((0..400).map(|i| {
+        let a = i as f32 * 0.05;
+        Point3::new(0.15 * a.cos(), 0.15 * a.sin(), -0.05)
+    }));
+    let views: Vec<Option<&[Point3]>> = vec![
+        Some(&ball),
+        Some(&merged),
+        Some(&ball[..150]),
+        None,
+        Some(&ball),
+        Some(&merged),
+        Some(&ball[50..]),
+    ];
+    let ok = extent_consistent_views(&views).unwrap();
+    assert_eq!(ok, vec![true, false, true, false, true, false, true]);
+    // Too few targets to vote: all kept.
+    assert_eq!(
+        extent_consistent_views(&[Some(&merged), Some(&ball)]).unwrap(),
+        vec![true, true]
+    );
+    let bad = [Point3::new(f32::NAN, 0.0, 0.0)];
+    assert!(extent_consistent_views(&[Some(&bad)]).is_err());
+}

@@ -35,6 +35,10 @@ pub struct PipelineArgs {
     /// Adaptation iteration cap.
     #[arg(long, default_value_t = 30)]
     pub adapt_iterations: u32,
+    /// Adaptation: the whole-object round sets outlier positives aside too (`true`) or keeps
+    /// every cross-view target (`false`); default: the library's.
+    #[arg(long)]
+    pub whole_reject_outliers: Option<bool>,
     /// In-plane rolls of the reference crops (8 = every 45°, the engine's default).
     #[arg(long, default_value_t = sa6d::engine::sa6d::DEFAULT_ROLL_STEPS)]
     pub rolls: usize,
@@ -78,6 +82,9 @@ pub fn run(
     let mut config = EngineConfig::default();
     config.query.ablation = ablation;
     config.roll_steps = args.rolls;
+    if let Some(v) = args.whole_reject_outliers {
+        config.adapt.whole_object_reject_outliers = v;
+    }
     let engine = Sa6dEngine::new(Arc::new(nets), config);
     let cfg = ProtocolConfig {
         refs_from: if args.ref_split == "none" {

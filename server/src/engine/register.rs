@@ -219,7 +219,11 @@ pub fn adapt_whole_object(
         })
         .collect::<Result<_>>()?;
     let state = if references.iter().any(|r| r.positive.is_some()) {
-        adapt(&references, cfg)?
+        let whole_cfg = AdaptConfig {
+            reject_outliers: cfg.reject_outliers && cfg.whole_object_reject_outliers,
+            ..cfg.clone()
+        };
+        adapt(&references, &whole_cfg)?
     } else {
         centre_state.clone()
     };

@@ -86,12 +86,21 @@ pub struct AdaptConfig {
     /// after a step or two, the state then keeps the frozen features' ranking.
     #[serde(default)]
     pub head_from_frozen: bool,
+    /// The whole-object round (`whole_object_positives`) sets positives aside like the centre
+    /// round; its targets are already made consistent across the posed views, so a check that
+    /// drops views unlike the rest can only drop real but unusual views of the object.
+    #[serde(default = "default_whole_object_reject_outliers")]
+    pub whole_object_reject_outliers: bool,
     /// Seed of the head's initial weights.
     pub seed: u64,
 }
 
 fn default_whole_object_positives() -> bool {
     AdaptConfig::default().whole_object_positives
+}
+
+fn default_whole_object_reject_outliers() -> bool {
+    AdaptConfig::default().whole_object_reject_outliers
 }
 
 fn default_size_weight() -> f32 {
@@ -124,6 +133,7 @@ impl Default for AdaptConfig {
             size_hi_slack: 1.3,
             whole_object_positives: true,
             head_from_frozen: false,
+            whole_object_reject_outliers: true,
             seed: 0,
         }
     }

@@ -102,6 +102,10 @@ pub struct Args {
     /// projection of it (`false`); default: the library's.
     #[arg(long)]
     pub head_from_frozen: Option<bool>,
+    /// Adaptation: the whole-object round sets outlier positives aside too (`true`) or keeps
+    /// every cross-view target (`false`); default: the library's.
+    #[arg(long)]
+    pub whole_reject_outliers: Option<bool>,
     /// Segmentor: support-band pixels whose normal makes |cos| below this with the plane normal
     /// and that continue a segment are given back to it (0 = off).
     #[arg(long)]

@@ -103,6 +103,9 @@ pub fn identification(
         seed: args.seed,
         augment_occlusion: args.augment_occlusion.unwrap_or(defaults.augment_occlusion),
         head_from_frozen: args.head_from_frozen.unwrap_or(defaults.head_from_frozen),
+        whole_object_reject_outliers: args
+            .whole_reject_outliers
+            .unwrap_or(defaults.whole_object_reject_outliers),
         size_weight: args.size_weight.unwrap_or(defaults.size_weight),
         size_lo_slack: args.size_lo.unwrap_or(defaults.size_lo_slack),
         size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),

@@ -133,7 +133,7 @@ impl Default for AdaptConfig {
             size_hi_slack: 1.3,
             whole_object_positives: true,
             head_from_frozen: false,
-            whole_object_reject_outliers: true,
+            whole_object_reject_outliers: false,
             seed: 0,
         }
     }

@@ -7,7 +7,7 @@
 //!
 //! Environment: `REF_SELECT=fps` draws the references as `sa6d eval --ref-select fps` does;
 //! `MODEL_CACHE=DIR` saves each registered model there and reuses it on the next run;
-//! `POLISH_TOP`, `RETRIEVAL_SEP`, `RESCORE_POOL` override the query configuration; `DUMP_PLY=DIR` writes the
+//! `POLISH_TOP`, `RETRIEVAL_SEP`, `RESCORE_POOL`, `RESCORE_SHARE`, `RESCORE_HITS`, `RETRIEVAL_HYPS` override the query configuration; `DUMP_PLY=DIR` writes the
 //! canonical clouds.
 //!
 //! `--gt-masks` hands the ground-truth visible mask to the engine in place of segmentation and
@@ -55,6 +55,15 @@ fn main() -> anyhow::Result<()> {
     }
     if let Ok(v) = std::env::var("RESCORE_POOL") {
         config.query.retrieval_rescore_pool = v.parse()?;
+    }
+    if let Ok(v) = std::env::var("RETRIEVAL_HYPS") {
+        config.query.retrieval_hypotheses = v.parse()?;
+    }
+    if let Ok(v) = std::env::var("RESCORE_SHARE") {
+        config.query.retrieval_rescore_share = v.parse()?;
+    }
+    if let Ok(v) = std::env::var("RESCORE_HITS") {
+        config.query.retrieval_rescore_hits = v.parse()?;
     }
     let engine = Sa6dEngine::new(Arc::new(nets), config);
     let cancel = CancelFlag::new();

@@ -56,6 +56,23 @@ pub struct PipelineArgs {
     /// main run.
     #[arg(long)]
     pub baseline: bool,
+    /// Smallest rotation between two retrieval hypotheses, degrees (engine default when absent).
+    #[arg(long)]
+    pub retrieval_sep: Option<f32>,
+    /// Retrieval hypotheses per centre estimate (engine default when absent).
+    #[arg(long)]
+    pub retrieval_hyps: Option<usize>,
+    /// Most similar references whose implied poses are scored for an extra hypothesis (the
+    /// engine's default when absent; 0 = off).
+    #[arg(long)]
+    pub rescore_pool: Option<usize>,
+    /// Share of the references (0..=1) that the rescored pool covers at least (engine default
+    /// when absent).
+    #[arg(long)]
+    pub rescore_share: Option<f32>,
+    /// Rescored retrieval hits that join the hypotheses (engine default when absent).
+    #[arg(long)]
+    pub rescore_hits: Option<usize>,
     /// Where to write the BOP result CSV of the run.
     #[arg(long, default_value = "sa6d_results.csv")]
     pub results_csv: PathBuf,
@@ -78,6 +95,21 @@ pub fn run(
     let mut config = EngineConfig::default();
     config.query.ablation = ablation;
     config.roll_steps = args.rolls;
+    if let Some(v) = args.retrieval_sep {
+        config.query.retrieval_separation_deg = v;
+    }
+    if let Some(v) = args.retrieval_hyps {
+        config.query.retrieval_hypotheses = v;
+    }
+    if let Some(v) = args.rescore_pool {
+        config.query.retrieval_rescore_pool = v;
+    }
+    if let Some(v) = args.rescore_share {
+        config.query.retrieval_rescore_share = v;
+    }
+    if let Some(v) = args.rescore_hits {
+        config.query.retrieval_rescore_hits = v;
+    }
     let engine = Sa6dEngine::new(Arc::new(nets), config);
     let cfg = ProtocolConfig {
         refs_from: if args.ref_split == "none" {

@@ -84,6 +84,11 @@ pub struct QueryConfig {
     /// the best-scoring one joins the hypotheses beside the most similar ones (0: off); see
     /// `rescored_hits`.
     pub retrieval_rescore_pool: usize,
+    /// Share of the model's references (0..=1) that the rescored pool covers at least, so the
+    /// pool grows with the number of references instead of covering ever less of them.
+    pub retrieval_rescore_share: f32,
+    /// Rescored retrieval hits that join the hypotheses (see `rescored_hits`).
+    pub retrieval_rescore_hits: usize,
 }
 
 impl Default for QueryConfig {
@@ -96,6 +101,8 @@ impl Default for QueryConfig {
             polish_top: 3,
             retrieval_separation_deg: 20.0,
             retrieval_rescore_pool: RESCORE_POOL,
+            retrieval_rescore_share: 0.0,
+            retrieval_rescore_hits: RESCORED_EXTRA_HITS,
         }
     }
 }
@@ -190,6 +197,16 @@ fn diverse_hits(
         }
     }
     Ok(kept.into_iter().map(|i| pool[i]).collect())
+}
+
+/// References whose implied poses [`rescored_hits`] scores: the configured pool, widened to the
+/// configured share of the `references`; 0 when the pool is off.
+fn rescore_pool_size(config: &QueryConfig, references: usize) -> usize {
+    if config.retrieval_rescore_pool == 0 {
+        return 0;
+    }
+    let share = (config.retrieval_rescore_share.clamp(0.0, 1.0) * references as f32).ceil();
+    config.retrieval_rescore_pool.max(share as usize)
 }
 
 /// Up to `count` more retrieval hits, chosen by the render-and-compare score of their implied
@@ -449,11 +466,11 @@ pub fn query(
         let extra = rescored_hits(
             model,
             embedding,
-            config.retrieval_rescore_pool,
+            rescore_pool_size(config, model.references.len()),
             &center,
             &ctx,
             &hits[..hits.len().min(config.retrieval_hypotheses)],
-            RESCORED_EXTRA_HITS,
+            config.retrieval_rescore_hits,
             config.retrieval_separation_deg,
         )?;
         for c in &centres {
@@ -575,6 +592,19 @@ mod tests {
             vec![1, 3]
         );
         assert!(pick_by_score(&poses, &scores, &fresh, &[], 0, 20.0).is_empty());
+    }
+
+    #[test]
+    fn rescored_pool_grows_with_the_references_only_when_asked() {
+        let mut config = QueryConfig::default();
+        assert_eq!(rescore_pool_size(&config, 64), RESCORE_POOL);
+        config.retrieval_rescore_share = 0.8;
+        assert_eq!(rescore_pool_size(&config, 20), RESCORE_POOL);
+        assert_eq!(rescore_pool_size(&config, 64), 52);
+        config.retrieval_rescore_share = 3.0;
+        assert_eq!(rescore_pool_size(&config, 64), 64);
+        config.retrieval_rescore_pool = 0;
+        assert_eq!(rescore_pool_size(&config, 64), 0);
     }
 
     #[test]

@@ -101,7 +101,7 @@ impl Default for QueryConfig {
             polish_top: 3,
             retrieval_separation_deg: 20.0,
             retrieval_rescore_pool: RESCORE_POOL,
-            retrieval_rescore_share: 0.0,
+            retrieval_rescore_share: RESCORE_SHARE,
             retrieval_rescore_hits: RESCORED_EXTRA_HITS,
         }
     }
@@ -152,8 +152,15 @@ const RETRIEVAL_POOL_FACTOR: usize = 4;
 /// and scored once per query, before any ICP.
 const RESCORE_POOL: usize = 16;
 
-/// Extra retrieval hits kept for their render-and-compare score (see [`rescored_hits`]).
-const RESCORED_EXTRA_HITS: usize = 1;
+/// Default of [`QueryConfig::retrieval_rescore_share`]: every reference's implied pose is
+/// scored (64 references: about 6 ms of scoring on one core, split over both). A pool fixed
+/// at 16 covers 80 % of 20 references but a quarter of 64, so the more references there were,
+/// the likelier the right view fell outside it.
+const RESCORE_SHARE: f32 = 1.0;
+
+/// Default of [`QueryConfig::retrieval_rescore_hits`]: extra retrieval hits kept for their
+/// render-and-compare score (see [`rescored_hits`]); was 1 (seventh session).
+const RESCORED_EXTRA_HITS: usize = 2;
 
 /// The `top` best retrieval hits whose implied rotations differ pairwise by at least
 /// `separation_deg` (best first, greedily), topped up with the best of the rest. With
@@ -596,7 +603,10 @@ mod tests {
 
     #[test]
     fn rescored_pool_grows_with_the_references_only_when_asked() {
-        let mut config = QueryConfig::default();
+        let mut config = QueryConfig {
+            retrieval_rescore_share: 0.0,
+            ..Default::default()
+        };
         assert_eq!(rescore_pool_size(&config, 64), RESCORE_POOL);
         config.retrieval_rescore_share = 0.8;
         assert_eq!(rescore_pool_size(&config, 20), RESCORE_POOL);

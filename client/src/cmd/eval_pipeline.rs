@@ -9,6 +9,7 @@ use sa6d::dataset::{csv::write_results, Dataset, PoseEstimate};
 use sa6d::engine::protocol::{quantile, run_protocol, ProtocolConfig, ProtocolRun, RefSource};
 use sa6d::engine::{Ablation, EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::infer::{InferConfig, Inference};
+use sa6d::vision::segment::{GeometricSegmentor, SegmentorConfig};
 
 /// One queried target: (scene, image, object).
 pub type Target = (u32, u32, u32);
@@ -59,6 +60,10 @@ pub struct PipelineArgs {
     /// Where to write the BOP result CSV of the run.
     #[arg(long, default_value = "sa6d_results.csv")]
     pub results_csv: PathBuf,
+    /// Segmentor: give support-band pixels whose normal makes |cos| below this with the plane
+    /// normal back to their segment (0 = off; the segmentor's default when absent).
+    #[arg(long)]
+    pub band_reclaim: Option<f32>,
     /// Model and runtime locations.
     #[command(flatten)]
     pub infer: InferConfig,
@@ -78,7 +83,14 @@ pub fn run(
     let mut config = EngineConfig::default();
     config.query.ablation = ablation;
     config.roll_steps = args.rolls;
-    let engine = Sa6dEngine::new(Arc::new(nets), config);
+    let mut engine = Sa6dEngine::new(Arc::new(nets), config);
+    if let Some(cos) = args.band_reclaim {
+        let seg_cfg = SegmentorConfig {
+            band_reclaim_cos: cos,
+            ..Default::default()
+        };
+        engine = engine.with_segmentor(Arc::new(GeometricSegmentor::new(seg_cfg)));
+    }
     let cfg = ProtocolConfig {
         refs_from: if args.ref_split == "none" {
             RefSource::OtherScenesOrFirstHalf

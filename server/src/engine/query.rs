@@ -262,6 +262,12 @@ fn pick_by_score(
     out
 }
 
+/// TEMPORARY experiment switch (not to be merged): `SA6D_BAND_EXP` lists the consumers that get
+/// the geometry mask.
+pub(crate) fn band_exp(what: &str) -> bool {
+    std::env::var("SA6D_BAND_EXP").is_ok_and(|v| v.split(',').any(|x| x == what))
+}
+
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
 /// `given_mask` (one flag per pixel) replaces segmentation and identification when the caller
 /// already knows the target's pixels.
@@ -290,7 +296,9 @@ pub fn query(
                     format!("has {} flags, the frame {pixels} pixels", m.len()),
                 ));
             }
-            (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0, None)
+            // The caller's mask has no band flags: all of it is geometry.
+            let both = m.iter().any(|&b| b).then(|| (m.to_vec(), m.to_vec()));
+            (both, 1.0, 1.0, None)
         }
         None => {
             // Independent of each other: the two cores compute them side by side.
@@ -310,7 +318,12 @@ pub fn query(
                 Vec::new()
             };
             next.reverse();
-            (id.mask(&seg), id.conf, id.conf_seg, Some((seg, next)))
+            // The full mask (band pixels included) and the geometry one (without them).
+            let both = id.mask(&seg).map(|m| {
+                let geometry = seg.without_band(&m);
+                (m, geometry)
+            });
+            (both, id.conf, id.conf_seg, Some((seg, next)))
         }
     };
     clock.lap("segment");
@@ -327,7 +340,7 @@ pub fn query(
             candidates: Vec::new(),
         }
     };
-    let Some(mut mask) = mask else {
+    let Some((mut mask, mut geometry_mask)) = mask else {
         return Ok(not_found(
             clock,
             "no segment reached the presence threshold",
@@ -351,16 +364,16 @@ pub fn query(
         Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
     );
     let (local, prepared) = loop {
-        let ready = local_cloud(frame, &mask, d)
+        let ready = local_cloud(frame, &geometry_mask, d)
             .and_then(|l| prepare_local(&l, &params, use_rpm).map(|p| (l, p)));
         match ready {
             Ok(v) => break v,
             Err(Error::InvalidInput { .. }) => {
                 match fallbacks
                     .as_mut()
-                    .and_then(|(seg, next)| Some(seg.mask(next.pop()?)))
+                    .and_then(|(seg, next)| next.pop().map(|n| (seg.mask(n), seg.geometry_mask(n))))
                 {
-                    Some(next) => mask = next,
+                    Some(next) => (mask, geometry_mask) = next,
                     None => {
                         return Ok(not_found(
                             clock,
@@ -411,7 +424,12 @@ pub fn query(
     clock.lap("rpm");
     cancel.check("initial pose")?;
     // Scores the retrieval hits' implied poses below and every refined hypothesis after.
-    let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
+    let score_mask = if band_exp("score") {
+        &geometry_mask
+    } else {
+        &mask
+    };
+    let ctx = ScoringContext::new(frame, score_mask, &canonical, d, model.canonical.voxel_m, 8);
 
     if config.ablation == Ablation::IcpOnly {
         let r0 = &model.references[0];
@@ -433,7 +451,12 @@ pub fn query(
         });
     } else if !model.references.is_empty() && !geometry_only {
         let window = query_window(frame, &center, d, 0.0)?;
-        let crop = window.cut(&frame.rgb, Some(&mask))?;
+        let crop_mask = if band_exp("crop") {
+            &geometry_mask
+        } else {
+            &mask
+        };
+        let crop = window.cut(&frame.rgb, Some(crop_mask))?;
         let embedding = nets.embed(std::slice::from_ref(&crop))?;
         let embedding = embedding
             .first()
@@ -465,7 +488,10 @@ pub fn query(
             }
         }
         for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
-            if let Some(kp) = keypoint_pose(model, nets, frame, &mask, h, &center, k as u64)? {
+            // Its keypoints are lifted to 3D through the mask: the geometry one.
+            if let Some(kp) =
+                keypoint_pose(model, nets, frame, &geometry_mask, h, &center, k as u64)?
+            {
                 hypotheses.push(Hypothesis {
                     camera_from_object: kp.camera_from_object,
                     source: Source::Keypoints,

@@ -4,6 +4,9 @@
 //! the plane normal; an object's side or rounded flank does not. So band pixels that are not
 //! plane-like, lie on the camera's side of the plane and continue an object segment's surface
 //! without a depth step are given back to that segment, grown outwards from it ring by ring.
+//! About 40 % of them are table, though, so the pixels given back are flagged: they count for
+//! the segment's mask (IoU, identification) but not for its geometry (see
+//! [`super::Segmentation::geometry_mask`]).
 
 use super::border::neighbours;
 use super::grow::{HalfRes, Role};
@@ -16,15 +19,16 @@ use super::SegmentorConfig;
 /// becomes free. Pixels behind the plane or lower than `band_min_height_share` of the band
 /// (the table next to a contact, whose normals the object's face tilts), with an unknown
 /// normal, or reachable only through plane-like pixels stay support. Labels keep their values.
+/// Hands back which half-resolution pixels it gave back (empty when re-claim is off).
 pub(super) fn reclaim_band(
     half: &HalfRes,
     plane: &SupportPlane,
     labels: &mut [u32],
     role: &mut [Role],
     cfg: &SegmentorConfig,
-) {
+) -> Vec<bool> {
     if cfg.band_reclaim_cos <= 0.0 {
-        return;
+        return Vec::new();
     }
     let (w, h) = (half.w, half.h);
     let pn = plane.plane.normal;
@@ -45,6 +49,7 @@ pub(super) fn reclaim_band(
     let ok: Vec<bool> = (0..w * h).map(candidate).collect();
     let mut frontier: Vec<usize> = (0..w * h).filter(|&i| labels[i] != 0).collect();
     let mut claimed = 0usize;
+    let mut from_band = vec![false; w * h];
     while !frontier.is_empty() {
         let mut next = Vec::new();
         for &i in &frontier {
@@ -57,6 +62,7 @@ pub(super) fn reclaim_band(
                 if (zi - zj).abs() < cfg.depth_step_rel * zi.min(zj) {
                     labels[j] = l;
                     role[j] = Role::Free;
+                    from_band[j] = true;
                     next.push(j);
                 }
             }
@@ -65,4 +71,5 @@ pub(super) fn reclaim_band(
         frontier = next;
     }
     tracing::trace!(claimed, "support band pixels given back");
+    from_band
 }

@@ -152,12 +152,19 @@ pub(super) fn fill_holes(half: &HalfRes, labels: &mut [u32], role: &[Role], cfg:
 
 /// Full-resolution labels: each pixel takes, among the four nearest half-resolution pixels, the
 /// label of the one whose depth is closest to its own (nearest one where its depth is missing).
-pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -> Vec<u32> {
+/// It takes that pixel's band flag too (`band_half`, one per half-resolution pixel, or empty for
+/// none): the second vector is empty when `band_half` is.
+pub(super) fn upsample(
+    frame: &RgbdFrame,
+    half: &HalfRes,
+    labels_half: &[u32],
+    band_half: &[bool],
+) -> (Vec<u32>, Vec<bool>) {
     let (fw, fh) = (half.full_w, half.full_h);
     let (w, h) = (half.w, half.h);
     let depth = &frame.depth_mm.data;
-    let mut out = vec![0u32; fw * fh];
-    out.par_chunks_mut(fw).enumerate().for_each(|(v, row)| {
+    let mut source = vec![0u32; fw * fh];
+    source.par_chunks_mut(fw).enumerate().for_each(|(v, row)| {
         let hy = v / 2;
         let oy = if v % 2 == 0 {
             hy.checked_sub(1)
@@ -169,7 +176,7 @@ pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -
             let i0 = hy * w + hx;
             let z = depth[v * fw + u];
             if z <= 0.0 {
-                *slot = labels_half[i0];
+                *slot = i0 as u32;
                 continue;
             }
             let ox = if u % 2 == 0 {
@@ -177,7 +184,7 @@ pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -
             } else {
                 (hx + 1 < w).then_some(hx + 1)
             };
-            let mut best = (f32::INFINITY, labels_half[i0]);
+            let mut best = (f32::INFINITY, i0);
             for yy in [Some(hy), oy].into_iter().flatten() {
                 for xx in [Some(hx), ox].into_iter().flatten() {
                     let j = yy * w + xx;
@@ -185,15 +192,21 @@ pub(super) fn upsample(frame: &RgbdFrame, half: &HalfRes, labels_half: &[u32]) -
                     if zj > 0.0 {
                         let d = (zj - z).abs();
                         if d < best.0 {
-                            best = (d, labels_half[j]);
+                            best = (d, j);
                         }
                     }
                 }
             }
-            *slot = best.1;
+            *slot = best.1 as u32;
         }
     });
-    out
+    let labels = source.iter().map(|&j| labels_half[j as usize]).collect();
+    let band = if band_half.is_empty() {
+        Vec::new()
+    } else {
+        source.iter().map(|&j| band_half[j as usize]).collect()
+    };
+    (labels, band)
 }
 
 /// Joins the parts of compound objects: a segment whose lowest points (2nd percentile of height

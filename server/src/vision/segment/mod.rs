@@ -61,6 +61,12 @@ pub struct Segmentation {
     pub segments: Vec<SegmentStats>,
     /// The removed support plane in camera coordinates (mm), when one was found.
     pub support_plane: Option<Plane>,
+    /// One flag per full-resolution pixel (row-major): the pixel was given back to its segment
+    /// from the support plane's band (`SegmentorConfig::band_reclaim_cos`). Such pixels belong
+    /// to the segment's mask but may be table, so clouds are built from
+    /// [`Segmentation::geometry_mask`] without them. Empty: no pixel came from the band.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub band_px: Vec<bool>,
 }
 
 impl Segmentation {
@@ -165,7 +171,49 @@ impl Segmentation {
             labels,
             segments,
             support_plane,
+            band_px: Vec::new(),
         })
+    }
+
+    /// Marks the pixels that came from the support band ([`Segmentation::band_px`]); an empty
+    /// vector marks none.
+    pub fn with_band_px(mut self, band_px: Vec<bool>) -> Result<Self> {
+        if !band_px.is_empty() && band_px.len() != self.labels.len() {
+            return Err(Error::invalid(
+                "band_px",
+                format!(
+                    "has {} flags, expected {}",
+                    band_px.len(),
+                    self.labels.len()
+                ),
+            ));
+        }
+        self.band_px = band_px;
+        Ok(self)
+    }
+
+    /// Whether pixel `i` (row-major) came from the support band.
+    pub fn is_band_px(&self, i: usize) -> bool {
+        self.band_px.get(i).copied().unwrap_or(false)
+    }
+
+    /// The pixels of segment `id` whose depth describes the object: its mask without the pixels
+    /// given back from the support band (which may be table). Clouds (registration, fusion,
+    /// keypoint lifting) use this; IoU and identification use [`Segmentation::mask`].
+    pub fn geometry_mask(&self, id: u32) -> Vec<bool> {
+        self.without_band(&self.mask(id))
+    }
+
+    /// Any full-resolution mask (e.g. a union of segments) without the band pixels; a mask of
+    /// another size comes back unchanged (it does not describe this segmentation's pixels).
+    pub fn without_band(&self, mask: &[bool]) -> Vec<bool> {
+        if self.band_px.len() != mask.len() {
+            return mask.to_vec();
+        }
+        mask.iter()
+            .zip(&self.band_px)
+            .map(|(&m, &b)| m && !b)
+            .collect()
     }
 
     /// Fills [`SegmentStats::area_mm2`] from the camera's focal lengths.
@@ -449,9 +497,10 @@ impl Segmentor for GeometricSegmentor {
         let plane = plane::fit_support_plane(&half, &self.config);
         let (mut labels_half, mut role) =
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
-        if let Some(p) = &plane {
-            band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config);
-        }
+        let band_half = match &plane {
+            Some(p) => band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config),
+            None => Vec::new(),
+        };
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
         holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);
@@ -461,10 +510,11 @@ impl Segmentor for GeometricSegmentor {
         join::join_enclosed(&half, &mut labels_half, &self.config);
         // Fragments that only the fill created stay as they are; a second merge drops slivers.
         merge::merge_small(&half, &mut labels_half, &self.config);
-        let labels = merge::upsample(frame, &half, &labels_half);
+        let (labels, band_px) = merge::upsample(frame, &half, &labels_half, &band_half);
         let plane_mm = plane.map(|p| p.plane);
         let mut seg =
-            Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?;
+            Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?
+                .with_band_px(band_px)?;
         seg.set_metric_areas(&frame.intrinsics);
         tracing::trace!(segments = seg.segments.len(), "segmented frame");
         Ok(seg)

@@ -192,3 +192,81 @@ fn the_support_band_gives_an_objects_lowest_centimetre_back() {
         );
     }
 }
+
+#[test]
+fn band_pixels_count_for_the_mask_but_not_for_the_cloud() {
+    // The same low box: with re-claim on, the segment's mask reaches down to the table, while
+    // its geometry mask (what clouds are built from) keeps only points above the band.
+    let (frame, masks) = render(&[Cuboid {
+        min: [-70.0, -30.0, 0.0],
+        max: [70.0, 30.0, 40.0],
+        colour: [60, 90, 200],
+    }]);
+    let segment = |cos: f32| {
+        let cfg = SegmentorConfig {
+            plane_min_dist_mm: 15.0,
+            band_reclaim_cos: cos,
+            ..SegmentorConfig::default()
+        };
+        GeometricSegmentor::new(cfg).segment(&frame, None).unwrap()
+    };
+    let (off, on) = (segment(0.0), segment(0.7));
+    assert!(off.band_px.is_empty(), "re-claim off flags no pixel");
+    let id = on.best_iou(&masks[0]).unwrap().0;
+    let (full, geometry) = (on.mask(id), on.geometry_mask(id));
+    let count = |m: &[bool]| m.iter().filter(|&&b| b).count();
+    let flagged = (0..full.len()).filter(|&i| full[i] && on.is_band_px(i)).count();
+    assert!(flagged > 100, "only {flagged} band pixels in the segment");
+    assert_eq!(count(&geometry), count(&full) - flagged);
+    // Heights above the true table (mm) of the points each mask lifts.
+    let (o, axes) = table_axes();
+    let heights = |m: &[bool]| -> Vec<f32> {
+        let cloud = crate::geometry::cloud::from_rgbd(&frame, Some(m)).unwrap();
+        cloud
+            .points
+            .iter()
+            .map(|p| {
+                let p = [p.x, p.y, p.z].map(|c| c * 1000.0);
+                dot([p[0] - o[0], p[1] - o[1], p[2] - o[2]], axes[2])
+            })
+            .collect()
+    };
+    let low = |hs: &[f32]| hs.iter().filter(|&&h| h < 8.0).count();
+    let (h_full, h_geometry) = (heights(&full), heights(&geometry));
+    assert!(low(&h_full) > 50, "the mask reaches the band: {}", low(&h_full));
+    assert!(
+        low(&h_geometry) * 20 < low(&h_full),
+        "band points left in the cloud: {} of {}",
+        low(&h_geometry),
+        low(&h_full)
+    );
+    // Without the band, the geometry is what re-claim off segments (to a few boundary pixels).
+    let id_off = off.best_iou(&masks[0]).unwrap().0;
+    let (n_off, n_geo) = (count(&off.mask(id_off)) as f64, count(&geometry) as f64);
+    assert!(
+        (n_geo / n_off - 1.0).abs() < 0.05,
+        "geometry mask {n_geo} px vs re-claim off {n_off} px"
+    );
+}
+
+#[test]
+fn band_flags_must_match_the_labels() {
+    let seg = Segmentation::from_labels(4, 2, vec![1, 1, 0, 0, 1, 1, 0, 0], None, None).unwrap();
+    let err = seg.clone().with_band_px(vec![true; 3]).unwrap_err();
+    assert!(err.to_string().contains("band_px"), "{err}");
+    let mut band = vec![false; 8];
+    band[4] = true;
+    let seg = seg.with_band_px(band).unwrap();
+    assert_eq!(seg.mask(1).iter().filter(|&&b| b).count(), 4);
+    assert_eq!(
+        seg.geometry_mask(1),
+        vec![true, true, false, false, false, true, false, false]
+    );
+    // A mask of another size is not this segmentation's: it passes unchanged.
+    assert_eq!(seg.without_band(&[true; 3]), vec![true; 3]);
+    // Serialised without flags (an older file), a segmentation has none.
+    let mut json = serde_json::to_value(&seg).unwrap();
+    json.as_object_mut().unwrap().remove("band_px");
+    let old: Segmentation = serde_json::from_value(json).unwrap();
+    assert!(old.band_px.is_empty() && !old.is_band_px(4));
+}

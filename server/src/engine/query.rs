@@ -262,12 +262,6 @@ fn pick_by_score(
     out
 }
 
-/// TEMPORARY experiment switch (not to be merged): `SA6D_BAND_EXP` lists the consumers that get
-/// the geometry mask.
-pub(crate) fn band_exp(what: &str) -> bool {
-    std::env::var("SA6D_BAND_EXP").is_ok_and(|v| v.split(',').any(|x| x == what))
-}
-
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
 /// `given_mask` (one flag per pixel) replaces segmentation and identification when the caller
 /// already knows the target's pixels.
@@ -424,12 +418,16 @@ pub fn query(
     clock.lap("rpm");
     cancel.check("initial pose")?;
     // Scores the retrieval hits' implied poses below and every refined hypothesis after.
-    let score_mask = if band_exp("score") {
-        &geometry_mask
-    } else {
-        &mask
-    };
-    let ctx = ScoringContext::new(frame, score_mask, &canonical, d, model.canonical.voxel_m, 8);
+    // The silhouette term compares the render with the geometry mask too: band pixels that are
+    // table would count as object pixels the model does not cover.
+    let ctx = ScoringContext::new(
+        frame,
+        &geometry_mask,
+        &canonical,
+        d,
+        model.canonical.voxel_m,
+        8,
+    );
 
     if config.ablation == Ablation::IcpOnly {
         let r0 = &model.references[0];
@@ -451,12 +449,8 @@ pub fn query(
         });
     } else if !model.references.is_empty() && !geometry_only {
         let window = query_window(frame, &center, d, 0.0)?;
-        let crop_mask = if band_exp("crop") {
-            &geometry_mask
-        } else {
-            &mask
-        };
-        let crop = window.cut(&frame.rgb, Some(crop_mask))?;
+        // Cut with the geometry mask, as the references' crops are.
+        let crop = window.cut(&frame.rgb, Some(&geometry_mask))?;
         let embedding = nets.embed(std::slice::from_ref(&crop))?;
         let embedding = embedding
             .first()
@@ -488,7 +482,7 @@ pub fn query(
             }
         }
         for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
-            // Its keypoints are lifted to 3D through the mask: the geometry one.
+            // Its crop and the 3D lifting of its keypoints use the geometry mask.
             if let Some(kp) =
                 keypoint_pose(model, nets, frame, &geometry_mask, h, &center, k as u64)?
             {

@@ -157,13 +157,17 @@ pub fn centre_targets(
             }
         })
         .collect::<Result<_>>()?;
+    // The selection votes with back-projected pixels: band pixels (often table) stay out, so
+    // its masks (fusion, d̂, crops, keypoints) are geometry masks.
+    let geometry_labels: Vec<_> = views.iter().map(|v| v.seg.geometry_labels()).collect();
     let segmented_views: Vec<SegmentedView<'_>> = views
         .iter()
-        .map(|v| SegmentedView {
+        .zip(&geometry_labels)
+        .map(|(v, labels)| SegmentedView {
             depth_mm: v.depth_mm,
             intrinsics: v.intrinsics,
             camera_from_object: v.camera_from_object,
-            labels: &v.seg.labels,
+            labels,
         })
         .collect();
     let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
@@ -321,13 +325,6 @@ pub fn register(
         .into_iter()
         .map(|m| (m.iter().filter(|x| **x).count() >= MIN_MASK_PX).then_some(m))
         .collect();
-    // The same targets without the pixels given back from the support band (often table):
-    // what fusion, d̂ and the keypoints' 3D positions are built from.
-    let geometry_masks: Vec<Option<Vec<bool>>> = masks
-        .iter()
-        .zip(&segmented)
-        .map(|(m, (seg, _))| m.as_ref().map(|m| seg.without_band(m)))
-        .collect();
     cancel.check("fusion")?;
     // The second adaptation needs only the selected segments; fusion and the crops need only
     // the masks: run them side by side (the crops mostly wait for the inference thread, the
@@ -346,7 +343,7 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, &geometry_masks, nets, roll_steps, cancel),
+        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -381,13 +378,12 @@ pub fn register(
 /// `positive_kept` still unset) and the two stages' wall times (ms).
 type FusedAndCropped = (f32, CanonicalCloud, Vec<ReferenceView>, f64, f64);
 
-/// Registration steps 4–5 from the target masks: fused canonical cloud and d̂ (from
-/// `geometry_masks`, the targets without support-band pixels), then the reference crops
-/// (embeddings over `roll_steps` in-plane rolls, 3D keypoints).
+/// Registration steps 4–5 from the target masks (geometry masks: no support-band pixels):
+/// fused canonical cloud and d̂, then the reference crops (embeddings over `roll_steps`
+/// in-plane rolls, 3D keypoints).
 fn fuse_and_crop(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],
-    geometry_masks: &[Option<Vec<bool>>],
     nets: &dyn Networks,
     roll_steps: usize,
     cancel: &CancelFlag,
@@ -395,7 +391,7 @@ fn fuse_and_crop(
     let t2 = Instant::now();
     let clouds: Vec<Option<crate::geometry::cloud::PointCloud>> = refs
         .iter()
-        .zip(geometry_masks)
+        .zip(masks)
         .map(|(r, m)| match m {
             Some(m) => from_rgbd(r.frame, Some(m)).map(Some),
             None => Ok(None),
@@ -460,34 +456,19 @@ fn fuse_and_crop(
     let references: Vec<ReferenceView> = refs
         .par_iter()
         .zip(masks)
-        .zip(geometry_masks)
-        .map(|((r, mask), geometry_mask)| {
+        .map(|(r, mask)| {
             cancel.check("reference crops")?;
-            let crop_mask = if crate::engine::query::band_exp("crop") {
-                geometry_mask
-            } else {
-                mask
-            };
-            reference_view(
-                r,
-                crop_mask.as_deref(),
-                geometry_mask.as_deref(),
-                diameter_m,
-                &rolls,
-                nets,
-            )
+            reference_view(r, mask.as_deref(), diameter_m, &rolls, nets)
         })
         .collect::<Result<_>>()?;
     Ok((diameter_m, canonical, references, fuse_ms, ms(t3)))
 }
 
-/// One reference's crops over `rolls` (cut with `mask`), their embeddings and the first crop's
-/// keypoints lifted to the object frame (where `geometry_mask` holds); `positive_kept` is left
-/// false for the caller to set.
+/// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to
+/// the object frame; `positive_kept` is left false for the caller to set.
 fn reference_view(
     r: &RefInput<'_>,
     mask: Option<&[bool]>,
-    geometry_mask: Option<&[bool]>,
     diameter_m: f32,
     rolls: &[f32],
     nets: &dyn Networks,
@@ -511,7 +492,7 @@ fn reference_view(
         .collect::<Result<_>>()?;
     let embeddings = nets.embed(&crops)?;
     let kps = nets.keypoints(&crops[0], KEYPOINTS_PER_CROP)?;
-    let lifted = lift_keypoints(&kps, &windows[0], r.frame, geometry_mask);
+    let lifted = lift_keypoints(&kps, &windows[0], r.frame, mask);
     let object_from_camera = r.camera_from_object.inverse();
     Ok(ReferenceView {
         camera_from_object: r.camera_from_object,

@@ -2,13 +2,14 @@
 //! model can replace the geometric default later.
 //!
 //! The default [`GeometricSegmentor`] needs no training. At half resolution it smooths depth,
-//! estimates normals, removes the support plane (seeded RANSAC; band pixels that do not face
-//! along the plane normal are given back to the object they continue), grows regions that stop
+//! estimates normals, removes the support plane (seeded RANSAC), grows regions that stop
 //! at depth steps (relative to z) and at concave creases between surfaces, lets appearance edges
 //! (colour, dense features) lower those thresholds to split touching objects, merges or drops small and
 //! flying segments, fills depth holes from their neighbours, joins the parts of compound objects
-//! (a part resting on another above the support plane), and upsamples the labels to full
-//! resolution with a depth-guided choice at boundaries.
+//! (a part resting on another above the support plane), optionally gives support-band pixels
+//! that do not face along the plane normal back to the segment they continue (flagged in
+//! [`Segmentation::band_px`], kept out of [`Segmentation::geometry_mask`]), and upsamples the
+//! labels to full resolution with a depth-guided choice at boundaries.
 
 mod band;
 mod border;
@@ -202,6 +203,21 @@ impl Segmentation {
     /// keypoint lifting) use this; IoU and identification use [`Segmentation::mask`].
     pub fn geometry_mask(&self, id: u32) -> Vec<bool> {
         self.without_band(&self.mask(id))
+    }
+
+    /// The labels with every band pixel set to [`NO_SEGMENT`]: segment ids by pixel for
+    /// geometric consumers (cross-view target selection); borrowed when no pixel is flagged.
+    pub fn geometry_labels(&self) -> std::borrow::Cow<'_, [u32]> {
+        if self.band_px.len() != self.labels.len() || !self.band_px.iter().any(|&b| b) {
+            return std::borrow::Cow::Borrowed(&self.labels);
+        }
+        std::borrow::Cow::Owned(
+            self.labels
+                .iter()
+                .zip(&self.band_px)
+                .map(|(&l, &b)| if b { NO_SEGMENT } else { l })
+                .collect(),
+        )
     }
 
     /// Any full-resolution mask (e.g. a union of segments) without the band pixels; a mask of
@@ -405,10 +421,11 @@ pub struct SegmentorConfig {
     /// Support band: a pixel removed with the support plane (within its inlier distance, on
     /// the camera's side) whose normal makes |cos| below this with the plane normal, and that
     /// continues an object segment without a depth step, is given back to that segment (an
-    /// object's lowest centimetre, a marker lying on the table). 0 (the default) turns it off;
-    /// 0.7 (about 45°) lifts ycbv-real-dev 0.750 → 0.774 but costs generated poses (seed 2
-    /// 0.805 → 0.779): about 40 % of the pixels it gives back are table, and they reach the
-    /// clouds that RPM, ICP and fusion use.
+    /// object's lowest centimetre, a marker lying on the table), after every merge, and flagged
+    /// so that clouds leave it out ([`Segmentation::geometry_mask`]: about 40 % of those pixels
+    /// are table). 0 (the default) turns it off; 0.7 (about 45°) lifts ycbv-real-dev best-IoU
+    /// 0.750 → 0.772, but generated poses do not gain (eighth session: seed 2 0.813 → 0.813,
+    /// seed 3 0.700 → 0.687; README).
     #[serde(default = "default_band_reclaim_cos")]
     pub band_reclaim_cos: f32,
     /// Support band: a re-claimed pixel must lie at least this share of the band's thickness
@@ -497,10 +514,6 @@ impl Segmentor for GeometricSegmentor {
         let plane = plane::fit_support_plane(&half, &self.config);
         let (mut labels_half, mut role) =
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
-        let band_half = match &plane {
-            Some(p) => band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config),
-            None => Vec::new(),
-        };
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
         holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);
@@ -510,6 +523,12 @@ impl Segmentor for GeometricSegmentor {
         join::join_enclosed(&half, &mut labels_half, &self.config);
         // Fragments that only the fill created stay as they are; a second merge drops slivers.
         merge::merge_small(&half, &mut labels_half, &self.config);
+        // Band pixels go back last, so every decision above (and every segment's geometry)
+        // is the same as with re-claim off; they only add to the final segments.
+        let band_half = match &plane {
+            Some(p) => band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config),
+            None => Vec::new(),
+        };
         let (labels, band_px) = merge::upsample(frame, &half, &labels_half, &band_half);
         let plane_mm = plane.map(|p| p.plane);
         let mut seg =

@@ -215,7 +215,9 @@ fn band_pixels_count_for_the_mask_but_not_for_the_cloud() {
     let id = on.best_iou(&masks[0]).unwrap().0;
     let (full, geometry) = (on.mask(id), on.geometry_mask(id));
     let count = |m: &[bool]| m.iter().filter(|&&b| b).count();
-    let flagged = (0..full.len()).filter(|&i| full[i] && on.is_band_px(i)).count();
+    let flagged = (0..full.len())
+        .filter(|&i| full[i] && on.is_band_px(i))
+        .count();
     assert!(flagged > 100, "only {flagged} band pixels in the segment");
     assert_eq!(count(&geometry), count(&full) - flagged);
     // Heights above the true table (mm) of the points each mask lifts.
@@ -233,7 +235,11 @@ fn band_pixels_count_for_the_mask_but_not_for_the_cloud() {
     };
     let low = |hs: &[f32]| hs.iter().filter(|&&h| h < 8.0).count();
     let (h_full, h_geometry) = (heights(&full), heights(&geometry));
-    assert!(low(&h_full) > 50, "the mask reaches the band: {}", low(&h_full));
+    assert!(
+        low(&h_full) > 50,
+        "the mask reaches the band: {}",
+        low(&h_full)
+    );
     assert!(
         low(&h_geometry) * 20 < low(&h_full),
         "band points left in the cloud: {} of {}",

@@ -314,7 +314,9 @@ pub fn query(
                     format!("has {} flags, the frame {pixels} pixels", m.len()),
                 ));
             }
-            (m.iter().any(|&b| b).then(|| m.to_vec()), 1.0, 1.0, None)
+            // The caller's mask has no band flags: all of it is geometry.
+            let both = m.iter().any(|&b| b).then(|| (m.to_vec(), m.to_vec()));
+            (both, 1.0, 1.0, None)
         }
         None => {
             // Independent of each other: the two cores compute them side by side.
@@ -334,7 +336,12 @@ pub fn query(
                 Vec::new()
             };
             next.reverse();
-            (id.mask(&seg), id.conf, id.conf_seg, Some((seg, next)))
+            // The full mask (band pixels included) and the geometry one (without them).
+            let both = id.mask(&seg).map(|m| {
+                let geometry = seg.without_band(&m);
+                (m, geometry)
+            });
+            (both, id.conf, id.conf_seg, Some((seg, next)))
         }
     };
     clock.lap("segment");
@@ -351,7 +358,7 @@ pub fn query(
             candidates: Vec::new(),
         }
     };
-    let Some(mut mask) = mask else {
+    let Some((mut mask, mut geometry_mask)) = mask else {
         return Ok(not_found(
             clock,
             "no segment reached the presence threshold",
@@ -375,16 +382,16 @@ pub fn query(
         Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
     );
     let (local, prepared) = loop {
-        let ready = local_cloud(frame, &mask, d)
+        let ready = local_cloud(frame, &geometry_mask, d)
             .and_then(|l| prepare_local(&l, &params, use_rpm).map(|p| (l, p)));
         match ready {
             Ok(v) => break v,
             Err(Error::InvalidInput { .. }) => {
                 match fallbacks
                     .as_mut()
-                    .and_then(|(seg, next)| Some(seg.mask(next.pop()?)))
+                    .and_then(|(seg, next)| next.pop().map(|n| (seg.mask(n), seg.geometry_mask(n))))
                 {
-                    Some(next) => mask = next,
+                    Some(next) => (mask, geometry_mask) = next,
                     None => {
                         return Ok(not_found(
                             clock,
@@ -435,7 +442,16 @@ pub fn query(
     clock.lap("rpm");
     cancel.check("initial pose")?;
     // Scores the retrieval hits' implied poses below and every refined hypothesis after.
-    let ctx = ScoringContext::new(frame, &mask, &canonical, d, model.canonical.voxel_m, 8);
+    // The silhouette term compares the render with the geometry mask too: band pixels that are
+    // table would count as object pixels the model does not cover.
+    let ctx = ScoringContext::new(
+        frame,
+        &geometry_mask,
+        &canonical,
+        d,
+        model.canonical.voxel_m,
+        8,
+    );
 
     if config.ablation == Ablation::IcpOnly {
         let r0 = &model.references[0];
@@ -457,7 +473,8 @@ pub fn query(
         });
     } else if !model.references.is_empty() && !geometry_only {
         let window = query_window(frame, &center, d, 0.0)?;
-        let crop = window.cut(&frame.rgb, Some(&mask))?;
+        // Cut with the geometry mask, as the references' crops are.
+        let crop = window.cut(&frame.rgb, Some(&geometry_mask))?;
         let embedding = nets.embed(std::slice::from_ref(&crop))?;
         let embedding = embedding
             .first()
@@ -489,7 +506,10 @@ pub fn query(
             }
         }
         for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
-            if let Some(kp) = keypoint_pose(model, nets, frame, &mask, h, &center, k as u64)? {
+            // Its crop and the 3D lifting of its keypoints use the geometry mask.
+            if let Some(kp) =
+                keypoint_pose(model, nets, frame, &geometry_mask, h, &center, k as u64)?
+            {
                 hypotheses.push(Hypothesis {
                     camera_from_object: kp.camera_from_object,
                     source: Source::Keypoints,

@@ -175,13 +175,17 @@ pub fn centre_targets(
             }
         })
         .collect::<Result<_>>()?;
+    // The selection votes with back-projected pixels: band pixels (often table) stay out, so
+    // its masks (fusion, d̂, crops, keypoints) are geometry masks.
+    let geometry_labels: Vec<_> = views.iter().map(|v| v.seg.geometry_labels()).collect();
     let segmented_views: Vec<SegmentedView<'_>> = views
         .iter()
-        .map(|v| SegmentedView {
+        .zip(&geometry_labels)
+        .map(|(v, labels)| SegmentedView {
             depth_mm: v.depth_mm,
             intrinsics: v.intrinsics,
             camera_from_object: v.camera_from_object,
-            labels: &v.seg.labels,
+            labels,
         })
         .collect();
     let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
@@ -396,8 +400,9 @@ pub fn register(
 /// `positive_kept` still unset) and the two stages' wall times (ms).
 type FusedAndCropped = (f32, CanonicalCloud, Vec<ReferenceView>, f64, f64);
 
-/// Registration steps 4–5 from the target masks: fused canonical cloud and d̂, then the
-/// reference crops (embeddings over `roll_steps` in-plane rolls, 3D keypoints).
+/// Registration steps 4–5 from the target masks (geometry masks: no support-band pixels):
+/// fused canonical cloud and d̂, then the reference crops (embeddings over `roll_steps`
+/// in-plane rolls, 3D keypoints).
 fn fuse_and_crop(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],

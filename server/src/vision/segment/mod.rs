@@ -423,9 +423,9 @@ pub struct SegmentorConfig {
     /// continues an object segment without a depth step, is given back to that segment (an
     /// object's lowest centimetre, a marker lying on the table), after every merge, and flagged
     /// so that clouds leave it out ([`Segmentation::geometry_mask`]: about 40 % of those pixels
-    /// are table). 0 (the default) turns it off; 0.7 (about 45°) lifts ycbv-real-dev best-IoU
-    /// 0.750 → 0.772, but generated poses do not gain (eighth session: seed 2 0.813 → 0.813,
-    /// seed 3 0.700 → 0.687; README).
+    /// are table). 0 turns it off; the default 0.7 (about 45°) lifts ycbv-real-dev best-IoU
+    /// 0.750 → 0.772 and, with every other eighth-session default, poses do not lose (seed 2
+    /// 0.817 → 0.821, seed 3 0.717 → 0.725 against 0; README).
     #[serde(default = "default_band_reclaim_cos")]
     pub band_reclaim_cos: f32,
     /// Support band: a re-claimed pixel must lie at least this share of the band's thickness
@@ -473,10 +473,11 @@ impl Default for SegmentorConfig {
     }
 }
 
-/// Band re-claim is off unless asked for: a serialised config without the field gets the
-/// same as `Default`.
+/// Band re-claim is on (|cos| < 0.7): the re-claimed pixels are flagged and kept out of every
+/// geometric use, so they help the masks without moving the clouds; a serialised config without
+/// the field gets the same as `Default`.
 fn default_band_reclaim_cos() -> f32 {
-    0.0
+    0.7
 }
 
 /// Above any CIE76 difference of real colours: no limit.

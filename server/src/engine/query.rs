@@ -153,7 +153,7 @@ const RETRIEVAL_POOL_FACTOR: usize = 4;
 const RESCORE_POOL: usize = 16;
 
 /// Default of [`QueryConfig::retrieval_rescore_share`]: every reference's implied pose is
-/// scored (64 references: about 6 ms of scoring on one core, split over both). A pool fixed
+/// scored, so the cost grows with the number of references. A pool fixed
 /// at 16 covers 80 % of 20 references but a quarter of 64, so the more references there were,
 /// the likelier the right view fell outside it.
 const RESCORE_SHARE: f32 = 1.0;

@@ -482,8 +482,9 @@ pub fn fuse_canonical(
         .zip(masks)
         .zip(&consistent)
         .filter_map(|(((r, c), m), ok)| {
+            // Only targets of at least 10 points are ever consistent (`in_object`).
             let c = c.as_ref().filter(|_| *ok)?;
-            (c.len() >= 10).then(|| PosedView {
+            Some(PosedView {
                 points_in_camera: &c.points,
                 colors: c.colors.as_deref(),
                 object_from_camera: r.camera_from_object.inverse(),

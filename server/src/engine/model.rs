@@ -13,7 +13,7 @@ use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Layout version of [`ObjectModel`]; bump whenever a field changes meaning or type.
-pub const MODEL_VERSION: u32 = 3;
+pub const MODEL_VERSION: u32 = 4;
 
 /// One reference view kept for the query stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -31,7 +31,7 @@ pub use reference::Reference;
 pub use size::SizePrior;
 
 /// Version of the serialised [`AdaptedState`]; bump when its meaning changes.
-pub const STATE_VERSION: u32 = 2;
+pub const STATE_VERSION: u32 = 3;
 
 /// Knobs of the adaptation; defaults follow the paper where it says (τ, stop loss).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -91,8 +91,19 @@ pub struct AdaptConfig {
     /// drops views unlike the rest can only drop real but unusual views of the object.
     #[serde(default = "default_whole_object_reject_outliers")]
     pub whole_object_reject_outliers: bool,
+    /// How much of a segment's similarity comes from its nearest reference views
+    /// ([`PrototypeMix`]) rather than from r* alone; 0 = r* only.
+    #[serde(default)]
+    pub prototype_weight: f32,
+    /// Reference views (best first) averaged in the nearest-view term.
+    #[serde(default = "default_prototype_top_k")]
+    pub prototype_top_k: usize,
     /// Seed of the head's initial weights.
     pub seed: u64,
+}
+
+fn default_prototype_top_k() -> usize {
+    AdaptConfig::default().prototype_top_k
 }
 
 fn default_whole_object_positives() -> bool {
@@ -134,6 +145,8 @@ impl Default for AdaptConfig {
             whole_object_positives: true,
             head_from_frozen: false,
             whole_object_reject_outliers: false,
+            prototype_weight: 0.0,
+            prototype_top_k: 3,
             seed: 0,
         }
     }
@@ -194,8 +207,45 @@ pub struct AdaptedState {
     pub present_threshold: f32,
     /// Visible-area plausibility applied at query time ([`SizePrior::off`] for none).
     pub size_prior: SizePrior,
+    /// The kept positives' representations (one per reference view): r* averages views from
+    /// all sides, so a query seen like one of them also scores by its nearest views.
+    pub prototypes: Vec<Vec<f32>>,
+    /// How cos(r*) and the nearest views are blended into a segment's similarity.
+    pub prototype_mix: PrototypeMix,
     /// Statistics of the run.
     pub stats: AdaptStats,
+}
+
+/// Similarity of a segment to the object: `(1 − weight) · cos(r*) + weight · (mean of its
+/// top_k cosines to the prototypes)`; weight 0 (or no prototypes) is cos(r*) alone.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PrototypeMix {
+    /// Share of the nearest-view term, in [0, 1].
+    pub weight: f32,
+    /// Prototypes averaged in the nearest-view term (at least 1).
+    pub top_k: usize,
+}
+
+impl PrototypeMix {
+    /// r* alone (the paper's rule).
+    pub const OFF: PrototypeMix = PrototypeMix {
+        weight: 0.0,
+        top_k: 1,
+    };
+
+    /// The blend of `cos_target` and the mean of the `top_k` largest of `cos_prototypes`
+    /// (all of them when fewer); `cos_target` alone when off or without prototypes.
+    pub fn blend(&self, cos_target: f32, cos_prototypes: &mut [f32]) -> f32 {
+        if self.weight <= 0.0 || cos_prototypes.is_empty() {
+            return cos_target;
+        }
+        let k = self.top_k.clamp(1, cos_prototypes.len());
+        if k < cos_prototypes.len() {
+            cos_prototypes.select_nth_unstable_by(k - 1, |a, b| b.total_cmp(a));
+        }
+        let near = cos_prototypes[..k].iter().sum::<f32>() / k as f32;
+        (1.0 - self.weight) * cos_target + self.weight * near
+    }
 }
 
 /// Milliseconds since `started`, rounded to the microsecond: a short decimal that every JSON
@@ -416,21 +466,37 @@ fn finish(
     neg: &[usize],
     dim: usize,
     size_prior: SizePrior,
+    mix: PrototypeMix,
     mut stats: AdaptStats,
 ) -> AdaptedState {
     let target = mean_direction(r, pos);
     let t = DVector::from_vec(target.clone());
-    // The threshold sees the scores the query will see: cosine minus the size penalty.
-    let sims = |cols: &[usize]| {
+    // The threshold sees the scores the query will see: the blended similarity minus the size
+    // penalty. A positive is compared with the other positives' views only (it is one of the
+    // prototypes itself), as a query from a new viewpoint would be.
+    let sims = |cols: &[usize], leave_out: bool| {
         cols.iter()
-            .map(|&c| r.column(c).dot(&t) - size_prior.penalty(batch.area_mm2[c]))
+            .map(|&c| {
+                let rc = r.column(c);
+                let mut near: Vec<f32> = pos
+                    .iter()
+                    .filter(|&&p| !(leave_out && p == c))
+                    .map(|&p| rc.dot(&r.column(p)))
+                    .collect();
+                mix.blend(rc.dot(&t), &mut near) - size_prior.penalty(batch.area_mm2[c])
+            })
             .collect::<Vec<_>>()
     };
-    let (thr, hi, lo) = threshold_from(&sims(pos), &sims(neg));
+    let (thr, hi, lo) = threshold_from(&sims(pos, true), &sims(neg, false));
     stats.positives = pos.len();
     stats.negatives = neg.len();
     stats.positive_similarity_p10 = hi;
     stats.negative_similarity_p99 = lo;
+    // Kept whatever the mix, so a state can be re-scored under another one (eval-seg's grid).
+    let prototypes = pos
+        .iter()
+        .map(|&p| r.column(p).iter().copied().collect())
+        .collect();
     AdaptedState {
         version: STATE_VERSION,
         feature_dim: dim,
@@ -438,6 +504,8 @@ fn finish(
         target,
         present_threshold: thr,
         size_prior,
+        prototypes,
+        prototype_mix: mix,
         stats,
     }
 }
@@ -471,6 +539,7 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
         &neg,
         dim,
         SizePrior::off(),
+        PrototypeMix::OFF,
         stats,
     );
     // NaN does not survive JSON; the frozen state has no loss.
@@ -651,6 +720,10 @@ pub fn adapt_with_negatives(
             &neg,
             dim,
             prior,
+            PrototypeMix {
+                weight: cfg.prototype_weight.clamp(0.0, 1.0),
+                top_k: cfg.prototype_top_k.max(1),
+            },
             stats,
         ));
     }

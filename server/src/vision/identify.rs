@@ -193,8 +193,7 @@ pub fn identify_with(
     let cells = segment_cells(seg, features)?;
     let reps = state.represent(features, &cells)?;
     let score_of = |r: &[f32], area_mm2: f32| {
-        let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-        cos - size_cost(state, opts, area_mm2)
+        state.similarity(r) - size_cost(state, opts, area_mm2)
     };
     let mut scores: Vec<(u32, f32)> = reps
         .iter()
@@ -328,8 +327,7 @@ fn grow_union(
             .zip(&reps)
             .zip(&candidates)
             .map(|((u, r), m)| {
-                let cos = r.iter().zip(&state.target).map(|(a, b)| a * b).sum::<f32>();
-                let s = cos - size_cost(state, opts, u.area_mm2);
+                let s = state.similarity(r) - size_cost(state, opts, u.area_mm2);
                 let added = m[m.len() - 1];
                 let rises = s + opts.union_margin > score;
                 let close =

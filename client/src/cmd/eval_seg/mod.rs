@@ -169,6 +169,17 @@ pub struct Args {
     /// several registered objects could); only the centre-positive row uses them.
     #[arg(long)]
     pub cross_negatives: bool,
+    /// Adaptation: share of a segment's similarity taken from its nearest reference views
+    /// (prototypes) instead of r* alone (0 = r* only); default: the library's.
+    #[arg(long)]
+    pub prototype_weight: Option<f32>,
+    /// Adaptation: reference views averaged in the nearest-view term; default: the library's.
+    #[arg(long)]
+    pub prototype_top_k: Option<usize>,
+    /// Identification: also score the adapted states with these prototype blends
+    /// (`weight:top_k`, comma-separated), each its own row.
+    #[arg(long, value_delimiter = ',')]
+    pub proto_grid: Vec<String>,
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
     #[arg(long)]
     pub xfeat: bool,

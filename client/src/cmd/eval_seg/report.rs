@@ -109,6 +109,8 @@ pub fn identification(
         size_weight: args.size_weight.unwrap_or(defaults.size_weight),
         size_lo_slack: args.size_lo.unwrap_or(defaults.size_lo_slack),
         size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),
+        prototype_weight: args.prototype_weight.unwrap_or(defaults.prototype_weight),
+        prototype_top_k: args.prototype_top_k.unwrap_or(defaults.prototype_top_k),
         ..defaults
     };
     let opts = identify_options(args);
@@ -140,6 +142,19 @@ pub fn identification(
         };
         grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull, best]));
         rep.grid.push((g.clone(), Tally::default()));
+    }
+    let mut proto_grid: Vec<adapt::PrototypeMix> = Vec::new();
+    for g in &args.proto_grid {
+        let mix = g
+            .split_once(':')
+            .and_then(|(w, k)| Some((w.trim().parse::<f32>().ok()?, k.trim().parse().ok()?)))
+            .filter(|(w, k)| (0.0..=1.0).contains(w) && *k >= 1)
+            .map(|(weight, top_k)| adapt::PrototypeMix { weight, top_k })
+            .ok_or_else(|| {
+                anyhow::anyhow!("--proto-grid `{g}`: expected weight:top_k, weight in [0, 1], top_k >= 1")
+            })?;
+        proto_grid.push(mix);
+        rep.grid.push((format!("prototypes {g}"), Tally::default()));
     }
     for a in &args.fuse_grid {
         rep.grid.push((format!("fused a={a}"), Tally::default()));
@@ -279,6 +294,11 @@ pub fn identification(
                 };
                 (s, o)
             })
+            .chain(proto_grid.iter().map(|mix| {
+                let mut s = adapted.clone();
+                s.prototype_mix = *mix;
+                (s, opts.clone())
+            }))
             .collect();
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong_targets
@@ -431,7 +451,7 @@ pub fn print_identification(rep: &IdentReport) {
         );
     }
     for (g, t) in &rep.grid {
-        println!("  size prior {g}: adapted correct {:.3}", t.rate());
+        println!("  grid row {g}: adapted correct {:.3}", t.rate());
     }
     println!(
         "  adapted failures: {} no segment with IoU >= 0.5, {} chose a part of the target, {} chose another segment",
@@ -560,8 +580,7 @@ fn explain(
         let cells = sa6d::vision::features::segment_cells(&p.seg, &p.features)?;
         let u = sa6d::vision::features::union_cells(&p.seg, &cells, &[c, best]);
         let r = state.represent(&p.features, std::slice::from_ref(&u))?;
-        let cos: f32 = r[0].iter().zip(&state.target).map(|(a, b)| a * b).sum();
-        cos - state.size_prior.penalty(u.area_mm2)
+        state.similarity(&r[0]) - state.size_prior.penalty(u.area_mm2)
     } else {
         f32::NAN
     };

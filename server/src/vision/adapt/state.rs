@@ -62,6 +62,18 @@ impl AdaptedState {
             .collect())
     }
 
+    /// Similarity of a normalised representation to the object: cos(r*) blended with its
+    /// nearest prototypes as `prototype_mix` says (before any size penalty).
+    pub fn similarity(&self, rep: &[f32]) -> f32 {
+        let dot = |v: &[f32]| rep.iter().zip(v).map(|(a, b)| a * b).sum::<f32>();
+        let cos_target = dot(&self.target);
+        if self.prototype_mix.weight <= 0.0 {
+            return cos_target;
+        }
+        let mut near: Vec<f32> = self.prototypes.iter().map(|p| dot(p)).collect();
+        self.prototype_mix.blend(cos_target, &mut near)
+    }
+
     /// JSON text of the state (for persistence by object sessions).
     pub fn to_json(&self) -> Result<String> {
         serde_json::to_string(self).map_err(|e| Error::Internal(format!("serialise state: {e}")))
@@ -96,6 +108,22 @@ impl AdaptedState {
             return Err(Error::invalid(
                 "adapted_state.target",
                 format!("has {} values, expected {out}", s.target.len()),
+            ));
+        }
+        if let Some(i) = s.prototypes.iter().position(|p| p.len() != out) {
+            return Err(Error::invalid(
+                format!("adapted_state.prototypes[{i}]"),
+                format!("has {} values, expected {out}", s.prototypes[i].len()),
+            ));
+        }
+        let w = s.prototype_mix.weight;
+        if !(0.0..=1.0).contains(&w) || s.prototype_mix.top_k == 0 {
+            return Err(Error::invalid(
+                "adapted_state.prototype_mix",
+                format!(
+                    "weight {w} must lie in [0, 1] and top_k {} be at least 1",
+                    s.prototype_mix.top_k
+                ),
             ));
         }
         Ok(s)

@@ -387,6 +387,17 @@ fn state_round_trips_through_json() {
         let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
         v["target"] = serde_json::json!([1.0]);
         assert!(AdaptedState::from_json(&v.to_string()).is_err());
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["prototypes"] = serde_json::json!([[1.0]]);
+        assert!(AdaptedState::from_json(&v.to_string()).is_err());
+        for bad in [
+            serde_json::json!({"weight": 1.5, "top_k": 3}),
+            serde_json::json!({"weight": 0.5, "top_k": 0}),
+        ] {
+            let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+            v["prototype_mix"] = bad;
+            assert!(AdaptedState::from_json(&v.to_string()).is_err());
+        }
     }
     assert!(AdaptedState::from_json("{").is_err());
 }
@@ -518,4 +529,52 @@ fn extra_negatives_and_occlusion_augmentation_keep_adaptation_working() {
         adapt_with_negatives(&refs, &bad, &cfg),
         Err(crate::error::Error::InvalidInput { .. })
     ));
+}
+
+#[test]
+fn prototype_mix_blends_the_target_with_the_nearest_views() {
+    let mut near = [0.1, 0.9, 0.5, 0.7];
+    let mix = PrototypeMix {
+        weight: 0.5,
+        top_k: 2,
+    };
+    // (0.9 + 0.7) / 2 = 0.8, blended half and half with 0.2.
+    assert!((mix.blend(0.2, &mut near) - 0.5).abs() < 1e-6);
+    assert_eq!(PrototypeMix::OFF.blend(0.2, &mut [0.9]), 0.2);
+    assert_eq!(mix.blend(0.2, &mut []), 0.2);
+    // More neighbours asked for than there are: all of them.
+    let all = PrototypeMix { weight: 1.0, top_k: 9 };
+    assert!((all.blend(0.0, &mut [0.2, 0.4]) - 0.3).abs() < 1e-6);
+}
+
+#[test]
+fn nearest_views_find_a_view_that_the_mean_target_misses() {
+    // Two kinds of reference view (one side, the other side): r* points between them, so a
+    // segment that looks like their mean (a distractor) beats one that shows one side under
+    // r* alone, and loses to it when the nearest view decides.
+    let grid =
+        FeatureGrid::new(3, 1, 8, 3, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
+    let seg = |id: u32, c: u32| SegmentCells {
+        segment_id: id,
+        cells: vec![(c, 1.0)],
+        area_mm2: 0.0,
+    };
+    let view = |side: u32| Reference {
+        features: grid.clone(),
+        segments: vec![seg(1, side), seg(2, 2)],
+        positive: Some(0),
+        centre_gap_mm: None,
+    };
+    let mut state = frozen(&[view(0), view(1), view(0), view(1)]).unwrap();
+    assert_eq!(state.prototypes.len(), 4);
+    assert_eq!(state.prototype_mix, PrototypeMix::OFF);
+    let one_side = state.prototypes[0].clone();
+    let mean_like = state.target.clone();
+    assert!(state.similarity(&mean_like) > state.similarity(&one_side) + 0.1);
+    state.prototype_mix = PrototypeMix {
+        weight: 1.0,
+        top_k: 1,
+    };
+    assert!((state.similarity(&one_side) - 1.0).abs() < 1e-5);
+    assert!(state.similarity(&one_side) > state.similarity(&mean_like) + 0.1);
 }

@@ -62,7 +62,7 @@ impl Default for IdentifyOptions {
             union_starts: 3,
             union_close: 0.05,
             size_pull: 0.04,
-            union_close_needs_best: false,
+            union_close_needs_best: true,
         }
     }
 }
@@ -192,9 +192,8 @@ pub fn identify_with(
 ) -> Result<Identification> {
     let cells = segment_cells(seg, features)?;
     let reps = state.represent(features, &cells)?;
-    let score_of = |r: &[f32], area_mm2: f32| {
-        state.similarity(r) - size_cost(state, opts, area_mm2)
-    };
+    let score_of =
+        |r: &[f32], area_mm2: f32| state.similarity(r) - size_cost(state, opts, area_mm2);
     let mut scores: Vec<(u32, f32)> = reps
         .iter()
         .zip(&cells)

@@ -144,6 +144,10 @@ pub struct Args {
     /// Identification: score lost per unit of |ln(area / typical area)| (0 = off).
     #[arg(long)]
     pub size_pull: Option<f32>,
+    /// Identification: the closeness allowance helps a union beat the best single segment only
+    /// when it contains that segment (`true`) or always (`false`); default: the library's.
+    #[arg(long)]
+    pub union_needs_best: Option<bool>,
     /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
     #[arg(long)]
     pub union_border: Option<u32>,
@@ -177,7 +181,8 @@ pub struct Args {
     #[arg(long)]
     pub prototype_top_k: Option<usize>,
     /// Identification: also score the adapted states with these prototype blends
-    /// (`weight:top_k`, comma-separated), each its own row.
+    /// (`weight:top_k[:needs_best 0|1]`, the last as in `--size-grid`; comma-separated), each
+    /// its own row.
     #[arg(long, value_delimiter = ',')]
     pub proto_grid: Vec<String>,
     /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
@@ -594,6 +599,7 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
         union_min_border_px: args.union_border.unwrap_or(d.union_min_border_px),
         union_max_depth_rel: args.union_depth.unwrap_or(d.union_max_depth_rel),
         size_pull: args.size_pull.unwrap_or(d.size_pull),
+        union_close_needs_best: args.union_needs_best.unwrap_or(d.union_close_needs_best),
         ..d
     }
 }

@@ -143,17 +143,23 @@ pub fn identification(
         grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull, best]));
         rep.grid.push((g.clone(), Tally::default()));
     }
-    let mut proto_grid: Vec<adapt::PrototypeMix> = Vec::new();
+    let mut proto_grid: Vec<(adapt::PrototypeMix, bool)> = Vec::new();
     for g in &args.proto_grid {
-        let mix = g
-            .split_once(':')
-            .and_then(|(w, k)| Some((w.trim().parse::<f32>().ok()?, k.trim().parse().ok()?)))
+        let v: Vec<&str> = g.split(':').map(str::trim).collect();
+        let parsed = match v[..] {
+            [w, k] | [w, k, _] => w.parse::<f32>().ok().zip(k.parse::<usize>().ok()),
+            _ => None,
+        };
+        let needs_best = v.get(2).is_some_and(|b| *b == "1");
+        let mix = parsed
             .filter(|(w, k)| (0.0..=1.0).contains(w) && *k >= 1)
             .map(|(weight, top_k)| adapt::PrototypeMix { weight, top_k })
             .ok_or_else(|| {
-                anyhow::anyhow!("--proto-grid `{g}`: expected weight:top_k, weight in [0, 1], top_k >= 1")
+                anyhow::anyhow!(
+                    "--proto-grid `{g}`: expected weight:top_k[:needs_best 0|1], weight in [0, 1], top_k >= 1"
+                )
             })?;
-        proto_grid.push(mix);
+        proto_grid.push((mix, needs_best));
         rep.grid.push((format!("prototypes {g}"), Tally::default()));
     }
     for a in &args.fuse_grid {
@@ -294,10 +300,14 @@ pub fn identification(
                 };
                 (s, o)
             })
-            .chain(proto_grid.iter().map(|mix| {
+            .chain(proto_grid.iter().map(|(mix, needs_best)| {
                 let mut s = adapted.clone();
                 s.prototype_mix = *mix;
-                (s, opts.clone())
+                let o = sa6d::vision::identify::IdentifyOptions {
+                    union_close_needs_best: *needs_best || opts.union_close_needs_best,
+                    ..opts.clone()
+                };
+                (s, o)
             }))
             .collect();
         rep.planted_wrong += n_wrong;

@@ -543,7 +543,10 @@ fn prototype_mix_blends_the_target_with_the_nearest_views() {
     assert_eq!(PrototypeMix::OFF.blend(0.2, &mut [0.9]), 0.2);
     assert_eq!(mix.blend(0.2, &mut []), 0.2);
     // More neighbours asked for than there are: all of them.
-    let all = PrototypeMix { weight: 1.0, top_k: 9 };
+    let all = PrototypeMix {
+        weight: 1.0,
+        top_k: 9,
+    };
     assert!((all.blend(0.0, &mut [0.2, 0.4]) - 0.3).abs() < 1e-6);
 }
 
@@ -552,8 +555,14 @@ fn nearest_views_find_a_view_that_the_mean_target_misses() {
     // Two kinds of reference view (one side, the other side): r* points between them, so a
     // segment that looks like their mean (a distractor) beats one that shows one side under
     // r* alone, and loses to it when the nearest view decides.
-    let grid =
-        FeatureGrid::new(3, 1, 8, 3, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
+    let grid = FeatureGrid::new(
+        3,
+        1,
+        8,
+        3,
+        vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+    )
+    .unwrap();
     let seg = |id: u32, c: u32| SegmentCells {
         segment_id: id,
         cells: vec![(c, 1.0)],

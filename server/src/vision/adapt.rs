@@ -145,7 +145,7 @@ impl Default for AdaptConfig {
             whole_object_positives: true,
             head_from_frozen: false,
             whole_object_reject_outliers: false,
-            prototype_weight: 0.5,
+            prototype_weight: 1.0,
             prototype_top_k: 3,
             seed: 0,
         }

@@ -46,8 +46,8 @@ pub struct IdentifyOptions {
     pub size_pull: f32,
     /// The closeness allowance (`union_close`) helps a union win over the best single segment
     /// only when the union contains that segment: parts that look like the object extend the
-    /// best match, they do not displace it. Off by default (seed 2: 0.916 → 0.915, seed 3
-    /// 0.897 → 0.897 with the size pull on).
+    /// best match, they do not displace it. On by default since the ninth session (with the
+    /// nearest-view similarity: mean over six tuning sets 0.9036 → 0.9119; README).
     pub union_close_needs_best: bool,
 }
 

@@ -92,6 +92,18 @@ pub struct PipelineArgs {
     /// normal back to their segment (0 = off; the segmentor's default when absent).
     #[arg(long)]
     pub band_reclaim: Option<f32>,
+    /// Registration: fuse the canonical cloud from at most this many targets, spread by viewing
+    /// direction (the engine's default when absent).
+    #[arg(long)]
+    pub fuse_views: Option<usize>,
+    /// Registration: the fusion's mask vote, most disowning views per supporting one (the
+    /// engine's default when absent; negative = off).
+    #[arg(long)]
+    pub fuse_vote: Option<f32>,
+    /// Registration: leave out targets of which more than this share of points other views
+    /// disown (the engine's default when absent; negative = off).
+    #[arg(long)]
+    pub fuse_disowned: Option<f32>,
     /// Model and runtime locations.
     #[command(flatten)]
     pub infer: InferConfig,
@@ -128,6 +140,15 @@ pub fn run(
     }
     if let Some(v) = args.rescore_hits {
         config.query.retrieval_rescore_hits = v;
+    }
+    if let Some(n) = args.fuse_views {
+        config.fuse.max_views = (n > 0).then_some(n);
+    }
+    if let Some(r) = args.fuse_disowned {
+        config.fuse.max_disowned_share = (r >= 0.0).then_some(r);
+    }
+    if let Some(r) = args.fuse_vote {
+        config.fuse.mask_vote = (r >= 0.0).then_some(r);
     }
     let mut engine = Sa6dEngine::new(Arc::new(nets), config);
     if let Some(cos) = args.band_reclaim {

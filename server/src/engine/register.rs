@@ -22,14 +22,16 @@ use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VER
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;
-use crate::engine::select::viewing_direction_in_object;
+use crate::engine::select::{select_references, viewing_direction_in_object, RefSelect};
 use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
 use crate::geometry::fusion::segments::{
     select_object_segments, SegmentSelection, SegmentedView, SelectionParams,
 };
-use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
+use crate::geometry::fusion::{
+    disowned_shares, extent_consistent_views, fuse_views, FusionParams, PosedView,
+};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
 use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
@@ -51,6 +53,16 @@ pub struct FuseOptions {
     /// Leave targets far larger than the other references' out of the fusion
     /// ([`extent_consistent_views`]); default on.
     pub reject_oversized: bool,
+    /// Fuse at most this many of the (consistent) targets, spread over the view sphere by
+    /// farthest-point sampling of their viewing directions (`None` = all): the fusion keeps a
+    /// point on two views' support whatever the number of views, so every extra view adds the
+    /// strays of its own wrong pixels while a few dozen well-spread views already cover the
+    /// surface.
+    pub max_views: Option<usize>,
+    /// Leave out targets of which more than this share of points the other views disown
+    /// ([`disowned_shares`]: seen by them outside their masks more often than inside); `None` =
+    /// off.
+    pub max_disowned_share: Option<f32>,
 }
 
 impl Default for FuseOptions {
@@ -58,9 +70,13 @@ impl Default for FuseOptions {
         Self {
             mask_vote: None,
             reject_oversized: true,
+            max_views: None,
+            max_disowned_share: None,
         }
     }
 }
+/// Points of each target tested by the disowned-share check ([`FuseOptions::max_disowned_share`]).
+const DISOWNED_SAMPLES: usize = 400;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -293,6 +309,7 @@ pub fn register(
     nets: &dyn Networks,
     adapt_config: &AdaptConfig,
     roll_steps: usize,
+    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<Registered> {
     if refs.is_empty() {
@@ -365,7 +382,7 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
+        || fuse_and_crop(refs, &masks, nets, roll_steps, fuse, cancel),
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -408,10 +425,11 @@ fn fuse_and_crop(
     masks: &[Option<Vec<bool>>],
     nets: &dyn Networks,
     roll_steps: usize,
+    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, &FuseOptions::default())?;
+    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, fuse)?;
     let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
@@ -466,11 +484,15 @@ pub fn fuse_canonical(
             Some(c.points.iter().map(|p| object_from_camera * p).collect())
         })
         .collect();
-    let consistent = if options.reject_oversized {
+    let mut consistent = if options.reject_oversized {
         extent_consistent_views(&in_object.iter().map(|v| v.as_deref()).collect::<Vec<_>>())?
     } else {
         in_object.iter().map(|v| v.is_some()).collect()
     };
+    if let Some(n) = options.max_views {
+        let poses: Vec<Iso3> = refs.iter().map(|r| r.camera_from_object).collect();
+        keep_spread_views(&poses, &mut consistent, n)?;
+    }
     tracing::debug!(
         targets = in_object.iter().flatten().count(),
         fused = consistent.iter().filter(|c| **c).count(),
@@ -494,6 +516,25 @@ pub fn fuse_canonical(
             })
         })
         .collect();
+    let views = match options.max_disowned_share {
+        Some(limit) if views.len() >= 3 => {
+            let shares = disowned_shares(&views, DISOWNED_SAMPLES, 0.005)?;
+            let fused_refs: Vec<usize> = (0..refs.len()).filter(|&i| consistent[i]).collect();
+            let listed: Vec<String> = fused_refs
+                .iter()
+                .zip(&shares)
+                .map(|(i, s)| format!("{i}:{s:.2}"))
+                .collect();
+            tracing::debug!(shares = %listed.join(" "), "share of each target's points other views disown");
+            views
+                .into_iter()
+                .zip(shares)
+                .filter(|(_, s)| *s <= limit)
+                .map(|(v, _)| v)
+                .collect()
+        }
+        _ => views,
+    };
     if views.is_empty() {
         return Err(Error::FailedPrecondition(
             "no reference had a usable target segment".into(),
@@ -530,6 +571,31 @@ pub fn fuse_canonical(
         voxel_m: params.voxel_m,
     };
     Ok((diameter_m, canonical, views.len()))
+}
+
+/// Clears all but `max_views` of the `chosen` references, keeping those whose viewing directions
+/// farthest-point sampling spreads best (deterministic); nothing changes with fewer chosen.
+fn keep_spread_views(
+    camera_from_object: &[Iso3],
+    chosen: &mut [bool],
+    max_views: usize,
+) -> Result<()> {
+    if max_views == 0 {
+        return Err(Error::invalid("max_views", "must be at least 1"));
+    }
+    let idx: Vec<usize> = (0..chosen.len()).filter(|&i| chosen[i]).collect();
+    if idx.len() <= max_views {
+        return Ok(());
+    }
+    let poses: Vec<Iso3> = idx.iter().map(|&i| camera_from_object[i]).collect();
+    let keep = select_references(&poses, max_views, RefSelect::Fps, 0)?;
+    for c in chosen.iter_mut() {
+        *c = false;
+    }
+    for k in keep {
+        chosen[idx[k]] = true;
+    }
+    Ok(())
 }
 
 /// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to
@@ -574,4 +640,41 @@ fn reference_view(
             .collect(),
         positive_kept: false,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::{Point3, Vec3};
+
+    /// A camera 0.5 m from the object looking at its centre from azimuth `az` (radians).
+    fn camera_at(az: f32) -> Iso3 {
+        let eye = Point3::new(0.5 * az.cos(), 0.5 * az.sin(), 0.2);
+        Iso3::look_at_rh(&eye, &Point3::origin(), &Vec3::z())
+    }
+
+    #[test]
+    fn spread_views_keep_the_cap_and_cover_the_ring() {
+        // 12 views round a ring, two of them already left out.
+        let poses: Vec<Iso3> = (0..12)
+            .map(|i| camera_at(i as f32 * std::f32::consts::TAU / 12.0))
+            .collect();
+        let mut chosen = vec![true; 12];
+        chosen[1] = false;
+        chosen[2] = false;
+        keep_spread_views(&poses, &mut chosen, 4).unwrap();
+        let kept: Vec<usize> = (0..12).filter(|&i| chosen[i]).collect();
+        assert_eq!(kept.len(), 4, "{kept:?}");
+        assert!(!chosen[1] && !chosen[2], "a left-out view came back");
+        // Spread: no two kept views are neighbours on the ring.
+        for w in kept.windows(2) {
+            assert!(w[1] - w[0] >= 2, "{kept:?}");
+        }
+        // Under the cap nothing changes; a zero cap is an error naming the field.
+        let mut few = vec![true, false, true];
+        keep_spread_views(&poses[..3], &mut few, 4).unwrap();
+        assert_eq!(few, vec![true, false, true]);
+        let err = keep_spread_views(&poses[..3], &mut few, 0).unwrap_err();
+        assert!(err.to_string().contains("max_views"), "{err}");
+    }
 }

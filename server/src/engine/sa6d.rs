@@ -13,7 +13,7 @@ use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
 use crate::engine::nets::Networks;
 use crate::engine::query::{query, QueryConfig, QueryOutcome};
-use crate::engine::register::{register, RefInput};
+use crate::engine::register::{register, FuseOptions, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::math::{Iso3, Real};
@@ -48,6 +48,8 @@ pub struct EngineConfig {
     pub adapt: AdaptConfig,
     /// In-plane rolls of the reference crop embeddings ([`DEFAULT_ROLL_STEPS`] = every 45°).
     pub roll_steps: usize,
+    /// How registration fuses the canonical cloud (doubtful targets, view cap).
+    pub fuse: FuseOptions,
 }
 
 /// Default in-plane rolls of the reference crops. Eight (every 45°) rather than twelve: a third
@@ -61,6 +63,7 @@ impl Default for EngineConfig {
             query: QueryConfig::default(),
             adapt: AdaptConfig::default(),
             roll_steps: DEFAULT_ROLL_STEPS,
+            fuse: FuseOptions::default(),
         }
     }
 }
@@ -223,6 +226,7 @@ impl PoseEngine for Sa6dEngine {
             self.nets.as_ref(),
             &adapt,
             self.config.roll_steps,
+            &self.config.fuse,
             cancel,
         )?;
         let report = RegisterReport {

@@ -367,6 +367,75 @@ pub fn extent_consistent_views(points_in_object: &[Option<&[Point3]>]) -> Result
         .collect())
 }
 
+/// Per view: the share of its target points that the other views disown — where at least two
+/// of them see the same surface (depth within `depth_tolerance_m`) and more of those call it
+/// not-object (outside their masks) than object. At most `max_samples` points of each view are
+/// tested (evenly strided); views without a mask neither vote nor get a share (0). It exists
+/// because a segmentor that merges the object with the support or a neighbour does so in a whole
+/// run of similar views: their foreign pixels confirm one another, so a per-point vote that keeps
+/// whatever two views confirm cannot drop them, while the views that saw those surfaces outside
+/// their masks still outnumber them point by point.
+pub fn disowned_shares(
+    views: &[PosedView<'_>],
+    max_samples: usize,
+    depth_tolerance_m: f32,
+) -> Result<Vec<f32>> {
+    for (i, v) in views.iter().enumerate() {
+        check_view(i, v)?;
+    }
+    if max_samples == 0 {
+        return Err(Error::invalid("max_samples", "must be at least 1"));
+    }
+    let camera_from_object: Vec<Iso3> = views
+        .iter()
+        .map(|v| v.object_from_camera.inverse())
+        .collect();
+    let tol = depth_tolerance_m;
+    Ok(views
+        .par_iter()
+        .enumerate()
+        .map(|(vi, v)| {
+            if v.mask.is_none() || v.points_in_camera.is_empty() {
+                return 0.0;
+            }
+            let step = v.points_in_camera.len().div_ceil(max_samples);
+            let (mut tested, mut disowned) = (0usize, 0usize);
+            for pc in v.points_in_camera.iter().step_by(step) {
+                let p = v.object_from_camera * pc;
+                let (mut yes, mut no) = (0usize, 0usize);
+                for (j, o) in views.iter().enumerate() {
+                    let Some(m) = o.mask.filter(|_| j != vi) else {
+                        continue;
+                    };
+                    let q = camera_from_object[j] * p;
+                    let Some((u, w)) = o.intrinsics.project(&q) else {
+                        continue;
+                    };
+                    if u < 0.0
+                        || w < 0.0
+                        || u >= o.depth_mm.width as f64
+                        || w >= o.depth_mm.height as f64
+                    {
+                        continue;
+                    }
+                    let z_obs = o.depth_mm.at(u as u32, w as u32) * 1e-3;
+                    if !(z_obs > 0.0) || (q.z - z_obs).abs() > tol {
+                        continue;
+                    }
+                    if m[w as usize * o.depth_mm.width as usize + u as usize] {
+                        yes += 1;
+                    } else {
+                        no += 1;
+                    }
+                }
+                tested += 1;
+                disowned += usize::from(no >= 2 && no > yes);
+            }
+            disowned as f32 / tested.max(1) as f32
+        })
+        .collect())
+}
+
 pub mod segments;
 
 #[cfg(test)]

@@ -145,8 +145,7 @@ fn main() -> anyhow::Result<()> {
             .collect();
         // MS_FUSE: comma-separated fusion variants to compare: `old` (no rejection, no vote),
         // `reject` (registration's default), `vote<R>` (rejection and a mask vote of R),
-        // `views<N>` (rejection, at most N spread targets), `dis<S>` (targets with a disowned
-        // share over S left out); `+` joins parts (`vote1+views24`).
+        // `views<N>` (rejection, at most N spread targets); `+` joins parts (`vote1+views24`).
         let variants = std::env::var("MS_FUSE").unwrap_or_else(|_| "old,reject".into());
         for v in variants.split(',') {
             let parts: Vec<&str> = v.split('+').collect();
@@ -158,9 +157,6 @@ fn main() -> anyhow::Result<()> {
                 max_views: parts
                     .iter()
                     .find_map(|p| p.strip_prefix("views").and_then(|r| r.parse().ok())),
-                max_disowned_share: parts
-                    .iter()
-                    .find_map(|p| p.strip_prefix("dis").and_then(|r| r.parse().ok())),
             };
             let vote_name = format!(" {v}");
             let (diameter_m, canonical, used_views) = fuse_canonical(

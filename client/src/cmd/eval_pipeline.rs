@@ -100,10 +100,6 @@ pub struct PipelineArgs {
     /// engine's default when absent; negative = off).
     #[arg(long)]
     pub fuse_vote: Option<f32>,
-    /// Registration: leave out targets of which more than this share of points other views
-    /// disown (the engine's default when absent; negative = off).
-    #[arg(long)]
-    pub fuse_disowned: Option<f32>,
     /// Model and runtime locations.
     #[command(flatten)]
     pub infer: InferConfig,
@@ -143,9 +139,6 @@ pub fn run(
     }
     if let Some(n) = args.fuse_views {
         config.fuse.max_views = (n > 0).then_some(n);
-    }
-    if let Some(r) = args.fuse_disowned {
-        config.fuse.max_disowned_share = (r >= 0.0).then_some(r);
     }
     if let Some(r) = args.fuse_vote {
         config.fuse.mask_vote = (r >= 0.0).then_some(r);

@@ -29,9 +29,7 @@ use crate::geometry::cloud::from_rgbd;
 use crate::geometry::fusion::segments::{
     select_object_segments, SegmentSelection, SegmentedView, SelectionParams,
 };
-use crate::geometry::fusion::{
-    disowned_shares, extent_consistent_views, fuse_views, FusionParams, PosedView,
-};
+use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
 use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
@@ -59,10 +57,6 @@ pub struct FuseOptions {
     /// strays of its own wrong pixels while a few dozen well-spread views already cover the
     /// surface.
     pub max_views: Option<usize>,
-    /// Leave out targets of which more than this share of points the other views disown
-    /// ([`disowned_shares`]: seen by them outside their masks more often than inside); `None` =
-    /// off.
-    pub max_disowned_share: Option<f32>,
 }
 
 impl Default for FuseOptions {
@@ -71,12 +65,9 @@ impl Default for FuseOptions {
             mask_vote: None,
             reject_oversized: true,
             max_views: None,
-            max_disowned_share: None,
         }
     }
 }
-/// Points of each target tested by the disowned-share check ([`FuseOptions::max_disowned_share`]).
-const DISOWNED_SAMPLES: usize = 400;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -516,25 +507,6 @@ pub fn fuse_canonical(
             })
         })
         .collect();
-    let views = match options.max_disowned_share {
-        Some(limit) if views.len() >= 3 => {
-            let shares = disowned_shares(&views, DISOWNED_SAMPLES, 0.005)?;
-            let fused_refs: Vec<usize> = (0..refs.len()).filter(|&i| consistent[i]).collect();
-            let listed: Vec<String> = fused_refs
-                .iter()
-                .zip(&shares)
-                .map(|(i, s)| format!("{i}:{s:.2}"))
-                .collect();
-            tracing::debug!(shares = %listed.join(" "), "share of each target's points other views disown");
-            views
-                .into_iter()
-                .zip(shares)
-                .filter(|(_, s)| *s <= limit)
-                .map(|(v, _)| v)
-                .collect()
-        }
-        _ => views,
-    };
     if views.is_empty() {
         return Err(Error::FailedPrecondition(
             "no reference had a usable target segment".into(),

@@ -67,6 +67,19 @@ pub struct SelectionParams {
     /// ...unless at least this many other views confirm it (a part that the segmentor splits off
     /// in most views but keeps with the object in a few); default 2.
     pub min_confirmations: u32,
+    /// ...and, where at least [`majority_from_views`](Self::majority_from_views) views see the
+    /// point (confirm or contradict it), only if the confirming ones are at least this share of
+    /// them; default 0.5 (a majority). With many references the segmentor merges the object with
+    /// the support or a neighbour in a whole run of similar views, whose foreign pixels then
+    /// confirm one another far more than twice (64 references, tuning seed 5: 19 of the bottle's
+    /// and 15 of the can's 64 target masks mostly foreign; none with the majority).
+    pub confirm_share: f32,
+    /// How many views must see a point before [`confirm_share`](Self::confirm_share) applies;
+    /// default 24, so a 20-reference registration (at most 19 other views) keeps the plain rule:
+    /// with few views two confirmations are telling, and a majority there costs the parts
+    /// that the segmentor splits off in most views (tuning seed 2, 20 references: mean
+    /// ADD-0.1d 0.821 → 0.783 with the majority everywhere).
+    pub majority_from_views: u32,
 }
 
 impl Default for SelectionParams {
@@ -84,6 +97,8 @@ impl Default for SelectionParams {
             max_rounds: 4,
             min_contradictions: 2,
             min_confirmations: 2,
+            confirm_share: 0.5,
+            majority_from_views: 24,
         }
     }
 }
@@ -91,7 +106,11 @@ impl Default for SelectionParams {
 impl SelectionParams {
     /// Whether a point with `yes` confirming and `no` contradicting views stays.
     fn keeps(&self, yes: u32, no: u32) -> bool {
-        yes >= self.min_confirmations || no < self.min_contradictions || no <= yes
+        let seeing = yes + no;
+        let confirmed = yes >= self.min_confirmations
+            && (seeing < self.majority_from_views
+                || yes as f32 >= self.confirm_share * seeing as f32);
+        confirmed || no < self.min_contradictions || no <= yes
     }
 }
 
@@ -502,6 +521,14 @@ mod tests {
     }
 
     fn run(seeds: Vec<Vec<u32>>, merge_in: &[usize]) -> SegmentSelection {
+        run_with(seeds, merge_in, SelectionParams::default())
+    }
+
+    fn run_with(
+        seeds: Vec<Vec<u32>>,
+        merge_in: &[usize],
+        params: SelectionParams,
+    ) -> SegmentSelection {
         let n = seeds.len();
         let (depths, mut labels, poses, k) = views(n);
         // In the listed views the segmentor merged the neighbour into segment 1.
@@ -523,7 +550,7 @@ mod tests {
         // Every pixel: at f = 200 px a 3-pixel stride is 7 mm, wider than the match radius.
         let params = SelectionParams {
             sample_step_px: 1,
-            ..Default::default()
+            ..params
         };
         select_object_segments(&vs, &seeds, &params).unwrap()
     }
@@ -582,6 +609,42 @@ mod tests {
             object_kept * 10 > object_px * 9,
             "{object_kept} of {object_px} object px kept"
         );
+    }
+
+    #[test]
+    fn a_neighbour_merged_in_a_run_of_views_is_outvoted_by_the_majority() {
+        // Three of eight views merged the neighbour into their positive: each of its pixels
+        // there is confirmed by the two other merged views, contradicted by the five others.
+        let seeds: Vec<Vec<u32>> = (0..8).map(|_| vec![1, 2]).collect();
+        let merged = [1, 3, 5];
+        let (_, labels, _, _) = views(8);
+        let neighbour_kept = |sel: &SegmentSelection| -> (usize, usize) {
+            merged.iter().fold((0, 0), |(kept, all), &i| {
+                let n = labels[i].iter().filter(|l| **l == 3).count();
+                let k = labels[i]
+                    .iter()
+                    .zip(&sel.masks[i])
+                    .filter(|(l, m)| **l == 3 && **m)
+                    .count();
+                (kept + k, all + n)
+            })
+        };
+        let majority = run_with(
+            seeds.clone(),
+            &merged,
+            SelectionParams {
+                majority_from_views: 0,
+                ..Default::default()
+            },
+        );
+        let (kept, all) = neighbour_kept(&majority);
+        assert!(kept * 10 < all, "{kept} of {all} neighbour px kept");
+        assert!(majority.segments.iter().all(|s| !s.contains(&3)));
+        // With any two confirmations enough (the default with fewer views than
+        // `majority_from_views`), the run of merged views keeps it.
+        let two_suffice = run(seeds, &merged);
+        let (kept, all) = neighbour_kept(&two_suffice);
+        assert!(kept * 2 > all, "only {kept} of {all} neighbour px kept");
     }
 
     #[test]

@@ -16,7 +16,7 @@ use anyhow::Context;
 use sa6d::dataset::Dataset;
 use sa6d::engine::contract::CancelFlag;
 use sa6d::engine::protocol::{gt_visible_mask, views_of};
-use sa6d::engine::register::{register, RefInput};
+use sa6d::engine::register::{register, FuseOptions, RefInput};
 use sa6d::engine::sa6d::pose_mm_to_m;
 use sa6d::engine::{EngineConfig, RefSelect};
 use sa6d::geometry::kdtree::KdTree;
@@ -140,7 +140,15 @@ fn main() -> anyhow::Result<()> {
             );
         }
         let t0 = Instant::now();
-        let reg = register(&inputs, &segmentor, &nets, &adapt, 12, &cancel)?;
+        let reg = register(
+            &inputs,
+            &segmentor,
+            &nets,
+            &adapt,
+            12,
+            &FuseOptions::default(),
+            &cancel,
+        )?;
         let register_ms = t0.elapsed().as_secs_f64() * 1e3;
 
         let info = ds.model_info(obj)?.clone();

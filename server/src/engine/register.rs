@@ -22,7 +22,7 @@ use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VER
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;
-use crate::engine::select::viewing_direction_in_object;
+use crate::engine::select::{select_references, viewing_direction_in_object, RefSelect};
 use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
@@ -51,6 +51,12 @@ pub struct FuseOptions {
     /// Leave targets far larger than the other references' out of the fusion
     /// ([`extent_consistent_views`]); default on.
     pub reject_oversized: bool,
+    /// Fuse at most this many of the (consistent) targets, spread over the view sphere by
+    /// farthest-point sampling of their viewing directions (`None` = all): the fusion keeps a
+    /// point on two views' support whatever the number of views, so every extra view adds the
+    /// strays of its own wrong pixels while a few dozen well-spread views already cover the
+    /// surface.
+    pub max_views: Option<usize>,
 }
 
 impl Default for FuseOptions {
@@ -58,6 +64,7 @@ impl Default for FuseOptions {
         Self {
             mask_vote: None,
             reject_oversized: true,
+            max_views: None,
         }
     }
 }
@@ -293,6 +300,7 @@ pub fn register(
     nets: &dyn Networks,
     adapt_config: &AdaptConfig,
     roll_steps: usize,
+    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<Registered> {
     if refs.is_empty() {
@@ -365,7 +373,7 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
+        || fuse_and_crop(refs, &masks, nets, roll_steps, fuse, cancel),
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -408,10 +416,11 @@ fn fuse_and_crop(
     masks: &[Option<Vec<bool>>],
     nets: &dyn Networks,
     roll_steps: usize,
+    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, &FuseOptions::default())?;
+    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, fuse)?;
     let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
@@ -466,11 +475,15 @@ pub fn fuse_canonical(
             Some(c.points.iter().map(|p| object_from_camera * p).collect())
         })
         .collect();
-    let consistent = if options.reject_oversized {
+    let mut consistent = if options.reject_oversized {
         extent_consistent_views(&in_object.iter().map(|v| v.as_deref()).collect::<Vec<_>>())?
     } else {
         in_object.iter().map(|v| v.is_some()).collect()
     };
+    if let Some(n) = options.max_views {
+        let poses: Vec<Iso3> = refs.iter().map(|r| r.camera_from_object).collect();
+        keep_spread_views(&poses, &mut consistent, n)?;
+    }
     tracing::debug!(
         targets = in_object.iter().flatten().count(),
         fused = consistent.iter().filter(|c| **c).count(),
@@ -532,6 +545,31 @@ pub fn fuse_canonical(
     Ok((diameter_m, canonical, views.len()))
 }
 
+/// Clears all but `max_views` of the `chosen` references, keeping those whose viewing directions
+/// farthest-point sampling spreads best (deterministic); nothing changes with fewer chosen.
+fn keep_spread_views(
+    camera_from_object: &[Iso3],
+    chosen: &mut [bool],
+    max_views: usize,
+) -> Result<()> {
+    if max_views == 0 {
+        return Err(Error::invalid("max_views", "must be at least 1"));
+    }
+    let idx: Vec<usize> = (0..chosen.len()).filter(|&i| chosen[i]).collect();
+    if idx.len() <= max_views {
+        return Ok(());
+    }
+    let poses: Vec<Iso3> = idx.iter().map(|&i| camera_from_object[i]).collect();
+    let keep = select_references(&poses, max_views, RefSelect::Fps, 0)?;
+    for c in chosen.iter_mut() {
+        *c = false;
+    }
+    for k in keep {
+        chosen[idx[k]] = true;
+    }
+    Ok(())
+}
+
 /// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to
 /// the object frame; `positive_kept` is left false for the caller to set.
 fn reference_view(
@@ -574,4 +612,41 @@ fn reference_view(
             .collect(),
         positive_kept: false,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::{Point3, Vec3};
+
+    /// A camera 0.5 m from the object looking at its centre from azimuth `az` (radians).
+    fn camera_at(az: f32) -> Iso3 {
+        let eye = Point3::new(0.5 * az.cos(), 0.5 * az.sin(), 0.2);
+        Iso3::look_at_rh(&eye, &Point3::origin(), &Vec3::z())
+    }
+
+    #[test]
+    fn spread_views_keep_the_cap_and_cover_the_ring() {
+        // 12 views round a ring, two of them already left out.
+        let poses: Vec<Iso3> = (0..12)
+            .map(|i| camera_at(i as f32 * std::f32::consts::TAU / 12.0))
+            .collect();
+        let mut chosen = vec![true; 12];
+        chosen[1] = false;
+        chosen[2] = false;
+        keep_spread_views(&poses, &mut chosen, 4).unwrap();
+        let kept: Vec<usize> = (0..12).filter(|&i| chosen[i]).collect();
+        assert_eq!(kept.len(), 4, "{kept:?}");
+        assert!(!chosen[1] && !chosen[2], "a left-out view came back");
+        // Spread: no two kept views are neighbours on the ring.
+        for w in kept.windows(2) {
+            assert!(w[1] - w[0] >= 2, "{kept:?}");
+        }
+        // Under the cap nothing changes; a zero cap is an error naming the field.
+        let mut few = vec![true, false, true];
+        keep_spread_views(&poses[..3], &mut few, 4).unwrap();
+        assert_eq!(few, vec![true, false, true]);
+        let err = keep_spread_views(&poses[..3], &mut few, 0).unwrap_err();
+        assert!(err.to_string().contains("max_views"), "{err}");
+    }
 }

@@ -67,18 +67,15 @@ pub struct SelectionParams {
     /// ...unless at least this many other views confirm it (a part that the segmentor splits off
     /// in most views but keeps with the object in a few); default 2.
     pub min_confirmations: u32,
-    /// ...and, where at least [`majority_from_views`](Self::majority_from_views) views see the
-    /// point (confirm or contradict it), only if the confirming ones are at least this share of
-    /// them; default 0.5 (a majority). With many references the segmentor merges the object with
-    /// the support or a neighbour in a whole run of similar views, whose foreign pixels then
-    /// confirm one another far more than twice (64 references, tuning seed 5: 19 of the bottle's
-    /// and 15 of the can's 64 target masks mostly foreign; none with the majority).
-    pub confirm_share: f32,
-    /// How many views must see a point before [`confirm_share`](Self::confirm_share) applies;
-    /// default 24, so a 20-reference registration (at most 19 other views) keeps the plain rule:
-    /// with few views two confirmations are telling, and a majority there costs the parts
-    /// that the segmentor splits off in most views (tuning seed 2, 20 references: mean
-    /// ADD-0.1d 0.821 → 0.783 with the majority everywhere).
+    /// ...but only while fewer than this many views see the point (confirm or contradict it);
+    /// beyond, the plain majority above decides. With many references the segmentor merges the
+    /// object with the support or a neighbour in a whole run of similar views, whose foreign
+    /// pixels then confirm one another far more than twice (64 references, tuning seed 5: 19 of
+    /// the bottle's and 15 of the can's 64 target masks mostly foreign; none with the majority).
+    /// Default 24, so a 20-reference registration (at most 19 other views) keeps the plain rule:
+    /// with few views two confirmations are telling, and a majority there costs the parts that
+    /// the segmentor splits off in most views (tuning seed 2, 20 references: mean ADD-0.1d
+    /// 0.821 → 0.783 with the majority everywhere).
     pub majority_from_views: u32,
 }
 
@@ -97,7 +94,6 @@ impl Default for SelectionParams {
             max_rounds: 4,
             min_contradictions: 2,
             min_confirmations: 2,
-            confirm_share: 0.5,
             majority_from_views: 24,
         }
     }
@@ -106,11 +102,9 @@ impl Default for SelectionParams {
 impl SelectionParams {
     /// Whether a point with `yes` confirming and `no` contradicting views stays.
     fn keeps(&self, yes: u32, no: u32) -> bool {
-        let seeing = yes + no;
-        let confirmed = yes >= self.min_confirmations
-            && (seeing < self.majority_from_views
-                || yes as f32 >= self.confirm_share * seeing as f32);
-        confirmed || no < self.min_contradictions || no <= yes
+        let confirmations_suffice =
+            yes >= self.min_confirmations && yes + no < self.majority_from_views;
+        confirmations_suffice || no < self.min_contradictions || no <= yes
     }
 }
 

@@ -49,6 +49,11 @@ pub struct IdentifyOptions {
     /// best match, they do not displace it. On by default since the ninth session (with the
     /// nearest-view similarity: mean over six tuning sets 0.9036 → 0.9119; README).
     pub union_close_needs_best: bool,
+    /// A candidate with at least this many pixels on the frame's outermost rows and columns is
+    /// cut by the frame: its visible area is only a lower bound of what an uncut view would
+    /// show, so being small costs it nothing (neither the prior's lower bound nor the pull
+    /// up to the typical area). 0 = off.
+    pub frame_cut_min_px: u32,
 }
 
 impl Default for IdentifyOptions {
@@ -63,6 +68,7 @@ impl Default for IdentifyOptions {
             union_close: 0.05,
             size_pull: 0.04,
             union_close_needs_best: true,
+            frame_cut_min_px: 0,
         }
     }
 }
@@ -123,15 +129,51 @@ impl Identification {
 }
 
 /// The size penalty of a candidate of `area_mm2`: the prior's out-of-range cost plus the
-/// options' pull towards the range's geometric centre.
-fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32) -> f32 {
+/// options' pull towards the range's geometric centre; only the large side counts for a
+/// candidate `cut` by the frame (its true extent is unknown beyond the image).
+fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32, cut: bool) -> f32 {
     let p = &state.size_prior;
-    let mut cost = p.penalty(area_mm2);
+    let mut cost = if cut && area_mm2 < p.max_area_mm2 {
+        0.0
+    } else {
+        p.penalty(area_mm2)
+    };
     if opts.size_pull > 0.0 && p.min_area_mm2 > 0.0 && p.max_area_mm2 > 0.0 && area_mm2 > 0.0 {
         let typical = (p.min_area_mm2 * p.max_area_mm2).sqrt();
-        cost += opts.size_pull * (area_mm2 / typical).ln().abs();
+        if !(cut && area_mm2 < typical) {
+            cost += opts.size_pull * (area_mm2 / typical).ln().abs();
+        }
     }
     cost
+}
+
+/// Per segment (index `id − 1`): whether at least `min_px` of its pixels lie on the frame's
+/// outermost rows and columns (all false when `min_px` is 0).
+fn cut_by_frame(seg: &Segmentation, min_px: u32) -> Vec<bool> {
+    let mut edge_px = vec![0u32; seg.segments.len()];
+    if min_px == 0 || seg.width == 0 || seg.height == 0 {
+        return vec![false; seg.segments.len()];
+    }
+    let (w, h) = (seg.width as usize, seg.height as usize);
+    let mut count = |i: usize| {
+        let l = seg.labels[i];
+        if l != NO_SEGMENT {
+            edge_px[l as usize - 1] += 1;
+        }
+    };
+    for u in 0..w {
+        count(u);
+        if h > 1 {
+            count((h - 1) * w + u);
+        }
+    }
+    for v in 1..h.saturating_sub(1) {
+        count(v * w);
+        if w > 1 {
+            count(v * w + w - 1);
+        }
+    }
+    edge_px.into_iter().map(|n| n >= min_px).collect()
 }
 
 /// Scores the segments of a segmented query with `state` (threshold: the state's own unless
@@ -192,13 +234,15 @@ pub fn identify_with(
 ) -> Result<Identification> {
     let cells = segment_cells(seg, features)?;
     let reps = state.represent(features, &cells)?;
-    let score_of =
-        |r: &[f32], area_mm2: f32| state.similarity(r) - size_cost(state, opts, area_mm2);
+    let cut = cut_by_frame(seg, opts.frame_cut_min_px);
     let mut scores: Vec<(u32, f32)> = reps
         .iter()
         .zip(&cells)
         .filter(|(_, c)| !c.cells.is_empty())
-        .map(|(r, c)| (c.segment_id, score_of(r, c.area_mm2)))
+        .map(|(r, c)| {
+            let cost = size_cost(state, opts, c.area_mm2, cut[c.segment_id as usize - 1]);
+            (c.segment_id, state.similarity(r) - cost)
+        })
         .collect();
     scores.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
     let thr = opts.threshold.unwrap_or(state.present_threshold);
@@ -231,6 +275,7 @@ pub fn identify_with(
                 &cells,
                 &pairs,
                 &scores,
+                &cut,
                 opts,
                 start,
                 start_score,
@@ -272,6 +317,7 @@ fn grow_union(
     cells: &[SegmentCells],
     pairs: &[(u32, u32)],
     singles: &[(u32, f32)],
+    cut: &[bool],
     opts: &IdentifyOptions,
     start: u32,
     start_score: f32,
@@ -326,7 +372,8 @@ fn grow_union(
             .zip(&reps)
             .zip(&candidates)
             .map(|((u, r), m)| {
-                let s = state.similarity(r) - size_cost(state, opts, u.area_mm2);
+                let any_cut = m.iter().any(|&id| cut[id as usize - 1]);
+                let s = state.similarity(r) - size_cost(state, opts, u.area_mm2, any_cut);
                 let added = m[m.len() - 1];
                 let rises = s + opts.union_margin > score;
                 let close =

@@ -120,6 +120,9 @@ pub struct Args {
     /// Segmentor: support-plane inlier distance floor (mm) and share of z, `MM:REL`.
     #[arg(long)]
     pub plane_band: Option<String>,
+    /// Segmentor: inliers a plane hypothesis loses per sample point clearly behind it (0 = off).
+    #[arg(long)]
+    pub plane_behind: Option<f32>,
     /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
     #[arg(long)]
     pub augment_occlusion: Option<f32>,
@@ -148,6 +151,14 @@ pub struct Args {
     /// when it contains that segment (`true`) or always (`false`); default: the library's.
     #[arg(long)]
     pub union_needs_best: Option<bool>,
+    /// Identification: pixels on the frame's outermost rows and columns that make a segment
+    /// cut by the frame, so that being small costs it nothing (0 = off); default: the library's.
+    #[arg(long)]
+    pub frame_cut_px: Option<u32>,
+    /// Identification: also score the adapted states with these frame-cut pixel counts
+    /// (comma-separated), each its own row.
+    #[arg(long, value_delimiter = ',')]
+    pub cut_grid: Vec<u32>,
     /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
     #[arg(long)]
     pub union_border: Option<u32>,
@@ -293,6 +304,12 @@ pub fn run(args: Args) -> Result<()> {
             })?;
         seg_cfg.plane_min_dist_mm = mm;
         seg_cfg.plane_rel_dist = rel;
+    }
+    if let Some(w) = args.plane_behind {
+        if !(w.is_finite() && w >= 0.0) {
+            bail!("--plane-behind must be a non-negative number, got {w}");
+        }
+        seg_cfg.plane_behind_weight = w;
     }
     if let Some(c) = args.colour_split {
         seg_cfg.colour_split_delta_e = c;
@@ -600,6 +617,7 @@ pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
         union_max_depth_rel: args.union_depth.unwrap_or(d.union_max_depth_rel),
         size_pull: args.size_pull.unwrap_or(d.size_pull),
         union_close_needs_best: args.union_needs_best.unwrap_or(d.union_close_needs_best),
+        frame_cut_min_px: args.frame_cut_px.unwrap_or(d.frame_cut_min_px),
         ..d
     }
 }

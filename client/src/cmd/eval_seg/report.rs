@@ -162,6 +162,9 @@ pub fn identification(
         proto_grid.push((mix, needs_best));
         rep.grid.push((format!("prototypes {g}"), Tally::default()));
     }
+    for px in &args.cut_grid {
+        rep.grid.push((format!("frame cut {px} px"), Tally::default()));
+    }
     for a in &args.fuse_grid {
         rep.grid.push((format!("fused a={a}"), Tally::default()));
     }
@@ -308,6 +311,13 @@ pub fn identification(
                     ..opts.clone()
                 };
                 (s, o)
+            }))
+            .chain(args.cut_grid.iter().map(|&px| {
+                let o = sa6d::vision::identify::IdentifyOptions {
+                    frame_cut_min_px: px,
+                    ..opts.clone()
+                };
+                (adapted.clone(), o)
             }))
             .collect();
         rep.planted_wrong += n_wrong;

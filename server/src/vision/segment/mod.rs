@@ -358,6 +358,10 @@ pub struct SegmentorConfig {
     pub plane_rel_dist: f32,
     /// Smallest share of valid pixels the plane must explain to be removed.
     pub plane_min_share: f32,
+    /// Plane hypotheses lose this many inliers per sample point clearly behind them (more
+    /// than three inlier distances on the far side), so a large face near the camera does not
+    /// win over the table it stands on (0 = most inliers alone).
+    pub plane_behind_weight: f32,
     /// Depth step between neighbours that separates regions, relative to z.
     pub depth_step_rel: f32,
     /// Concavity (crease depth over chord length) above which a pixel is a crease.
@@ -449,6 +453,7 @@ impl Default for SegmentorConfig {
             plane_min_dist_mm: 6.0,
             plane_rel_dist: 0.012,
             plane_min_share: 0.1,
+            plane_behind_weight: 0.0,
             depth_step_rel: 0.02,
             concavity: 0.12,
             colour_edge_delta_e: 22.0,

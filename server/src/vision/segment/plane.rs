@@ -134,6 +134,23 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
             })
             .count()
     };
+    // A support plane has the scene on its camera side: a large face in front (the top of a
+    // box close to the camera) can explain more pixels than the table, but the table and the
+    // other objects then lie behind it. Points clearly behind a hypothesis count against it.
+    let behind = |pl: &Plane| -> usize {
+        sample
+            .iter()
+            .filter(|(p, _)| pl.signed_distance_mm(*p) < -3.0 * thr(p[2]))
+            .count()
+    };
+    let score = |pl: &Plane| -> f32 {
+        let inliers = count(pl) as f32;
+        if cfg.plane_behind_weight > 0.0 {
+            inliers - cfg.plane_behind_weight * behind(pl) as f32
+        } else {
+            inliers
+        }
+    };
     // Hypotheses drawn in sequence (seeded), scored in parallel; a triple whose own normals
     // disagree with its plane cannot lie on one surface and is skipped before counting.
     let agrees = |pl: &Plane, n: &[f32; 3]| {
@@ -148,12 +165,12 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
             (agrees(&pl, &a.1) && agrees(&pl, &b.1) && agrees(&pl, &c.1)).then_some(pl)
         })
         .collect();
-    let best: Option<(usize, Plane)> = hypotheses
+    let best: Option<(f32, Plane)> = hypotheses
         .par_iter()
         .enumerate()
-        .map(|(k, pl)| (count(pl), k))
-        // Most inliers; the earliest hypothesis on ties, as a sequential loop would pick.
-        .max_by(|a, b| a.0.cmp(&b.0).then(b.1.cmp(&a.1)))
+        .map(|(k, pl)| (score(pl), k))
+        // Best score; the earliest hypothesis on ties, as a sequential loop would pick.
+        .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
         .map(|(n, k)| (n, hypotheses[k]));
     let (_, mut pl) = best?;
     // Two refinement rounds on the inliers.

@@ -74,6 +74,37 @@ fn removes_a_noisy_support_plane() {
 }
 
 #[test]
+fn a_large_face_near_the_camera_is_not_taken_for_the_table() {
+    // The bottom two thirds of the frame: a box top parallel to the table, 250 mm nearer the
+    // camera; it has more pixels than the visible table. On the table beyond it, a block.
+    let depth = |u: u32, v: u32| {
+        if v >= 50 {
+            750.0 / (1.0 + 0.4 * (v as f32 - H as f32 / 2.0) / 240.0)
+        } else if (80..120).contains(&u) && (10..40).contains(&v) {
+            950.0
+        } else {
+            table_z(u, v)
+        }
+    };
+    let f = frame_from(depth, |_, _| [180, 170, 160], 1.0, 7);
+    let block = region(80, 120, 10, 40);
+    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let plane = seg.support_plane.expect("plane found");
+    assert!(
+        (plane.offset_mm - 1000.0 / 1.08).abs() < 30.0,
+        "support plane {plane:?} is not the table"
+    );
+    assert!(iou(&seg, &block) > 0.8, "block IoU {:.3}", iou(&seg, &block));
+    // Counting inliers alone takes the box top, and everything behind it is gone.
+    let inliers_only = GeometricSegmentor::new(SegmentorConfig {
+        plane_behind_weight: 0.0,
+        ..SegmentorConfig::default()
+    });
+    let seg = inliers_only.segment(&f, None).unwrap();
+    assert!(iou(&seg, &block) < 0.1, "{:.3}", iou(&seg, &block));
+}
+
+#[test]
 fn splits_two_touching_boxes_at_a_depth_step() {
     // Same colour, touching in the image: only the 60 mm depth step separates them.
     let depth = |u: u32, v: u32| {

@@ -51,8 +51,8 @@ pub struct IdentifyOptions {
     pub union_close_needs_best: bool,
     /// A candidate with at least this many pixels on the frame's outermost rows and columns is
     /// cut by the frame: its visible area is only a lower bound of what an uncut view would
-    /// show, so being small costs it nothing (neither the prior's lower bound nor the pull
-    /// up to the typical area). 0 = off.
+    /// show, so falling below the size prior's range costs it nothing (the pull towards the
+    /// typical area stays). 0 = off.
     pub frame_cut_min_px: u32,
 }
 
@@ -129,8 +129,9 @@ impl Identification {
 }
 
 /// The size penalty of a candidate of `area_mm2`: the prior's out-of-range cost plus the
-/// options' pull towards the range's geometric centre; only the large side counts for a
-/// candidate `cut` by the frame (its true extent is unknown beyond the image).
+/// options' pull towards the range's geometric centre. A candidate `cut` by the frame is not
+/// penalised for falling below the range (its extent beyond the image is unknown); the pull
+/// still prefers the larger of two candidates that look alike (the whole over a cut part).
 fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32, cut: bool) -> f32 {
     let p = &state.size_prior;
     let mut cost = if cut && area_mm2 < p.max_area_mm2 {
@@ -140,9 +141,7 @@ fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32, cut: b
     };
     if opts.size_pull > 0.0 && p.min_area_mm2 > 0.0 && p.max_area_mm2 > 0.0 && area_mm2 > 0.0 {
         let typical = (p.min_area_mm2 * p.max_area_mm2).sqrt();
-        if !(cut && area_mm2 < typical) {
-            cost += opts.size_pull * (area_mm2 / typical).ln().abs();
-        }
+        cost += opts.size_pull * (area_mm2 / typical).ln().abs();
     }
     cost
 }
@@ -457,6 +456,63 @@ mod tests {
         assert_eq!(id.next_candidates(0.0), vec![7, 1]);
         assert_eq!(id.next_candidates(f32::MIN), vec![7, 1, 3]);
         assert!(id.next_candidates(0.95).is_empty());
+    }
+
+    /// A 32×24 frame of 8-px cells: segment 1 (one cell on the left edge) looks exactly like
+    /// the object but is far smaller than the prior allows; segment 2 (one cell in the middle,
+    /// of typical size) looks less like it. Elsewhere no segment.
+    fn cut_query() -> (Segmentation, FeatureGrid) {
+        let (w, h) = (32u32, 24u32);
+        let labels: Vec<u32> = (0..w * h)
+            .map(|i| match (i % w / 8, i / w / 8) {
+                (0, 1) => 1,
+                (2, 1) => 2,
+                _ => NO_SEGMENT,
+            })
+            .collect();
+        let mut seg = Segmentation::from_labels(w, h, labels, None, None).unwrap();
+        seg.segments[0].area_mm2 = 10.0;
+        seg.segments[1].area_mm2 = 100.0;
+        let mut data = vec![0.0; 12 * 2];
+        data[4 * 2..4 * 2 + 2].copy_from_slice(&[0.5, 0.5]);
+        data[6 * 2..6 * 2 + 2].copy_from_slice(&[0.5, 0.0]);
+        (seg, FeatureGrid::new(4, 3, 8, 2, data).unwrap())
+    }
+
+    #[test]
+    fn a_segment_cut_by_the_frame_is_not_penalised_for_being_small() {
+        let (seg, grid) = cut_query();
+        let mut s = state();
+        s.size_prior = crate::vision::adapt::SizePrior {
+            min_area_mm2: 50.0,
+            max_area_mm2: 200.0,
+            weight: 0.3,
+        };
+        let off = IdentifyOptions {
+            frame_cut_min_px: 0,
+            ..IdentifyOptions::default()
+        };
+        let id = identify_with(&s, &seg, &grid, &off).unwrap();
+        assert_eq!(id.segment_id, Some(2), "{id:?}");
+        // Segment 1 has 8 pixels on the frame's left column: cut at 8, not at 9.
+        let on = IdentifyOptions {
+            frame_cut_min_px: 8,
+            ..off.clone()
+        };
+        let id = identify_with(&s, &seg, &grid, &on).unwrap();
+        assert_eq!(id.segment_id, Some(1), "{id:?}");
+        let pull = on.size_pull * (10.0f32 / 100.0).ln().abs();
+        assert!((id.conf - (1.0 - pull)).abs() < 1e-4, "only the pull is paid: {id:?}");
+        let nine = IdentifyOptions {
+            frame_cut_min_px: 9,
+            ..off.clone()
+        };
+        assert_eq!(identify_with(&s, &seg, &grid, &nine).unwrap().segment_id, Some(2));
+        // Above the range a cut segment pays as any other.
+        let mut big = seg.clone();
+        big.segments[0].area_mm2 = 2000.0;
+        let id = identify_with(&s, &big, &grid, &on).unwrap();
+        assert_eq!(id.segment_id, Some(2), "{id:?}");
     }
 
     #[test]

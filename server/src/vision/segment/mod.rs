@@ -453,7 +453,7 @@ impl Default for SegmentorConfig {
             plane_min_dist_mm: 6.0,
             plane_rel_dist: 0.012,
             plane_min_share: 0.1,
-            plane_behind_weight: 0.0,
+            plane_behind_weight: 4.0,
             depth_step_rel: 0.02,
             concavity: 0.12,
             colour_edge_delta_e: 22.0,

@@ -52,7 +52,9 @@ pub struct IdentifyOptions {
     /// A candidate with at least this many pixels on the frame's outermost rows and columns is
     /// cut by the frame: its visible area is only a lower bound of what an uncut view would
     /// show, so falling below the size prior's range costs it nothing (the pull towards the
-    /// typical area stays). 0 = off.
+    /// typical area stays). 0 = off. On (64) since the tenth session: a target cut by the
+    /// frame was lost to a look-alike of plausible size (mean over eight tuning sets, with the
+    /// support-plane fix, 0.9126 → 0.9172; README).
     pub frame_cut_min_px: u32,
 }
 
@@ -68,7 +70,7 @@ impl Default for IdentifyOptions {
             union_close: 0.05,
             size_pull: 0.04,
             union_close_needs_best: true,
-            frame_cut_min_px: 0,
+            frame_cut_min_px: 64,
         }
     }
 }

@@ -52,9 +52,8 @@ pub struct IdentifyOptions {
     /// A candidate with at least this many pixels on the frame's outermost rows and columns is
     /// cut by the frame: its visible area is only a lower bound of what an uncut view would
     /// show, so falling below the size prior's range costs it nothing (the pull towards the
-    /// typical area stays). 0 = off. On (64) since the tenth session: a target cut by the
-    /// frame was lost to a look-alike of plausible size (mean over eight tuning sets, with the
-    /// support-plane fix, 0.9126 → 0.9172; README).
+    /// typical area stays). 0 = off. 64 since the tenth session: targets cut by the frame
+    /// were lost to look-alikes of plausible size (README, tenth session).
     pub frame_cut_min_px: u32,
 }
 
@@ -504,12 +503,18 @@ mod tests {
         let id = identify_with(&s, &seg, &grid, &on).unwrap();
         assert_eq!(id.segment_id, Some(1), "{id:?}");
         let pull = on.size_pull * (10.0f32 / 100.0).ln().abs();
-        assert!((id.conf - (1.0 - pull)).abs() < 1e-4, "only the pull is paid: {id:?}");
+        assert!(
+            (id.conf - (1.0 - pull)).abs() < 1e-4,
+            "only the pull is paid: {id:?}"
+        );
         let nine = IdentifyOptions {
             frame_cut_min_px: 9,
             ..off.clone()
         };
-        assert_eq!(identify_with(&s, &seg, &grid, &nine).unwrap().segment_id, Some(2));
+        assert_eq!(
+            identify_with(&s, &seg, &grid, &nine).unwrap().segment_id,
+            Some(2)
+        );
         // Above the range a cut segment pays as any other.
         let mut big = seg.clone();
         big.segments[0].area_mm2 = 2000.0;

@@ -163,7 +163,8 @@ pub fn identification(
         rep.grid.push((format!("prototypes {g}"), Tally::default()));
     }
     for px in &args.cut_grid {
-        rep.grid.push((format!("frame cut {px} px"), Tally::default()));
+        rep.grid
+            .push((format!("frame cut {px} px"), Tally::default()));
     }
     for a in &args.fuse_grid {
         rep.grid.push((format!("fused a={a}"), Tally::default()));

@@ -360,7 +360,9 @@ pub struct SegmentorConfig {
     pub plane_min_share: f32,
     /// Plane hypotheses lose this many inliers per sample point clearly behind them (more
     /// than three inlier distances on the far side), so a large face near the camera does not
-    /// win over the table it stands on (0 = most inliers alone).
+    /// win over the table it stands on (0 = most inliers alone). 4 since the tenth session:
+    /// with inliers alone, frames filled by a box face lost every segment (README).
+    #[serde(default = "default_plane_behind_weight")]
     pub plane_behind_weight: f32,
     /// Depth step between neighbours that separates regions, relative to z.
     pub depth_step_rel: f32,
@@ -453,7 +455,7 @@ impl Default for SegmentorConfig {
             plane_min_dist_mm: 6.0,
             plane_rel_dist: 0.012,
             plane_min_share: 0.1,
-            plane_behind_weight: 4.0,
+            plane_behind_weight: default_plane_behind_weight(),
             depth_step_rel: 0.02,
             concavity: 0.12,
             colour_edge_delta_e: 22.0,
@@ -481,6 +483,10 @@ impl Default for SegmentorConfig {
 /// Band re-claim is on (|cos| < 0.7): the re-claimed pixels are flagged and kept out of every
 /// geometric use, so they help the masks without moving the clouds; a serialised config without
 /// the field gets the same as `Default`.
+fn default_plane_behind_weight() -> f32 {
+    4.0
+}
+
 fn default_band_reclaim_cos() -> f32 {
     0.7
 }

@@ -94,7 +94,11 @@ fn a_large_face_near_the_camera_is_not_taken_for_the_table() {
         (plane.offset_mm - 1000.0 / 1.08).abs() < 30.0,
         "support plane {plane:?} is not the table"
     );
-    assert!(iou(&seg, &block) > 0.8, "block IoU {:.3}", iou(&seg, &block));
+    assert!(
+        iou(&seg, &block) > 0.8,
+        "block IoU {:.3}",
+        iou(&seg, &block)
+    );
     // Counting inliers alone takes the box top, and everything behind it is gone.
     let inliers_only = GeometricSegmentor::new(SegmentorConfig {
         plane_behind_weight: 0.0,

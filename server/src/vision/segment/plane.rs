@@ -136,20 +136,21 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
     };
     // A support plane has the scene on its camera side: a large face in front (the top of a
     // box close to the camera) can explain more pixels than the table, but the table and the
-    // other objects then lie behind it. Points clearly behind a hypothesis count against it.
-    let behind = |pl: &Plane| -> usize {
-        sample
-            .iter()
-            .filter(|(p, _)| pl.signed_distance_mm(*p) < -3.0 * thr(p[2]))
-            .count()
-    };
+    // other objects then lie behind it. Points clearly behind a hypothesis count against it
+    // (one pass: each point's distance is computed once).
     let score = |pl: &Plane| -> f32 {
-        let inliers = count(pl) as f32;
-        if cfg.plane_behind_weight > 0.0 {
-            inliers - cfg.plane_behind_weight * behind(pl) as f32
-        } else {
-            inliers
+        let (mut inliers, mut behind) = (0usize, 0usize);
+        for (p, n) in &sample {
+            let d = pl.signed_distance_mm(*p);
+            let t = thr(p[2]);
+            if d.abs() < t {
+                let c = n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2];
+                inliers += (c.abs() > cos_max) as usize;
+            } else if d < -3.0 * t {
+                behind += 1;
+            }
         }
+        inliers as f32 - cfg.plane_behind_weight * behind as f32
     };
     // Hypotheses drawn in sequence (seeded), scored in parallel; a triple whose own normals
     // disagree with its plane cannot lie on one surface and is skipped before counting.

@@ -152,7 +152,8 @@ pub struct Args {
     #[arg(long)]
     pub union_needs_best: Option<bool>,
     /// Identification: pixels on the frame's outermost rows and columns that make a segment
-    /// cut by the frame, so that being small costs it nothing (0 = off); default: the library's.
+    /// cut by the frame, so that falling below the size range costs it nothing (0 = off);
+    /// default: the library's.
     #[arg(long)]
     pub frame_cut_px: Option<u32>,
     /// Identification: also score the adapted states with these frame-cut pixel counts

@@ -150,10 +150,10 @@ fn size_cost(state: &AdaptedState, opts: &IdentifyOptions, area_mm2: f32, cut: b
 /// Per segment (index `id − 1`): whether at least `min_px` of its pixels lie on the frame's
 /// outermost rows and columns (all false when `min_px` is 0).
 fn cut_by_frame(seg: &Segmentation, min_px: u32) -> Vec<bool> {
-    let mut edge_px = vec![0u32; seg.segments.len()];
     if min_px == 0 || seg.width == 0 || seg.height == 0 {
         return vec![false; seg.segments.len()];
     }
+    let mut edge_px = vec![0u32; seg.segments.len()];
     let (w, h) = (seg.width as usize, seg.height as usize);
     let mut count = |i: usize| {
         let l = seg.labels[i];

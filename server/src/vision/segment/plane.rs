@@ -124,14 +124,13 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let cos_max = 25f32.to_radians().cos();
     let thr = |z: f32| cfg.plane_min_dist_mm.max(cfg.plane_rel_dist * z);
+    let agrees = |pl: &Plane, n: &[f32; 3]| {
+        (n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2]).abs() > cos_max
+    };
     let count = |pl: &Plane| -> usize {
         sample
             .iter()
-            .filter(|(p, n)| {
-                pl.signed_distance_mm(*p).abs() < thr(p[2])
-                    && (n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2]).abs()
-                        > cos_max
-            })
+            .filter(|(p, n)| pl.signed_distance_mm(*p).abs() < thr(p[2]) && agrees(pl, n))
             .count()
     };
     // A support plane has the scene on its camera side: a large face in front (the top of a
@@ -144,8 +143,7 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
             let d = pl.signed_distance_mm(*p);
             let t = thr(p[2]);
             if d.abs() < t {
-                let c = n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2];
-                inliers += (c.abs() > cos_max) as usize;
+                inliers += agrees(pl, n) as usize;
             } else if d < -3.0 * t {
                 behind += 1;
             }
@@ -154,9 +152,6 @@ pub(super) fn fit_support_plane(half: &HalfRes, cfg: &SegmentorConfig) -> Option
     };
     // Hypotheses drawn in sequence (seeded), scored in parallel; a triple whose own normals
     // disagree with its plane cannot lie on one surface and is skipped before counting.
-    let agrees = |pl: &Plane, n: &[f32; 3]| {
-        (n[0] * pl.normal[0] + n[1] * pl.normal[1] + n[2] * pl.normal[2]).abs() > cos_max
-    };
     let hypotheses: Vec<Plane> = (0..cfg.plane_iterations)
         .filter_map(|_| {
             let a = sample[rng.gen_range(0..sample.len())];

@@ -1,7 +1,7 @@
-//! Typed client of the sa6d service (gRPC), shared by the `sa6d` CLI and the tests.
+//! Typed client of the sa6d service (gRPC): what another Rust program needs to call the API.
 //!
-//! [`Client`] wraps the generated `PoseServiceClient` with the API key, TLS and deadlines;
-//! [`wire`] builds the wire messages from files or engine types.
+//! [`Client`] wraps the generated `PoseServiceClient` with the API key, TLS and deadlines. It
+//! depends only on the wire contract (`sa6d-proto`) and tonic, not on the engine.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -12,8 +12,6 @@ use tonic::metadata::MetadataValue;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status};
-
-pub mod wire;
 
 /// How to reach a server.
 #[derive(Debug, Clone)]
@@ -229,42 +227,4 @@ pub fn bad_request_fields(status: &Status) -> Vec<(String, String)> {
                 .collect()
         })
         .unwrap_or_default()
-}
-
-/// The connection flags every service subcommand takes.
-#[derive(Debug, Clone, clap::Args)]
-pub struct ServerArgs {
-    /// gRPC address of the server.
-    #[arg(long, env = "SA6D_SERVER", default_value = "http://127.0.0.1:50051")]
-    pub server: String,
-    /// API key, sent as `authorization: Bearer <key>`.
-    #[arg(long, env = "SA6D_API_KEY", hide_env_values = true)]
-    pub api_key: Option<String>,
-    /// PEM CA certificate to trust for an `https://` server.
-    #[arg(long, env = "SA6D_CA_CERT")]
-    pub ca_cert: Option<PathBuf>,
-    /// Deadline of each call, ms.
-    #[arg(long, default_value_t = 120_000)]
-    pub timeout_ms: u64,
-}
-
-impl ServerArgs {
-    /// Connects with these flags.
-    pub async fn connect(&self) -> anyhow::Result<Client> {
-        Client::connect(ConnectOptions {
-            url: self.server.clone(),
-            api_key: self.api_key.clone(),
-            ca_cert: self.ca_cert.clone(),
-            timeout: Some(Duration::from_millis(self.timeout_ms)),
-        })
-        .await
-    }
-}
-
-/// The runtime of one CLI command (two workers: the machine has few cores).
-pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?)
 }

@@ -12,7 +12,8 @@ use sa6d::dataset::{Dataset, Scene};
 use sa6d::engine::{EngineConfig, Sa6dEngine};
 use sa6d::infer::{self, InferConfig, Inference};
 use sa6d::synth::{generate, SynthConfig};
-use sa6d_client::{pb, wire};
+use sa6d_cli::wire;
+use sa6d_client::pb;
 use sa6d_tests::harness::{boot, client, config, http_url};
 
 /// References per object: few, to keep the test short in the dev profile.

@@ -1,7 +1,8 @@
 //! `sa6d objects ls|get|rm`: inspect and remove objects on a running server.
 
 use anyhow::Context;
-use sa6d_client::{pb, ServerArgs};
+use sa6d_cli::ServerArgs;
+use sa6d_client::pb;
 
 /// Options of `sa6d objects`.
 #[derive(clap::Args)]
@@ -54,7 +55,7 @@ fn line(o: &pb::Object) -> String {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    sa6d_client::runtime()?.block_on(async {
+    sa6d_cli::runtime()?.block_on(async {
         let mut client = args.server.connect().await?;
         match args.action {
             Action::Ls => {

@@ -8,7 +8,8 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use sa6d::dataset::{Dataset, Scene};
 use sa6d::math::{Iso3, Vec3};
-use sa6d_client::{pb, wire, ServerArgs};
+use sa6d_cli::{wire, ServerArgs};
+use sa6d_client::pb;
 
 /// How reference views are chosen.
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -178,7 +179,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cands.len(),
         args.ref_select
     );
-    sa6d_client::runtime()?.block_on(async {
+    sa6d_cli::runtime()?.block_on(async {
         let mut client = args.server.connect().await?;
         if args.replace {
             match client.delete_object(&id).await {

@@ -17,7 +17,8 @@ use sa6d::engine::protocol::{views_of, ObjectRun, ProtocolRun};
 use sa6d::engine::select::select_references;
 use sa6d::engine::RefSelect;
 use sa6d::math::Iso3;
-use sa6d_client::{pb, wire, Client, ConnectOptions};
+use sa6d_cli::wire;
+use sa6d_client::{pb, Client, ConnectOptions};
 
 use crate::cmd::eval_pipeline::{print_figures, PipelineArgs, Target};
 
@@ -320,7 +321,7 @@ pub fn run(
         stage_ms: BTreeMap::new(),
         ..Default::default()
     };
-    sa6d_client::runtime()?.block_on(async {
+    sa6d_cli::runtime()?.block_on(async {
         let mut client = Client::connect(ConnectOptions {
             url: url.clone(),
             api_key: remote.api_key.clone(),

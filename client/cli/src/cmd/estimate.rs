@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Context};
 use sa6d::dataset::Dataset;
 use sa6d::math::{Intrinsics, Iso3};
-use sa6d_client::{pb, wire, ServerArgs};
+use sa6d_cli::{wire, ServerArgs};
+use sa6d_client::pb;
 
 /// Options of `sa6d estimate`.
 #[derive(clap::Args)]
@@ -114,7 +115,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         min_confidence: args.min_confidence,
         ..Default::default()
     };
-    let response = sa6d_client::runtime()?.block_on(async {
+    let response = sa6d_cli::runtime()?.block_on(async {
         let mut client = args.server.connect().await?;
         client.estimate_with(req).await.context("estimate")
     })?;

@@ -12,7 +12,8 @@ use anyhow::Context;
 use hdrhistogram::Histogram;
 use sa6d::dataset::Dataset;
 use sa6d::math::Intrinsics;
-use sa6d_client::{pb, wire, ServerArgs};
+use sa6d_cli::{wire, ServerArgs};
+use sa6d_client::pb;
 
 /// Options of `sa6d load`.
 #[derive(clap::Args)]
@@ -117,7 +118,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     let duration = Duration::from_secs_f64(args.duration.max(0.1));
     let concurrency = args.concurrency.max(1);
-    sa6d_client::runtime()?.block_on(async move {
+    sa6d_cli::runtime()?.block_on(async move {
         let client = args.server.connect().await?;
         let done = Arc::new(AtomicU64::new(0));
         let failed = Arc::new(AtomicU64::new(0));

@@ -85,7 +85,7 @@ fn params_for(scale: &Scale) -> PipelineParams {
 fn cache_dir() -> PathBuf {
     std::env::var_os("SA6D_CACHE_DIR")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.cache"))
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.cache"))
 }
 
 /// One registration's outcome in the common frame: `camera_from_object` estimated.

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
+
 /// Few-shot 6D pose estimation of novel objects: tools and service client.
 #[derive(Parser)]
 #[command(name = "sa6d", version, about)]

@@ -8,7 +8,7 @@
 //! offset. Rotation is not estimated (the prior's, else the first reference's): fixtures use
 //! spheres, whose pose is fixed by the translation.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -53,6 +53,8 @@ pub struct CentroidTestEngine {
     pub completed: Arc<AtomicUsize>,
     /// Added to the model version (1), to play an engine upgrade that changes the model layout.
     pub version_bump: u32,
+    /// Set to play an engine whose inference died: `ready` then fails.
+    pub broken: Arc<AtomicBool>,
 }
 
 impl CentroidTestEngine {
@@ -126,6 +128,14 @@ impl PoseEngine for CentroidTestEngine {
 
     fn model_version(&self) -> u32 {
         1 + self.version_bump
+    }
+
+    fn ready(&self) -> Result<()> {
+        if self.broken.load(Ordering::SeqCst) {
+            Err(Error::NotReady("test engine marked broken".into()))
+        } else {
+            Ok(())
+        }
     }
 
     fn register(

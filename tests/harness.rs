@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use sa6d::config::Config;
 use sa6d::engine::contract::PoseEngine;
-use sa6d::service::run::{start, ServerHandle};
+use sa6d::api::run::{start, ServerHandle};
 use sa6d_client::{Client, ConnectOptions};
 
 /// A config for a server on free loopback ports over `data_dir`.

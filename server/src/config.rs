@@ -85,7 +85,7 @@ pub struct Config {
 /// What the pose engine needs to start; read by the engine's constructor, not by the service.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EngineConfig {
-    /// Threads of the engine's own compute pool (inference, geometry).
+    /// Threads of ONNX Runtime's intra-op pool and, as many again, of the geometry pool (rayon).
     #[arg(long, env = "SA6D_INFERENCE_THREADS", default_value_t = 2)]
     pub inference_threads: usize,
 

@@ -1,6 +1,6 @@
 //! `sa6d-server`: the long-running gRPC + HTTP/JSON pose service.
 //!
-//! Everything is in the library (`sa6d::service::run::run(config, engine)`, generic over
+//! Everything is in the library (`sa6d::api::run::run(config, engine)`, generic over
 //! `sa6d::engine::contract::PoseEngine`); this file only parses flags, sets up logging, starts the
 //! inference thread and builds the SA6D engine.
 
@@ -20,8 +20,14 @@ fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+    let threads = config.engine.inference_threads.max(1);
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("sa6d-geom-{i}"))
+        .build_global()
+        .context("starting the geometry thread pool")?;
     let mut infer = InferConfig {
-        intra_threads: config.engine.inference_threads.max(1),
+        intra_threads: threads,
         ..InferConfig::default()
     };
     if let Some(dir) = &config.engine.cache_dir {
@@ -35,5 +41,5 @@ fn main() -> anyhow::Result<()> {
         .enable_all()
         .thread_name("sa6d-io")
         .build()?;
-    runtime.block_on(sa6d::service::run::run(config, engine))
+    runtime.block_on(sa6d::api::run::run(config, engine))
 }

@@ -21,7 +21,7 @@ const REFS: usize = 6;
 
 fn models_present(config: &InferConfig) -> bool {
     let needed: Vec<PathBuf> = vec![
-        config.manifest_path.clone(),
+
         config.onnxruntime_library(),
         config.xfeat_model(),
         config.efficientnet_model(),

@@ -276,10 +276,10 @@ pub fn estimate_request(
         ids
     };
     let min_confidence = match r.min_confidence {
-        Some(c) if !c.is_finite() => {
+        Some(c) if !(-1.0..=1.0).contains(&c) => {
             return Err(Error::invalid(
                 "min_confidence",
-                format!("must be finite, got {c}"),
+                format!("is a cosine and must lie in -1..1, got {c}"),
             ))
         }
         other => other,

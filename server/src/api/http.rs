@@ -25,7 +25,7 @@ use crate::engine::contract::PoseEngine;
 use crate::error::Error;
 use crate::service::Service;
 
-/// The OpenAPI document served at `/docs`.
+/// The OpenAPI document, served at `/docs/openapi.json` and rendered as the `/docs` page.
 pub const OPENAPI_JSON: &str = include_str!("openapi.json");
 
 /// An RFC 9457 problem response.
@@ -489,11 +489,26 @@ async fn metrics<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
         .into_response()
 }
 
-async fn docs() -> Response {
+async fn openapi_json() -> Response {
     (
         StatusCode::OK,
         [(header::CONTENT_TYPE, "application/json")],
         OPENAPI_JSON,
+    )
+        .into_response()
+}
+
+/// The API reference page, rendered once from [`OPENAPI_JSON`].
+async fn docs() -> Response {
+    static PAGE: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    let page = PAGE.get_or_init(|| {
+        let doc = serde_json::from_str(OPENAPI_JSON).unwrap_or(serde_json::Value::Null);
+        super::docs_page::render(&doc)
+    });
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        page.as_str(),
     )
         .into_response()
 }
@@ -544,7 +559,7 @@ pub fn router<E: PoseEngine>(service: Service<E>, key: ApiKey, max_body_bytes: u
         .route("/ready", get(ready::<E>))
         .route("/metrics", get(metrics::<E>))
         .route("/docs", get(docs))
-        .route("/docs/openapi.json", get(docs));
+        .route("/docs/openapi.json", get(openapi_json));
     v1.merge(open)
         .layer(axum::extract::DefaultBodyLimit::max(max_body_bytes))
         .with_state(service)

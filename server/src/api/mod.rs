@@ -2,6 +2,8 @@
 
 pub mod auth;
 pub mod convert;
+mod docs_page;
 pub mod grpc;
 pub mod http;
+pub mod run;
 pub mod stream;

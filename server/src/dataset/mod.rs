@@ -28,16 +28,21 @@ pub fn shared_dir() -> PathBuf {
 }
 
 /// The real YCB-Video development frames, or `None` (with a message on stderr saying so) when the
-/// folder is missing, so that tests needing real data skip instead of failing.
+/// folder is missing, so that tests needing real data skip on a bare checkout. Under CI (`CI`
+/// set, as CI runners do) a missing folder panics instead: there the data must be beside the
+/// checkout, and a silent skip would hide that.
 pub fn ycbv_real_dev() -> Option<PathBuf> {
     let dir = shared_dir().join("data/ycbv-real-dev");
     if dir.join("test").is_dir() {
-        Some(dir)
-    } else {
-        eprintln!(
-            "skipping: real data not found at {} (set SA6D_SHARED_DIR)",
-            dir.display()
-        );
-        None
+        return Some(dir);
     }
+    let msg = format!(
+        "real data not found at {} (set SA6D_SHARED_DIR)",
+        dir.display()
+    );
+    if std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "false" && v != "0") {
+        panic!("{msg}; CI is set, so tests that need it fail instead of skipping");
+    }
+    eprintln!("skipping: {msg}");
+    None
 }

@@ -28,6 +28,10 @@ pub trait Networks: Send + Sync {
     fn embed(&self, crops: &[RgbImage]) -> Result<Vec<Vec<f32>>>;
     /// Up to `max_count` keypoints of one crop, best first.
     fn keypoints(&self, crop: &RgbImage, max_count: usize) -> Result<Vec<CropKeypoint>>;
+    /// `Ok` while the networks can answer; readiness probes follow it.
+    fn ready(&self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Cosine of two unit vectors.
@@ -60,5 +64,15 @@ impl Networks for crate::infer::Inference {
                 descriptor: k.descriptor.to_vec(),
             })
             .collect())
+    }
+
+    fn ready(&self) -> Result<()> {
+        if self.is_ready() {
+            Ok(())
+        } else {
+            Err(crate::error::Error::NotReady(
+                "the inference thread stopped".into(),
+            ))
+        }
     }
 }

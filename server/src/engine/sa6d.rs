@@ -202,6 +202,10 @@ impl PoseEngine for Sa6dEngine {
         MODEL_VERSION
     }
 
+    fn ready(&self) -> Result<()> {
+        self.nets.ready()
+    }
+
     fn register(
         &self,
         references: &[ReferenceFrame],

@@ -6,6 +6,10 @@ use std::path::PathBuf;
 /// The set-up command named in every "models missing" error.
 pub const SETUP_COMMAND: &str = "make setup";
 
+/// `models/manifest.json` as built into the binary, so an installed server (a container image
+/// holds the binaries and the set-up cache, no source tree) checks its models without the file.
+pub const EMBEDDED_MANIFEST: &str = include_str!("../../../models/manifest.json");
+
 /// Largest EfficientNet batch the thread runs at once; longer crop lists are split.
 pub const MAX_EMBED_BATCH: usize = 32;
 
@@ -15,9 +19,10 @@ pub struct InferConfig {
     /// Set-up cache holding onnxruntime/ and models/ (default: .cache in the workspace).
     #[arg(long = "cache-dir", env = "SA6D_CACHE_DIR", default_value_os_t = default_cache_dir())]
     pub cache_dir: PathBuf,
-    /// The model manifest (relative paths and sha256) checked at start.
-    #[arg(long = "models-manifest", default_value_os_t = default_manifest_path())]
-    pub manifest_path: PathBuf,
+    /// A model manifest (relative paths and sha256) to check at start instead of the copy built
+    /// into the binary.
+    #[arg(long = "models-manifest")]
+    pub manifest_path: Option<PathBuf>,
     /// ONNX Runtime intra-op threads per session (default: the number of cores).
     #[arg(long = "infer-threads", env = "SA6D_INFER_THREADS", default_value_t = default_intra_threads())]
     pub intra_threads: usize,
@@ -36,7 +41,7 @@ impl Default for InferConfig {
     fn default() -> Self {
         Self {
             cache_dir: default_cache_dir(),
-            manifest_path: default_manifest_path(),
+            manifest_path: None,
             intra_threads: default_intra_threads(),
             queue_capacity: 16,
             embed_batch: MAX_EMBED_BATCH,
@@ -84,11 +89,6 @@ pub fn models_dir() -> PathBuf {
     std::env::var_os("SA6D_MODELS_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| workspace_root().join("models"))
-}
-
-/// `manifest.json` in [`models_dir`].
-pub fn default_manifest_path() -> PathBuf {
-    models_dir().join("manifest.json")
 }
 
 /// One intra-op thread per core.

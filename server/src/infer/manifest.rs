@@ -203,13 +203,8 @@ mod tests {
     }
 
     #[test]
-    fn reads_the_committed_manifest() {
-        let path = crate::infer::default_manifest_path();
-        if !path.is_file() {
-            eprintln!("skipping: {} not found", path.display());
-            return;
-        }
-        let m = ModelManifest::load(&path).unwrap();
+    fn reads_the_built_in_manifest() {
+        let m = ModelManifest::parse(crate::infer::config::EMBEDDED_MANIFEST).unwrap();
         assert!(m.lists("xfeat.onnx") && m.lists("efficientnet_lite0.onnx"));
         assert_eq!(m.setup_command, SETUP_COMMAND);
         let lib = m

@@ -63,12 +63,19 @@ impl OrtBackend {
         if config.intra_threads == 0 {
             return Err(Error::invalid("intra_threads", "must be at least 1"));
         }
-        let manifest = ModelManifest::load(&config.manifest_path)?;
+        let (manifest, origin) = match &config.manifest_path {
+            Some(path) => (ModelManifest::load(path)?, path.display().to_string()),
+            None => (
+                ModelManifest::parse(super::config::EMBEDDED_MANIFEST).map_err(|reason| {
+                    Error::Internal(format!("built-in model manifest: {reason}"))
+                })?,
+                "(built in)".to_string(),
+            ),
+        };
         for required in ["xfeat.onnx", "efficientnet_lite0.onnx"] {
             if !manifest.lists(required) {
                 return Err(Error::NotReady(format!(
-                    "model manifest {} does not list {required}; run `{}`",
-                    config.manifest_path.display(),
+                    "model manifest {origin} does not list {required}; run `{}`",
                     manifest.setup_command
                 )));
             }

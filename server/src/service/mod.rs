@@ -8,7 +8,6 @@
 mod estimate;
 pub mod input;
 pub mod metrics;
-pub mod run;
 mod session;
 
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};

@@ -204,10 +204,23 @@ async fn health_ready_metrics_docs_and_reflection_answer() {
     let dir = tempfile::tempdir().unwrap();
     let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
     let base = http_url(&h);
-    for path in ["/health", "/ready", "/docs"] {
+    for path in ["/health", "/ready", "/docs", "/docs/openapi.json"] {
         let r = reqwest::get(format!("{base}{path}")).await.unwrap();
         assert_eq!(r.status(), 200, "{path}");
     }
+    let page = reqwest::get(format!("{base}/docs")).await.unwrap();
+    assert!(page.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/html"));
+    assert!(page.text().await.unwrap().contains("/v1/estimate"));
+    let doc: serde_json::Value = reqwest::get(format!("{base}/docs/openapi.json"))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(doc["paths"]["/v1/estimate"].is_object());
     let mut c = client(&h, None).await;
     c.list_objects().await.unwrap();
     let metrics = reqwest::get(format!("{base}/metrics"))
@@ -239,5 +252,104 @@ async fn health_ready_metrics_docs_and_reflection_answer() {
         r.into_inner().status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_answers_v1_and_v1alpha() {
+    use tonic_reflection::pb::{v1, v1alpha};
+    let dir = tempfile::tempdir().unwrap();
+    let h = boot(config(dir.path()), CentroidTestEngine::default()).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+
+    let list = v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(v1::server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut client = v1::server_reflection_client::ServerReflectionClient::new(channel.clone());
+    let mut answers = client
+        .server_reflection_info(tokio_stream::iter([list]))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = answers.message().await.unwrap().unwrap();
+    let Some(v1::server_reflection_response::MessageResponse::ListServicesResponse(services)) =
+        answer.message_response
+    else {
+        panic!("v1: no service list: {answer:?}");
+    };
+    assert!(services.service.iter().any(|s| s.name == "sa6d.v1.PoseService"));
+
+    let list = v1alpha::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            v1alpha::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    };
+    let mut client = v1alpha::server_reflection_client::ServerReflectionClient::new(channel);
+    let mut answers = client
+        .server_reflection_info(tokio_stream::iter([list]))
+        .await
+        .unwrap()
+        .into_inner();
+    let answer = answers.message().await.unwrap().unwrap();
+    let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(
+        services,
+    )) = answer.message_response
+    else {
+        panic!("v1alpha: no service list: {answer:?}");
+    };
+    assert!(services.service.iter().any(|s| s.name == "sa6d.v1.PoseService"));
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ready_and_grpc_health_follow_the_engine() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().unwrap();
+    let engine = CentroidTestEngine::default();
+    let broken = engine.broken.clone();
+    let h = boot(config(dir.path()), engine).await;
+    let base = http_url(&h);
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", h.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let status = |mut health: tonic_health::pb::health_client::HealthClient<_>| async move {
+        health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "sa6d.v1.PoseService".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .status
+    };
+    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 200);
+    assert_eq!(status(health.clone()).await, ServingStatus::Serving as i32);
+
+    broken.store(true, std::sync::atomic::Ordering::SeqCst);
+    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 503);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while status(health.clone()).await != ServingStatus::NotServing as i32 {
+        assert!(std::time::Instant::now() < deadline, "gRPC health still SERVING");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+
+    broken.store(false, std::sync::atomic::Ordering::SeqCst);
+    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 200);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while status(health.clone()).await != ServingStatus::Serving as i32 {
+        assert!(std::time::Instant::now() < deadline, "gRPC health not back to SERVING");
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
     h.shutdown().await.unwrap();
 }

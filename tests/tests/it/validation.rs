@@ -251,12 +251,15 @@ async fn each_bad_input_gets_the_right_code_and_field_and_changes_nothing() {
         Some("object_ids[1]")
     );
     dup.object_ids.pop();
-    dup.min_confidence = Some(f32::NAN);
-    let s = c.estimate_with(dup).await.unwrap_err();
-    assert_eq!(
-        bad_request_fields(&s).first().map(|f| f.0.as_str()),
-        Some("min_confidence")
-    );
+    for bad in [f32::NAN, 7.0, -1.5] {
+        dup.min_confidence = Some(bad);
+        let s = c.estimate_with(dup.clone()).await.unwrap_err();
+        assert_eq!(
+            bad_request_fields(&s).first().map(|f| f.0.as_str()),
+            Some("min_confidence"),
+            "min_confidence {bad}"
+        );
+    }
 
     assert_eq!(
         snapshot(dir.path()),

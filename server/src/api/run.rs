@@ -127,10 +127,15 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
     health_reporter
         .set_service_status("", ServingStatus::Serving)
         .await;
+    // Both reflection versions: many tools still ask `v1alpha` only.
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(sa6d_proto::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("building reflection")?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(sa6d_proto::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .context("building reflection (v1alpha)")?;
     let pose =
         sa6d_proto::v1::pose_service_server::PoseServiceServer::new(GrpcApi::new(service.clone()))
             .max_decoding_message_size(max_message)
@@ -147,6 +152,10 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         .add_service(health_service)
         .add_service(InterceptedService::new(
             reflection,
+            auth_interceptor(key.clone()),
+        ))
+        .add_service(InterceptedService::new(
+            reflection_v1alpha,
             auth_interceptor(key.clone()),
         ))
         .add_service(InterceptedService::new(pose, auth_interceptor(key.clone())))
@@ -185,6 +194,7 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         max_concurrent_estimates = config.max_concurrent_estimates, "sa6d-server listening");
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let watcher = tokio::spawn(follow_readiness(service.clone(), health_reporter.clone()));
     let core = service.clone();
     let task = tokio::spawn(async move {
         let mut grpc = tokio::spawn(grpc_server);
@@ -203,6 +213,7 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
             }
         };
         // Readiness off first, so balancers stop sending before the listeners close.
+        watcher.abort();
         core.stop_accepting();
         health_reporter
             .set_service_status(SERVICE_NAME, ServingStatus::NotServing)
@@ -232,4 +243,32 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
         stop: Some(stop_tx),
         task,
     })
+}
+
+/// How often gRPC health and the `sa6d_ready` gauge re-read the engine's readiness.
+const READINESS_POLL: Duration = Duration::from_millis(500);
+
+/// Keeps gRPC health and the readiness gauge in step with the engine (the inference thread can
+/// die after start-up); `/ready` asks the service directly.
+async fn follow_readiness<E: PoseEngine>(
+    service: Service<E>,
+    reporter: tonic_health::server::HealthReporter,
+) {
+    let mut serving = true;
+    loop {
+        tokio::time::sleep(READINESS_POLL).await;
+        let ready = service.readiness();
+        service.mark_ready();
+        if ready.is_ok() != serving {
+            serving = ready.is_ok();
+            let status = if serving {
+                ServingStatus::Serving
+            } else {
+                tracing::error!(reason = %ready.unwrap_err(), "engine not ready");
+                ServingStatus::NotServing
+            };
+            reporter.set_service_status(SERVICE_NAME, status).await;
+            reporter.set_service_status("", status).await;
+        }
+    }
 }

@@ -1,6 +1,7 @@
 # The two commands of the README: `make demo` (the main job) and `make test` (the suite, what CI runs).
-# Both install what they need first (`make setup`): the ONNX Runtime library and the converted models,
-# cached under .cache/ so that a second run does nothing.
+# `make test` also fails on any formatting difference or clippy warning. Both install what they
+# need first (`make setup`): the ONNX Runtime library and the converted models, cached under
+# .cache/ so that a second run does nothing.
 
 CACHE_DIR ?= $(if $(SA6D_CACHE_DIR),$(SA6D_CACHE_DIR),$(CURDIR)/.cache)
 export SA6D_CACHE_DIR := $(CACHE_DIR)
@@ -16,6 +17,7 @@ demo: setup
 
 test: setup
 	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets -- -D warnings
 	SA6D_REQUIRE_MODELS=1 cargo test --workspace
 
 lint:

@@ -17,9 +17,7 @@ const MIN_APPEARANCE_PIXELS: u64 = 24;
 
 /// Weight of the appearance factor in [`combined_score`]: high enough that a turn about a
 /// printed can's axis, which changes the geometry by about a percent, loses to the right one by
-/// several. 0.5 → 0.7 (fourth session, seed 2); 0.7 → 0.85 with [`CHROMA_SHARE`] 0.75 (sixth
-/// session, seeds 2 and 3, 10 queries per object: mean ADD-0.1d 0.750 → 0.825 and
-/// 0.662 → 0.712, no object lower).
+/// several.
 pub const APPEARANCE_WEIGHT: f32 = 0.85;
 
 /// The combined score: geometry (`depth_agreement · silhouette_iou`) weighted by how well the
@@ -32,10 +30,9 @@ pub fn combined_score(depth_agreement: f32, silhouette_iou: f32, appearance: f32
 }
 
 /// Share of the chromaticity correlation in the appearance figure (the rest is raw colour).
-/// 0.5 before; the shading baked into the canonical colours correlates with the query's
-/// shading under a wrong roll of a bottle or can (its raw-colour NCC favoured turns of
-/// 60–110°), and on seed 2 (objects 4 and 6, 40 queries at 20 and 64 references) 0.75 got
-/// 33 right against 28 at 0.5 and 28 at 1.0 (chromaticity alone loses grey print).
+/// The shading baked into the canonical colours correlates with the query's shading under a
+/// wrong roll of a bottle or can, which raw colour alone rewards; chromaticity divides the
+/// shading out, but alone it cannot tell grey print apart, so raw colour keeps a quarter.
 pub const CHROMA_SHARE: f32 = 0.75;
 
 /// Running sums of paired colour samples, from which the normalised cross-correlations follow

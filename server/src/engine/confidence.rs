@@ -80,10 +80,9 @@ pub fn confidence_cues(
 /// and how well the pose explains the frame, times how far the winner's score stands above the
 /// best clearly different pose (its margin), under a square root to keep the spread.
 ///
-/// Fitted by ranking, not by value: on generated seeds 2 and 3 (96 queries each) the area under
-/// the ROC curve for "correct at ADD-0.1d" was 0.71 / 0.66 for the geometric mean alone and
-/// 0.87 / 0.85 with the margin (`client/examples/confidence_cues.rs` dumps the cues); with the
-/// later colour term, on seed 1 (not fitted on), 0.910.
+/// The form is chosen to rank answers (a correct pose above a wrong one), not to be a
+/// calibrated probability: the margin is what separates a right pose from a look-alike that
+/// explains the frame almost as well.
 pub fn pose_confidence(cues: &ConfidenceCues) -> f32 {
     let agreement = (cues.segment_cosine.max(0.0) * cues.pose_score.max(0.0)).sqrt();
     let margin = (cues.pose_score - cues.rival_score).clamp(0.0, 1.0);

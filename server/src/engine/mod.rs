@@ -21,6 +21,7 @@ pub mod rpm;
 pub mod sa6d;
 pub mod score;
 pub mod select;
+pub mod settings;
 
 #[cfg(test)]
 pub(crate) mod testutil;

@@ -25,11 +25,12 @@ use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::math::{Iso3, Point3};
 use crate::vision::features::colour_geometry_features;
-use crate::vision::identify::identify;
+use crate::vision::identify::{identify_with, IdentifyOptions};
 use crate::vision::segment::Segmentor;
 
 /// Which parts of the pipeline run: the paper's ablations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Ablation {
     /// Everything.
     #[default]
@@ -65,7 +66,8 @@ impl std::str::FromStr for Ablation {
 }
 
 /// Knobs of the query stage.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct QueryConfig {
     /// Ablation switch.
     pub ablation: Ablation,
@@ -89,6 +91,8 @@ pub struct QueryConfig {
     pub retrieval_rescore_share: f32,
     /// Rescored retrieval hits that join the hypotheses (see `rescored_hits`).
     pub retrieval_rescore_hits: usize,
+    /// How the target segment is picked (its threshold is `min_confidence`).
+    pub identify: IdentifyOptions,
 }
 
 impl Default for QueryConfig {
@@ -103,6 +107,7 @@ impl Default for QueryConfig {
             retrieval_rescore_pool: RESCORE_POOL,
             retrieval_rescore_share: RESCORE_SHARE,
             retrieval_rescore_hits: RESCORED_EXTRA_HITS,
+            identify: IdentifyOptions::default(),
         }
     }
 }
@@ -159,7 +164,7 @@ const RESCORE_POOL: usize = 16;
 const RESCORE_SHARE: f32 = 1.0;
 
 /// Default of [`QueryConfig::retrieval_rescore_hits`]: extra retrieval hits kept for their
-/// render-and-compare score (see [`rescored_hits`]); was 1 (seventh session).
+/// render-and-compare score (see [`rescored_hits`]).
 const RESCORED_EXTRA_HITS: usize = 2;
 
 /// The `top` best retrieval hits whose implied rotations differ pairwise by at least
@@ -325,7 +330,11 @@ pub fn query(
                 || segmentor.segment(frame, None),
             );
             let (features, seg) = (features?, seg?);
-            let id = identify(&model.adapted, &seg, &features, config.min_confidence)?;
+            let options = IdentifyOptions {
+                threshold: config.min_confidence,
+                ..config.identify
+            };
+            let id = identify_with(&model.adapted, &seg, &features, &options)?;
             // Present, but the chosen segment may lack depth: the next plausible ones follow.
             let thr = config
                 .min_confidence

@@ -26,9 +26,7 @@ use crate::engine::select::{select_references, viewing_direction_in_object, RefS
 use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
-use crate::geometry::fusion::segments::{
-    select_object_segments, SegmentSelection, SegmentedView, SelectionParams,
-};
+use crate::geometry::fusion::segments::{select_object_segments, SegmentSelection, SegmentedView};
 use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
@@ -38,13 +36,14 @@ use crate::vision::identify::identify;
 use crate::vision::segment::{Segmentation, Segmentor};
 
 /// Pixels around the projected centre searched for the positive segment.
-const POSITIVE_RADIUS_PX: u32 = 12;
+pub const POSITIVE_RADIUS_PX: u32 = 12;
 /// A target mask with fewer pixels is treated as no target in that reference.
 const MIN_MASK_PX: usize = 10;
 /// Millimetres per metre (the vision module's depths are in mm).
 const MM_PER_M: f32 = 1000.0;
 /// How [`fuse_canonical`] treats doubtful targets (the defaults are registration's).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FuseOptions {
     /// The fusion's mask vote ([`FusionParams::max_disowned_per_support`]); default off.
     pub mask_vote: Option<f32>,
@@ -195,7 +194,7 @@ pub fn centre_targets(
             labels,
         })
         .collect();
-    let selection = select_object_segments(&segmented_views, &seeds, &SelectionParams::default())?;
+    let selection = select_object_segments(&segmented_views, &seeds, &cfg.selection)?;
     tracing::debug!(
         added_segments = selection.added,
         removed_px = selection.removed_px,

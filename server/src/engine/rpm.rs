@@ -24,10 +24,8 @@ pub fn registration_voxel_m(diameter_m: Real) -> Real {
 /// Registration parameters for an object of diameter `diameter_m`, with a RANSAC budget that
 /// fits the query latency. RANSAC stops at 10 000 draws and the final ICP at 15 iterations:
 /// refinement runs ICP again from T_init and from every raw RANSAC / FGR candidate, so a longer
-/// budget here buys no accuracy (seed 2: mean ADD-0.1d 0.551 at 20 000 / 30, 0.560 at
-/// 10 000 / 15). The confidence exit is checked every 1 024 draws: with the default 8 192 it
-/// could only fire after 8 192, so the search ran 8 700 draws on average; now 3 800 (seed 2,
-/// 80 queries, same ADD-0.1d).
+/// budget here buys no accuracy. The confidence exit is checked every 1 024 draws (two
+/// batches), so a search that has found its model stops well before the cap.
 pub fn registration_params(diameter_m: Real, seed: u64) -> PipelineParams {
     let mut p = PipelineParams::for_voxel(registration_voxel_m(diameter_m));
     p.ransac.max_iterations = 10_000;

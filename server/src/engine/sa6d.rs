@@ -4,6 +4,8 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use serde::{Deserialize, Serialize};
+
 use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
@@ -18,7 +20,7 @@ use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::math::{Iso3, Real};
 use crate::vision::adapt::AdaptConfig;
-use crate::vision::segment::{GeometricSegmentor, Segmentor};
+use crate::vision::segment::{GeometricSegmentor, Segmentor, SegmentorConfig};
 
 /// Millimetres per metre, applied to translations only.
 const MM_PER_M: Real = 1000.0;
@@ -39,10 +41,12 @@ pub fn pose_m_to_mm(pose_m: &Iso3) -> Iso3 {
     )
 }
 
-/// Settings of the engine.
-#[derive(Debug, Clone)]
+/// Settings of the engine. A JSON file can override any subset of the defaults
+/// ([`EngineConfig::from_json_file`]); unknown keys and out-of-range values are refused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct EngineConfig {
-    /// Query-stage knobs (ablation, hypothesis counts).
+    /// Query-stage knobs (ablation, hypothesis counts, identification).
     pub query: QueryConfig,
     /// Adaptation knobs (the per-call iteration cap, stop loss and seed override these).
     pub adapt: AdaptConfig,
@@ -50,11 +54,14 @@ pub struct EngineConfig {
     pub roll_steps: usize,
     /// How registration fuses the canonical cloud (doubtful targets, view cap).
     pub fuse: FuseOptions,
+    /// Thresholds of the geometric segmentor (unused once [`Sa6dEngine::with_segmentor`]
+    /// replaces it).
+    pub segment: SegmentorConfig,
 }
 
-/// Default in-plane rolls of the reference crops. Eight (every 45°) rather than twelve: a third
-/// fewer EfficientNet runs at registration, and mean ADD-0.1d on the tuning sets did not drop
-/// (20 random references: seed 2 0.758 → 0.780, seed 3 0.636 → 0.640).
+/// Default in-plane rolls of the reference crops: eight, one every 45°. Retrieval compares a
+/// query crop with every roll, so fewer rolls mean fewer embeddings at registration and a
+/// coarser in-plane start for the pose.
 pub const DEFAULT_ROLL_STEPS: usize = 8;
 
 impl Default for EngineConfig {
@@ -64,6 +71,7 @@ impl Default for EngineConfig {
             adapt: AdaptConfig::default(),
             roll_steps: DEFAULT_ROLL_STEPS,
             fuse: FuseOptions::default(),
+            segment: SegmentorConfig::default(),
         }
     }
 }
@@ -80,7 +88,7 @@ impl Sa6dEngine {
     pub fn new(nets: Arc<dyn Networks>, config: EngineConfig) -> Self {
         Self {
             nets,
-            segmentor: Arc::new(GeometricSegmentor::default()),
+            segmentor: Arc::new(GeometricSegmentor::new(config.segment.clone())),
             config,
         }
     }

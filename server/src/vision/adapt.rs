@@ -10,6 +10,7 @@
 //! Gradients are written by hand (checked against finite differences in the tests); Adam.
 
 use crate::error::{Error, Result};
+use crate::geometry::fusion::segments::SelectionParams;
 use nalgebra::{DMatrix, DVector};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -34,7 +35,8 @@ pub use size::SizePrior;
 pub const STATE_VERSION: u32 = 3;
 
 /// Knobs of the adaptation; defaults follow the paper where it says (τ, stop loss).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct AdaptConfig {
     /// Hidden width of the head.
     pub hidden: usize,
@@ -60,68 +62,35 @@ pub struct AdaptConfig {
     pub check_iteration: u32,
     /// A positive whose centre gap ([`Reference::centre_gap_mm`]) is this far (mm) from the
     /// references' median, and beyond 3 robust deviations, is set aside (0 = no depth check).
-    #[serde(default)]
     pub gap_outlier_mm: f32,
     /// Probability per segment and step of hiding part of it (a random straight cut) in the
     /// step's gradient, so the head also matches partly occluded views; 0 = off.
-    #[serde(default)]
     pub augment_occlusion: f32,
     /// Score lost per unit of log visible-area ratio outside the positives' range
     /// ([`SizePrior`]); 0 = rank by cosine alone.
-    #[serde(default = "default_size_weight")]
     pub size_weight: f32,
     /// Lower end of the plausible area: this × the positives' 10th percentile (occlusion).
-    #[serde(default = "default_size_lo_slack")]
     pub size_lo_slack: f32,
     /// Upper end of the plausible area: this × the positives' 90th percentile.
-    #[serde(default = "default_size_hi_slack")]
     pub size_hi_slack: f32,
     /// Registration adapts a second time with each reference's whole-object target (the
     /// segments made consistent across the posed views) as the positive, instead of keeping
     /// the projected centre's segment (often a part).
-    #[serde(default = "default_whole_object_positives")]
     pub whole_object_positives: bool,
-    /// Start the head as the frozen representation ([`Head::init_from_frozen`]) instead of a
-    /// random projection of it: when the loss is low from the start and the adaptation stops
-    /// after a step or two, the state then keeps the frozen features' ranking.
-    #[serde(default)]
-    pub head_from_frozen: bool,
     /// The whole-object round (`whole_object_positives`) sets positives aside like the centre
     /// round; its targets are already made consistent across the posed views, so a check that
     /// drops views unlike the rest can only drop real but unusual views of the object.
-    #[serde(default = "default_whole_object_reject_outliers")]
     pub whole_object_reject_outliers: bool,
     /// How much of a segment's similarity comes from its nearest reference views
     /// ([`PrototypeMix`]) rather than from r* alone; 0 = r* only.
-    #[serde(default)]
     pub prototype_weight: f32,
     /// Reference views (best first) averaged in the nearest-view term.
-    #[serde(default = "default_prototype_top_k")]
     pub prototype_top_k: usize,
     /// Seed of the head's initial weights.
     pub seed: u64,
-}
-
-fn default_prototype_top_k() -> usize {
-    AdaptConfig::default().prototype_top_k
-}
-
-fn default_whole_object_positives() -> bool {
-    AdaptConfig::default().whole_object_positives
-}
-
-fn default_whole_object_reject_outliers() -> bool {
-    AdaptConfig::default().whole_object_reject_outliers
-}
-
-fn default_size_weight() -> f32 {
-    AdaptConfig::default().size_weight
-}
-fn default_size_lo_slack() -> f32 {
-    AdaptConfig::default().size_lo_slack
-}
-fn default_size_hi_slack() -> f32 {
-    AdaptConfig::default().size_hi_slack
+    /// How the target segments are made consistent across the posed references between the
+    /// centre round and the whole-object round.
+    pub selection: SelectionParams,
 }
 
 impl Default for AdaptConfig {
@@ -143,11 +112,11 @@ impl Default for AdaptConfig {
             size_lo_slack: 0.3,
             size_hi_slack: 1.3,
             whole_object_positives: true,
-            head_from_frozen: false,
             whole_object_reject_outliers: false,
             prototype_weight: 1.0,
             prototype_top_k: 3,
             seed: 0,
+            selection: SelectionParams::default(),
         }
     }
 }
@@ -368,15 +337,10 @@ fn normalise_columns(m: &DMatrix<f32>) -> (DMatrix<f32>, Vec<f32>) {
     (r, norms)
 }
 
-/// Positive and negative segment indices (into `batch.segments`), skipping dropped references;
-/// every segment of a frame past `refs` (the extra negatives) is a negative.
+/// Positive and negative segment indices (into `batch.segments`), skipping dropped references.
 fn split(refs: &[Reference], batch: &Batch, dropped: &[usize]) -> (Vec<usize>, Vec<usize>) {
     let (mut pos, mut neg) = (Vec::new(), Vec::new());
     for (k, &(r, s, _, _)) in batch.segments.iter().enumerate() {
-        if r >= refs.len() {
-            neg.push(k);
-            continue;
-        }
         if refs[r].positive.is_none() || dropped.contains(&r) {
             // The object is somewhere in this frame, unknown where: not a clean negative either.
             continue;
@@ -550,29 +514,8 @@ pub fn frozen(refs: &[Reference]) -> Result<AdaptedState> {
 
 /// Adapts a fresh head (seeded) to the references; see the module docs.
 pub fn adapt(refs: &[Reference], cfg: &AdaptConfig) -> Result<AdaptedState> {
-    adapt_with_negatives(refs, &[], cfg)
-}
-
-/// [`adapt`] with extra negatives: every segment of each frame in `negatives` (their `positive`
-/// is ignored) counts as a negative, e.g. the positive segments of other registered objects, so
-/// the head learns to tell the object from things its own references never showed.
-pub fn adapt_with_negatives(
-    refs: &[Reference],
-    negatives: &[Reference],
-    cfg: &AdaptConfig,
-) -> Result<AdaptedState> {
     let started = std::time::Instant::now();
     let dim = check_refs(refs)?;
-    if let Some((i, n)) = negatives
-        .iter()
-        .enumerate()
-        .find(|(_, n)| n.features.dim != dim)
-    {
-        return Err(Error::invalid(
-            format!("negatives[{i}].features"),
-            format!("has {} channels, the references have {dim}", n.features.dim),
-        ));
-    }
     if cfg.hidden == 0 || cfg.out_dim == 0 {
         return Err(Error::invalid("adapt.hidden/out_dim", "must be > 0"));
     }
@@ -585,7 +528,7 @@ pub fn adapt_with_negatives(
             "must be finite and > 0",
         ));
     }
-    let mut batch = build_batch(refs.iter().chain(negatives), dim, cfg.max_cells_per_segment);
+    let mut batch = build_batch(refs.iter(), dim, cfg.max_cells_per_segment);
     let (mean, inv_std) = standardisation(&batch.x);
     standardise(&mut batch.x, &mean, &inv_std);
 
@@ -614,12 +557,7 @@ pub fn adapt_with_negatives(
     for round in 0..2 {
         let (pos, neg) = split(refs, &batch, &dropped);
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-        let init = if cfg.head_from_frozen {
-            Head::init_from_frozen
-        } else {
-            Head::init
-        };
-        let mut head = init(
+        let mut head = Head::init(
             dim,
             cfg.hidden,
             cfg.out_dim,

@@ -1,7 +1,6 @@
 //! Per-cell pixel features: the frozen input of the adaptation head and an appearance cue for the
-//! segmentor. A [`FeatureGrid`] is any dense descriptor map on a regular grid of square cells
-//! (channel-last), so colour/geometry statistics and XFeat descriptors (1/8 resolution) share one
-//! type and can be concatenated.
+//! segmentor. A [`FeatureGrid`] is a dense descriptor map on a regular grid of square cells
+//! (channel-last); [`colour_geometry_features`] fills one with colour/geometry statistics.
 
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
@@ -59,17 +58,6 @@ impl FeatureGrid {
         })
     }
 
-    /// XFeat's 64-D descriptors (1/8 resolution) as a grid.
-    pub fn from_xfeat(map: &crate::infer::FeatureMap) -> Result<Self> {
-        Self::new(
-            map.width8 as u32,
-            map.height8 as u32,
-            8,
-            crate::infer::DESCRIPTOR_DIM,
-            map.descriptors.clone(),
-        )
-    }
-
     /// Errors unless the grid covers an image of `w`×`h` pixels (last cells may overhang).
     pub fn check_covers(&self, w: u32, h: u32) -> Result<()> {
         if self.width != w.div_ceil(self.cell_px) || self.height != h.div_ceil(self.cell_px) {
@@ -117,26 +105,6 @@ impl FeatureGrid {
         } else {
             ab / (aa * bb).sqrt()
         }
-    }
-
-    /// Channel-wise concatenation of two grids over the same cells (e.g. colour + XFeat).
-    pub fn concat(&self, other: &FeatureGrid) -> Result<FeatureGrid> {
-        if (self.width, self.height, self.cell_px) != (other.width, other.height, other.cell_px) {
-            return Err(Error::invalid(
-                "features",
-                format!(
-                    "cannot concatenate grids {}×{}@{} and {}×{}@{}",
-                    self.width, self.height, self.cell_px, other.width, other.height, other.cell_px
-                ),
-            ));
-        }
-        let dim = self.dim + other.dim;
-        let mut data = Vec::with_capacity(self.cells() * dim);
-        for c in 0..self.cells() {
-            data.extend_from_slice(self.descriptor(c));
-            data.extend_from_slice(other.descriptor(c));
-        }
-        Ok(FeatureGrid { dim, data, ..*self })
     }
 }
 
@@ -233,19 +201,6 @@ pub fn rgb_to_lab(rgb: [f32; 3]) -> [f32; 3] {
         }
     };
     linear_to_lab(lin(rgb[0]), lin(rgb[1]), lin(rgb[2]))
-}
-
-/// The frozen features the adaptation uses: colour/geometry statistics, plus XFeat descriptors
-/// when a feature map is given (8-pixel cells either way).
-pub fn frozen_features(
-    frame: &RgbdFrame,
-    xfeat: Option<&crate::infer::FeatureMap>,
-) -> Result<FeatureGrid> {
-    let colour = colour_geometry_features(frame, 8)?;
-    match xfeat {
-        Some(map) => colour.concat(&FeatureGrid::from_xfeat(map)?),
-        None => Ok(colour),
-    }
 }
 
 /// Channels of [`colour_geometry_features`].

@@ -18,9 +18,12 @@ use std::collections::HashMap;
 pub const CONF_SEG_CAP: f32 = 100.0;
 
 /// Query-time knobs of [`identify_with`].
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct IdentifyOptions {
-    /// Presence threshold; `None` = the state's own.
+    /// Presence threshold; `None` = the state's own. Set per query (the engine's
+    /// `min_confidence`), so a settings file does not carry it.
+    #[serde(skip)]
     pub threshold: Option<f32>,
     /// Added to a union's score when growing it and when ranking it against single segments;
     /// negative = unions are not considered (nor are they without a size prior).
@@ -44,16 +47,11 @@ pub struct IdentifyOptions {
     /// of the object's usual size (the whole animal) beats a fragment (one leg) that the
     /// range alone allows. 0 = off.
     pub size_pull: f32,
-    /// The closeness allowance (`union_close`) helps a union win over the best single segment
-    /// only when the union contains that segment: parts that look like the object extend the
-    /// best match, they do not displace it. On by default since the ninth session (with the
-    /// nearest-view similarity: mean over six tuning sets 0.9036 → 0.9119; README).
-    pub union_close_needs_best: bool,
     /// A candidate with at least this many pixels on the frame's outermost rows and columns is
     /// cut by the frame: its visible area is only a lower bound of what an uncut view would
     /// show, so falling below the size prior's range costs it nothing (the pull towards the
-    /// typical area stays). 0 = off. 64 since the tenth session: targets cut by the frame
-    /// were lost to look-alikes of plausible size (README, tenth session).
+    /// typical area stays), so a target cut by the frame is not lost to a look-alike of
+    /// plausible size. 0 = off.
     pub frame_cut_min_px: u32,
 }
 
@@ -68,7 +66,6 @@ impl Default for IdentifyOptions {
             union_starts: 3,
             union_close: 0.05,
             size_pull: 0.04,
-            union_close_needs_best: true,
             frame_cut_min_px: 64,
         }
     }
@@ -280,8 +277,10 @@ pub fn identify_with(
                 start,
                 start_score,
             )?;
-            // A union admitted by closeness may score up to `union_close` below its parts.
-            let close = if opts.union_close_needs_best && !members.contains(&best_id) {
+            // A union admitted by closeness may score up to `union_close` below its parts, but
+            // only when it contains the best single segment: parts that look like the object
+            // extend the best match, they do not displace it.
+            let close = if !members.contains(&best_id) {
                 0.0
             } else {
                 opts.union_close.max(0.0)

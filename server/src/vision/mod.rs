@@ -10,6 +10,6 @@ pub mod identify;
 pub mod segment;
 
 pub use adapt::{AdaptConfig, AdaptedState, Reference};
-pub use features::{colour_geometry_features, frozen_features, FeatureGrid, SegmentCells};
+pub use features::{colour_geometry_features, FeatureGrid, SegmentCells};
 pub use identify::{identify, identify_with, Identification, IdentifyOptions};
 pub use segment::{GeometricSegmentor, Segmentation, Segmentor, SegmentorConfig};

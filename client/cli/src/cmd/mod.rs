@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bench_inference;
 pub mod bench_registration;
 pub mod demo;
+pub mod engine_config;
 pub mod estimate;
 pub mod eval;
 pub mod eval_baseline;

@@ -34,7 +34,8 @@ pub struct SegmentedView<'a> {
 }
 
 /// Knobs of [`select_object_segments`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SelectionParams {
     /// Depth agreement band, metres: another view sees a point when its observed depth is within
     /// this of the point's depth; default 5 mm.
@@ -70,12 +71,10 @@ pub struct SelectionParams {
     /// ...but only while fewer than this many views see the point (confirm or contradict it);
     /// beyond, the plain majority above decides. With many references the segmentor merges the
     /// object with the support or a neighbour in a whole run of similar views, whose foreign
-    /// pixels then confirm one another far more than twice (64 references, tuning seed 5: 19 of
-    /// the bottle's and 15 of the can's 64 target masks mostly foreign; none with the majority).
-    /// Default 24, so a 20-reference registration (at most 19 other views) keeps the plain rule:
-    /// with few views two confirmations are telling, and a majority there costs the parts that
-    /// the segmentor splits off in most views (tuning seed 2, 20 references: mean ADD-0.1d
-    /// 0.821 → 0.783 with the majority everywhere).
+    /// pixels then confirm one another far more than twice; the majority removes them. With
+    /// few views two confirmations are telling, and a majority there would cost the parts that
+    /// the segmentor splits off in most views. Default 24, so a 20-reference registration (at
+    /// most 19 other views) keeps the confirmation rule.
     pub majority_from_views: u32,
 }
 

@@ -120,47 +120,6 @@ impl Head {
         }
     }
 
-    /// A head that starts as the frozen representation: hidden unit pairs `(2k, 2k + 1)` are
-    /// `ReLU(x_k)` and `ReLU(−x_k)` and output k is their difference, i.e. x_k itself, for as
-    /// many channels as the widths allow (`min(d_in, hidden / 2, d_out)`); the other hidden
-    /// units are He-initialised and reach the outputs through weights 0.1 × the usual scale.
-    /// So before any step the segment representation is (up to that small part) the standardised
-    /// frozen feature mean, and an adaptation that stops after a few steps, because the loss is
-    /// already low, keeps what the frozen features tell rather than a random projection of them.
-    pub(crate) fn init_from_frozen(
-        d_in: usize,
-        hidden: usize,
-        d_out: usize,
-        mean: Vec<f32>,
-        inv_std: Vec<f32>,
-        normal: &mut dyn FnMut() -> f32,
-    ) -> Self {
-        let mut h = Self::init(d_in, hidden, d_out, mean, inv_std, normal);
-        for v in &mut h.w2 {
-            *v *= 0.1;
-        }
-        let kept = d_in.min(hidden / 2).min(d_out);
-        for k in 0..kept {
-            let (up, down) = (2 * k, 2 * k + 1);
-            // w1 is hidden × d_in, w2 is d_out × hidden, both column-major.
-            for d in 0..d_in {
-                h.w1[up + d * hidden] = 0.0;
-                h.w1[down + d * hidden] = 0.0;
-            }
-            h.w1[up + k * hidden] = 1.0;
-            h.w1[down + k * hidden] = -1.0;
-            h.b1[up] = 0.0;
-            h.b1[down] = 0.0;
-            for o in 0..d_out {
-                h.w2[o + up * d_out] = 0.0;
-                h.w2[o + down * d_out] = 0.0;
-            }
-            h.w2[k + up * d_out] = 1.0;
-            h.w2[k + down * d_out] = -1.0;
-        }
-        h
-    }
-
     /// Checks every size against `d_in` (used when a state is loaded).
     pub fn validate(&self, d_in: usize) -> Result<()> {
         let ok = self.d_in == d_in

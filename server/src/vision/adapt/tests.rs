@@ -262,42 +262,6 @@ fn adaptation_lowers_the_loss_and_finds_what_frozen_features_miss() {
     assert_eq!(adapt(&refs, &cfg).unwrap().target, adapted.target);
 }
 
-/// Before any step the frozen-start head passes the standardised features through (so its
-/// segment representations rank like the frozen baseline's), and adapting from it still learns
-/// what the frozen features miss.
-#[test]
-fn head_started_from_frozen_features_passes_them_through_and_still_adapts() {
-    let refs = synthetic_refs(6, 8);
-    let mut batch = build_batch(refs.iter(), DIM, 64);
-    let (mean, inv_std) = standardisation(&batch.x);
-    standardise(&mut batch.x, &mean, &inv_std);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let head = Head::init_from_frozen(DIM, 64, 32, mean, inv_std, &mut || {
-        standard_normal(&mut rng)
-    });
-    let y = head.forward_standardised(&batch.x).y;
-    let frozen_r = normalise_columns(&segment_means(&batch.x, &batch, &batch.weight)).0;
-    let head_r = normalise_columns(&segment_means(&y, &batch, &batch.weight)).0;
-    for s in 0..frozen_r.ncols() {
-        let cos: f32 = (0..DIM).map(|k| frozen_r[(k, s)] * head_r[(k, s)]).sum();
-        assert!(
-            cos > 0.95,
-            "segment {s}: cosine {cos} to the frozen representation"
-        );
-    }
-    let cfg = AdaptConfig {
-        head_from_frozen: true,
-        ..AdaptConfig::default()
-    };
-    let refs = synthetic_refs(20, 4);
-    let adapted = adapt(&refs, &cfg).unwrap();
-    let (a, f) = (
-        hit_rate(&adapted, 99),
-        hit_rate(&frozen(&refs).unwrap(), 99),
-    );
-    assert!(a >= 0.9 && a >= f + 0.3, "adapted {a} vs frozen {f}");
-}
-
 #[test]
 fn survives_twenty_percent_wrong_positives() {
     let mut refs = synthetic_refs(20, 5);
@@ -498,37 +462,19 @@ fn depth_check_sets_aside_positives_on_an_occluder() {
 }
 
 #[test]
-fn extra_negatives_and_occlusion_augmentation_keep_adaptation_working() {
+fn occlusion_augmentation_keeps_adaptation_working() {
     let refs = synthetic_refs(16, 9);
-    // Frames of other scenes without the object: every segment there is something else.
-    let others: Vec<Reference> = synthetic_refs(6, 10)
-        .into_iter()
-        .map(|mut r| {
-            if let Some(p) = r.positive.take() {
-                r.segments.remove(p);
-            }
-            r
-        })
-        .collect();
     let cfg = AdaptConfig {
         augment_occlusion: 0.5,
         ..AdaptConfig::default()
     };
-    let state = adapt_with_negatives(&refs, &others, &cfg).unwrap();
-    let plain = adapt(&refs, &AdaptConfig::default()).unwrap();
-    assert!(state.stats.negatives > plain.stats.negatives);
+    let state = adapt(&refs, &cfg).unwrap();
     assert!(state.stats.final_loss < state.stats.initial_loss);
     assert!(
         hit_rate(&state, 12) >= 0.9,
         "hit rate {}",
         hit_rate(&state, 12)
     );
-    let mut bad = others.clone();
-    bad[0].features = FeatureGrid::new(1, 1, 8, 1, vec![0.0]).unwrap();
-    assert!(matches!(
-        adapt_with_negatives(&refs, &bad, &cfg),
-        Err(crate::error::Error::InvalidInput { .. })
-    ));
 }
 
 #[test]

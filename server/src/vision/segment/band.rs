@@ -16,9 +16,8 @@ use super::SegmentorConfig;
 /// Gives band pixels back to the segment they continue (see the module docs): a pixel on the
 /// support plane's band whose normal makes |cos| < `band_reclaim_cos` with the plane normal and
 /// whose depth is within the depth-step threshold of a labelled 4-neighbour takes that label and
-/// becomes free. Pixels behind the plane or lower than `band_min_height_share` of the band
-/// (the table next to a contact, whose normals the object's face tilts), with an unknown
-/// normal, or reachable only through plane-like pixels stay support. Labels keep their values.
+/// becomes free. Pixels behind the plane, with an unknown normal, or reachable only through
+/// plane-like pixels stay support. Labels keep their values.
 /// Hands back which half-resolution pixels it gave back (empty when re-claim is off).
 pub(super) fn reclaim_band(
     half: &HalfRes,
@@ -44,7 +43,7 @@ pub(super) fn reclaim_band(
         let d = plane.plane.signed_distance_mm(p);
         let cos = (n[0] * pn[0] + n[1] * pn[1] + n[2] * pn[2]).abs();
         let band = plane.threshold_mm(p[2]);
-        d > cfg.band_min_height_share * band && d < band && cos < cfg.band_reclaim_cos
+        d > 0.0 && d < band && cos < cfg.band_reclaim_cos
     };
     let ok: Vec<bool> = (0..w * h).map(candidate).collect();
     let mut frontier: Vec<usize> = (0..w * h).filter(|&i| labels[i] != 0).collect();

@@ -306,14 +306,6 @@ impl UnionFind {
         }
         a
     }
-    /// Makes `into`'s root the root of `from`'s set (the caller keeps labels by that root).
-    pub fn union_into(&mut self, from: u32, into: u32) {
-        let (rf, ri) = (self.find(from), self.find(into));
-        if rf != ri {
-            self.parent[rf as usize] = ri;
-            self.size[ri as usize] += self.size[rf as usize];
-        }
-    }
     pub fn union(&mut self, a: u32, b: u32) -> u32 {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra == rb {
@@ -386,37 +378,28 @@ pub(super) fn grow_regions(
         }
         !(crease(i, f) || crease(j, f))
     };
-    let split = cfg.colour_split_delta_e > 0.0;
-    let band = |i: usize| split && half.colour_edge[i] > cfg.colour_split_delta_e;
     let mut uf = UnionFind::new(w * h);
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
-            if band(i) {
-                continue;
-            }
             for j in [(x + 1 < w).then(|| i + 1), (y + 1 < h).then(|| i + w)]
                 .into_iter()
                 .flatten()
             {
-                if !band(j) && continuous(i, j) {
+                if continuous(i, j) {
                     uf.union(i as u32, j as u32);
                 }
             }
         }
     }
-    let mut labels: Vec<u32> = (0..w * h)
+    let labels: Vec<u32> = (0..w * h)
         .map(|i| {
-            if role[i] == Role::Free && !band(i) {
+            if role[i] == Role::Free {
                 uf.find(i as u32) + 1
             } else {
                 0
             }
         })
         .collect();
-    if split {
-        super::colour::attach_band(half, &role, &mut labels, &continuous);
-        super::colour::rejoin(half, &mut labels, &continuous, cfg.colour_rejoin_share);
-    }
     (labels, role)
 }

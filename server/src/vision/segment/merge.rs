@@ -82,65 +82,48 @@ pub(super) fn merge_small(half: &HalfRes, labels: &mut [u32], cfg: &SegmentorCon
 }
 
 /// Gives crease pixels to the depth-closest neighbouring segment and hole pixels to the
-/// colour-closest one, a few rings deep. With `hole_fill_source_colour`, a hole pixel is
-/// compared with the colour of the depth-bearing pixel its neighbour's label came from (carried
-/// along the fill), not with the neighbour itself: a chain of small colour steps through a hole
-/// (a black cap next to a lit wooden face) cannot carry a label across a colour edge.
+/// colour-closest one, a few rings deep.
 pub(super) fn fill_holes(half: &HalfRes, labels: &mut [u32], role: &[Role], cfg: &SegmentorConfig) {
     let (w, h) = (half.w, half.h);
     let de = |a: [f32; 3], b: [f32; 3]| {
         ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
     };
-    // Colour a filled pixel is judged against: its own for pixels with depth, the source's for
-    // hole pixels filled from them.
-    let mut source = half.lab.clone();
     for _ in 0..6 {
         let prev = labels.to_vec();
-        let prev_source = cfg.hole_fill_source_colour.then(|| source.clone());
         let mut changed = 0usize;
-        labels
-            .par_chunks_mut(w)
-            .zip(source.par_chunks_mut(w))
-            .enumerate()
-            .for_each(|(y, (row, src_row))| {
-                for (x, slot) in row.iter_mut().enumerate() {
-                    let i = y * w + x;
-                    if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
+        labels.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, slot) in row.iter_mut().enumerate() {
+                let i = y * w + x;
+                if prev[i] != 0 || !matches!(role[i], Role::Crease | Role::Hole) {
+                    continue;
+                }
+                let mut best: Option<(f32, u32)> = None;
+                for j in neighbours(i, w, h) {
+                    if prev[j] == 0 {
                         continue;
                     }
-                    let mut best: Option<(f32, u32, usize)> = None;
-                    for j in neighbours(i, w, h) {
-                        if prev[j] == 0 {
+                    let cost = if role[i] == Role::Crease {
+                        let (zi, zj) = (half.z[i], half.z[j]);
+                        if zj <= 0.0 || (zi - zj).abs() > 2.0 * cfg.depth_step_rel * zi {
                             continue;
                         }
-                        let cost = if role[i] == Role::Crease {
-                            let (zi, zj) = (half.z[i], half.z[j]);
-                            if zj <= 0.0 || (zi - zj).abs() > 2.0 * cfg.depth_step_rel * zi {
-                                continue;
-                            }
-                            (zi - zj).abs()
-                        } else {
-                            let reference = prev_source.as_ref().map_or(half.lab[j], |s| s[j]);
-                            let d = de(half.lab[i], reference);
-                            if d > 25.0 {
-                                continue;
-                            }
-                            d
-                        };
-                        if best.is_none_or(|(c, _, _)| cost < c) {
-                            best = Some((cost, prev[j], j));
+                        (zi - zj).abs()
+                    } else {
+                        let d = de(half.lab[i], half.lab[j]);
+                        if d > 25.0 {
+                            continue;
                         }
-                    }
-                    if let Some((_, l, j)) = best {
-                        *slot = l;
-                        if role[i] == Role::Hole {
-                            if let Some(s) = &prev_source {
-                                src_row[x] = s[j];
-                            }
-                        }
+                        d
+                    };
+                    if best.is_none_or(|(c, _)| cost < c) {
+                        best = Some((cost, prev[j]));
                     }
                 }
-            });
+                if let Some((_, l)) = best {
+                    *slot = l;
+                }
+            }
+        });
         for (a, b) in labels.iter().zip(&prev) {
             changed += (a != b) as usize;
         }
@@ -215,9 +198,7 @@ pub(super) fn upsample(
 /// rests on that neighbour and is merged into it (a drill's barrel on its handle, a handle on its
 /// base, an animal's body on its legs). Objects standing side by side on the table both reach
 /// it, so they are never joined this way; a segment split from its neighbour by a depth step
-/// (occlusion) is not either, nor one that sits on a flat top face of the lower segment (more
-/// than `attach_max_flat` of the lower side of the border parallel to the plane), which is how
-/// separate objects are stacked. Labels stay dense `1..=n`.
+/// (occlusion) is not either. Labels stay dense `1..=n`.
 pub(super) fn merge_attached(
     half: &HalfRes,
     labels: &mut [u32],
@@ -229,7 +210,6 @@ pub(super) fn merge_attached(
     if n < 2 || cfg.attach_min_share <= 0.0 {
         return;
     }
-    let mean_lab = super::join::mean_lab(half, labels, n);
     let mut heights: Vec<Vec<f32>> = vec![Vec::new(); n + 1];
     // Centroids (half resolution) only name the segments in trace logs.
     let mut centre = vec![[0f32; 3]; n + 1];
@@ -255,44 +235,22 @@ pub(super) fn merge_attached(
         })
         .collect();
     let mut perimeter = vec![0u32; n + 1];
-    // Per unordered pair: continuous border length, and per side (lower id first) how many of
-    // its border pixels lie on a surface parallel to the support plane.
-    let mut border: HashMap<(u32, u32), [u32; 3]> = HashMap::new();
+    // Per unordered pair: continuous border length.
+    let mut border: HashMap<(u32, u32), u32> = HashMap::new();
     let near = |i: usize, j: usize| {
         let (a, b) = (half.z[i], half.z[j]);
         a > 0.0 && b > 0.0 && (a - b).abs() < 2.0 * cfg.depth_step_rel * a.min(b)
-    };
-    // Judged a few pixels inside the segment: border pixels sit on the crease itself.
-    let flat = |i: usize, away_from: usize| {
-        let step = i as isize - away_from as isize;
-        let mut k = i;
-        for _ in 0..3 {
-            let next = k as isize + step;
-            let ok = next >= 0
-                && (next as usize) < labels.len()
-                && (step.abs() != 1 || (next as usize) / w == k / w);
-            if !ok || labels[next as usize] != labels[i] {
-                break;
-            }
-            k = next as usize;
-        }
-        let n = half.normal[k];
-        (n[0] * plane.normal[0] + n[1] * plane.normal[1] + n[2] * plane.normal[2]).abs() > 0.85
     };
     for_each_border_pair(labels, w, h, |i, j, a, b| {
         perimeter[a as usize] += 1;
         perimeter[b as usize] += 1;
         if a != 0 && b != 0 && near(i, j) {
-            let (lo_px, hi_px) = if a < b { (i, j) } else { (j, i) };
-            let e = border.entry((a.min(b), a.max(b))).or_insert([0; 3]);
-            e[0] += 1;
-            e[1] += flat(lo_px, hi_px) as u32;
-            e[2] += flat(hi_px, lo_px) as u32;
+            *border.entry((a.min(b), a.max(b))).or_insert(0) += 1;
         }
     });
     let mut pairs: Vec<((u32, u32), u32)> = border
         .into_iter()
-        .filter(|&((a, b), [c, flat_a, flat_b])| {
+        .filter(|&((a, b), c)| {
             let (la, lb) = (low[a as usize], low[b as usize]);
             let short = perimeter[a as usize].min(perimeter[b as usize]) as f32;
             tracing::trace!(
@@ -305,21 +263,12 @@ pub(super) fn merge_attached(
                 perim_b = perimeter[b as usize],
                 low_a = la,
                 low_b = lb,
-                flat_a,
-                flat_b,
                 "part joining candidate"
             );
-            // A separate object set on another rests on a flat top face; a part of a compound
-            // object joins its support at the side.
-            let flat_below = if la < lb { flat_a } else { flat_b };
-            let colour_de = super::join::delta_e(mean_lab[a as usize], mean_lab[b as usize]);
             c >= 3
-                && colour_de <= cfg.attach_max_colour_de
                 && c as f32 >= cfg.attach_min_share * short
                 && (la - lb).abs() >= cfg.attach_drop_mm
-                && flat_below as f32 <= cfg.attach_max_flat * c as f32
         })
-        .map(|(k, v)| (k, v[0]))
         .collect();
     pairs.sort_by_key(|&((a, b), c)| (std::cmp::Reverse(c), a, b));
     let mut uf = UnionFind::new(n + 1);

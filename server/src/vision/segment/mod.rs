@@ -13,9 +13,7 @@
 
 mod band;
 mod border;
-mod colour;
 mod grow;
-mod holes;
 mod join;
 mod merge;
 mod plane;
@@ -346,9 +344,10 @@ pub trait Segmentor: Send + Sync {
     fn segment(&self, frame: &RgbdFrame, features: Option<&FeatureGrid>) -> Result<Segmentation>;
 }
 
-/// Tunables of [`GeometricSegmentor`]; the defaults were chosen on ycbv-real-dev scene 000000
-/// and a generated set with seed 1 only (the README reports other scenes and seeds).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+/// Thresholds of [`GeometricSegmentor`]. The defaults are the segmentor's; experiments change
+/// them through the engine's settings file (`segment`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SegmentorConfig {
     /// RANSAC iterations for the support plane.
     pub plane_iterations: u32,
@@ -360,9 +359,7 @@ pub struct SegmentorConfig {
     pub plane_min_share: f32,
     /// Plane hypotheses lose this many inliers per sample point clearly behind them (more
     /// than three inlier distances on the far side), so a large face near the camera does not
-    /// win over the table it stands on (0 = most inliers alone). 4 since the tenth session:
-    /// with inliers alone, frames filled by a box face lost every segment (README).
-    #[serde(default = "default_plane_behind_weight")]
+    /// win over the table it stands on (0 = most inliers alone).
     pub plane_behind_weight: f32,
     /// Depth step between neighbours that separates regions, relative to z.
     pub depth_step_rel: f32,
@@ -374,19 +371,6 @@ pub struct SegmentorConfig {
     pub feature_edge_distance: f32,
     /// Factor (< 1) applied to the depth and concavity thresholds across appearance edges.
     pub appearance_factor: f32,
-    /// Colour-edge strength (ΔE) above which growth never crosses directly: such pixels join
-    /// the colour-closest neighbouring region, and regions split this way rejoin only along a
-    /// geometrically smooth border (see `colour_rejoin_share`). 0 turns the split off (the
-    /// default: it separates a box stacked on a block in ycbv-real-dev only when part joining
-    /// is off, and costs best-IoU on the generated sets; README, fifth session).
-    #[serde(default)]
-    pub colour_split_delta_e: f32,
-    /// Two regions split by a colour edge rejoin when the border where depth and surface are
-    /// continuous (no step, no crease) is at least this share of the shorter perimeter: a
-    /// print on one face passes, an object resting on another (crease pixels along the
-    /// contact, a few noisy bridges) does not.
-    #[serde(default)]
-    pub colour_rejoin_share: f32,
     /// Segments smaller than this many full-resolution pixels are merged or dropped.
     pub min_segment_px: u32,
     /// Part joining: a segment whose lowest points are this much higher (mm above the support
@@ -395,55 +379,23 @@ pub struct SegmentorConfig {
     /// Part joining: the continuous border must be at least this share of the shorter
     /// perimeter (0 turns part joining off).
     pub attach_min_share: f32,
-    /// Part joining: largest share of the lower segment's border pixels lying on a surface
-    /// parallel to the support plane (a flat top face carries a separate, stacked object).
-    /// 1 = no such limit (the default: the limit also kept drills off their bases, which cost
-    /// more on the generated set than it saved on stacked real objects).
-    pub attach_max_flat: f32,
-    /// Part joining: largest difference (CIE76 ΔE) of the two segments' mean colours; no
-    /// limit (1000) by default.
-    #[serde(default = "unlimited")]
-    pub attach_max_colour_de: f32,
     /// Enclosure joining: a segment seen through an opening of another (its border at least
     /// this share behind that one, similar colour, within the front one's size behind it)
-    /// joins it, as a mug's inside joins its outside. 0 turns it off; 0.05 by default, with
-    /// `enclose_min_hollow` 0.1 (sixth session: ycbv-real-dev and seeds 2/3 all gain).
-    #[serde(default)]
+    /// joins it, as a mug's inside joins its outside (0 turns it off).
     pub enclose_min_share: f32,
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
-    #[serde(default)]
     pub enclose_max_colour_de: f32,
     /// Enclosure joining: smallest hollowness (median row sagitta / chord, > 0 = the middle lies
     /// further away than the ends) of the segment behind, as the inside of a cup seen over its
     /// rim; an occluded object shows its convex or flat outside. 0 = no such test.
-    #[serde(default)]
     pub enclose_min_hollow: f32,
-    /// Dark depth holes: a hole left after filling that touches one segment and differs in
-    /// colour (ΔE) by at least this from the unsegmented surface around it joins that segment
-    /// (a black cap that returns no depth). 0 turns it off (the default: at ΔE 20 it cost seed-1
-    /// identification 0.866 → 0.856, README sixth session).
-    #[serde(default)]
-    pub dark_hole_min_de: f32,
     /// Support band: a pixel removed with the support plane (within its inlier distance, on
     /// the camera's side) whose normal makes |cos| below this with the plane normal, and that
     /// continues an object segment without a depth step, is given back to that segment (an
     /// object's lowest centimetre, a marker lying on the table), after every merge, and flagged
-    /// so that clouds leave it out ([`Segmentation::geometry_mask`]: about 40 % of those pixels
-    /// are table). 0 turns it off; the default 0.7 (about 45°) lifts ycbv-real-dev best-IoU
-    /// 0.750 → 0.772 and, with every other eighth-session default, poses do not lose (seed 2
-    /// 0.817 → 0.821, seed 3 0.717 → 0.725 against 0; README).
-    #[serde(default = "default_band_reclaim_cos")]
+    /// so that clouds leave it out ([`Segmentation::geometry_mask`]: many of those pixels are
+    /// table). 0 turns it off; 0.7 is about 45°.
     pub band_reclaim_cos: f32,
-    /// Support band: a re-claimed pixel must lie at least this share of the band's thickness
-    /// above the plane (the table right beside a contact has normals tilted by the object's
-    /// face); 0 = anywhere on the camera's side.
-    #[serde(default)]
-    pub band_min_height_share: f32,
-    /// Hole filling: a depth hole pixel is compared with the colour of the depth-bearing pixel
-    /// its neighbour's label came from (carried along the fill) instead of with the neighbour,
-    /// so a label cannot creep across a colour edge through a hole in small steps.
-    #[serde(default)]
-    pub hole_fill_source_colour: bool,
     /// RNG seed of the plane RANSAC.
     pub seed: u64,
 }
@@ -455,45 +407,22 @@ impl Default for SegmentorConfig {
             plane_min_dist_mm: 6.0,
             plane_rel_dist: 0.012,
             plane_min_share: 0.1,
-            plane_behind_weight: default_plane_behind_weight(),
+            plane_behind_weight: 4.0,
             depth_step_rel: 0.02,
             concavity: 0.12,
             colour_edge_delta_e: 22.0,
             feature_edge_distance: 0.5,
             appearance_factor: 0.4,
-            colour_split_delta_e: 0.0,
-            colour_rejoin_share: 0.15,
             min_segment_px: 400,
             attach_drop_mm: 10.0,
             attach_min_share: 0.05,
-            attach_max_flat: 1.0,
-            attach_max_colour_de: unlimited(),
             enclose_min_share: 0.05,
             enclose_max_colour_de: 25.0,
             enclose_min_hollow: 0.1,
-            dark_hole_min_de: 0.0,
-            band_reclaim_cos: default_band_reclaim_cos(),
-            band_min_height_share: 0.0,
-            hole_fill_source_colour: false,
+            band_reclaim_cos: 0.7,
             seed: 7,
         }
     }
-}
-
-/// Band re-claim is on (|cos| < 0.7): the re-claimed pixels are flagged and kept out of every
-/// geometric use, so they help the masks without moving the clouds; a serialised config without
-/// the field gets the same as `Default`.
-fn default_plane_behind_weight() -> f32 {
-    4.0
-}
-
-fn default_band_reclaim_cos() -> f32 {
-    0.7
-}
-
-/// Above any CIE76 difference of real colours: no limit.
-fn unlimited() -> f32 {
-    1000.0
 }
 
 /// The default training-free RGB-D segmentor (see the module docs).
@@ -528,7 +457,6 @@ impl Segmentor for GeometricSegmentor {
             grow::grow_regions(&half, plane.as_ref(), features, &self.config);
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
-        holes::claim_dark_holes(&half, &mut labels_half, &role, &self.config);
         if let Some(p) = &plane {
             merge::merge_attached(&half, &mut labels_half, &p.plane, &self.config);
         }

@@ -132,32 +132,6 @@ fn joins_an_arm_fixed_to_the_front_of_a_post() {
 }
 
 #[test]
-fn keeps_a_box_set_on_the_flat_top_of_another() {
-    let (frame, masks) = render(&[
-        Cuboid {
-            min: [-70.0, -50.0, 0.0],
-            max: [70.0, 50.0, 40.0],
-            colour: [200, 170, 120],
-        },
-        Cuboid {
-            min: [-30.0, -20.0, 40.0],
-            max: [30.0, 20.0, 130.0],
-            colour: [40, 60, 200],
-        },
-    ]);
-    // With the flat-top limit on; by default (limit off) the two would be joined.
-    let cfg = SegmentorConfig {
-        attach_max_flat: 0.5,
-        ..SegmentorConfig::default()
-    };
-    let seg = GeometricSegmentor::new(cfg).segment(&frame, None).unwrap();
-    for (k, m) in masks.iter().enumerate() {
-        let iou = seg.best_iou(m).unwrap().1;
-        assert!(iou > 0.8, "box {k}: best IoU {iou:.3}");
-    }
-}
-
-#[test]
 fn the_support_band_gives_an_objects_lowest_centimetre_back() {
     // A low box lying on the table, seen with a thick plane band (15 mm, as for a noisier
     // sensor): its front face's lowest 15 mm go with the table unless the band is re-claimed.
@@ -166,11 +140,10 @@ fn the_support_band_gives_an_objects_lowest_centimetre_back() {
         max: [70.0, 30.0, 40.0],
         colour: [60, 90, 200],
     }]);
-    let run = |cos: f32, floor: f32| {
+    let run = |cos: f32| {
         let cfg = SegmentorConfig {
             plane_min_dist_mm: 15.0,
             band_reclaim_cos: cos,
-            band_min_height_share: floor,
             ..SegmentorConfig::default()
         };
         let seg = GeometricSegmentor::new(cfg).segment(&frame, None).unwrap();
@@ -178,19 +151,14 @@ fn the_support_band_gives_an_objects_lowest_centimetre_back() {
         let px = seg.segments[id as usize - 1].pixel_count as f64;
         (iou, px / masks[0].iter().filter(|&&m| m).count() as f64)
     };
-    let (off, off_ratio) = run(0.0, 0.0);
-    for floor in [0.0, 0.25] {
-        let (on, ratio) = run(0.7, floor);
-        assert!(
-            on > off + 0.03,
-            "floor {floor}: band re-claimed: IoU {off:.3} -> {on:.3}"
-        );
-        // The table itself faces along the plane normal: it is not taken wholesale.
-        assert!(
-            ratio < 1.1 && ratio > off_ratio,
-            "floor {floor}: segment / mask pixels {off_ratio:.3} -> {ratio:.3}"
-        );
-    }
+    let (off, off_ratio) = run(0.0);
+    let (on, ratio) = run(0.7);
+    assert!(on > off + 0.03, "band re-claimed: IoU {off:.3} -> {on:.3}");
+    // The table itself faces along the plane normal: it is not taken wholesale.
+    assert!(
+        ratio < 1.1 && ratio > off_ratio,
+        "segment / mask pixels {off_ratio:.3} -> {ratio:.3}"
+    );
 }
 
 #[test]

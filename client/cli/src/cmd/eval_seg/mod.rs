@@ -5,12 +5,14 @@
 mod load;
 mod report;
 
+use super::engine_config::EngineConfigArgs;
 use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
+use sa6d::engine::register::{FEATURE_CELL_PX, POSITIVE_RADIUS_PX};
 use sa6d::engine::select::{select_references, RefSelect};
 use sa6d::vision::adapt::{AdaptConfig, AdaptedState, Reference};
-use sa6d::vision::features::{frozen_features, FeatureGrid};
+use sa6d::vision::features::{colour_geometry_features, FeatureGrid};
 use sa6d::vision::identify::{identify_with, IdentifyOptions};
 use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
 use std::path::PathBuf;
@@ -45,9 +47,9 @@ pub struct Args {
     /// Use at most this many test frames (evenly spread); 0 = all.
     #[arg(long, default_value_t = 0)]
     pub max_frames: usize,
-    /// Adaptation iteration cap.
-    #[arg(long, default_value_t = 100)]
-    pub max_iterations: u32,
+    /// Only these test scenes (comma-separated ids); default all.
+    #[arg(long, value_delimiter = ',')]
+    pub scenes: Vec<u32>,
     /// Seed of reference sampling, wrong positives and the head.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -57,159 +59,13 @@ pub struct Args {
     /// Write colour-coded label images here (for looking at the segments).
     #[arg(long)]
     pub dump: Option<PathBuf>,
-    /// Only these test scenes (comma-separated ids); default all.
-    #[arg(long, value_delimiter = ',')]
-    pub scenes: Vec<u32>,
-    /// Segmentor crease threshold (concavity), overriding the default.
-    #[arg(long)]
-    pub concavity: Option<f32>,
-    /// Segmentor depth-step threshold (relative to z), overriding the default.
-    #[arg(long)]
-    pub depth_step: Option<f32>,
-    /// Segmentor part joining: height drop (mm) that makes a segment rest on its neighbour.
-    #[arg(long)]
-    pub attach_drop_mm: Option<f32>,
-    /// Segmentor part joining: minimum border share of the shorter perimeter (0 = off).
-    #[arg(long)]
-    pub attach_share: Option<f32>,
-    /// Segmentor part joining: largest flat share of the lower side of the border.
-    #[arg(long)]
-    pub attach_flat: Option<f32>,
-    /// Segmentor: colour-edge strength (ΔE) that growth never crosses directly (0 = off).
-    #[arg(long)]
-    pub colour_split: Option<f32>,
-    /// Segmentor: smooth share of the shorter perimeter for colour-split regions to rejoin.
-    #[arg(long)]
-    pub rejoin_share: Option<f32>,
-    /// Segmentor part joining: largest mean-colour difference (ΔE) of the parts.
-    #[arg(long)]
-    pub attach_colour: Option<f32>,
-    /// Segmentor enclosure joining: share of the inner segment's border behind the outer
-    /// one (0 = off).
-    #[arg(long)]
-    pub enclose_share: Option<f32>,
-    /// Segmentor enclosure joining: largest mean-colour difference (ΔE).
-    #[arg(long)]
-    pub enclose_colour: Option<f32>,
-    /// Segmentor enclosure joining: smallest hollowness of the segment behind (0 = no test).
-    #[arg(long)]
-    pub enclose_hollow: Option<f32>,
-    /// Segmentor: colour difference (ΔE) from the surrounding surface that lets a depth hole
-    /// touching one segment join it (0 = off).
-    #[arg(long)]
-    pub dark_hole: Option<f32>,
-    /// Adaptation: start the head as the frozen representation (`true`) or as a random
-    /// projection of it (`false`); default: the library's.
-    #[arg(long)]
-    pub head_from_frozen: Option<bool>,
-    /// Adaptation: the whole-object round sets outlier positives aside too (`true`) or keeps
-    /// every cross-view target (`false`); default: the library's.
-    #[arg(long)]
-    pub whole_reject_outliers: Option<bool>,
-    /// Segmentor: support-band pixels whose normal makes |cos| below this with the plane normal
-    /// and that continue a segment are given back to it (0 = off).
-    #[arg(long)]
-    pub band_reclaim: Option<f32>,
-    /// Segmentor: re-claimed band pixels must lie this share of the band above the plane.
-    #[arg(long)]
-    pub band_floor: Option<f32>,
-    /// Segmentor: hole pixels judged against the colour their label came from (1) or against
-    /// the neighbour's own colour (0).
-    #[arg(long)]
-    pub hole_source_colour: Option<u8>,
-    /// Segmentor: support-plane inlier distance floor (mm) and share of z, `MM:REL`.
-    #[arg(long)]
-    pub plane_band: Option<String>,
-    /// Segmentor: inliers a plane hypothesis loses per sample point clearly behind it (0 = off).
-    #[arg(long)]
-    pub plane_behind: Option<f32>,
-    /// Adaptation: probability of an occlusion cut per segment and step (0 = off).
-    #[arg(long)]
-    pub augment_occlusion: Option<f32>,
-    /// Identification: score lost per unit of log visible-area ratio outside the positives'
-    /// range (0 = rank by cosine alone).
-    #[arg(long)]
-    pub size_weight: Option<f32>,
-    /// Identification: lower end of the plausible area, × the positives' 10th percentile.
-    #[arg(long)]
-    pub size_lo: Option<f32>,
-    /// Identification: upper end of the plausible area, × the positives' 90th percentile.
-    #[arg(long)]
-    pub size_hi: Option<f32>,
-    /// Identification: a two-segment union is chosen when its score plus this beats every
-    /// single segment (negative = unions off).
-    #[arg(long)]
-    pub union_margin: Option<f32>,
-    /// Identification: a touching segment whose own score is within this of the union's first
-    /// segment joins it (negative = only a rising union score admits one).
-    #[arg(long)]
-    pub union_close: Option<f32>,
-    /// Identification: score lost per unit of |ln(area / typical area)| (0 = off).
-    #[arg(long)]
-    pub size_pull: Option<f32>,
-    /// Identification: the closeness allowance helps a union beat the best single segment only
-    /// when it contains that segment (`true`) or always (`false`); default: the library's.
-    #[arg(long)]
-    pub union_needs_best: Option<bool>,
-    /// Identification: pixels on the frame's outermost rows and columns that make a segment
-    /// cut by the frame, so that falling below the size range costs it nothing (0 = off);
-    /// default: the library's.
-    #[arg(long)]
-    pub frame_cut_px: Option<u32>,
-    /// Identification: also score the adapted states with these frame-cut pixel counts
-    /// (comma-separated), each its own row.
-    #[arg(long, value_delimiter = ',')]
-    pub cut_grid: Vec<u32>,
-    /// Identification: shared border (full-resolution pixel pairs) for two segments to touch.
-    #[arg(long)]
-    pub union_border: Option<u32>,
-    /// Identification: touching segments whose mean depths differ by more than this share of
-    /// the nearer one are not joined.
-    #[arg(long)]
-    pub union_depth: Option<f32>,
-    /// Identification: also score the adapted states under these size priors, union margins
-    /// closeness, depth share, size pull and whether closeness needs the best segment in the
-    /// union (`weight:lo:hi[:margin[:close[:depth[:pull[:needs_best 0|1]]]]]`, comma-separated),
-    /// each its own row.
-    #[arg(long, value_delimiter = ',')]
-    pub size_grid: Vec<String>,
-    /// Positives: when the projected object centre falls on no segment, the nearest segment
-    /// within this many pixels is the positive (the engine uses 12).
-    #[arg(long, default_value_t = 12)]
-    pub positive_radius: u32,
-    /// Identification: also rank by `a × adapted score + (1 − a) × frozen score` for these `a`
-    /// (comma-separated), each printed as its own row.
-    #[arg(long, value_delimiter = ',')]
-    pub fuse_grid: Vec<f32>,
-    /// Adaptation: add the other objects' reference positives as negatives (as an engine with
-    /// several registered objects could); only the centre-positive row uses them.
-    #[arg(long)]
-    pub cross_negatives: bool,
-    /// Adaptation: share of a segment's similarity taken from its nearest reference views
-    /// (prototypes) instead of r* alone (0 = r* only); default: the library's.
-    #[arg(long)]
-    pub prototype_weight: Option<f32>,
-    /// Adaptation: reference views averaged in the nearest-view term; default: the library's.
-    #[arg(long)]
-    pub prototype_top_k: Option<usize>,
-    /// Identification: also score the adapted states with these prototype blends
-    /// (`weight:top_k[:needs_best 0|1]`, the last as in `--size-grid`; comma-separated), each
-    /// its own row.
-    #[arg(long, value_delimiter = ',')]
-    pub proto_grid: Vec<String>,
-    /// Add XFeat dense descriptors (64-D, 1/8 resolution) to the frozen colour/geometry features.
-    #[arg(long)]
-    pub xfeat: bool,
-    /// Adapt once with the projected centre's segment as the positive (as before the
-    /// whole-object targets), instead of the registration path's second, whole-object round.
-    #[arg(long)]
-    pub centre_positives: bool,
     /// Print one line per failed adapted query (chosen vs best segment: object, area, cosine).
     #[arg(long)]
     pub explain: bool,
-    /// Where the models are (used with --xfeat).
+    /// Segmentor, adaptation and identification settings (`segment`, `adapt`,
+    /// `query.identify`); the adaptation's seed is `--seed`.
     #[command(flatten)]
-    pub infer: sa6d::infer::InferConfig,
+    pub engine: EngineConfigArgs,
 }
 
 /// What is kept per frame after segmentation.
@@ -253,77 +109,8 @@ pub fn run(args: Args) -> Result<()> {
         .with_context(|| format!("test split `{}`", args.test_split))?;
     let single_split =
         args.ref_split == args.test_split || !args.dataset.join(&args.ref_split).is_dir();
-    let mut seg_cfg = sa6d::vision::SegmentorConfig::default();
-    if let Some(c) = args.concavity {
-        seg_cfg.concavity = c;
-    }
-    if let Some(d) = args.depth_step {
-        seg_cfg.depth_step_rel = d;
-    }
-    if let Some(d) = args.attach_drop_mm {
-        seg_cfg.attach_drop_mm = d;
-    }
-    if let Some(s) = args.attach_share {
-        seg_cfg.attach_min_share = s;
-    }
-    if let Some(f) = args.attach_flat {
-        seg_cfg.attach_max_flat = f;
-    }
-    if let Some(c) = args.attach_colour {
-        seg_cfg.attach_max_colour_de = c;
-    }
-    if let Some(c) = args.enclose_share {
-        seg_cfg.enclose_min_share = c;
-    }
-    if let Some(c) = args.enclose_colour {
-        seg_cfg.enclose_max_colour_de = c;
-    }
-    if let Some(c) = args.enclose_hollow {
-        seg_cfg.enclose_min_hollow = c;
-    }
-    if let Some(c) = args.dark_hole {
-        seg_cfg.dark_hole_min_de = c;
-    }
-    if let Some(c) = args.band_reclaim {
-        seg_cfg.band_reclaim_cos = c;
-    }
-    if let Some(c) = args.band_floor {
-        seg_cfg.band_min_height_share = c;
-    }
-    if let Some(c) = args.hole_source_colour {
-        seg_cfg.hole_fill_source_colour = c != 0;
-    }
-    if let Some(b) = &args.plane_band {
-        let (mm, rel) = b
-            .split_once(':')
-            .and_then(|(a, r)| Some((a.parse::<f32>().ok()?, r.parse::<f32>().ok()?)))
-            .filter(|(a, r)| a.is_finite() && r.is_finite() && *a >= 0.0 && *r >= 0.0)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--plane-band: expected MM:REL (two non-negative numbers), got {b:?}"
-                )
-            })?;
-        seg_cfg.plane_min_dist_mm = mm;
-        seg_cfg.plane_rel_dist = rel;
-    }
-    if let Some(w) = args.plane_behind {
-        if !(w.is_finite() && w >= 0.0) {
-            bail!("--plane-behind must be a non-negative number, got {w}");
-        }
-        seg_cfg.plane_behind_weight = w;
-    }
-    if let Some(c) = args.colour_split {
-        seg_cfg.colour_split_delta_e = c;
-    }
-    if let Some(r) = args.rejoin_share {
-        seg_cfg.colour_rejoin_share = r;
-    }
-    let segmentor = GeometricSegmentor::new(seg_cfg);
-    let xfeat = if args.xfeat {
-        Some(sa6d::infer::Inference::start(&args.infer)?)
-    } else {
-        None
-    };
+    let config = args.engine.load()?;
+    let segmentor = GeometricSegmentor::new(config.segment.clone());
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
     let mut seg_cpu_ms = Vec::new();
@@ -334,11 +121,7 @@ pub fn run(args: Args) -> Result<()> {
                 .load(scene_id, im_id)
                 .with_context(|| format!("frame {scene_id}/{im_id}"))?;
             let t0 = Instant::now();
-            let map = match &xfeat {
-                Some(inf) => Some(inf.dense_features(&f.frame.rgb)?),
-                None => None,
-            };
-            let features = frozen_features(&f.frame, map.as_ref())?;
+            let features = colour_geometry_features(&f.frame, FEATURE_CELL_PX)?;
             let t1 = Instant::now();
             let c1 = process_cpu_ms();
             let seg = segmentor.segment(&f.frame, None)?;
@@ -414,11 +197,10 @@ pub fn run(args: Args) -> Result<()> {
         .collect();
     println!("  best-IoU per object id: {}", per.join(" "));
     println!(
-        "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features{} {:.1} ms mean; {} threads{})",
+        "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features {:.1} ms mean; {} threads{})",
         mean(&seg_ms),
         pct(&seg_ms, 0.5),
         pct(&seg_ms, 0.95),
-        if args.xfeat { " incl. XFeat" } else { "" },
         mean(&feat_ms),
         rayon::current_num_threads(),
         if cfg!(debug_assertions) { ", debug build" } else { "" }
@@ -458,7 +240,7 @@ pub fn run(args: Args) -> Result<()> {
         );
         (refs_pool_frames.iter().collect(), test.iter().collect())
     };
-    let ident = report::identification(&args, &ref_pool, &query_pool)?;
+    let ident = report::identification(&args, &config, &ref_pool, &query_pool)?;
     report::print_identification(&ident);
     println!(
         "seg_best_iou_mean={seg_mean:.4} ident_adapted={:.4} ident_frozen={:.4} ident_wrong_pos={:.4}",
@@ -537,12 +319,12 @@ pub(crate) fn pick_references<'a>(
     Ok(cands)
 }
 
-/// Builds the adaptation references; `wrong` lists reference indices whose positive is replaced
-/// by the nearest other segment to the projected centre (what an occluded centre does).
+/// Builds the adaptation references as registration does; `wrong` lists reference indices whose
+/// positive is replaced by the nearest other segment to the projected centre (what an occluded
+/// centre does).
 pub(crate) fn build_references(
     chosen: &[(&Processed, usize)],
     wrong: &[usize],
-    radius_px: u32,
 ) -> Result<Vec<Reference>> {
     let mut out = Vec::new();
     for (i, (p, k)) in chosen.iter().enumerate() {
@@ -552,7 +334,7 @@ pub(crate) fn build_references(
             p.features.clone(),
             &g.camera_from_object,
             &p.intrinsics,
-            radius_px,
+            POSITIVE_RADIUS_PX,
         )?;
         if wrong.contains(&i) {
             let t = g.camera_from_object.translation.vector;
@@ -606,21 +388,6 @@ fn mask_iou(a: &[bool], b: &[bool]) -> f64 {
         u += (x || y) as u64;
     }
     i as f64 / u.max(1) as f64
-}
-
-/// The identification options `eval-seg` runs with (defaults unless flags override).
-pub(crate) fn identify_options(args: &Args) -> IdentifyOptions {
-    let d = IdentifyOptions::default();
-    IdentifyOptions {
-        union_margin: args.union_margin.unwrap_or(d.union_margin),
-        union_close: args.union_close.unwrap_or(d.union_close),
-        union_min_border_px: args.union_border.unwrap_or(d.union_min_border_px),
-        union_max_depth_rel: args.union_depth.unwrap_or(d.union_max_depth_rel),
-        size_pull: args.size_pull.unwrap_or(d.size_pull),
-        union_close_needs_best: args.union_needs_best.unwrap_or(d.union_close_needs_best),
-        frame_cut_min_px: args.frame_cut_px.unwrap_or(d.frame_cut_min_px),
-        ..d
-    }
 }
 
 /// The registration path's adaptation of one reference set

@@ -1,14 +1,14 @@
 //! The identification experiment of `eval-seg` and its printing, plus label dumps.
 
 use super::{
-    build_references, identify_options, pick_references, query_outcome, whole_object_targets, Args,
-    Processed,
+    build_references, pick_references, query_outcome, whole_object_targets, Args, Processed,
 };
 use anyhow::{Context, Result};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sa6d::vision::adapt::{self, AdaptConfig};
+use sa6d::engine::EngineConfig;
+use sa6d::vision::adapt;
 use std::collections::BTreeSet;
 use std::path::Path;
 
@@ -43,8 +43,6 @@ pub struct IdentReport {
     /// gives, so the adaptation's own share can be told apart.
     pub frozen_size: Tally,
     pub wrong: Tally,
-    /// `--size-grid` rows: the adapted states under other size priors.
-    pub grid: Vec<(String, Tally)>,
     pub objects: usize,
     /// How the references were drawn (`random` or `fps`).
     pub ref_select: String,
@@ -71,6 +69,7 @@ pub struct IdentReport {
 
 pub fn identification(
     args: &Args,
+    config: &EngineConfig,
     ref_pool: &[&Processed],
     query_pool: &[&Processed],
 ) -> Result<IdentReport> {
@@ -97,120 +96,20 @@ pub fn identification(
             rep.targets_file = true;
         }
     }
-    let defaults = AdaptConfig::default();
-    let cfg = AdaptConfig {
-        max_iterations: args.max_iterations,
-        seed: args.seed,
-        augment_occlusion: args.augment_occlusion.unwrap_or(defaults.augment_occlusion),
-        head_from_frozen: args.head_from_frozen.unwrap_or(defaults.head_from_frozen),
-        whole_object_reject_outliers: args
-            .whole_reject_outliers
-            .unwrap_or(defaults.whole_object_reject_outliers),
-        size_weight: args.size_weight.unwrap_or(defaults.size_weight),
-        size_lo_slack: args.size_lo.unwrap_or(defaults.size_lo_slack),
-        size_hi_slack: args.size_hi.unwrap_or(defaults.size_hi_slack),
-        prototype_weight: args.prototype_weight.unwrap_or(defaults.prototype_weight),
-        prototype_top_k: args.prototype_top_k.unwrap_or(defaults.prototype_top_k),
-        ..defaults
-    };
-    let opts = identify_options(args);
+    let mut cfg = config.adapt.clone();
+    cfg.seed = args.seed;
+    let opts = config.query.identify;
     let ref_select: sa6d::engine::select::RefSelect = args.ref_select.parse()?;
     rep.ref_select = args.ref_select.clone();
-    let mut grid: Vec<(String, [f32; 3], [f32; 5])> = Vec::new();
-    for g in &args.size_grid {
-        let v: Vec<f32> = g
-            .split(':')
-            .map(|x| x.trim().parse::<f32>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|e| anyhow::anyhow!("--size-grid `{g}`: {e}"))?;
-        let (m, c, d) = (
-            opts.union_margin,
-            opts.union_close,
-            opts.union_max_depth_rel,
-        );
-        let (p, b) = (opts.size_pull, opts.union_close_needs_best as u8 as f32);
-        let (w, lo, hi, m, close, depth, pull, best) = match v[..] {
-            [w, lo, hi] => (w, lo, hi, m, c, d, p, b),
-            [w, lo, hi, m] => (w, lo, hi, m, c, d, p, b),
-            [w, lo, hi, m, c] => (w, lo, hi, m, c, d, p, b),
-            [w, lo, hi, m, c, d] => (w, lo, hi, m, c, d, p, b),
-            [w, lo, hi, m, c, d, p] => (w, lo, hi, m, c, d, p, b),
-            [w, lo, hi, m, c, d, p, b] => (w, lo, hi, m, c, d, p, b),
-            _ => anyhow::bail!(
-                "--size-grid `{g}`: expected weight:lo:hi[:margin[:close[:depth[:pull[:needs_best]]]]]"
-            ),
-        };
-        grid.push((g.clone(), [w, lo, hi], [m, close, depth, pull, best]));
-        rep.grid.push((g.clone(), Tally::default()));
-    }
-    let mut proto_grid: Vec<(adapt::PrototypeMix, bool)> = Vec::new();
-    for g in &args.proto_grid {
-        let v: Vec<&str> = g.split(':').map(str::trim).collect();
-        let parsed = match v[..] {
-            [w, k] | [w, k, _] => w.parse::<f32>().ok().zip(k.parse::<usize>().ok()),
-            _ => None,
-        };
-        let needs_best = v.get(2).is_some_and(|b| *b == "1");
-        let mix = parsed
-            .filter(|(w, k)| (0.0..=1.0).contains(w) && *k >= 1)
-            .map(|(weight, top_k)| adapt::PrototypeMix { weight, top_k })
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--proto-grid `{g}`: expected weight:top_k[:needs_best 0|1], weight in [0, 1], top_k >= 1"
-                )
-            })?;
-        proto_grid.push((mix, needs_best));
-        rep.grid.push((format!("prototypes {g}"), Tally::default()));
-    }
-    for px in &args.cut_grid {
-        rep.grid
-            .push((format!("frame cut {px} px"), Tally::default()));
-    }
-    for a in &args.fuse_grid {
-        rep.grid.push((format!("fused a={a}"), Tally::default()));
-    }
     let rng_of =
         |obj: u32| ChaCha8Rng::seed_from_u64(args.seed ^ (obj as u64).wrapping_mul(0x9E37_79B9));
-    // Each object's reference positives, as negatives for the others (--cross-negatives).
-    let mut positives_of: Vec<(u32, Vec<adapt::Reference>)> = Vec::new();
-    if args.cross_negatives {
-        for &obj in &objects {
-            let chosen = pick_references(
-                ref_pool,
-                obj,
-                args.refs,
-                ref_select,
-                args.seed,
-                &mut rng_of(obj),
-            )?;
-            let refs = build_references(&chosen, &[], args.positive_radius)?;
-            let only_pos = refs
-                .into_iter()
-                .filter_map(|r| {
-                    let p = r.positive?;
-                    Some(adapt::Reference {
-                        segments: vec![r.segments[p].clone()],
-                        features: r.features,
-                        positive: None,
-                        centre_gap_mm: None,
-                    })
-                })
-                .collect();
-            positives_of.push((obj, only_pos));
-        }
-    }
     for &obj in &objects {
-        let negatives: Vec<adapt::Reference> = positives_of
-            .iter()
-            .filter(|(o, _)| *o != obj)
-            .flat_map(|(_, v)| v.iter().cloned())
-            .collect();
         let mut rng = rng_of(obj);
         let chosen = pick_references(ref_pool, obj, args.refs, ref_select, args.seed, &mut rng)?;
         if chosen.len() < 2 {
             continue;
         }
-        let refs = build_references(&chosen, &[], args.positive_radius)?;
+        let refs = build_references(&chosen, &[])?;
         for (r, (p, k)) in refs.iter().zip(&chosen) {
             rep.positive_total += 1;
             if let Some(s) = r.positive {
@@ -223,13 +122,9 @@ pub fn identification(
         let mut idx: Vec<usize> = (0..chosen.len()).collect();
         idx.shuffle(&mut rng);
         let wrong_idx: Vec<usize> = idx[..n_wrong].to_vec();
-        let refs_wrong = build_references(&chosen, &wrong_idx, args.positive_radius)?;
-        let centre_cfg = AdaptConfig {
-            whole_object_positives: !args.centre_positives,
-            ..cfg.clone()
-        };
+        let refs_wrong = build_references(&chosen, &wrong_idx)?;
         let started = std::time::Instant::now();
-        let targets = match whole_object_targets(&chosen, &refs, &centre_cfg) {
+        let targets = match whole_object_targets(&chosen, &refs, &cfg) {
             Ok(t) => t,
             Err(e) => {
                 eprintln!("object {obj}: adaptation failed: {e}");
@@ -245,20 +140,16 @@ pub fn identification(
             }
             rep.whole_ok += (i as f64 >= 0.5 * u.max(1) as f64) as usize;
         }
-        let centre = if negatives.is_empty() {
-            targets.centre_state.clone()
-        } else {
-            adapt::adapt_with_negatives(&refs, &negatives, &cfg)?
-        };
+        let centre = targets.centre_state.clone();
         // The baseline sees the same positives as the adapted state.
         let frozen = adapt::frozen(&targets.references)?;
         // Both adaptation rounds and the selection between them, as registration runs them.
         let whole_ms = started.elapsed().as_secs_f64() * 1e3;
         let whole_iters = targets.centre_state.stats.iterations
-            + if args.centre_positives {
-                0
-            } else {
+            + if cfg.whole_object_positives() {
                 targets.state.stats.iterations
+            } else {
+                0
             };
         rep.per_object_adapt.push((
             obj,
@@ -276,51 +167,10 @@ pub fn identification(
             ],
         ));
         let adapted = targets.state;
-        let wrong_targets = whole_object_targets(&chosen, &refs_wrong, &centre_cfg)?;
+        let wrong_targets = whole_object_targets(&chosen, &refs_wrong, &cfg)?;
         let wrong = wrong_targets.state;
         let mut frozen_size = frozen.clone();
         frozen_size.size_prior = adapted.size_prior.clone();
-        // The positives' area percentiles, recovered from the adapted prior.
-        let (p10, p90) = (
-            adapted.size_prior.min_area_mm2 / cfg.size_lo_slack.max(1e-6),
-            adapted.size_prior.max_area_mm2 / cfg.size_hi_slack.max(1.0),
-        );
-        let grid_states: Vec<_> = grid
-            .iter()
-            .map(|(_, [w, lo, hi], [m, close, depth, pull, best])| {
-                let mut s = adapted.clone();
-                s.size_prior = adapt::SizePrior {
-                    min_area_mm2: p10 * lo,
-                    max_area_mm2: p90 * hi.max(1.0),
-                    weight: *w,
-                };
-                let o = sa6d::vision::identify::IdentifyOptions {
-                    union_margin: *m,
-                    union_close: *close,
-                    union_max_depth_rel: *depth,
-                    size_pull: *pull,
-                    union_close_needs_best: *best > 0.0,
-                    ..opts.clone()
-                };
-                (s, o)
-            })
-            .chain(proto_grid.iter().map(|(mix, needs_best)| {
-                let mut s = adapted.clone();
-                s.prototype_mix = *mix;
-                let o = sa6d::vision::identify::IdentifyOptions {
-                    union_close_needs_best: *needs_best || opts.union_close_needs_best,
-                    ..opts.clone()
-                };
-                (s, o)
-            }))
-            .chain(args.cut_grid.iter().map(|&px| {
-                let o = sa6d::vision::identify::IdentifyOptions {
-                    frame_cut_min_px: px,
-                    ..opts.clone()
-                };
-                (adapted.clone(), o)
-            }))
-            .collect();
         rep.planted_wrong += n_wrong;
         rep.dropped_wrong += wrong_targets
             .centre_state
@@ -356,44 +206,6 @@ pub fn identification(
                     continue;
                 }
                 nq += 1;
-                for ((_, t), (s, o)) in rep.grid.iter_mut().zip(&grid_states) {
-                    t.queries += 1;
-                    t.correct += (query_outcome(s, o, p, k)?.0 >= 0.5) as usize;
-                }
-                if !args.fuse_grid.is_empty() {
-                    let single = sa6d::vision::identify::IdentifyOptions {
-                        union_margin: -1.0,
-                        ..opts.clone()
-                    };
-                    let sa = sa6d::vision::identify::identify_with(
-                        &adapted,
-                        &p.seg,
-                        &p.features,
-                        &single,
-                    )?
-                    .scores;
-                    let sf = sa6d::vision::identify::identify_with(
-                        &frozen_size,
-                        &p.seg,
-                        &p.features,
-                        &single,
-                    )?
-                    .scores;
-                    let rows = rep.grid.len() - args.fuse_grid.len();
-                    for (a, (_, t)) in args.fuse_grid.iter().zip(&mut rep.grid[rows..]) {
-                        let best = sa
-                            .iter()
-                            .filter_map(|&(id, x)| {
-                                let y = sf.iter().find(|f| f.0 == id)?.1;
-                                Some((id, a * x + (1.0 - a) * y))
-                            })
-                            .max_by(|x, y| x.1.total_cmp(&y.1));
-                        t.queries += 1;
-                        if let Some((id, _)) = best {
-                            t.correct += (p.seg.iou_with(id, &p.gt[k].mask_visib)? >= 0.5) as usize;
-                        }
-                    }
-                }
                 for (v, (t, s, n)) in [
                     (&mut rep.adapted, &adapted, &mut na),
                     (&mut rep.centre, &centre, &mut nc),
@@ -470,9 +282,6 @@ pub fn print_identification(rep: &IdentReport) {
             t.absent_rejected,
             t.absent_queries
         );
-    }
-    for (g, t) in &rep.grid {
-        println!("  grid row {g}: adapted correct {:.3}", t.rate());
     }
     println!(
         "  adapted failures: {} no segment with IoU >= 0.5, {} chose a part of the target, {} chose another segment",

@@ -68,29 +68,30 @@ impl std::str::FromStr for Ablation {
 /// Knobs of the query stage.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct QueryConfig {
     /// Ablation switch.
     pub ablation: Ablation,
     /// Retrieved references turned into rotation hypotheses.
-    pub retrieval_hypotheses: usize,
+    pub(crate) retrieval_hypotheses: usize,
     /// Retrieved references matched by keypoints.
-    pub keypoint_references: usize,
+    pub(crate) keypoint_references: usize,
     /// Segment threshold override (else the adapted state's own).
     pub min_confidence: Option<f32>,
     /// Refined poses whose score is climbed by [`crate::engine::polish`] (0 turns it off).
-    pub polish_top: usize,
+    pub(crate) polish_top: usize,
     /// Smallest rotation between the poses of two retrieval hits, degrees (0: plain top-k);
     /// see `diverse_hits`.
-    pub retrieval_separation_deg: f32,
+    pub(crate) retrieval_separation_deg: f32,
     /// Most similar retrieved references whose implied poses are rendered and scored, so that
     /// the best-scoring one joins the hypotheses beside the most similar ones (0: off); see
     /// `rescored_hits`.
-    pub retrieval_rescore_pool: usize,
+    pub(crate) retrieval_rescore_pool: usize,
     /// Share of the model's references (0..=1) that the rescored pool covers at least, so the
     /// pool grows with the number of references instead of covering ever less of them.
-    pub retrieval_rescore_share: f32,
+    pub(crate) retrieval_rescore_share: f32,
     /// Rescored retrieval hits that join the hypotheses (see `rescored_hits`).
-    pub retrieval_rescore_hits: usize,
+    pub(crate) retrieval_rescore_hits: usize,
     /// How the target segment is picked (its threshold is `min_confidence`).
     pub identify: IdentifyOptions,
 }
@@ -327,7 +328,7 @@ pub fn query(
             // Independent of each other: the two cores compute them side by side.
             let (features, seg) = rayon::join(
                 || colour_geometry_features(frame, FEATURE_CELL_PX),
-                || segmentor.segment(frame, None),
+                || segmentor.segment(frame),
             );
             let (features, seg) = (features?, seg?);
             let options = IdentifyOptions {

@@ -22,7 +22,7 @@ use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VER
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;
-use crate::engine::select::{select_references, viewing_direction_in_object, RefSelect};
+use crate::engine::select::viewing_direction_in_object;
 use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
@@ -41,32 +41,6 @@ pub const POSITIVE_RADIUS_PX: u32 = 12;
 const MIN_MASK_PX: usize = 10;
 /// Millimetres per metre (the vision module's depths are in mm).
 const MM_PER_M: f32 = 1000.0;
-/// How [`fuse_canonical`] treats doubtful targets (the defaults are registration's).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct FuseOptions {
-    /// The fusion's mask vote ([`FusionParams::max_disowned_per_support`]); default off.
-    pub mask_vote: Option<f32>,
-    /// Leave targets far larger than the other references' out of the fusion
-    /// ([`extent_consistent_views`]); default on.
-    pub reject_oversized: bool,
-    /// Fuse at most this many of the (consistent) targets, spread over the view sphere by
-    /// farthest-point sampling of their viewing directions (`None` = all): the fusion keeps a
-    /// point on two views' support whatever the number of views, so every extra view adds the
-    /// strays of its own wrong pixels while a few dozen well-spread views already cover the
-    /// surface.
-    pub max_views: Option<usize>,
-}
-
-impl Default for FuseOptions {
-    fn default() -> Self {
-        Self {
-            mask_vote: None,
-            reject_oversized: true,
-            max_views: None,
-        }
-    }
-}
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -122,8 +96,7 @@ pub struct TargetView<'a> {
 
 /// What [`adapt_to_whole_object`] found: the final state and the whole-object target segments.
 pub struct WholeObjectTargets {
-    /// The adapted state the query uses (whole-object positives, unless the config turned
-    /// that off).
+    /// The adapted state the query uses (whole-object positives).
     pub state: AdaptedState,
     /// The first adaptation, with the projected centre's segment as the positive.
     pub centre_state: AdaptedState,
@@ -212,8 +185,8 @@ pub fn centre_targets(
 /// Registration step 3, second half: adapt again with the whole-object targets
 /// (`segments[i]`: reference i's selected segment ids) as the positives, so that r* and the
 /// size prior describe the whole object rather than whichever part the centre fell on. Hands
-/// back the state and the references it was adapted on; with `cfg.whole_object_positives` off,
-/// or no reference left with a positive, the centre state and references.
+/// back the state and the references it was adapted on; with no reference left with a
+/// positive, the centre state and references.
 pub fn adapt_whole_object(
     views: &[TargetView<'_>],
     centre_refs: &[Reference],
@@ -222,9 +195,6 @@ pub fn adapt_whole_object(
     cfg: &AdaptConfig,
     cancel: &CancelFlag,
 ) -> Result<(AdaptedState, Vec<Reference>)> {
-    if !cfg.whole_object_positives {
-        return Ok((centre_state.clone(), centre_refs.to_vec()));
-    }
     if views.len() != centre_refs.len() || segments.len() != centre_refs.len() {
         return Err(Error::invalid(
             "references",
@@ -248,7 +218,9 @@ pub fn adapt_whole_object(
         .collect::<Result<_>>()?;
     let state = if references.iter().any(|r| r.positive.is_some()) {
         let whole_cfg = AdaptConfig {
-            reject_outliers: cfg.reject_outliers && cfg.whole_object_reject_outliers,
+            // Its targets are already made consistent across the posed views: an outlier check
+            // that drops views unlike the rest could only drop real but unusual views.
+            reject_outliers: false,
             ..cfg.clone()
         };
         adapt(&references, &whole_cfg)?
@@ -260,7 +232,7 @@ pub fn adapt_whole_object(
 
 /// Registration steps 3–4 in one call ([`centre_targets`], then [`adapt_whole_object`]):
 /// centre positives → targets made consistent across the posed views → adaptation with those
-/// whole-object targets as the positives (`cfg.whole_object_positives`). `eval-seg` runs this
+/// whole-object targets as the positives. `eval-seg` runs this
 /// path; [`register`] runs the same two halves with fusion and the crops beside the second.
 pub fn adapt_to_whole_object(
     views: &[TargetView<'_>],
@@ -299,7 +271,6 @@ pub fn register(
     nets: &dyn Networks,
     adapt_config: &AdaptConfig,
     roll_steps: usize,
-    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<Registered> {
     if refs.is_empty() {
@@ -311,7 +282,7 @@ pub fn register(
         .par_iter()
         .map(|r| {
             let features = colour_geometry_features(r.frame, FEATURE_CELL_PX)?;
-            let seg = segmentor.segment(r.frame, None)?;
+            let seg = segmentor.segment(r.frame)?;
             Ok((seg, features))
         })
         .collect::<Result<_>>()?;
@@ -372,7 +343,7 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, nets, roll_steps, fuse, cancel),
+        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -415,11 +386,10 @@ fn fuse_and_crop(
     masks: &[Option<Vec<bool>>],
     nets: &dyn Networks,
     roll_steps: usize,
-    fuse: &FuseOptions,
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    let (diameter_m, canonical, _) = fuse_canonical(refs, masks, fuse)?;
+    let (diameter_m, canonical, _) = fuse_canonical(refs, masks)?;
     let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
@@ -447,7 +417,6 @@ fn fuse_and_crop(
 pub fn fuse_canonical(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],
-    options: &FuseOptions,
 ) -> Result<(f32, CanonicalCloud, usize)> {
     if refs.len() != masks.len() {
         return Err(Error::invalid(
@@ -474,15 +443,8 @@ pub fn fuse_canonical(
             Some(c.points.iter().map(|p| object_from_camera * p).collect())
         })
         .collect();
-    let mut consistent = if options.reject_oversized {
-        extent_consistent_views(&in_object.iter().map(|v| v.as_deref()).collect::<Vec<_>>())?
-    } else {
-        in_object.iter().map(|v| v.is_some()).collect()
-    };
-    if let Some(n) = options.max_views {
-        let poses: Vec<Iso3> = refs.iter().map(|r| r.camera_from_object).collect();
-        keep_spread_views(&poses, &mut consistent, n)?;
-    }
+    let consistent =
+        extent_consistent_views(&in_object.iter().map(|v| v.as_deref()).collect::<Vec<_>>())?;
     tracing::debug!(
         targets = in_object.iter().flatten().count(),
         fused = consistent.iter().filter(|c| **c).count(),
@@ -516,7 +478,6 @@ pub fn fuse_canonical(
         &FusionParams {
             voxel_m: 0.003,
             min_support: if views.len() >= 3 { 2 } else { 1 },
-            max_disowned_per_support: options.mask_vote,
             ..Default::default()
         },
     )?;
@@ -542,31 +503,6 @@ pub fn fuse_canonical(
         voxel_m: params.voxel_m,
     };
     Ok((diameter_m, canonical, views.len()))
-}
-
-/// Clears all but `max_views` of the `chosen` references, keeping those whose viewing directions
-/// farthest-point sampling spreads best (deterministic); nothing changes with fewer chosen.
-fn keep_spread_views(
-    camera_from_object: &[Iso3],
-    chosen: &mut [bool],
-    max_views: usize,
-) -> Result<()> {
-    if max_views == 0 {
-        return Err(Error::invalid("max_views", "must be at least 1"));
-    }
-    let idx: Vec<usize> = (0..chosen.len()).filter(|&i| chosen[i]).collect();
-    if idx.len() <= max_views {
-        return Ok(());
-    }
-    let poses: Vec<Iso3> = idx.iter().map(|&i| camera_from_object[i]).collect();
-    let keep = select_references(&poses, max_views, RefSelect::Fps, 0)?;
-    for c in chosen.iter_mut() {
-        *c = false;
-    }
-    for k in keep {
-        chosen[idx[k]] = true;
-    }
-    Ok(())
 }
 
 /// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to
@@ -611,41 +547,4 @@ fn reference_view(
             .collect(),
         positive_kept: false,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::math::{Point3, Vec3};
-
-    /// A camera 0.5 m from the object looking at its centre from azimuth `az` (radians).
-    fn camera_at(az: f32) -> Iso3 {
-        let eye = Point3::new(0.5 * az.cos(), 0.5 * az.sin(), 0.2);
-        Iso3::look_at_rh(&eye, &Point3::origin(), &Vec3::z())
-    }
-
-    #[test]
-    fn spread_views_keep_the_cap_and_cover_the_ring() {
-        // 12 views round a ring, two of them already left out.
-        let poses: Vec<Iso3> = (0..12)
-            .map(|i| camera_at(i as f32 * std::f32::consts::TAU / 12.0))
-            .collect();
-        let mut chosen = vec![true; 12];
-        chosen[1] = false;
-        chosen[2] = false;
-        keep_spread_views(&poses, &mut chosen, 4).unwrap();
-        let kept: Vec<usize> = (0..12).filter(|&i| chosen[i]).collect();
-        assert_eq!(kept.len(), 4, "{kept:?}");
-        assert!(!chosen[1] && !chosen[2], "a left-out view came back");
-        // Spread: no two kept views are neighbours on the ring.
-        for w in kept.windows(2) {
-            assert!(w[1] - w[0] >= 2, "{kept:?}");
-        }
-        // Under the cap nothing changes; a zero cap is an error naming the field.
-        let mut few = vec![true, false, true];
-        keep_spread_views(&poses[..3], &mut few, 4).unwrap();
-        assert_eq!(few, vec![true, false, true]);
-        let err = keep_spread_views(&poses[..3], &mut few, 0).unwrap_err();
-        assert!(err.to_string().contains("max_views"), "{err}");
-    }
 }

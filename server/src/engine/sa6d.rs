@@ -15,7 +15,7 @@ use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
 use crate::engine::nets::Networks;
 use crate::engine::query::{query, QueryConfig, QueryOutcome};
-use crate::engine::register::{register, FuseOptions, RefInput};
+use crate::engine::register::{register, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::math::{Iso3, Real};
@@ -45,6 +45,7 @@ pub fn pose_m_to_mm(pose_m: &Iso3) -> Iso3 {
 /// ([`EngineConfig::from_json_file`]); unknown keys and out-of-range values are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct EngineConfig {
     /// Query-stage knobs (ablation, hypothesis counts, identification).
     pub query: QueryConfig,
@@ -52,8 +53,6 @@ pub struct EngineConfig {
     pub adapt: AdaptConfig,
     /// In-plane rolls of the reference crop embeddings ([`DEFAULT_ROLL_STEPS`] = every 45°).
     pub roll_steps: usize,
-    /// How registration fuses the canonical cloud (doubtful targets, view cap).
-    pub fuse: FuseOptions,
     /// Thresholds of the geometric segmentor (unused once [`Sa6dEngine::with_segmentor`]
     /// replaces it).
     pub segment: SegmentorConfig,
@@ -70,7 +69,6 @@ impl Default for EngineConfig {
             query: QueryConfig::default(),
             adapt: AdaptConfig::default(),
             roll_steps: DEFAULT_ROLL_STEPS,
-            fuse: FuseOptions::default(),
             segment: SegmentorConfig::default(),
         }
     }
@@ -238,7 +236,6 @@ impl PoseEngine for Sa6dEngine {
             self.nets.as_ref(),
             &adapt,
             self.config.roll_steps,
-            &self.config.fuse,
             cancel,
         )?;
         let report = RegisterReport {

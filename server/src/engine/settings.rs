@@ -118,12 +118,6 @@ impl EngineConfig {
         real("adapt.selection.ball_share", s.ball_share, 0.0, 1.0)?;
 
         int("roll_steps", self.roll_steps, 1, 360)?;
-        if let Some(r) = self.fuse.mask_vote {
-            real("fuse.mask_vote", r, 0.0, f32::MAX)?;
-        }
-        if let Some(n) = self.fuse.max_views {
-            int("fuse.max_views", n, 1, usize::MAX)?;
-        }
 
         let g = &self.segment;
         int("segment.plane_iterations", g.plane_iterations, 1, 100_000)?;
@@ -148,12 +142,6 @@ impl EngineConfig {
             g.colour_edge_delta_e,
             0.0,
             f32::MAX,
-        )?;
-        real(
-            "segment.feature_edge_distance",
-            g.feature_edge_distance,
-            0.0,
-            2.0,
         )?;
         real("segment.appearance_factor", g.appearance_factor, 0.0, 1.0)?;
         real("segment.attach_drop_mm", g.attach_drop_mm, 0.0, f32::MAX)?;
@@ -282,7 +270,7 @@ mod tests {
         let c = EngineConfig::from_json_str(
             r#"{"query": {"ablation": "no-rfm", "identify": {"size_pull": 0.1}},
                 "adapt": {"selection": {"grow_fraction": 0.4}},
-                "segment": {"concavity": 0.2}, "fuse": {"max_views": 12}}"#,
+                "segment": {"concavity": 0.2}, "roll_steps": 12}"#,
         )
         .unwrap();
         let d = EngineConfig::default();
@@ -290,7 +278,7 @@ mod tests {
         assert_eq!(c.query.identify.size_pull, 0.1);
         assert_eq!(c.adapt.selection.grow_fraction, 0.4);
         assert_eq!(c.segment.concavity, 0.2);
-        assert_eq!(c.fuse.max_views, Some(12));
+        assert_eq!(c.roll_steps, 12);
         assert_eq!(c.query.retrieval_hypotheses, d.query.retrieval_hypotheses);
         assert_eq!(c.adapt.tau, d.adapt.tau);
         assert_eq!(c.segment.depth_step_rel, d.segment.depth_step_rel);

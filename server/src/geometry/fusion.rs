@@ -27,7 +27,7 @@ pub struct PosedView<'a> {
     pub intrinsics: Intrinsics,
     /// This view's object mask (row-major over `depth_mm`), if it has one: a view whose depth
     /// agrees with a point that falls outside its mask saw that surface and did not call it
-    /// the object (a vote against it; see [`FusionParams::max_disowned_per_support`]).
+    /// the object, so it does not count as support.
     pub mask: Option<&'a [bool]>,
 }
 
@@ -43,12 +43,6 @@ pub struct FusionParams {
     pub depth_tolerance_m: f32,
     /// Normal estimation on the fused cloud; default 6 mm / 30.
     pub normals: NormalParams,
-    /// A point is dropped when more than this many times as many masked views disown it (see
-    /// the masked case of [`PosedView::mask`]) as support it, and at least two do: a
-    /// neighbour fused in by a few wrong target segments is outvoted by the views that saw it
-    /// outside their masks, and the more views there are, the surer the vote. `None` = off (the
-    /// default, as without masks).
-    pub max_disowned_per_support: Option<f32>,
 }
 
 impl Default for FusionParams {
@@ -61,7 +55,6 @@ impl Default for FusionParams {
                 radius_m: 0.006,
                 max_nn: 30,
             },
-            max_disowned_per_support: None,
         }
     }
 }
@@ -192,7 +185,6 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
             let col = [c[0] / nn, c[1] / nn, c[2] / nn].map(|v| v as u8);
             let mut support = seen.len();
             let mut violations = 0usize;
-            let mut disowned = 0usize;
             for (vi, v) in views.iter().enumerate() {
                 if seen.binary_search(&(vi as u16)).is_ok() {
                     continue;
@@ -214,19 +206,14 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
                 }
                 if (pc.z - z_obs).abs() <= tol {
                     let w = v.depth_mm.width as usize;
-                    match v.mask {
-                        Some(m) if !m[vv as usize * w + u as usize] => disowned += 1,
-                        _ => support += 1,
-                    }
+                    let disowned = v.mask.is_some_and(|m| !m[vv as usize * w + u as usize]);
+                    support += usize::from(!disowned);
                 } else if pc.z < z_obs - tol {
                     violations += 1;
                 }
             }
             // Drop what too few views back and more views contradict than support.
-            let mut keep = support >= params.min_support || violations <= support;
-            if let Some(ratio) = params.max_disowned_per_support {
-                keep &= disowned < 2 || disowned as f32 <= ratio * support as f32;
-            }
+            let keep = support >= params.min_support || violations <= support;
             (p, col, seen[0], support.min(u16::MAX as usize) as u16, keep)
         })
         .collect();

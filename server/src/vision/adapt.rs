@@ -37,60 +37,53 @@ pub const STATE_VERSION: u32 = 3;
 /// Knobs of the adaptation; defaults follow the paper where it says (τ, stop loss).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct AdaptConfig {
     /// Hidden width of the head.
-    pub hidden: usize,
+    pub(crate) hidden: usize,
     /// Output (representation) width.
-    pub out_dim: usize,
+    pub(crate) out_dim: usize,
     /// InfoNCE temperature.
-    pub tau: f32,
+    pub(crate) tau: f32,
     /// Adam step size.
-    pub learning_rate: f32,
+    pub(crate) learning_rate: f32,
     /// Iteration cap.
     pub max_iterations: u32,
     /// Stop once the mean pair loss falls below this.
     pub stop_loss: f32,
     /// Cells kept per segment during adaptation (evenly strided), bounding the cost.
-    pub max_cells_per_segment: usize,
+    pub(crate) max_cells_per_segment: usize,
     /// Check positives (frozen features before, the adapted head after) and set aside those
     /// another segment of their frame contradicts; adapt again once without them.
-    pub reject_outliers: bool,
+    pub(crate) reject_outliers: bool,
     /// A positive is also an outlier when its cosine to the others' mean is this far below the
     /// median.
-    pub outlier_margin: f32,
+    pub(crate) outlier_margin: f32,
     /// Iteration whose representations the adapted check uses (before memorisation).
-    pub check_iteration: u32,
+    pub(crate) check_iteration: u32,
     /// A positive whose centre gap ([`Reference::centre_gap_mm`]) is this far (mm) from the
     /// references' median, and beyond 3 robust deviations, is set aside (0 = no depth check).
-    pub gap_outlier_mm: f32,
+    pub(crate) gap_outlier_mm: f32,
     /// Probability per segment and step of hiding part of it (a random straight cut) in the
     /// step's gradient, so the head also matches partly occluded views; 0 = off.
-    pub augment_occlusion: f32,
+    pub(crate) augment_occlusion: f32,
     /// Score lost per unit of log visible-area ratio outside the positives' range
     /// ([`SizePrior`]); 0 = rank by cosine alone.
-    pub size_weight: f32,
+    pub(crate) size_weight: f32,
     /// Lower end of the plausible area: this × the positives' 10th percentile (occlusion).
-    pub size_lo_slack: f32,
+    pub(crate) size_lo_slack: f32,
     /// Upper end of the plausible area: this × the positives' 90th percentile.
-    pub size_hi_slack: f32,
-    /// Registration adapts a second time with each reference's whole-object target (the
-    /// segments made consistent across the posed views) as the positive, instead of keeping
-    /// the projected centre's segment (often a part).
-    pub whole_object_positives: bool,
-    /// The whole-object round (`whole_object_positives`) sets positives aside like the centre
-    /// round; its targets are already made consistent across the posed views, so a check that
-    /// drops views unlike the rest can only drop real but unusual views of the object.
-    pub whole_object_reject_outliers: bool,
+    pub(crate) size_hi_slack: f32,
     /// How much of a segment's similarity comes from its nearest reference views
     /// ([`PrototypeMix`]) rather than from r* alone; 0 = r* only.
-    pub prototype_weight: f32,
+    pub(crate) prototype_weight: f32,
     /// Reference views (best first) averaged in the nearest-view term.
-    pub prototype_top_k: usize,
+    pub(crate) prototype_top_k: usize,
     /// Seed of the head's initial weights.
     pub seed: u64,
     /// How the target segments are made consistent across the posed references between the
     /// centre round and the whole-object round.
-    pub selection: SelectionParams,
+    pub(crate) selection: SelectionParams,
 }
 
 impl Default for AdaptConfig {
@@ -111,8 +104,6 @@ impl Default for AdaptConfig {
             size_weight: 0.3,
             size_lo_slack: 0.3,
             size_hi_slack: 1.3,
-            whole_object_positives: true,
-            whole_object_reject_outliers: false,
             prototype_weight: 1.0,
             prototype_top_k: 3,
             seed: 0,

@@ -20,6 +20,7 @@ pub const CONF_SEG_CAP: f32 = 100.0;
 /// Query-time knobs of [`identify_with`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct IdentifyOptions {
     /// Presence threshold; `None` = the state's own. Set per query (the engine's
     /// `min_confidence`), so a settings file does not carry it.
@@ -27,32 +28,32 @@ pub struct IdentifyOptions {
     pub threshold: Option<f32>,
     /// Added to a union's score when growing it and when ranking it against single segments;
     /// negative = unions are not considered (nor are they without a size prior).
-    pub union_margin: f32,
+    pub(crate) union_margin: f32,
     /// Touching segments whose mean depths differ by more than this share of the nearer one
     /// are not joined (one in front of the other is occlusion, not parts).
-    pub union_max_depth_rel: f32,
+    pub(crate) union_max_depth_rel: f32,
     /// Shared border (full-resolution pixel pairs) below which two segments do not touch.
-    pub union_min_border_px: u32,
+    pub(crate) union_min_border_px: u32,
     /// Segments at most in one union (the best single segment and the touching ones added to
     /// it one by one while the score rises).
-    pub union_max_segments: usize,
+    pub(crate) union_max_segments: usize,
     /// Unions are grown from this many of the best single segments.
-    pub union_starts: usize,
+    pub(crate) union_starts: usize,
     /// A touching segment also joins when its own score is within this of the starting
     /// segment's (it looks like the object itself), even if the union scores a little lower;
     /// negative = only a rising union score admits a segment.
-    pub union_close: f32,
+    pub(crate) union_close: f32,
     /// Score lost per unit of |ln(area / typical area)|, the typical area being the geometric
     /// centre of the size prior's plausible range: among near-equal cosines, the candidate
     /// of the object's usual size (the whole animal) beats a fragment (one leg) that the
     /// range alone allows. 0 = off.
-    pub size_pull: f32,
+    pub(crate) size_pull: f32,
     /// A candidate with at least this many pixels on the frame's outermost rows and columns is
     /// cut by the frame: its visible area is only a lower bound of what an uncut view would
     /// show, so falling below the size prior's range costs it nothing (the pull towards the
     /// typical area stays), so a target cut by the frame is not lost to a look-alike of
     /// plausible size. 0 = off.
-    pub frame_cut_min_px: u32,
+    pub(crate) frame_cut_min_px: u32,
 }
 
 impl Default for IdentifyOptions {

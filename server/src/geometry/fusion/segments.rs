@@ -36,38 +36,39 @@ pub struct SegmentedView<'a> {
 /// Knobs of [`select_object_segments`].
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct SelectionParams {
     /// Depth agreement band, metres: another view sees a point when its observed depth is within
     /// this of the point's depth; default 5 mm.
-    pub depth_tolerance_m: f32,
+    pub(crate) depth_tolerance_m: f32,
     /// A segment point lies on the object surface when a cleaned object point is this close; default 4 mm.
-    pub match_radius_m: f32,
+    pub(crate) match_radius_m: f32,
     /// Share of a segment's points on the object surface needed to add it; default 0.5.
-    pub grow_fraction: f32,
+    pub(crate) grow_fraction: f32,
     /// Pixel stride of the sampled points used while growing; default 3.
-    pub sample_step_px: u32,
+    pub(crate) sample_step_px: u32,
     /// Segments with fewer sampled points are never added; default 15.
-    pub min_segment_samples: usize,
+    pub(crate) min_segment_samples: usize,
     /// Only points within this multiple of the seeds' extent (95th percentile of their distance
     /// to the object origin) are tested while growing, which keeps the far background cheap;
     /// default 2.
-    pub search_extent: f32,
+    pub(crate) search_extent: f32,
     /// A segment that touches the object surface (at least this share of its points on it, and 3)
     /// and lies almost wholly inside the object's ball is added too: a part the segmentor split
     /// off at a junction in every view; default 0.02.
-    pub touch_fraction: f32,
+    pub(crate) touch_fraction: f32,
     /// Radius of that ball as a multiple of the seeds' extent; default 1.5.
-    pub ball_extent: f32,
+    pub(crate) ball_extent: f32,
     /// Share of the segment's points that must lie inside that ball; default 0.9.
-    pub ball_share: f32,
+    pub(crate) ball_share: f32,
     /// Growth rounds at most; default 4.
-    pub max_rounds: usize,
+    pub(crate) max_rounds: usize,
     /// A point is dropped when at least this many views contradict it and they outnumber those
     /// that confirm it; default 2.
-    pub min_contradictions: u32,
+    pub(crate) min_contradictions: u32,
     /// ...unless at least this many other views confirm it (a part that the segmentor splits off
     /// in most views but keeps with the object in a few); default 2.
-    pub min_confirmations: u32,
+    pub(crate) min_confirmations: u32,
     /// ...but only while fewer than this many views see the point (confirm or contradict it);
     /// beyond, the plain majority above decides. With many references the segmentor merges the
     /// object with the support or a neighbour in a whole run of similar views, whose foreign
@@ -75,7 +76,7 @@ pub struct SelectionParams {
     /// few views two confirmations are telling, and a majority there would cost the parts that
     /// the segmentor splits off in most views. Default 24, so a 20-reference registration (at
     /// most 19 other views) keeps the confirmation rule.
-    pub majority_from_views: u32,
+    pub(crate) majority_from_views: u32,
 }
 
 impl Default for SelectionParams {

@@ -149,7 +149,7 @@ fn bad_views_are_errors() {
 }
 
 #[test]
-fn masked_views_outvote_a_part_fused_in_by_two_wrong_segments() {
+fn masked_views_do_not_support_what_they_left_out_of_their_target() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let poses: Vec<Iso3> = (0..10)
         .map(|_| random_camera_from_object(&mut rng))
@@ -187,23 +187,29 @@ fn masked_views_outvote_a_part_fused_in_by_two_wrong_segments() {
             })
             .collect()
     };
-    let params = FusionParams {
-        max_disowned_per_support: Some(1.0),
-        ..Default::default()
+    let params = FusionParams::default();
+    // Mean support of the points in (or outside) the cap.
+    let support = |c: &CanonicalCloud, cap: bool| {
+        let s: Vec<f64> = c
+            .cloud
+            .points
+            .iter()
+            .zip(&c.support)
+            .filter(|(p, _)| in_cap(p) == cap)
+            .map(|(_, &s)| s as f64)
+            .collect();
+        s.iter().sum::<f64>() / s.len().max(1) as f64
     };
-    let cap_points = |c: &CanonicalCloud| c.cloud.points.iter().filter(|p| in_cap(p)).count();
     let without = fuse_views(&views(false), &params).unwrap();
     let with = fuse_views(&views(true), &params).unwrap();
-    assert!(cap_points(&without) > 20, "{}", cap_points(&without));
     assert!(
-        cap_points(&with) * 10 < cap_points(&without),
-        "{} of {} cap points survive the vote",
-        cap_points(&with),
-        cap_points(&without)
+        support(&with, true) < 0.5 * support(&without, true),
+        "cap support {:.1} with masks, {:.1} without",
+        support(&with, true),
+        support(&without, true)
     );
-    // The rest of the sphere stays.
-    let rest = |c: &CanonicalCloud| c.cloud.len() - cap_points(c);
-    assert!(rest(&with) as f64 > 0.95 * rest(&without) as f64);
+    // The rest of the sphere keeps its support.
+    assert!(support(&with, false) > 0.95 * support(&without, false));
     // A mask of the wrong size is an error naming it.
     let short = vec![true; 3];
     let mut bad = views(true);

@@ -4,7 +4,7 @@
 use super::plane::SupportPlane;
 use super::SegmentorConfig;
 use crate::frame::RgbdFrame;
-use crate::vision::features::{linear_rgb_to_lab, srgb_to_linear, FeatureGrid};
+use crate::vision::features::{linear_rgb_to_lab, srgb_to_linear};
 use rayon::prelude::*;
 
 /// What the segmentor knows per half-resolution pixel. Flat arrays, allocated once per frame.
@@ -347,26 +347,18 @@ pub(super) fn roles(half: &HalfRes, plane: Option<&SupportPlane>, concavity: f32
 pub(super) fn grow_regions(
     half: &HalfRes,
     plane: Option<&SupportPlane>,
-    features: Option<&FeatureGrid>,
     cfg: &SegmentorConfig,
 ) -> (Vec<u32>, Vec<Role>) {
     let (w, h) = (half.w, half.h);
     let role = roles(half, plane, cfg.concavity);
     let crease = |i: usize, f: f32| half.concavity[i] > cfg.concavity * f;
-    let feature_edge = |i: usize, j: usize| -> bool {
-        let Some(fg) = features else { return false };
-        let cell = |k: usize| fg.cell_of_full_px(2 * (k % w), 2 * (k / w));
-        let (a, b) = (cell(i), cell(j));
-        a != b && 1.0 - fg.cosine(a, b) > cfg.feature_edge_distance
-    };
     // Whether growth may cross from i to j: both free, no depth step and no crease between
     // them (both thresholds lowered across appearance edges).
     let continuous = |i: usize, j: usize| -> bool {
         if role[i] != Role::Free || role[j] != Role::Free {
             return false;
         }
-        let appearance = half.colour_edge[i].max(half.colour_edge[j]) > cfg.colour_edge_delta_e
-            || feature_edge(i, j);
+        let appearance = half.colour_edge[i].max(half.colour_edge[j]) > cfg.colour_edge_delta_e;
         let f = if appearance {
             cfg.appearance_factor
         } else {

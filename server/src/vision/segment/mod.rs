@@ -3,11 +3,12 @@
 //!
 //! The default [`GeometricSegmentor`] needs no training. At half resolution it smooths depth,
 //! estimates normals, removes the support plane (seeded RANSAC), grows regions that stop
-//! at depth steps (relative to z) and at concave creases between surfaces, lets appearance edges
-//! (colour, dense features) lower those thresholds to split touching objects, merges or drops small and
-//! flying segments, fills depth holes from their neighbours, joins the parts of compound objects
-//! (a part resting on another above the support plane), optionally gives support-band pixels
-//! that do not face along the plane normal back to the segment they continue (flagged in
+//! at depth steps (relative to z) and at concave creases between surfaces, lets colour edges
+//! lower those thresholds to split touching objects, merges or drops small and flying
+//! segments, fills depth holes from their neighbours, joins the parts of compound objects (a
+//! part resting on another above the support plane) and the inside of a hollow object seen
+//! through its opening, gives support-band pixels that do not face along the plane normal
+//! back to the segment they continue (flagged in
 //! [`Segmentation::band_px`], kept out of [`Segmentation::geometry_mask`]), and upsamples the
 //! labels to full resolution with a depth-guided choice at boundaries.
 
@@ -22,7 +23,6 @@ pub use plane::Plane;
 
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
-use crate::vision::features::FeatureGrid;
 use serde::{Deserialize, Serialize};
 
 /// Label of pixels that belong to no segment (support plane, background behind it, holes).
@@ -339,65 +339,63 @@ impl Segmentation {
 
 /// Splits an RGB-D frame into class-agnostic candidate segments.
 pub trait Segmentor: Send + Sync {
-    /// Segments `frame`; `features`, when given, are dense appearance descriptors (e.g. XFeat)
-    /// that help split touching objects.
-    fn segment(&self, frame: &RgbdFrame, features: Option<&FeatureGrid>) -> Result<Segmentation>;
+    /// Segments `frame`.
+    fn segment(&self, frame: &RgbdFrame) -> Result<Segmentation>;
 }
 
 /// Thresholds of [`GeometricSegmentor`]. The defaults are the segmentor's; experiments change
 /// them through the engine's settings file (`segment`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[non_exhaustive]
 pub struct SegmentorConfig {
     /// RANSAC iterations for the support plane.
-    pub plane_iterations: u32,
+    pub(crate) plane_iterations: u32,
     /// Plane inlier distance: `max(plane_min_dist_mm, plane_rel_dist * z)`.
-    pub plane_min_dist_mm: f32,
+    pub(crate) plane_min_dist_mm: f32,
     /// Relative part of the plane inlier distance.
-    pub plane_rel_dist: f32,
+    pub(crate) plane_rel_dist: f32,
     /// Smallest share of valid pixels the plane must explain to be removed.
-    pub plane_min_share: f32,
+    pub(crate) plane_min_share: f32,
     /// Plane hypotheses lose this many inliers per sample point clearly behind them (more
     /// than three inlier distances on the far side), so a large face near the camera does not
     /// win over the table it stands on (0 = most inliers alone).
-    pub plane_behind_weight: f32,
+    pub(crate) plane_behind_weight: f32,
     /// Depth step between neighbours that separates regions, relative to z.
-    pub depth_step_rel: f32,
+    pub(crate) depth_step_rel: f32,
     /// Concavity (crease depth over chord length) above which a pixel is a crease.
-    pub concavity: f32,
+    pub(crate) concavity: f32,
     /// Colour difference (CIE76 ΔE) marking an appearance edge.
-    pub colour_edge_delta_e: f32,
-    /// Feature cosine distance marking an appearance edge (when features are given).
-    pub feature_edge_distance: f32,
+    pub(crate) colour_edge_delta_e: f32,
     /// Factor (< 1) applied to the depth and concavity thresholds across appearance edges.
-    pub appearance_factor: f32,
+    pub(crate) appearance_factor: f32,
     /// Segments smaller than this many full-resolution pixels are merged or dropped.
-    pub min_segment_px: u32,
+    pub(crate) min_segment_px: u32,
     /// Part joining: a segment whose lowest points are this much higher (mm above the support
     /// plane) than those of a depth-continuous neighbour rests on it and joins it.
-    pub attach_drop_mm: f32,
+    pub(crate) attach_drop_mm: f32,
     /// Part joining: the continuous border must be at least this share of the shorter
     /// perimeter (0 turns part joining off).
-    pub attach_min_share: f32,
+    pub(crate) attach_min_share: f32,
     /// Enclosure joining: a segment seen through an opening of another (its border at least
     /// this share behind that one, similar colour, within the front one's size behind it)
     /// joins it, as a mug's inside joins its outside (0 turns it off).
-    pub enclose_min_share: f32,
+    pub(crate) enclose_min_share: f32,
     /// Enclosure joining: largest difference (ΔE) of the two segments' mean colours.
-    pub enclose_max_colour_de: f32,
+    pub(crate) enclose_max_colour_de: f32,
     /// Enclosure joining: smallest hollowness (median row sagitta / chord, > 0 = the middle lies
     /// further away than the ends) of the segment behind, as the inside of a cup seen over its
     /// rim; an occluded object shows its convex or flat outside. 0 = no such test.
-    pub enclose_min_hollow: f32,
+    pub(crate) enclose_min_hollow: f32,
     /// Support band: a pixel removed with the support plane (within its inlier distance, on
     /// the camera's side) whose normal makes |cos| below this with the plane normal, and that
     /// continues an object segment without a depth step, is given back to that segment (an
     /// object's lowest centimetre, a marker lying on the table), after every merge, and flagged
     /// so that clouds leave it out ([`Segmentation::geometry_mask`]: many of those pixels are
     /// table). 0 turns it off; 0.7 is about 45°.
-    pub band_reclaim_cos: f32,
+    pub(crate) band_reclaim_cos: f32,
     /// RNG seed of the plane RANSAC.
-    pub seed: u64,
+    pub(crate) seed: u64,
 }
 
 impl Default for SegmentorConfig {
@@ -411,7 +409,6 @@ impl Default for SegmentorConfig {
             depth_step_rel: 0.02,
             concavity: 0.12,
             colour_edge_delta_e: 22.0,
-            feature_edge_distance: 0.5,
             appearance_factor: 0.4,
             min_segment_px: 400,
             attach_drop_mm: 10.0,
@@ -440,7 +437,7 @@ impl GeometricSegmentor {
 }
 
 impl Segmentor for GeometricSegmentor {
-    fn segment(&self, frame: &RgbdFrame, features: Option<&FeatureGrid>) -> Result<Segmentation> {
+    fn segment(&self, frame: &RgbdFrame) -> Result<Segmentation> {
         let (w, h) = (frame.width(), frame.height());
         if w < 8 || h < 8 {
             return Err(Error::invalid(
@@ -448,13 +445,9 @@ impl Segmentor for GeometricSegmentor {
                 format!("{w}×{h} is too small to segment (need at least 8×8)"),
             ));
         }
-        if let Some(f) = features {
-            f.check_covers(w, h)?;
-        }
         let half = grow::HalfRes::from_frame(frame);
         let plane = plane::fit_support_plane(&half, &self.config);
-        let (mut labels_half, mut role) =
-            grow::grow_regions(&half, plane.as_ref(), features, &self.config);
+        let (mut labels_half, mut role) = grow::grow_regions(&half, plane.as_ref(), &self.config);
         merge::merge_small(&half, &mut labels_half, &self.config);
         merge::fill_holes(&half, &mut labels_half, &role, &self.config);
         if let Some(p) = &plane {

@@ -63,7 +63,7 @@ fn region(x0: u32, x1: u32, y0: u32, y1: u32) -> Vec<bool> {
 #[test]
 fn removes_a_noisy_support_plane() {
     let f = frame_from(table_z, |_, _| [200, 200, 200], 1.5, 1);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let plane = seg.support_plane.expect("plane found");
     assert!(plane.offset_mm > 0.0, "normal faces the camera");
     let labelled = seg.labels.iter().filter(|&&l| l != NO_SEGMENT).count();
@@ -88,7 +88,7 @@ fn a_large_face_near_the_camera_is_not_taken_for_the_table() {
     };
     let f = frame_from(depth, |_, _| [180, 170, 160], 1.0, 7);
     let block = region(80, 120, 10, 40);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let plane = seg.support_plane.expect("plane found");
     assert!(
         (plane.offset_mm - 1000.0 / 1.08).abs() < 30.0,
@@ -104,7 +104,7 @@ fn a_large_face_near_the_camera_is_not_taken_for_the_table() {
         plane_behind_weight: 0.0,
         ..SegmentorConfig::default()
     });
-    let seg = inliers_only.segment(&f, None).unwrap();
+    let seg = inliers_only.segment(&f).unwrap();
     assert!(iou(&seg, &block) < 0.1, "{:.3}", iou(&seg, &block));
 }
 
@@ -121,7 +121,7 @@ fn splits_two_touching_boxes_at_a_depth_step() {
         }
     };
     let f = frame_from(depth, |_, _| [150, 120, 90], 1.0, 2);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let a = iou(&seg, &region(40, 96, 30, 110));
     let b = iou(&seg, &region(96, 150, 30, 110));
     assert!(a > 0.9 && b > 0.9, "IoUs {a:.3} {b:.3}");
@@ -150,7 +150,7 @@ fn wedge(concave: bool) -> impl Fn(u32, u32) -> f32 {
 #[test]
 fn splits_at_a_concave_crease_but_not_at_a_convex_edge() {
     let f = frame_from(wedge(true), |_, _| [90, 140, 90], 0.5, 3);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let left = iou(&seg, &region(40, 96, 24, 116));
     let right = iou(&seg, &region(96, 152, 24, 116));
     assert!(
@@ -159,7 +159,7 @@ fn splits_at_a_concave_crease_but_not_at_a_convex_edge() {
     );
 
     let f = frame_from(wedge(false), |_, _| [90, 140, 90], 0.5, 3);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let whole = iou(&seg, &region(40, 152, 24, 116));
     assert!(whole > 0.85, "convex: IoU of the whole wedge {whole:.3}");
 }
@@ -183,7 +183,7 @@ fn fills_depth_holes_and_drops_flying_pixels() {
         }
     };
     let f = frame_from(depth, |_, _| [60, 60, 200], 1.0, 5);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     let box_iou = iou(&seg, &region(50, 140, 30, 110));
     assert!(box_iou > 0.93, "IoU with holes {box_iou:.3}");
     assert!(
@@ -216,7 +216,7 @@ fn colour_edge_helps_split_flush_objects_with_a_small_step() {
         attach_min_share: 0.0,
         ..SegmentorConfig::default()
     };
-    let seg = GeometricSegmentor::new(cfg).segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::new(cfg).segment(&f).unwrap();
     let a = iou(&seg, &region(40, 96, 30, 110));
     let b = iou(&seg, &region(96, 150, 30, 110));
     assert!(a > 0.85 && b > 0.85, "IoUs {a:.3} {b:.3}");
@@ -235,13 +235,7 @@ fn bad_inputs_are_errors() {
     )
     .unwrap();
     assert!(matches!(
-        GeometricSegmentor::default().segment(&small, None),
-        Err(Error::InvalidInput { .. })
-    ));
-    let f = frame_from(table_z, |_, _| [0, 0, 0], 0.0, 7);
-    let wrong = FeatureGrid::new(3, 3, 8, 2, vec![0.0; 18]).unwrap();
-    assert!(matches!(
-        GeometricSegmentor::default().segment(&f, Some(&wrong)),
+        GeometricSegmentor::default().segment(&small),
         Err(Error::InvalidInput { .. })
     ));
     assert!(Segmentation::from_labels(4, 4, vec![0; 15], None, None).is_err());
@@ -252,7 +246,7 @@ fn bad_inputs_are_errors() {
 #[test]
 fn a_blank_frame_has_no_segments() {
     let f = frame_from(|_, _| 0.0, |_, _| [0, 0, 0], 0.0, 8);
-    let seg = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&f).unwrap();
     assert!(seg.segments.is_empty());
     assert!(seg.support_plane.is_none());
 }
@@ -302,7 +296,7 @@ fn real_frames_mean_best_iou_floor() {
     for scene in ["000000", "000001", "000002"] {
         for im in [1, 11] {
             let (f, masks) = load_ycbv(&dir, scene, im);
-            let s = seg.segment(&f, None).unwrap();
+            let s = seg.segment(&f).unwrap();
             for m in &masks {
                 ious.push(s.best_iou(m).unwrap().1);
             }
@@ -396,12 +390,12 @@ fn real_mug_inside_joins_its_outside_only_with_enclosure_joining() {
     };
     // Scene 000000 holds objects 8, 14 (the mug) and 21 (a red brick in front of the mug).
     let (f, masks) = load_ycbv(&dir, "000000", 1);
-    let on = GeometricSegmentor::default().segment(&f, None).unwrap();
+    let on = GeometricSegmentor::default().segment(&f).unwrap();
     let off = GeometricSegmentor::new(SegmentorConfig {
         enclose_min_share: 0.0,
         ..SegmentorConfig::default()
     })
-    .segment(&f, None)
+    .segment(&f)
     .unwrap();
     let (mug_on, mug_off) = (iou(&on, &masks[1]), iou(&off, &masks[1]));
     assert!(

@@ -107,7 +107,7 @@ fn joins_an_arm_fixed_to_the_front_of_a_post() {
         },
     ]);
     let whole = union(&masks[0], &masks[1]);
-    let seg = GeometricSegmentor::default().segment(&frame, None).unwrap();
+    let seg = GeometricSegmentor::default().segment(&frame).unwrap();
     let joined = seg.best_iou(&whole).unwrap().1;
     assert!(joined > 0.8, "post + arm best IoU {joined:.3}");
     let (post, arm) = (
@@ -120,7 +120,7 @@ fn joins_an_arm_fixed_to_the_front_of_a_post() {
         attach_min_share: 0.0,
         ..SegmentorConfig::default()
     };
-    let seg = GeometricSegmentor::new(off).segment(&frame, None).unwrap();
+    let seg = GeometricSegmentor::new(off).segment(&frame).unwrap();
     let (post, arm) = (
         seg.best_iou(&masks[0]).unwrap().0,
         seg.best_iou(&masks[1]).unwrap().0,
@@ -146,7 +146,7 @@ fn the_support_band_gives_an_objects_lowest_centimetre_back() {
             band_reclaim_cos: cos,
             ..SegmentorConfig::default()
         };
-        let seg = GeometricSegmentor::new(cfg).segment(&frame, None).unwrap();
+        let seg = GeometricSegmentor::new(cfg).segment(&frame).unwrap();
         let (id, iou) = seg.best_iou(&masks[0]).unwrap();
         let px = seg.segments[id as usize - 1].pixel_count as f64;
         (iou, px / masks[0].iter().filter(|&&m| m).count() as f64)
@@ -176,7 +176,7 @@ fn band_pixels_count_for_the_mask_but_not_for_the_cloud() {
             band_reclaim_cos: cos,
             ..SegmentorConfig::default()
         };
-        GeometricSegmentor::new(cfg).segment(&frame, None).unwrap()
+        GeometricSegmentor::new(cfg).segment(&frame).unwrap()
     };
     let (off, on) = (segment(0.0), segment(0.7));
     assert!(off.band_px.is_empty(), "re-claim off flags no pixel");

@@ -124,7 +124,7 @@ pub fn run(args: Args) -> Result<()> {
             let features = colour_geometry_features(&f.frame, FEATURE_CELL_PX)?;
             let t1 = Instant::now();
             let c1 = process_cpu_ms();
-            let seg = segmentor.segment(&f.frame, None)?;
+            let seg = segmentor.segment(&f.frame)?;
             seg_cpu_ms.push(process_cpu_ms() - c1);
             let t2 = Instant::now();
             feat_ms.push((t1 - t0).as_secs_f64() * 1e3);

@@ -145,12 +145,7 @@ pub fn identification(
         let frozen = adapt::frozen(&targets.references)?;
         // Both adaptation rounds and the selection between them, as registration runs them.
         let whole_ms = started.elapsed().as_secs_f64() * 1e3;
-        let whole_iters = targets.centre_state.stats.iterations
-            + if cfg.whole_object_positives() {
-                targets.state.stats.iterations
-            } else {
-                0
-            };
+        let whole_iters = targets.centre_state.stats.iterations + targets.state.stats.iterations;
         rep.per_object_adapt.push((
             obj,
             [

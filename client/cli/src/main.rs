@@ -5,7 +5,6 @@ use clap::{Parser, Subcommand};
 
 mod cmd;
 
-
 /// Few-shot 6D pose estimation of novel objects: tools and service client.
 #[derive(Parser)]
 #[command(name = "sa6d", version, about)]
@@ -22,8 +21,10 @@ enum Command {
     Demo(cmd::demo::Args),
     /// Generate a deterministic BOP dataset of cluttered tabletop scenes.
     Synth(cmd::synth::Args),
-    /// Evaluate poses (in-process pipeline or a predictions CSV) against BOP ground truth.
+    /// Evaluate poses (in-process pipeline, a server, or a predictions CSV) against BOP ground truth.
     Eval(cmd::eval::Args),
+    /// Accuracy against the number of references, from one result CSV per reference count.
+    EvalCurve(cmd::eval_curve::Args),
     /// Evaluate the segmentor and the self-adaptation (target identification).
     EvalSeg(cmd::eval_seg::Args),
     /// Register two point clouds (global + ICP) and print target_from_source.
@@ -51,6 +52,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(a) => cmd::demo::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::EvalCurve(a) => cmd::eval_curve::run(a),
         Command::EvalSeg(a) => cmd::eval_seg::run(a),
         Command::Align(a) => cmd::align::run(a),
         Command::Bench(a) => cmd::bench::run(a),

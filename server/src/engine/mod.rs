@@ -13,7 +13,6 @@ pub mod initial_pose;
 pub mod model;
 pub mod nets;
 pub mod polish;
-pub mod protocol;
 pub mod query;
 pub mod refine;
 pub mod register;

@@ -3,7 +3,7 @@
 //! confidence for "correct at ADD-0.1d" against "wrong") and the accuracy among the most
 //! confident answers at several coverages.
 
-use crate::eval::protocol::TargetResult;
+use crate::eval::score::TargetResult;
 
 /// Shares of the answered targets, most confident first, whose accuracy is reported.
 pub const COVERAGES: [f64; 4] = [0.25, 0.5, 0.75, 1.0];

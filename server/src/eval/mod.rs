@@ -1,8 +1,12 @@
-//! Accuracy evaluation as in the paper: ADD / ADD-S, ADD-0.1d, ADD-0.3d, rotation and
-//! translation error over targets with visib_fract ≥ 0.1 (missing estimates count as wrong),
-//! markdown tables, the accuracy-versus-references plot and overlay pictures.
+//! Accuracy evaluation as in the paper: the protocol that decides what is registered and queried,
+//! ADD / ADD-S, ADD-0.1d, ADD-0.3d, rotation and translation error over targets with
+//! visib_fract ≥ 0.1 (missing estimates count as wrong), markdown tables, the
+//! accuracy-versus-references plot and overlay pictures.
 //!
-//! - [`protocol::evaluate`]: estimates (BOP CSV rows) × dataset → per-target results.
+//! - [`protocol::plan`]: dataset × settings → the references and queries of every object, the one
+//!   plan that both the in-process runner ([`runner::run_in_process`], generic over the engine
+//!   contract) and the `sa6d` tool's `eval --server` execute.
+//! - [`score::evaluate`]: estimates (BOP CSV rows) × dataset → per-target results.
 //! - [`report`]: per-object table, mean line, family means, accuracy vs references.
 //! - [`plot`]: PNG line plots; [`overlay`]: boxes and masks drawn on frames.
 //! - [`metrics`]: the distance functions themselves.
@@ -14,5 +18,7 @@ pub mod overlay;
 pub mod plot;
 pub mod protocol;
 pub mod report;
+pub mod runner;
+pub mod score;
 
-pub use protocol::{evaluate, EvalOptions, TargetResult};
+pub use score::{evaluate, EvalOptions, TargetResult};

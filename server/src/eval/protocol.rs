@@ -1,232 +1,368 @@
-//! The evaluation protocol: which instances are targets (visib_fract ≥ 0.1, restricted by
-//! `test_targets_bop19.json` when present), matching estimates to them, and per-target errors.
-//! A target without an estimate counts as wrong.
+//! The paper's evaluation protocol as a plan: per object, references drawn from a reference
+//! split (random or FPS), the images of the test split that show the object as queries. The plan
+//! is a value made once by [`plan`]; two runners execute it — [`crate::eval::runner`] in
+//! process, and the `sa6d` tool's `eval --server` over the wire — so both register the same
+//! references and ask the same queries in the same order.
+//!
+//! Reference frames come from `<ref_split>/<scene>` images that annotate the object (the
+//! generator's layout: `ref/<obj_id>/`). A dataset without a reference split (the real YCB-V
+//! dev frames) uses [`RefSource::OtherScenesOrFirstHalf`]: references from the first test scene
+//! that shows the object, queries from the other scenes, or — when only one scene shows it — the
+//! first half of that scene's frames as references and the second half as queries.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::Path;
-
-use serde::Deserialize;
+use std::collections::{BTreeMap, HashMap, HashSet};
 
 use crate::dataset::{Dataset, PoseEstimate};
+use crate::engine::contract::{EstimateOptions, RegisterOptions};
+use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
-use crate::eval::metrics::{add_mm, rotation_error_deg, translation_error_mm, PosedModelTree};
-use crate::math::Point3;
+use crate::eval::score::{read_targets, TargetResult};
+use crate::math::Iso3;
 
-/// Options of an evaluation.
-#[derive(Debug, Clone)]
-pub struct EvalOptions {
-    /// Split folder (e.g. "test").
-    pub split: String,
-    /// Smallest visible share of a counted target.
-    pub min_visib_fract: f64,
-    /// Use `<root>/test_targets_bop19.json` (when it exists) to pick the targets.
-    pub use_targets_file: bool,
-    /// Objects scored with ADD-S in addition to those symmetric in models_info.json.
-    pub force_symmetric: BTreeSet<u32>,
-    /// At most this many model points per object (evenly strided), to bound the cost.
-    pub max_model_points: usize,
+/// Smallest visible share of a queried instance (BOP's target rule).
+pub const MIN_QUERY_VISIB_FRACT: f64 = 0.1;
+
+/// The presence threshold of every query: BOP's localisation setting knows the object is in
+/// every query, so the best segment is used however low it scores (segment scores are
+/// similarities minus a size cost, so they can fall below −1).
+pub const KNOWN_PRESENT_MIN_CONFIDENCE: f32 = f32::MIN;
+
+/// Where references come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RefSource {
+    /// A dedicated split (the generator's `ref`).
+    Split(String),
+    /// No reference split: see the module docs.
+    OtherScenesOrFirstHalf,
 }
 
-impl Default for EvalOptions {
-    fn default() -> Self {
-        Self {
-            split: "test".into(),
-            min_visib_fract: 0.1,
-            use_targets_file: true,
-            force_symmetric: BTreeSet::new(),
-            max_model_points: 5000,
+impl RefSource {
+    /// `none` means [`RefSource::OtherScenesOrFirstHalf`], anything else names a split.
+    pub fn from_flag(split: &str) -> Self {
+        if split == "none" {
+            Self::OtherScenesOrFirstHalf
+        } else {
+            Self::Split(split.to_string())
         }
     }
 }
 
-/// The outcome for one target instance.
+/// How references are drawn for one object: shared by the protocol and `sa6d register`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReferenceDraw {
+    /// Reference source.
+    pub refs_from: RefSource,
+    /// Split of the queries (and of the references under [`RefSource::OtherScenesOrFirstHalf`]).
+    pub test_split: String,
+    /// References per object.
+    pub count: usize,
+    /// How they are drawn.
+    pub select: RefSelect,
+    /// Seed of the draw (mixed with the object id) and of registration.
+    pub seed: u64,
+}
+
+/// Settings of one protocol run.
 #[derive(Debug, Clone)]
-pub struct TargetResult {
+pub struct ProtocolConfig {
+    /// Which references.
+    pub draw: ReferenceDraw,
+    /// Only these objects (all when empty).
+    pub objects: Vec<u32>,
+    /// At most this many queries per object (all when `None`), evenly spaced.
+    pub max_queries_per_object: Option<usize>,
+    /// Give the engine each target's ground-truth visible mask instead of its own segmentation
+    /// (the geometry-only reference rows); needs the split's `mask_visib/`.
+    pub gt_masks: bool,
+}
+
+/// One annotated view of an object: (scene, image) and its ground-truth pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct View {
     /// Scene id.
     pub scene_id: u32,
     /// Image id.
     pub im_id: u32,
+    /// Ground-truth pose, translation mm.
+    pub camera_from_object: Iso3,
+}
+
+/// One object's share of the plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectPlan {
     /// Model id.
     pub obj_id: u32,
-    /// Index of the instance in scene_gt (mask index).
-    pub gt_index: usize,
-    /// Visible share, when known.
-    pub visib_fract: Option<f64>,
-    /// Model diameter, mm.
-    pub diameter_mm: f64,
-    /// Scored with ADD-S.
-    pub symmetric: bool,
-    /// The matched estimate's score; `None` = no estimate (counts as wrong).
-    pub score: Option<f64>,
-    /// ADD or ADD-S (per `symmetric`), mm; infinite when missing.
-    pub error_mm: f64,
-    /// Rotation error, degrees (NaN when missing).
-    pub rot_err_deg: f64,
-    /// Translation error, mm (NaN when missing).
-    pub trans_err_mm: f64,
+    /// Split the references are read from.
+    pub ref_split: String,
+    /// References to register, in order.
+    pub references: Vec<View>,
+    /// Queries (from the plan's test split), in order.
+    pub queries: Vec<View>,
 }
 
-impl TargetResult {
-    /// Whether the error is below `fraction` × diameter (ADD-0.1d with 0.1).
-    pub fn correct(&self, fraction: f64) -> bool {
-        self.error_mm < fraction * self.diameter_mm
+/// Everything a runner needs: what to register and query, with which options.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// Split of every query.
+    pub test_split: String,
+    /// Options of every registration.
+    pub register: RegisterOptions,
+    /// Options of every query.
+    pub estimate: EstimateOptions,
+    /// Queries are given the ground-truth visible mask (see [`ProtocolConfig::gt_masks`]).
+    pub gt_masks: bool,
+    /// Objects in run order.
+    pub objects: Vec<ObjectPlan>,
+}
+
+/// (scene, image, pose in mm) of every image in `split` annotating `obj_id` with at least
+/// `min_visib` visible (no visib_fract counts as visible): the first such instance per image.
+pub fn views_of(ds: &Dataset, split: &str, obj_id: u32, min_visib: f64) -> Result<Vec<View>> {
+    let mut out = Vec::new();
+    let Ok(scenes) = ds.scene_ids(split) else {
+        return Ok(out);
+    };
+    for s in scenes {
+        let scene = ds.scene(split, s)?;
+        for im in scene.image_ids() {
+            let gt = scene
+                .gt_of(im)
+                .iter()
+                .find(|g| g.obj_id == obj_id)
+                .filter(|g| {
+                    g.info
+                        .and_then(|i| i.visib_fract)
+                        .is_none_or(|v| v >= min_visib)
+                });
+            if let Some(g) = gt {
+                out.push(View {
+                    scene_id: s,
+                    im_id: im,
+                    camera_from_object: g.camera_from_object,
+                });
+            }
+        }
     }
+    Ok(out)
 }
 
-#[derive(Deserialize)]
-struct RawTarget {
-    scene_id: u32,
-    im_id: u32,
+/// The reference candidates and the queries of one object: (reference split, candidates,
+/// queries), before the draw and before the targets file.
+fn candidates_and_queries(
+    ds: &Dataset,
+    draw: &ReferenceDraw,
     obj_id: u32,
-    #[serde(default = "one")]
-    inst_count: usize,
+) -> Result<(String, Vec<View>, Vec<View>)> {
+    let tests = views_of(ds, &draw.test_split, obj_id, MIN_QUERY_VISIB_FRACT)?;
+    Ok(match &draw.refs_from {
+        RefSource::Split(s) => (s.clone(), views_of(ds, s, obj_id, 0.0)?, tests),
+        RefSource::OtherScenesOrFirstHalf => {
+            let Some(first) = tests.first().map(|t| t.scene_id) else {
+                return Ok((draw.test_split.clone(), Vec::new(), Vec::new()));
+            };
+            let (same, other): (Vec<View>, Vec<View>) =
+                tests.iter().copied().partition(|t| t.scene_id == first);
+            if other.is_empty() {
+                let half = same.len() / 2;
+                (
+                    draw.test_split.clone(),
+                    same[..half].to_vec(),
+                    same[half..].to_vec(),
+                )
+            } else {
+                (draw.test_split.clone(), same, other)
+            }
+        }
+    })
 }
 
-fn one() -> usize {
-    1
+/// The drawn subset of `candidates` (ascending candidate order), through the engine's
+/// [`select_references`] with the seed mixed with the object id.
+fn draw_from(candidates: &[View], draw: &ReferenceDraw, obj_id: u32) -> Result<Vec<View>> {
+    let poses: Vec<Iso3> = candidates.iter().map(|c| c.camera_from_object).collect();
+    let picked = select_references(&poses, draw.count, draw.select, draw.seed ^ obj_id as u64)?;
+    Ok(picked.into_iter().map(|i| candidates[i]).collect())
 }
 
-/// Reads `test_targets_bop19.json`: (scene, image, object) → instance count.
-pub fn read_targets(path: &Path) -> Result<HashMap<(u32, u32, u32), usize>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| Error::NotFound(format!("{}: {e}", path.display())))?;
-    let raw: Vec<RawTarget> = serde_json::from_str(&text)
-        .map_err(|e| Error::invalid(path.display().to_string(), e.to_string()))?;
-    Ok(raw
-        .into_iter()
-        .map(|t| ((t.scene_id, t.im_id, t.obj_id), t.inst_count))
-        .collect())
-}
-
-fn subsample(points: Vec<Point3>, max: usize) -> Vec<Point3> {
-    if points.len() <= max || max == 0 {
-        return points;
+/// The references the protocol registers for `obj_id`: (their split, the views). `sa6d
+/// register` calls this too, so both pick the same views for the same dataset and settings.
+pub fn references_of(
+    ds: &Dataset,
+    draw: &ReferenceDraw,
+    obj_id: u32,
+) -> Result<(String, Vec<View>)> {
+    let (split, candidates, _) = candidates_and_queries(ds, draw, obj_id)?;
+    if candidates.is_empty() {
+        return Err(Error::NotFound(format!(
+            "object {obj_id} has no reference views ({:?}, test split {})",
+            draw.refs_from, draw.test_split
+        )));
     }
-    let step = points.len() as f64 / max as f64;
-    (0..max)
-        .map(|i| points[(i as f64 * step) as usize])
+    Ok((split, draw_from(&candidates, draw, obj_id)?))
+}
+
+/// An evenly spaced subset of at most `limit` queries, so a cap does not favour the first scene.
+fn evenly_spaced(queries: &[View], limit: Option<usize>) -> Vec<View> {
+    let limit = limit.unwrap_or(usize::MAX).max(1);
+    let step = (queries.len() as f64 / limit as f64).max(1.0);
+    (0..queries.len().min(limit))
+        .map(|k| queries[(k as f64 * step) as usize])
         .collect()
 }
 
-/// Scores `estimates` against the ground truth of a split.
-pub fn evaluate(
-    ds: &Dataset,
-    estimates: &[PoseEstimate],
-    opts: &EvalOptions,
-) -> Result<Vec<TargetResult>> {
+/// Plans a run: for each object (the configured ones, else every model of the dataset) the
+/// references and the queries. Only the dataset's declared targets are queried when it has a
+/// `test_targets_bop19.json`. An object without references or queries is left out (logged when
+/// it was asked for by id); a plan without any object is an error.
+pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
+    let asked = !cfg.objects.is_empty();
+    let ids: Vec<u32> = if asked {
+        cfg.objects.clone()
+    } else {
+        ds.models().keys().copied().collect()
+    };
     let targets_file = ds.root().join("test_targets_bop19.json");
-    let wanted = if opts.use_targets_file && opts.split == "test" && targets_file.is_file() {
+    let wanted: Option<HashMap<(u32, u32, u32), usize>> = if targets_file.is_file() {
         Some(read_targets(&targets_file)?)
     } else {
         None
     };
-    let mut by_image: HashMap<(u32, u32, u32), Vec<&PoseEstimate>> = HashMap::new();
-    for e in estimates {
-        by_image
-            .entry((e.scene_id, e.im_id, e.obj_id))
-            .or_default()
-            .push(e);
-    }
-    let mut points: BTreeMap<u32, Vec<Point3>> = BTreeMap::new();
-    let mut out = Vec::new();
-    for scene_id in ds.scene_ids(&opts.split)? {
-        let scene = ds.scene(&opts.split, scene_id)?;
-        for (&im_id, gts) in &scene.gt {
-            // Targets of this image, grouped by object.
-            let mut per_obj: BTreeMap<u32, Vec<usize>> = BTreeMap::new();
-            for (k, g) in gts.iter().enumerate() {
-                if let Some(w) = &wanted {
-                    if !w.contains_key(&(scene_id, im_id, g.obj_id)) {
-                        continue;
-                    }
-                }
-                let visib = g.info.and_then(|i| i.visib_fract);
-                if visib.is_some_and(|v| v < opts.min_visib_fract) {
-                    continue;
-                }
-                per_obj.entry(g.obj_id).or_default().push(k);
+    let mut objects = Vec::new();
+    for obj_id in ids {
+        let (ref_split, candidates, queries) = candidates_and_queries(ds, &cfg.draw, obj_id)?;
+        let queries: Vec<View> = match &wanted {
+            Some(w) => queries
+                .into_iter()
+                .filter(|q| w.contains_key(&(q.scene_id, q.im_id, obj_id)))
+                .collect(),
+            None => queries,
+        };
+        if candidates.is_empty() || queries.is_empty() {
+            if asked {
+                tracing::warn!(obj_id, "skipped: no reference or no query frames");
+            } else {
+                tracing::debug!(obj_id, "not an evaluated object: no reference or query frames");
             }
-            for (obj_id, mut ks) in per_obj {
-                if let Some(w) = &wanted {
-                    ks.truncate(w[&(scene_id, im_id, obj_id)]);
-                }
-                let info = ds.model_info(obj_id)?;
-                let symmetric = info.is_symmetric() || opts.force_symmetric.contains(&obj_id);
-                if let std::collections::btree_map::Entry::Vacant(slot) = points.entry(obj_id) {
-                    let mesh = ds.load_model(obj_id)?;
-                    slot.insert(subsample(mesh.vertices_mm, opts.max_model_points));
-                }
-                let pts = &points[&obj_id];
-                let mut ests: Vec<&PoseEstimate> = by_image
-                    .get(&(scene_id, im_id, obj_id))
-                    .cloned()
-                    .unwrap_or_default();
-                ests.sort_by(|a, b| b.score.total_cmp(&a.score));
-                ests.truncate(ks.len());
-                let trees: Vec<Option<PosedModelTree>> = ks
-                    .iter()
-                    .map(|&k| {
-                        symmetric
-                            .then(|| PosedModelTree::new(pts, &gts[k].camera_from_object))
-                            .flatten()
-                    })
-                    .collect();
-                let mut results: Vec<Option<TargetResult>> = vec![None; ks.len()];
-                // Highest score first takes the instance it fits best.
-                for e in ests {
-                    let mut best: Option<(usize, f64)> = None;
-                    for (j, &k) in ks.iter().enumerate() {
-                        if results[j].is_some() {
-                            continue;
-                        }
-                        let gt = &gts[k].camera_from_object;
-                        let err = match &trees[j] {
-                            Some(t) => t.adds_mm(pts, &e.camera_from_object),
-                            None => add_mm(pts, gt, &e.camera_from_object),
-                        };
-                        if best.is_none_or(|(_, b)| err < b) {
-                            best = Some((j, err));
-                        }
-                    }
-                    if let Some((j, err)) = best {
-                        let gt = &gts[ks[j]].camera_from_object;
-                        results[j] = Some(TargetResult {
-                            scene_id,
-                            im_id,
-                            obj_id,
-                            gt_index: ks[j],
-                            visib_fract: gts[ks[j]].info.and_then(|i| i.visib_fract),
-                            diameter_mm: info.diameter_mm,
-                            symmetric,
-                            score: Some(e.score),
-                            error_mm: err,
-                            rot_err_deg: rotation_error_deg(gt, &e.camera_from_object),
-                            trans_err_mm: translation_error_mm(gt, &e.camera_from_object),
-                        });
-                    }
-                }
-                for (j, r) in results.into_iter().enumerate() {
-                    out.push(r.unwrap_or_else(|| TargetResult {
-                        scene_id,
-                        im_id,
-                        obj_id,
-                        gt_index: ks[j],
-                        visib_fract: gts[ks[j]].info.and_then(|i| i.visib_fract),
-                        diameter_mm: info.diameter_mm,
-                        symmetric,
-                        score: None,
-                        error_mm: f64::INFINITY,
-                        rot_err_deg: f64::NAN,
-                        trans_err_mm: f64::NAN,
-                    }));
-                }
-            }
+            continue;
         }
+        objects.push(ObjectPlan {
+            obj_id,
+            references: draw_from(&candidates, &cfg.draw, obj_id)?,
+            ref_split,
+            queries: evenly_spaced(&queries, cfg.max_queries_per_object),
+        });
     }
-    tracing::debug!(
-        targets = out.len(),
-        estimates = estimates.len(),
-        "evaluated"
-    );
-    Ok(out)
+    if objects.is_empty() {
+        return Err(Error::FailedPrecondition(
+            "no object had both reference and query frames".into(),
+        ));
+    }
+    Ok(Plan {
+        test_split: cfg.draw.test_split.clone(),
+        register: RegisterOptions {
+            seed: cfg.draw.seed,
+            ..Default::default()
+        },
+        estimate: EstimateOptions {
+            min_confidence: Some(KNOWN_PRESENT_MIN_CONFIDENCE),
+            ..Default::default()
+        },
+        gt_masks: cfg.gt_masks,
+        objects,
+    })
+}
+
+/// Per-object figures of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectRun {
+    /// Model id.
+    pub obj_id: u32,
+    /// References used (scene, image).
+    pub references: Vec<(u32, u32)>,
+    /// Registration wall time, ms.
+    pub register_ms: f64,
+    /// Model size, bytes.
+    pub model_bytes: usize,
+    /// Estimated diameter, mm.
+    pub diameter_mm: f32,
+    /// Queries run.
+    pub queries: usize,
+    /// Queries answered "not present".
+    pub not_present: usize,
+}
+
+impl ObjectRun {
+    /// The one-line progress report both runners print per object.
+    pub fn summary(&self) -> String {
+        format!(
+            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
+            self.obj_id,
+            self.register_ms,
+            self.model_bytes as f64 / 1e6,
+            self.diameter_mm,
+            self.queries,
+            self.not_present
+        )
+    }
+}
+
+/// Everything a run produced.
+#[derive(Debug, Clone, Default)]
+pub struct ProtocolRun {
+    /// BOP result rows (one per answered query), translation mm.
+    pub estimates: Vec<PoseEstimate>,
+    /// Per-object figures.
+    pub objects: Vec<ObjectRun>,
+    /// Query wall times, ms.
+    pub latencies_ms: Vec<f64>,
+    /// Every (scene, image, object) that was queried, answered or not: the targets a capped run
+    /// is scored on.
+    pub queried: Vec<(u32, u32, u32)>,
+    /// Per-stage times over all queries, ms.
+    pub stage_ms: BTreeMap<&'static str, Vec<f64>>,
+}
+
+impl ProtocolRun {
+    /// Keeps the results of the targets this run queried: a capped run is scored on those.
+    pub fn scored_on(&self, mut results: Vec<TargetResult>) -> Vec<TargetResult> {
+        let queried: HashSet<(u32, u32, u32)> = self.queried.iter().copied().collect();
+        results.retain(|r| queried.contains(&(r.scene_id, r.im_id, r.obj_id)));
+        results
+    }
+}
+
+/// The visible mask of the first instance of `obj_id` in image `im` (the instance
+/// [`views_of`] lists), one flag per pixel.
+pub fn gt_visible_mask(
+    ds: &Dataset,
+    split: &str,
+    scene_id: u32,
+    im: u32,
+    obj_id: u32,
+) -> Result<Vec<bool>> {
+    let scene = ds.scene(split, scene_id)?;
+    let k = scene
+        .gt_of(im)
+        .iter()
+        .position(|g| g.obj_id == obj_id)
+        .ok_or_else(|| {
+            Error::NotFound(format!("object {obj_id} in scene {scene_id} image {im}"))
+        })?;
+    let mask = scene.load_mask_visib(im, k)?.ok_or_else(|| {
+        Error::FailedPrecondition(format!(
+            "--gt-masks needs mask_visib/{im:06}_{k:06}.png in scene {scene_id} of split {split}"
+        ))
+    })?;
+    Ok(mask.pixels().map(|p| p.0[0] > 0).collect())
+}
+
+/// The q-quantile (0..=1) of a sample, nearest rank; 0 for an empty one.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
 }

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::dataset::Dataset;
-use crate::eval::protocol::TargetResult;
+use crate::eval::score::TargetResult;
 
 /// Aggregates of one object (or a group of objects).
 #[derive(Debug, Clone)]

@@ -7,11 +7,12 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use sa6d::dataset::{csv::write_results, Dataset};
-use sa6d::engine::protocol::{run_protocol, ProtocolConfig, RefSource};
 use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
+use sa6d::eval::protocol::{plan, ProtocolConfig, RefSource, ReferenceDraw};
+use sa6d::eval::runner::run_in_process;
 use sa6d::eval::{evaluate, EvalOptions};
 use sa6d::infer::{InferConfig, Inference};
 use sa6d::synth::{generate, SynthConfig};
@@ -53,25 +54,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         synth.tests,
         data.display()
     );
-    generate(&synth, &data, &|_, _| {}).context("generating the demo scenes")?;
+    let summary =
+        generate(&synth, &data, &|_, _| {}).context("generating the demo scenes")?;
     let ds = Dataset::open(&data)?;
     let nets = Inference::start(&args.infer).context("starting the inference thread")?;
     let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());
+    // The generated targets only (ids 1..=targets); the distractors have no references.
     let cfg = ProtocolConfig {
-        refs_from: RefSource::Split("ref".into()),
-        test_split: "test".into(),
-        refs: args.refs,
-        ref_select: RefSelect::Random,
-        seed: args.seed,
-        adapt_iterations: 30,
-        objects: Vec::new(),
+        draw: ReferenceDraw {
+            refs_from: RefSource::Split("ref".into()),
+            test_split: "test".into(),
+            count: args.refs,
+            select: RefSelect::Random,
+            seed: args.seed,
+        },
+        objects: (1..=summary.targets as u32).collect(),
         max_queries_per_object: None,
-        min_visib_fract: 0.1,
-        known_present: true,
         gt_masks: false,
-        geometry_refs: None,
     };
-    let run = run_protocol(&ds, &engine, &cfg, &mut |o| {
+    let plan = plan(&ds, &cfg)?;
+    let run = run_in_process(&ds, &engine, &plan, &mut |o| {
         println!(
             "registered object {} from {} references in {:.0} ms ({:.1} MB, d̂ = {:.0} mm)",
             o.obj_id,

@@ -1,26 +1,28 @@
 //! `sa6d eval`: pose accuracy against BOP ground truth.
 //!
 //! Modes (one per run):
-//! - `--predictions CSV`: score a BOP result CSV (this file).
-//! - the in-process pipeline mode (`--refs/--ref-select/--ablation`, `eval_pipeline.rs`);
-//! - the same protocol through a running server (`--server URL`, `eval_remote.rs`).
+//! - `--predictions CSV`: score a BOP result CSV;
+//! - the evaluation protocol in process (`eval_pipeline.rs`): register each object from its
+//!   drawn references, query its test frames;
+//! - the same plan through a running server (`--server URL`, `eval_remote.rs`).
 //!
-//! `--baseline` adds the geometry-only reference rows (`eval_baseline.rs`).
-//! `--curve N=CSV` (repeatable) adds an accuracy-versus-references table and plot from one CSV
-//! per reference count. The last line printed is always `mean ADD-0.1d = <x> (<n> targets)`.
+//! `--out DIR` keeps the run's `results.csv` and overlay pictures. The last line printed is
+//! always `mean ADD-0.1d = <x> (<n> targets)`.
 
-use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
+use sa6d::engine::Ablation;
 use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
-use sa6d::eval::plot::{write_accuracy_vs_refs, Series};
-use sa6d::eval::report::{
-    accuracy_vs_refs_table, markdown_table, mean_add_01d, mean_line, object_kinds, per_object,
-};
+use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::{evaluate, EvalOptions, TargetResult};
+
+use crate::cmd::eval_pipeline::{self, ProtocolArgs};
+
+/// Overlay pictures written into `--out` (the first targets in dataset order).
+const MAX_OVERLAYS: usize = 12;
 
 /// Options of `sa6d eval`.
 #[derive(clap::Args)]
@@ -28,167 +30,74 @@ pub struct Args {
     /// BOP dataset root (holds models/ and the split folders).
     #[arg(long)]
     dataset: PathBuf,
-    /// Split to evaluate on.
+    /// Split holding the queries and the ground truth.
     #[arg(long, default_value = "test")]
     split: String,
-    /// A BOP result CSV (scene_id,im_id,obj_id,score,R,t,time) to score.
+    /// Score this BOP result CSV (scene_id,im_id,obj_id,score,R,t,time) instead of running the
+    /// pipeline.
     #[arg(long)]
     predictions: Option<PathBuf>,
-    /// Estimates before refinement (same CSV format), drawn blue in overlays.
-    #[arg(long)]
-    predictions_init: Option<PathBuf>,
-    /// Accuracy against the number of references: `N=CSV`, once per reference count.
-    #[arg(long = "curve", value_name = "N=CSV")]
-    curves: Vec<String>,
-    /// Where to write the accuracy-versus-references plot (PNG).
-    #[arg(long, default_value = "accuracy_vs_refs.png")]
-    plot: PathBuf,
-    /// Score these object ids with ADD-S as well as those symmetric in models_info.json.
-    #[arg(long = "symmetric", value_delimiter = ',')]
-    symmetric: Vec<u32>,
-    /// Smallest visib_fract of a counted target.
-    #[arg(long, default_value_t = 0.1)]
-    min_visib: f64,
-    /// Ignore test_targets_bop19.json: every visible-enough instance is a target.
-    #[arg(long)]
-    all_instances: bool,
-    /// Write overlay PNGs (GT green, before refinement blue, after red) into this folder.
-    #[arg(long)]
-    overlays: Option<PathBuf>,
-    /// At most this many overlays.
-    #[arg(long, default_value_t = 12)]
-    max_overlays: usize,
-    /// Write the split's ground truth as a result CSV (score 1) to this path, then evaluate it
-    /// when no --predictions is given (a self-check: it must score 1.0).
-    #[arg(long)]
-    export_gt: Option<PathBuf>,
-    /// The in-process pipeline mode's options (used without `--predictions`).
+    /// The protocol: references, objects, queries.
     #[command(flatten)]
-    pipeline: crate::cmd::eval_pipeline::PipelineArgs,
-    /// The server mode's options (`--server URL` runs the pipeline through the wire).
-    #[command(flatten)]
-    remote: crate::cmd::eval_remote::RemoteArgs,
-}
-
-impl Args {
-    fn options(&self) -> EvalOptions {
-        EvalOptions {
-            split: self.split.clone(),
-            min_visib_fract: self.min_visib,
-            use_targets_file: !self.all_instances,
-            force_symmetric: self.symmetric.iter().copied().collect::<BTreeSet<u32>>(),
-            ..Default::default()
-        }
-    }
+    protocol: ProtocolArgs,
+    /// Pipeline ablation: full, icp-only, no-rpm, no-rfm, geometry-only (default: the engine
+    /// settings', full).
+    #[arg(long)]
+    ablation: Option<Ablation>,
+    /// Run the protocol through this server's gRPC API (e.g. `http://127.0.0.1:50051`) instead
+    /// of in process; the API key and CA certificate come from `SA6D_API_KEY` and
+    /// `SA6D_CA_CERT`. Engine settings are then the server's.
+    #[arg(long)]
+    server: Option<String>,
+    /// Write `results.csv` (pipeline modes) and overlay pictures (ground truth green, estimate
+    /// red) into this folder.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let ds = Dataset::open(&args.dataset)
         .with_context(|| format!("opening {}", args.dataset.display()))?;
-    let opts = args.options();
-    let mut curve = Vec::new();
-    for spec in &args.curves {
-        let (n, path) = spec
-            .split_once('=')
-            .with_context(|| format!("--curve {spec:?}: expected N=CSV"))?;
-        let n: usize = n
-            .trim()
-            .parse()
-            .with_context(|| format!("--curve {spec:?}: N is not a number"))?;
-        let est = read_results(Path::new(path))?;
-        let rows = per_object(&ds, &evaluate(&ds, &est, &opts)?);
-        curve.push((n, mean_add_01d(&rows).0));
-    }
-    if let Some(path) = &args.export_gt {
-        let mut gt = Vec::new();
-        for scene_id in ds.scene_ids(&args.split)? {
-            let scene = ds.scene(&args.split, scene_id)?;
-            for (&im_id, list) in &scene.gt {
-                for g in list {
-                    gt.push(PoseEstimate {
-                        scene_id,
-                        im_id,
-                        obj_id: g.obj_id,
-                        score: 1.0,
-                        camera_from_object: g.camera_from_object,
-                        time_s: -1.0,
-                    });
-                }
-            }
-        }
-        sa6d::dataset::csv::write_results(path, &gt)?;
-        println!("wrote {} ground-truth rows to {}", gt.len(), path.display());
-    }
-    let pred_path = args.predictions.as_ref().or(args.export_gt.as_ref());
-    let (estimates, title, queried) = match pred_path {
+    let opts = EvalOptions {
+        split: args.split.clone(),
+        ..Default::default()
+    };
+    let (estimates, title, run) = match &args.predictions {
         Some(p) => (read_results(p)?, p.display().to_string(), None),
         None => {
-            let ((est, queried), title) = match &args.remote.server {
-                Some(url) => (
-                    crate::cmd::eval_remote::run(
-                        &ds,
-                        &args.split,
-                        args.min_visib,
-                        &args.pipeline,
-                        &args.remote,
-                    )?,
-                    format!("pipeline through {url}"),
-                ),
-                None => (
-                    crate::cmd::eval_pipeline::run(
-                        &ds,
-                        &args.split,
-                        args.min_visib,
-                        &args.pipeline,
-                    )?,
-                    "in-process pipeline".to_string(),
-                ),
+            let plan = args.protocol.plan(&ds, &args.split)?;
+            let (run, title) = match &args.server {
+                Some(url) => {
+                    if args.ablation.is_some() {
+                        bail!("--ablation is an engine setting: with --server the server's apply");
+                    }
+                    (
+                        crate::cmd::eval_remote::run(&ds, &plan, url)?,
+                        format!("pipeline through {url}"),
+                    )
+                }
+                None => {
+                    let config = eval_pipeline::engine_config(args.ablation.unwrap_or_default());
+                    (
+                        eval_pipeline::run(&ds, &plan, &args.protocol, config)?,
+                        "in-process pipeline".to_string(),
+                    )
+                }
             };
-            (est, title, Some(queried))
+            if let Some(dir) = &args.out {
+                eval_pipeline::write_csv(&run, dir)?;
+            }
+            (run.estimates.clone(), title, Some(run))
         }
     };
     let mut results = evaluate(&ds, &estimates, &opts)?;
-    if let Some(queried) = &queried {
+    if let Some(run) = &run {
         // A capped run (--max-queries) is scored on the targets it queried, not on all of them.
-        results = crate::cmd::eval_baseline::scored_on(results, queried);
+        results = run.scored_on(results);
     }
-    let baselines = if args.pipeline.baseline && queried.is_some() && args.remote.server.is_none() {
-        crate::cmd::eval_baseline::run(&ds, &args.split, args.min_visib, &args.pipeline, &opts)?
-    } else {
-        if args.pipeline.baseline {
-            eprintln!("note: --baseline runs only in the in-process pipeline mode; skipped");
-        }
-        Vec::new()
-    };
-    if let Some(dir) = &args.overlays {
-        let init = match &args.predictions_init {
-            Some(p) => read_results(p)?,
-            None => Vec::new(),
-        };
-        write_overlays(
-            &ds,
-            &args.split,
-            &results,
-            &init,
-            &estimates,
-            dir,
-            args.max_overlays,
-        )?;
-    }
-    if !curve.is_empty() {
-        curve.sort_by_key(|c| c.0);
-        println!("{}", accuracy_vs_refs_table(&curve));
-        let series = Series {
-            label: "CSV".into(),
-            points: curve.iter().map(|&(n, a)| (n as f64, a)).collect(),
-            colour: [210, 40, 40],
-        };
-        write_accuracy_vs_refs(&args.plot, &[series])?;
-        println!("plot: {}\n", args.plot.display());
-    }
-    if !baselines.is_empty() {
-        crate::cmd::eval_baseline::print_table(&ds, &per_object(&ds, &results), &baselines);
+    if let Some(dir) = &args.out {
+        write_overlays(&ds, &args.split, &results, &estimates, &dir.join("overlays"))?;
     }
     print_report(&ds, &results, &format!("{title} ({})", args.split));
     Ok(())
@@ -206,14 +115,13 @@ pub fn print_report(ds: &Dataset, results: &[TargetResult], title: &str) {
     println!("{}", mean_line(&rows));
 }
 
+/// Draws the first [`MAX_OVERLAYS`] targets into `dir`.
 fn write_overlays(
     ds: &Dataset,
     split: &str,
     results: &[TargetResult],
-    init: &[PoseEstimate],
     after: &[PoseEstimate],
     dir: &Path,
-    max: usize,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir)?;
     let find = |set: &[PoseEstimate], r: &TargetResult| {
@@ -222,7 +130,7 @@ fn write_overlays(
             .max_by(|a, b| a.score.total_cmp(&b.score))
             .map(|e| e.camera_from_object)
     };
-    for r in results.iter().take(max) {
+    for r in results.iter().take(MAX_OVERLAYS) {
         let scene = ds.scene(split, r.scene_id)?;
         let frame = scene.load_frame(r.im_id)?;
         let info = ds.model_info(r.obj_id)?;
@@ -251,7 +159,7 @@ fn write_overlays(
             &OverlaySpec {
                 corners,
                 gt: Some(scene.gt_of(r.im_id)[r.gt_index].camera_from_object),
-                before: find(init, r),
+                before: None,
                 after: find(after, r),
                 mask: mask.as_ref(),
             },

@@ -1,135 +1,45 @@
-//! `sa6d eval --server URL`: the in-process evaluation protocol (`sa6d::engine::protocol`) run
-//! through the wire. Per object: the same reference draw and the same queries as the in-process
-//! mode, then CreateObject → AddReferences (the dataset's image files as they are) → Register →
-//! one Estimate per query. The estimates feed the same report, so both modes print the same
-//! table and last line; only the latencies differ (here they are round trips).
+//! `sa6d eval --server URL`: the evaluation plan (`sa6d::eval::protocol::plan`, the one the
+//! in-process runner executes) run through the wire. Per planned object: CreateObject →
+//! AddReferences (the dataset's image files as they are) → Register → one Estimate per query, in
+//! the plan's order. The estimates feed the same report, so both modes print the same table and
+//! last line; only the latencies differ (here they are round trips).
 //!
-//! Engine settings (ablation, rolls) belong to the server; the client sets what the protocol
-//! owns: references, selection, seed, adaptation cap, queries, presence mode.
+//! Engine settings belong to the server; the plan sets what the protocol owns: references, seed,
+//! adaptation cap, queries, presence mode.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use sa6d::dataset::{csv::write_results, Dataset, PoseEstimate, Scene};
-use sa6d::engine::protocol::{views_of, ObjectRun, ProtocolRun};
-use sa6d::engine::select::select_references;
-use sa6d::engine::RefSelect;
-use sa6d::math::Iso3;
+use sa6d::dataset::{Dataset, PoseEstimate, Scene};
+use sa6d::eval::protocol::{ObjectPlan, ObjectRun, Plan, ProtocolRun, View};
 use sa6d_cli::wire;
 use sa6d_client::{pb, Client, ConnectOptions};
 
-use crate::cmd::eval_pipeline::{print_figures, PipelineArgs, Target};
+use crate::cmd::eval_pipeline::print_figures;
 
-/// The server-mode options of `sa6d eval` (with `--server`, the pipeline runs remotely).
-#[derive(clap::Args, Debug, Clone)]
-pub struct RemoteArgs {
-    /// Run the protocol through this server's gRPC API (e.g. `http://127.0.0.1:50051`) instead
-    /// of in process.
-    #[arg(long)]
-    pub server: Option<String>,
-    /// API key for `--server`, sent as `authorization: Bearer <key>`.
-    #[arg(long, env = "SA6D_API_KEY", hide_env_values = true)]
-    pub api_key: Option<String>,
-    /// PEM CA certificate to trust for an `https://` server.
-    #[arg(long, env = "SA6D_CA_CERT")]
-    pub ca_cert: Option<PathBuf>,
-    /// Deadline of each call, ms (registration included).
-    #[arg(long, default_value_t = 300_000)]
-    pub timeout_ms: u64,
-    /// Server-side object ids are `<prefix><obj_id, 6 digits>`; existing ones are replaced.
-    #[arg(long, default_value = "eval_")]
-    pub id_prefix: String,
-    /// Leave the evaluated objects on the server (default: delete them at the end).
-    #[arg(long)]
-    pub keep_objects: bool,
-}
+/// Server-side object ids are `<ID_PREFIX><obj_id, 6 digits>`; existing ones are replaced and
+/// every evaluated object is deleted at the end.
+const ID_PREFIX: &str = "eval_";
 
-/// One object's share of the protocol: references and queries, as (scene, image, pose).
-struct ObjectPlan {
-    obj_id: u32,
-    ref_split: String,
-    references: Vec<(u32, u32, Iso3)>,
-    queries: Vec<(u32, u32)>,
-}
+/// Deadline of each call (registration included).
+const CALL_TIMEOUT: Duration = Duration::from_secs(300);
 
-/// The protocol's choices for every object, without running anything.
-fn plan(
-    ds: &Dataset,
-    split: &str,
-    min_visib: f64,
-    args: &PipelineArgs,
-) -> anyhow::Result<Vec<ObjectPlan>> {
-    let ref_select: RefSelect = args.ref_select.parse()?;
-    let ids: Vec<u32> = if args.objects.is_empty() {
-        ds.models().keys().copied().collect()
-    } else {
-        args.objects.clone()
-    };
-    let targets_file = ds.root().join("test_targets_bop19.json");
-    let wanted = if targets_file.is_file() {
-        Some(sa6d::eval::protocol::read_targets(&targets_file)?)
-    } else {
-        None
-    };
-    let mut plans = Vec::new();
-    for obj_id in ids {
-        let tests = views_of(ds, split, obj_id, min_visib)?;
-        let (ref_split, candidates, queries) = if args.ref_split == "none" {
-            let Some(first) = tests.first().map(|t| t.0) else {
-                continue;
-            };
-            let (same, other): (Vec<_>, Vec<_>) = tests.iter().copied().partition(|t| t.0 == first);
-            if other.is_empty() {
-                let half = same.len() / 2;
-                (
-                    split.to_string(),
-                    same[..half].to_vec(),
-                    same[half..].to_vec(),
-                )
-            } else {
-                (split.to_string(), same, other)
-            }
-        } else {
-            (
-                args.ref_split.clone(),
-                views_of(ds, &args.ref_split, obj_id, 0.0)?,
-                tests,
-            )
-        };
-        let queries: Vec<(u32, u32, Iso3)> = match &wanted {
-            Some(w) => queries
-                .into_iter()
-                .filter(|q| w.contains_key(&(q.0, q.1, obj_id)))
-                .collect(),
-            None => queries,
-        };
-        if candidates.is_empty() || queries.is_empty() {
-            tracing::info!(obj_id, "skipped: no reference or no query frames");
-            continue;
-        }
-        let poses: Vec<Iso3> = candidates.iter().map(|c| c.2).collect();
-        let picked = select_references(&poses, args.refs, ref_select, args.seed ^ obj_id as u64)?;
-        let limit = args.max_queries.unwrap_or(usize::MAX).max(1);
-        let step = (queries.len() as f64 / limit as f64).max(1.0);
-        let chosen = (0..queries.len().min(limit))
-            .map(|k| {
-                let q = queries[(k as f64 * step) as usize];
-                (q.0, q.1)
-            })
-            .collect();
-        plans.push(ObjectPlan {
-            obj_id,
-            ref_split,
-            references: picked.iter().map(|&i| candidates[i]).collect(),
-            queries: chosen,
-        });
+/// The wire's smallest presence threshold (it takes a cosine in −1..1). The plan's "known
+/// present" threshold lies below it, so a query whose segments all score below −1 can differ
+/// from the in-process answer.
+const WIRE_MIN_CONFIDENCE: f32 = -1.0;
+
+/// Where and how to connect: the server's URL from `--server`, the API key and CA certificate
+/// from `SA6D_API_KEY` and `SA6D_CA_CERT` (as for the other service commands).
+fn connect_options(url: &str) -> ConnectOptions {
+    ConnectOptions {
+        url: url.to_string(),
+        api_key: std::env::var("SA6D_API_KEY").ok().filter(|k| !k.is_empty()),
+        ca_cert: std::env::var_os("SA6D_CA_CERT").map(PathBuf::from),
+        timeout: Some(CALL_TIMEOUT),
     }
-    if plans.is_empty() {
-        bail!("no object had both reference and query frames");
-    }
-    Ok(plans)
 }
 
 /// A dataset image as a wire frame: the files' bytes, not re-encoded.
@@ -198,36 +108,47 @@ async fn delete_if_present(client: &mut Client, id: &str) -> anyhow::Result<()> 
     }
 }
 
+/// The wire references of planned views: each frame as the dataset's files and each pose with
+/// BOP's own values, so the server rebuilds exactly the pose the in-process runner loads.
+pub fn reference_frames(
+    ds: &Dataset,
+    split: &str,
+    obj_id: u32,
+    views: &[View],
+) -> anyhow::Result<Vec<pb::ReferenceFrame>> {
+    let mut refs = Vec::with_capacity(views.len());
+    let mut gt_files: BTreeMap<u32, serde_json::Value> = BTreeMap::new();
+    for v in views {
+        let scene = ds.scene(split, v.scene_id)?;
+        let gt = match gt_files.entry(v.scene_id) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => e.insert(read_scene_gt(&scene)?),
+        };
+        let camera_from_object = bop_pose(gt, v.im_id, obj_id)
+            .unwrap_or_else(|| wire::pose(&v.camera_from_object));
+        refs.push(pb::ReferenceFrame {
+            frame: Some(frame_of(&scene, v.im_id)?),
+            camera_from_object: Some(camera_from_object),
+        });
+    }
+    Ok(refs)
+}
+
 /// Registers one planned object and runs its queries; appends to `run`.
 async fn run_object(
     ds: &Dataset,
-    split: &str,
+    plan: &Plan,
     p: &ObjectPlan,
-    pipeline: &PipelineArgs,
-    remote: &RemoteArgs,
     client: &mut Client,
     run: &mut ProtocolRun,
 ) -> anyhow::Result<ObjectRun> {
-    let id = format!("{}{:06}", remote.id_prefix, p.obj_id);
+    let id = format!("{ID_PREFIX}{:06}", p.obj_id);
     delete_if_present(client, &id).await?;
     client
         .create_object(&id, &format!("eval object {}", p.obj_id))
         .await
         .with_context(|| format!("creating {id}"))?;
-    let mut refs = Vec::with_capacity(p.references.len());
-    let mut gt_files: BTreeMap<u32, serde_json::Value> = BTreeMap::new();
-    for &(s, im, pose) in &p.references {
-        let scene = ds.scene(&p.ref_split, s)?;
-        let gt = match gt_files.entry(s) {
-            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-            std::collections::btree_map::Entry::Vacant(e) => e.insert(read_scene_gt(&scene)?),
-        };
-        let camera_from_object = bop_pose(gt, im, p.obj_id).unwrap_or_else(|| wire::pose(&pose));
-        refs.push(pb::ReferenceFrame {
-            frame: Some(frame_of(&scene, im)?),
-            camera_from_object: Some(camera_from_object),
-        });
-    }
+    let refs = reference_frames(ds, &p.ref_split, p.obj_id, &p.references)?;
     client
         .add_references(&id, refs)
         .await
@@ -236,28 +157,33 @@ async fn run_object(
     let object = client
         .register_with(pb::RegisterRequest {
             object_id: id.clone(),
-            max_adaptation_iterations: Some(pipeline.adapt_iterations),
-            seed: Some(pipeline.seed),
-            loss_stop: None,
+            max_adaptation_iterations: Some(plan.register.max_adaptation_iterations),
+            seed: Some(plan.register.seed),
+            loss_stop: Some(plan.register.loss_stop),
         })
         .await
         .with_context(|| format!("registering {id}"))?;
     let register_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut obj = ObjectRun {
         obj_id: p.obj_id,
-        references: p.references.iter().map(|r| (r.0, r.1)).collect(),
+        references: p.references.iter().map(|r| (r.scene_id, r.im_id)).collect(),
         register_ms,
         model_bytes: object.model_size_bytes as usize,
         diameter_mm: object.report.map_or(0.0, |r| r.diameter_mm),
         queries: 0,
         not_present: 0,
     };
-    for &(s, im) in &p.queries {
-        let frame = frame_of(&ds.scene(split, s)?, im)?;
+    let min_confidence = plan
+        .estimate
+        .min_confidence
+        .map(|c| c.max(WIRE_MIN_CONFIDENCE));
+    for q in &p.queries {
+        let (s, im) = (q.scene_id, q.im_id);
+        let frame = frame_of(&ds.scene(&plan.test_split, s)?, im)?;
         let req = pb::EstimateRequest {
             object_ids: vec![id.clone()],
             frame: Some(frame),
-            min_confidence: (!pipeline.detect_presence).then_some(f32::MIN),
+            min_confidence,
             ..Default::default()
         };
         let t = Instant::now();
@@ -291,55 +217,29 @@ async fn run_object(
             None => obj.not_present += 1,
         }
     }
-    if !remote.keep_objects {
-        delete_if_present(client, &id).await?;
-    }
+    delete_if_present(client, &id).await?;
     Ok(obj)
 }
 
-/// Runs the protocol through `remote.server`, prints the same figures as the in-process mode,
-/// writes the CSV, and returns the estimates for the accuracy report with the targets queried.
-pub fn run(
-    ds: &Dataset,
-    split: &str,
-    min_visib: f64,
-    pipeline: &PipelineArgs,
-    remote: &RemoteArgs,
-) -> anyhow::Result<(Vec<PoseEstimate>, Vec<Target>)> {
-    let url = remote.server.clone().context("--server is required")?;
-    if pipeline.ablation != "full" || pipeline.rolls != sa6d::engine::sa6d::DEFAULT_ROLL_STEPS {
-        bail!(
-            "--ablation and --rolls are the server's engine settings; they cannot be changed with --server"
-        );
+/// Runs `plan` through the server at `url`, prints the same figures as the in-process runner
+/// and returns the run.
+pub fn run(ds: &Dataset, plan: &Plan, url: &str) -> anyhow::Result<ProtocolRun> {
+    if plan.gt_masks {
+        bail!("--gt-masks runs in process only: the wire has no way to hand over a mask");
     }
-    let plans = plan(ds, split, min_visib, pipeline)?;
-    println!(
-        "## pipeline through {url}: {} refs ({}), seed {}\n",
-        pipeline.refs, pipeline.ref_select, pipeline.seed
-    );
-    let mut run = ProtocolRun {
-        stage_ms: BTreeMap::new(),
-        ..Default::default()
-    };
+    println!("## pipeline through {url}\n");
+    let mut run = ProtocolRun::default();
     sa6d_cli::runtime()?.block_on(async {
-        let mut client = Client::connect(ConnectOptions {
-            url: url.clone(),
-            api_key: remote.api_key.clone(),
-            ca_cert: remote.ca_cert.clone(),
-            timeout: Some(Duration::from_millis(remote.timeout_ms)),
-        })
-        .await?;
-        for p in &plans {
-            let o = run_object(ds, split, p, pipeline, remote, &mut client, &mut run).await?;
+        let mut client = Client::connect(connect_options(url)).await?;
+        for p in &plan.objects {
+            let o = run_object(ds, plan, p, &mut client, &mut run).await?;
             eprintln!("{}", o.summary());
             run.objects.push(o);
         }
         anyhow::Ok(())
     })?;
     print_figures(&run);
-    write_results(&pipeline.results_csv, &run.estimates)?;
-    println!("results: {}\n", pipeline.results_csv.display());
-    Ok((run.estimates, run.queried))
+    Ok(run)
 }
 
 #[cfg(test)]

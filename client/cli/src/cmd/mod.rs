@@ -6,7 +6,7 @@ pub mod bench_registration;
 pub mod demo;
 pub mod estimate;
 pub mod eval;
-pub mod eval_baseline;
+pub mod eval_curve;
 pub mod eval_pipeline;
 pub mod eval_remote;
 pub mod eval_seg;

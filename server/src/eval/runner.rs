@@ -1,0 +1,127 @@
+//! The in-process runner of a [`Plan`]: any [`PoseEngine`] registers each planned object and
+//! answers its queries; the answers become BOP result rows for [`crate::eval::evaluate`].
+
+use std::time::Instant;
+
+use crate::dataset::{Dataset, PoseEstimate};
+use crate::engine::contract::{
+    CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence, ReferenceFrame,
+};
+use crate::engine::sa6d::Sa6dEngine;
+use crate::error::Result;
+use crate::eval::protocol::{gt_visible_mask, ObjectPlan, ObjectRun, Plan, ProtocolRun};
+use crate::frame::RgbdFrame;
+
+/// What the protocol needs beyond the service contract: an estimate from a target mask the
+/// caller already has, replacing segmentation and identification (the ground-truth-mask rows).
+/// No service caller has such a mask, so it stays out of [`PoseEngine`].
+pub trait EvalEngine: PoseEngine {
+    /// Like [`PoseEngine::estimate`], with the object's visible pixels given (one flag per
+    /// frame pixel, row-major).
+    fn estimate_with_mask(
+        &self,
+        model: &Self::Model,
+        frame: &RgbdFrame,
+        target_mask: &[bool],
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<Estimate>;
+}
+
+impl EvalEngine for Sa6dEngine {
+    fn estimate_with_mask(
+        &self,
+        model: &Self::Model,
+        frame: &RgbdFrame,
+        target_mask: &[bool],
+        options: &EstimateOptions,
+        cancel: &CancelFlag,
+    ) -> Result<Estimate> {
+        Sa6dEngine::estimate_with_mask(self, model, frame, target_mask, options, cancel)
+    }
+}
+
+/// Runs `plan` with `engine` (whose settings apply); `progress` hears about each object as it
+/// finishes.
+pub fn run_in_process<E: EvalEngine>(
+    ds: &Dataset,
+    engine: &E,
+    plan: &Plan,
+    progress: &mut dyn FnMut(&ObjectRun),
+) -> Result<ProtocolRun> {
+    let mut run = ProtocolRun::default();
+    let cancel = CancelFlag::new();
+    for object in &plan.objects {
+        let obj = run_object(ds, engine, plan, object, &cancel, &mut run)?;
+        progress(&obj);
+        run.objects.push(obj);
+    }
+    Ok(run)
+}
+
+/// Registers one planned object and asks its queries; appends the answers to `run`.
+fn run_object<E: EvalEngine>(
+    ds: &Dataset,
+    engine: &E,
+    plan: &Plan,
+    object: &ObjectPlan,
+    cancel: &CancelFlag,
+    run: &mut ProtocolRun,
+) -> Result<ObjectRun> {
+    let refs = object
+        .references
+        .iter()
+        .map(|v| {
+            let frame = ds.scene(&object.ref_split, v.scene_id)?.load_frame(v.im_id)?;
+            ReferenceFrame::new(frame, v.camera_from_object)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let t0 = Instant::now();
+    let (model, report) = engine.register(&refs, &plan.register, cancel)?;
+    let register_ms = t0.elapsed().as_secs_f64() * 1e3;
+    drop(refs);
+    let obj_id = object.obj_id;
+    let mut obj = ObjectRun {
+        obj_id,
+        references: object
+            .references
+            .iter()
+            .map(|v| (v.scene_id, v.im_id))
+            .collect(),
+        register_ms,
+        model_bytes: engine.model_size_bytes(&model),
+        diameter_mm: report.diameter_mm,
+        queries: 0,
+        not_present: 0,
+    };
+    for q in &object.queries {
+        let (s, im) = (q.scene_id, q.im_id);
+        let frame = ds.scene(&plan.test_split, s)?.load_frame(im)?;
+        let t = Instant::now();
+        let est = if plan.gt_masks {
+            let mask = gt_visible_mask(ds, &plan.test_split, s, im, obj_id)?;
+            engine.estimate_with_mask(&model, &frame, &mask, &plan.estimate, cancel)?
+        } else {
+            engine.estimate(&model, &frame, &plan.estimate, cancel)?
+        };
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        run.latencies_ms.push(ms);
+        run.queried.push((s, im, obj_id));
+        for st in &est.stage_timings {
+            run.stage_ms.entry(st.stage).or_default().push(st.ms);
+        }
+        obj.queries += 1;
+        match (est.status, est.camera_from_object) {
+            (Presence::Found, Some(pose)) => run.estimates.push(PoseEstimate {
+                scene_id: s,
+                im_id: im,
+                obj_id,
+                score: est.confidence as f64,
+                camera_from_object: pose,
+                time_s: ms / 1e3,
+            }),
+            _ => obj.not_present += 1,
+        }
+    }
+    Ok(obj)
+}

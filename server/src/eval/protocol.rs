@@ -241,7 +241,10 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             if asked {
                 tracing::warn!(obj_id, "skipped: no reference or no query frames");
             } else {
-                tracing::debug!(obj_id, "not an evaluated object: no reference or query frames");
+                tracing::debug!(
+                    obj_id,
+                    "not an evaluated object: no reference or query frames"
+                );
             }
             continue;
         }

@@ -72,7 +72,9 @@ fn run_object<E: EvalEngine>(
         .references
         .iter()
         .map(|v| {
-            let frame = ds.scene(&object.ref_split, v.scene_id)?.load_frame(v.im_id)?;
+            let frame = ds
+                .scene(&object.ref_split, v.scene_id)?
+                .load_frame(v.im_id)?;
             ReferenceFrame::new(frame, v.camera_from_object)
         })
         .collect::<Result<Vec<_>>>()?;

@@ -10,8 +10,8 @@ use sa6d::dataset::{csv::write_results, Dataset};
 use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
-use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::protocol::{plan, ProtocolConfig, RefSource, ReferenceDraw};
+use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::runner::run_in_process;
 use sa6d::eval::{evaluate, EvalOptions};
 use sa6d::infer::{InferConfig, Inference};
@@ -54,8 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         synth.tests,
         data.display()
     );
-    let summary =
-        generate(&synth, &data, &|_, _| {}).context("generating the demo scenes")?;
+    let summary = generate(&synth, &data, &|_, _| {}).context("generating the demo scenes")?;
     let ds = Dataset::open(&data)?;
     let nets = Inference::start(&args.infer).context("starting the inference thread")?;
     let engine = Sa6dEngine::new(Arc::new(nets), EngineConfig::default());

@@ -97,7 +97,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         results = run.scored_on(results);
     }
     if let Some(dir) = &args.out {
-        write_overlays(&ds, &args.split, &results, &estimates, &dir.join("overlays"))?;
+        write_overlays(
+            &ds,
+            &args.split,
+            &results,
+            &estimates,
+            &dir.join("overlays"),
+        )?;
     }
     print_report(&ds, &results, &format!("{title} ({})", args.split));
     Ok(())

@@ -124,8 +124,8 @@ pub fn reference_frames(
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
             std::collections::btree_map::Entry::Vacant(e) => e.insert(read_scene_gt(&scene)?),
         };
-        let camera_from_object = bop_pose(gt, v.im_id, obj_id)
-            .unwrap_or_else(|| wire::pose(&v.camera_from_object));
+        let camera_from_object =
+            bop_pose(gt, v.im_id, obj_id).unwrap_or_else(|| wire::pose(&v.camera_from_object));
         refs.push(pb::ReferenceFrame {
             frame: Some(frame_of(&scene, v.im_id)?),
             camera_from_object: Some(camera_from_object),

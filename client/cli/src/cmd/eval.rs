@@ -19,6 +19,7 @@ use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::{evaluate, EvalOptions, TargetResult};
 
+use crate::cmd::engine_config::EngineConfigArgs;
 use crate::cmd::eval_pipeline::{self, ProtocolArgs};
 
 /// Overlay pictures written into `--out` (the first targets in dataset order).
@@ -41,9 +42,12 @@ pub struct Args {
     #[command(flatten)]
     protocol: ProtocolArgs,
     /// Pipeline ablation: full, icp-only, no-rpm, no-rfm, geometry-only (default: the engine
-    /// settings', full).
+    /// settings', full; overrides `--engine-config`'s).
     #[arg(long)]
     ablation: Option<Ablation>,
+    /// Engine settings for the in-process run.
+    #[command(flatten)]
+    engine: EngineConfigArgs,
     /// Run the protocol through this server's gRPC API (e.g. `http://127.0.0.1:50051`) instead
     /// of in process; the API key and CA certificate come from `SA6D_API_KEY` and
     /// `SA6D_CA_CERT`. Engine settings are then the server's.
@@ -69,8 +73,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let plan = args.protocol.plan(&ds, &args.split)?;
             let (run, title) = match &args.server {
                 Some(url) => {
-                    if args.ablation.is_some() {
-                        bail!("--ablation is an engine setting: with --server the server's apply");
+                    if args.ablation.is_some() || args.engine.engine_config.is_some() {
+                        bail!(
+                            "--ablation and --engine-config are engine settings, which belong to \
+                             the server: set them where the server starts, not with --server"
+                        );
                     }
                     (
                         crate::cmd::eval_remote::run(&ds, &plan, url)?,
@@ -78,7 +85,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     )
                 }
                 None => {
-                    let config = eval_pipeline::engine_config(args.ablation.unwrap_or_default());
+                    let mut config = args.engine.load()?;
+                    if let Some(ablation) = args.ablation {
+                        config.query.ablation = ablation;
+                    }
                     (
                         eval_pipeline::run(&ds, &plan, &args.protocol, config)?,
                         "in-process pipeline".to_string(),

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use sa6d::dataset::{csv::write_results, Dataset};
-use sa6d::engine::{Ablation, EngineConfig, RefSelect, Sa6dEngine};
+use sa6d::engine::{EngineConfig, RefSelect, Sa6dEngine};
 use sa6d::eval::protocol::{
     plan, quantile, Plan, ProtocolConfig, ProtocolRun, RefSource, ReferenceDraw,
 };
@@ -114,13 +114,6 @@ fn infer_from_env() -> anyhow::Result<InferConfig> {
     }
     use clap::Parser;
     Ok(FromEnv::try_parse_from(["sa6d"])?.infer)
-}
-
-/// The engine settings of an in-process run: the defaults with `ablation`.
-pub fn engine_config(ablation: Ablation) -> EngineConfig {
-    let mut config = EngineConfig::default();
-    config.query.ablation = ablation;
-    config
 }
 
 /// Writes the run's BOP result CSV into `dir` and says where.

@@ -7,7 +7,7 @@ pub mod demo;
 pub mod engine_config;
 pub mod estimate;
 pub mod eval;
-pub mod eval_baseline;
+pub mod eval_curve;
 pub mod eval_pipeline;
 pub mod eval_remote;
 pub mod eval_seg;

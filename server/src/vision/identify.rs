@@ -498,7 +498,7 @@ mod tests {
         // Segment 1 has 8 pixels on the frame's left column: cut at 8, not at 9.
         let on = IdentifyOptions {
             frame_cut_min_px: 8,
-            ..off.clone()
+            ..off
         };
         let id = identify_with(&s, &seg, &grid, &on).unwrap();
         assert_eq!(id.segment_id, Some(1), "{id:?}");
@@ -509,7 +509,7 @@ mod tests {
         );
         let nine = IdentifyOptions {
             frame_cut_min_px: 9,
-            ..off.clone()
+            ..off
         };
         assert_eq!(
             identify_with(&s, &seg, &grid, &nine).unwrap().segment_id,

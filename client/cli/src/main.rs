@@ -60,3 +60,19 @@ fn main() -> anyhow::Result<()> {
         Command::Load(a) => cmd::load::run(a),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn connection_flags_work_before_and_after_a_subcommand() {
+        for argv in [
+            &["sa6d", "objects", "ls", "--server", "http://127.0.0.1:1"][..],
+            &["sa6d", "objects", "--server", "http://127.0.0.1:1", "ls"][..],
+            &["sa6d", "objects", "rm", "a", "--api-key", "k", "--timeout-ms", "5"][..],
+        ] {
+            Cli::try_parse_from(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
+        }
+    }
+}

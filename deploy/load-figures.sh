@@ -6,7 +6,7 @@
 # The machine load (uptime) is recorded beside every figure: a shared machine is noisy.
 #
 # Usage: deploy/load-figures.sh [OUT_DIR]      (from the repository root; release build first:
-#        cargo build --release -p sa6d -p sa6d-client)
+#        cargo build --release -p sa6d -p sa6d-cli)
 # Knobs (env): DURATION_S (60), LEVELS ("1 2 4 8"), OBJECTS (100), SEEDS ("2 3"), REFS (20),
 #              GRPC_PORT (50151), HTTP_PORT (18181), SA6D_CACHE_DIR (models), SERVER_FLAGS.
 set -euo pipefail
@@ -29,7 +29,7 @@ log() { echo "$*" | tee -a "$report"; }
 load_avg() { uptime | sed 's/.*load average: //'; }
 
 for b in sa6d sa6d-server; do
-  [[ -x "$bin/$b" ]] || { echo "missing $bin/$b: cargo build --release -p sa6d -p sa6d-client" >&2; exit 1; }
+  [[ -x "$bin/$b" ]] || { echo "missing $bin/$b: cargo build --release -p sa6d -p sa6d-cli" >&2; exit 1; }
 done
 
 # Generated datasets (deterministic; kept between runs).

@@ -24,8 +24,8 @@ const SEED: u64 = 41;
 const OBJECTS: usize = 4;
 const REFS: usize = 20;
 const TESTS: usize = 8;
-/// Mean ADD-0.1d the set must keep: 0.750 today (24 of 32 targets), less two targets of slack.
-const FLOOR: f64 = 0.69;
+/// Mean ADD-0.1d the set must keep: 0.750 today (24 of 32 targets), with two targets of slack.
+const FLOOR: f64 = 0.68;
 
 #[test]
 fn mean_add_01d_stays_above_the_floor_on_a_tiny_generated_set() {

@@ -369,3 +369,76 @@ pub fn quantile(values: &[f64], q: f64) -> f64 {
     let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
     v[rank - 1]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{generate, SynthConfig};
+
+    fn view(scene_id: u32, im_id: u32) -> View {
+        View {
+            scene_id,
+            im_id,
+            camera_from_object: Iso3::translation(0.0, 0.0, 500.0),
+        }
+    }
+
+    #[test]
+    fn a_query_cap_spreads_over_the_frames() {
+        let all: Vec<View> = (0..10).map(|i| view(i / 5, i)).collect();
+        let ims = |v: Vec<View>| v.iter().map(|q| q.im_id).collect::<Vec<_>>();
+        assert_eq!(ims(evenly_spaced(&all, Some(3))), vec![0, 3, 6]);
+        assert_eq!(ims(evenly_spaced(&all, None)).len(), 10);
+        assert_eq!(ims(evenly_spaced(&all, Some(0))), vec![0]);
+        assert_eq!(
+            RefSource::from_flag("none"),
+            RefSource::OtherScenesOrFirstHalf
+        );
+        assert_eq!(RefSource::from_flag("ref"), RefSource::Split("ref".into()));
+    }
+
+    #[test]
+    fn the_plan_draws_from_the_reference_split_and_queries_the_test_split() {
+        let dir = std::env::temp_dir().join(format!("sa6d-plan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let synth = SynthConfig {
+            seed: 3,
+            objects: 2,
+            refs: 6,
+            tests: 3,
+            distractors: 1,
+            ..Default::default()
+        };
+        generate(&synth, &dir, &|_, _| {}).unwrap();
+        let ds = Dataset::open(&dir).unwrap();
+        let cfg = ProtocolConfig {
+            draw: ReferenceDraw {
+                refs_from: RefSource::Split("ref".into()),
+                test_split: "test".into(),
+                count: 4,
+                select: RefSelect::Fps,
+                seed: 1,
+            },
+            objects: Vec::new(),
+            max_queries_per_object: Some(2),
+            gt_masks: false,
+        };
+        let p = plan(&ds, &cfg).unwrap();
+        // The distractor (object 3) has no references and is left out.
+        let ids: Vec<u32> = p.objects.iter().map(|o| o.obj_id).collect();
+        assert_eq!(ids, vec![1, 2]);
+        for o in &p.objects {
+            assert_eq!(o.ref_split, "ref");
+            assert_eq!(o.references.len(), 4);
+            assert!(!o.queries.is_empty() && o.queries.len() <= 2);
+            let (split, again) = references_of(&ds, &cfg.draw, o.obj_id).unwrap();
+            assert_eq!((split.as_str(), &again), ("ref", &o.references));
+        }
+        assert_eq!(p.register.seed, 1);
+        assert_eq!(
+            p.estimate.min_confidence,
+            Some(KNOWN_PRESENT_MIN_CONFIDENCE)
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

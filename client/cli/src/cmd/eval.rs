@@ -61,6 +61,12 @@ pub struct Args {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.server.is_some() && (args.ablation.is_some() || args.engine.engine_config.is_some()) {
+        bail!(
+            "--ablation and --engine-config set the in-process engine; with --server the \
+             server's own engine settings apply"
+        );
+    }
     let ds = Dataset::open(&args.dataset)
         .with_context(|| format!("opening {}", args.dataset.display()))?;
     let opts = EvalOptions {
@@ -72,18 +78,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => {
             let plan = args.protocol.plan(&ds, &args.split)?;
             let (run, title) = match &args.server {
-                Some(url) => {
-                    if args.ablation.is_some() || args.engine.engine_config.is_some() {
-                        bail!(
-                            "--ablation and --engine-config are engine settings, which belong to \
-                             the server: set them where the server starts, not with --server"
-                        );
-                    }
-                    (
-                        crate::cmd::eval_remote::run(&ds, &plan, url)?,
-                        format!("pipeline through {url}"),
-                    )
-                }
+                Some(url) => (
+                    crate::cmd::eval_remote::run(&ds, &plan, url)?,
+                    format!("pipeline through {url}"),
+                ),
                 None => {
                     let mut config = args.engine.load()?;
                     if let Some(ablation) = args.ablation {

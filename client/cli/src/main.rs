@@ -72,9 +72,32 @@ mod tests {
         for argv in [
             &["sa6d", "objects", "ls", "--server", "http://127.0.0.1:1"][..],
             &["sa6d", "objects", "--server", "http://127.0.0.1:1", "ls"][..],
-            &["sa6d", "objects", "rm", "a", "--api-key", "k", "--timeout-ms", "5"][..],
+            &[
+                "sa6d",
+                "objects",
+                "rm",
+                "a",
+                "--api-key",
+                "k",
+                "--timeout-ms",
+                "5",
+            ][..],
         ] {
             Cli::try_parse_from(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
         }
+    }
+
+    #[test]
+    fn eval_keeps_a_small_surface() {
+        use clap::CommandFactory;
+        let mut cli = Cli::command();
+        cli.build();
+        let eval = cli.find_subcommand("eval").expect("eval");
+        let shown: Vec<_> = eval
+            .get_arguments()
+            .filter(|a| !a.is_hide_set() && a.get_id() != "help")
+            .map(|a| a.get_id().to_string())
+            .collect();
+        assert!(shown.len() <= 15, "{} options: {shown:?}", shown.len());
     }
 }

@@ -3,9 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
+use sa6d::api::run::{start, ServerHandle};
 use sa6d::config::Config;
 use sa6d::engine::contract::PoseEngine;
-use sa6d::api::run::{start, ServerHandle};
 use sa6d_client::{Client, ConnectOptions};
 
 /// A config for a server on free loopback ports over `data_dir`.

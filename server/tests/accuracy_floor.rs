@@ -98,10 +98,16 @@ fn mean_add_01d_stays_above_the_floor_on_a_tiny_generated_set() {
             }
         }
     }
-    let rows = per_object(&ds, &evaluate(&ds, &estimates, &EvalOptions::default()).unwrap());
+    let rows = per_object(
+        &ds,
+        &evaluate(&ds, &estimates, &EvalOptions::default()).unwrap(),
+    );
     let (mean, targets) = mean_add_01d(&rows);
     for r in &rows {
-        eprintln!("obj {}: ADD-0.1d {:.3} over {} targets", r.obj_id, r.add_01d, r.targets);
+        eprintln!(
+            "obj {}: ADD-0.1d {:.3} over {} targets",
+            r.obj_id, r.add_01d, r.targets
+        );
     }
     eprintln!("{}", mean_line(&rows));
     assert!(targets >= OBJECTS * TESTS / 2, "only {targets} targets");

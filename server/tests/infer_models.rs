@@ -17,7 +17,6 @@ const STAT_ABS_TOL: f64 = 1e-5;
 
 fn models_present(config: &InferConfig) -> bool {
     let needed = [
-
         config.onnxruntime_library(),
         config.xfeat_model(),
         config.efficientnet_model(),

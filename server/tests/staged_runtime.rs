@@ -81,7 +81,10 @@ fn server_starts_from_the_container_layout() {
         }
         None
     });
-    let docs = http.as_ref().ok().and_then(|addr| get_status(addr, "/docs"));
+    let docs = http
+        .as_ref()
+        .ok()
+        .and_then(|addr| get_status(addr, "/docs"));
     let _ = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status();
@@ -89,7 +92,10 @@ fn server_starts_from_the_container_layout() {
     let lines = log.join().unwrap();
     let log_text = lines.join("\n");
     let took = ready.unwrap_or_else(|| panic!("never ready; server log:\n{log_text}"));
-    eprintln!("ready after {:.1} s from the staged layout", took.as_secs_f64());
+    eprintln!(
+        "ready after {:.1} s from the staged layout",
+        took.as_secs_f64()
+    );
     assert_eq!(docs, Some(200), "/docs; server log:\n{log_text}");
     assert!(
         exit.is_some_and(|s| s.success()),
@@ -125,7 +131,11 @@ fn strip_ansi(line: &str) -> String {
 fn get_status(addr: &str, path: &str) -> Option<u16> {
     let mut s = TcpStream::connect(addr).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
     let mut head = [0u8; 12];
     s.read_exact(&mut head).ok()?;
     std::str::from_utf8(&head[9..12]).ok()?.parse().ok()

@@ -15,8 +15,6 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     tracing::warn!("serving the CentroidTestEngine test double, not the SA6D engine");
-    tokio::runtime::Runtime::new()?.block_on(sa6d::api::run::run(
-        config,
-        CentroidTestEngine::default(),
-    ))
+    tokio::runtime::Runtime::new()?
+        .block_on(sa6d::api::run::run(config, CentroidTestEngine::default()))
 }

@@ -21,7 +21,6 @@ const REFS: usize = 6;
 
 fn models_present(config: &InferConfig) -> bool {
     let needed: Vec<PathBuf> = vec![
-
         config.onnxruntime_library(),
         config.xfeat_model(),
         config.efficientnet_model(),

@@ -9,7 +9,12 @@ use sa6d_client::{Client, ConnectOptions};
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServerArgs {
     /// gRPC address of the server.
-    #[arg(long, global = true, env = "SA6D_SERVER", default_value = "http://127.0.0.1:50051")]
+    #[arg(
+        long,
+        global = true,
+        env = "SA6D_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
     pub server: String,
     /// API key, sent as `authorization: Bearer <key>`.
     #[arg(long, global = true, env = "SA6D_API_KEY", hide_env_values = true)]

@@ -40,7 +40,8 @@ pub fn render(openapi: &Value) -> String {
     out
 }
 
-const STYLE: &str = "body{font:15px/1.5 system-ui,sans-serif;margin:0;background:#fafafa;color:#222}\
+const STYLE: &str =
+    "body{font:15px/1.5 system-ui,sans-serif;margin:0;background:#fafafa;color:#222}\
 main{max-width:60rem;margin:auto;padding:1rem 2rem}h1 small{color:#777;font-weight:normal}\
 section{background:#fff;border:1px solid #ddd;border-radius:6px;padding:.5rem 1rem;margin:1rem 0}\
 .m{display:inline-block;min-width:4rem;font-weight:bold;text-transform:uppercase}\
@@ -210,7 +211,10 @@ mod tests {
         let html = render(&doc);
         assert!(html.starts_with("<!doctype html>"));
         for path in doc["paths"].as_object().unwrap().keys() {
-            assert!(html.contains(&format!("<code>{}</code>", escape(path))), "{path}");
+            assert!(
+                html.contains(&format!("<code>{}</code>", escape(path))),
+                "{path}"
+            );
         }
         for name in doc["components"]["schemas"].as_object().unwrap().keys() {
             assert!(html.contains(&format!("id=\"schema-{name}\"")), "{name}");

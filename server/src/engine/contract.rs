@@ -154,11 +154,16 @@ pub struct RegisterReport {
     pub time_ms: f64,
 }
 
+/// A presence threshold at the cosine's floor turns the presence test off: the best segment
+/// answers however low it scores (segment scores are similarities minus a size cost, so they
+/// can fall below −1). What a caller that knows the object is in the frame sends.
+pub const PRESENCE_TEST_OFF: f32 = -1.0;
+
 /// Knobs of one query.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EstimateOptions {
-    /// Presence threshold on the target segment's score against r* (cosine): below it the answer
-    /// is `NotPresent`; `None` uses the engine's own threshold.
+    /// Presence threshold on the target segment's score against r* (cosine, −1..1): below it the
+    /// answer is `NotPresent`; [`PRESENCE_TEST_OFF`] never says so; `None` uses the engine's own.
     pub min_confidence: Option<f32>,
     /// A pose expected to be close (e.g. the previous frame's in a stream); the engine may start
     /// from it but must check it against the frame rather than trust it.

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport,
+    RegisterOptions, RegisterReport, PRESENCE_TEST_OFF,
 };
 use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
@@ -112,8 +112,8 @@ impl Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<QueryOutcome> {
         let mut cfg = self.config.query;
-        if options.min_confidence.is_some() {
-            cfg.min_confidence = options.min_confidence;
+        if let Some(c) = options.min_confidence {
+            cfg.min_confidence = Some(if c <= PRESENCE_TEST_OFF { f32::MIN } else { c });
         }
         let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
         query(

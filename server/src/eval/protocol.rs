@@ -23,9 +23,8 @@ use crate::math::Iso3;
 pub const MIN_QUERY_VISIB_FRACT: f64 = 0.1;
 
 /// The presence threshold of every query: BOP's localisation setting knows the object is in
-/// every query, so the best segment is used however low it scores (segment scores are
-/// similarities minus a size cost, so they can fall below −1).
-pub const KNOWN_PRESENT_MIN_CONFIDENCE: f32 = f32::MIN;
+/// every query, so the best segment is used however low it scores.
+pub const KNOWN_PRESENT_MIN_CONFIDENCE: f32 = crate::engine::contract::PRESENCE_TEST_OFF;
 
 /// Where references come from.
 #[derive(Debug, Clone, PartialEq, Eq)]

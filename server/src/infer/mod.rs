@@ -23,8 +23,8 @@ pub use backend::{
     KEYPOINT_CHANNELS, XFEAT_MULTIPLE, XFEAT_STRIDE,
 };
 pub use config::{
-    default_cache_dir, default_intra_threads, models_dir, workspace_root,
-    InferConfig, MAX_EMBED_BATCH, SETUP_COMMAND,
+    default_cache_dir, default_intra_threads, models_dir, workspace_root, InferConfig,
+    MAX_EMBED_BATCH, SETUP_COMMAND,
 };
 pub use embed::{embed_input, embeddings_from, Embedding};
 pub use features::{keypoints, xfeat_input, FeatureMap, Keypoint, XfeatInput, HEATMAP_THRESHOLD};

@@ -284,7 +284,10 @@ async fn reflection_answers_v1_and_v1alpha() {
     else {
         panic!("v1: no service list: {answer:?}");
     };
-    assert!(services.service.iter().any(|s| s.name == "sa6d.v1.PoseService"));
+    assert!(services
+        .service
+        .iter()
+        .any(|s| s.name == "sa6d.v1.PoseService"));
 
     let list = v1alpha::ServerReflectionRequest {
         host: String::new(),
@@ -299,13 +302,15 @@ async fn reflection_answers_v1_and_v1alpha() {
         .unwrap()
         .into_inner();
     let answer = answers.message().await.unwrap().unwrap();
-    let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(
-        services,
-    )) = answer.message_response
+    let Some(v1alpha::server_reflection_response::MessageResponse::ListServicesResponse(services)) =
+        answer.message_response
     else {
         panic!("v1alpha: no service list: {answer:?}");
     };
-    assert!(services.service.iter().any(|s| s.name == "sa6d.v1.PoseService"));
+    assert!(services
+        .service
+        .iter()
+        .any(|s| s.name == "sa6d.v1.PoseService"));
     h.shutdown().await.unwrap();
 }
 
@@ -333,22 +338,46 @@ async fn ready_and_grpc_health_follow_the_engine() {
             .into_inner()
             .status
     };
-    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 200);
+    assert_eq!(
+        reqwest::get(format!("{base}/ready"))
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
     assert_eq!(status(health.clone()).await, ServingStatus::Serving as i32);
 
     broken.store(true, std::sync::atomic::Ordering::SeqCst);
-    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 503);
+    assert_eq!(
+        reqwest::get(format!("{base}/ready"))
+            .await
+            .unwrap()
+            .status(),
+        503
+    );
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
     while status(health.clone()).await != ServingStatus::NotServing as i32 {
-        assert!(std::time::Instant::now() < deadline, "gRPC health still SERVING");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "gRPC health still SERVING"
+        );
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
 
     broken.store(false, std::sync::atomic::Ordering::SeqCst);
-    assert_eq!(reqwest::get(format!("{base}/ready")).await.unwrap().status(), 200);
+    assert_eq!(
+        reqwest::get(format!("{base}/ready"))
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
     while status(health.clone()).await != ServingStatus::Serving as i32 {
-        assert!(std::time::Instant::now() < deadline, "gRPC health not back to SERVING");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "gRPC health not back to SERVING"
+        );
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
     h.shutdown().await.unwrap();

@@ -26,11 +26,6 @@ const ID_PREFIX: &str = "eval_";
 /// Deadline of each call (registration included).
 const CALL_TIMEOUT: Duration = Duration::from_secs(300);
 
-/// The wire's smallest presence threshold (it takes a cosine in −1..1). The plan's "known
-/// present" threshold lies below it, so a query whose segments all score below −1 can differ
-/// from the in-process answer.
-const WIRE_MIN_CONFIDENCE: f32 = -1.0;
-
 /// Where and how to connect: the server's URL from `--server`, the API key and CA certificate
 /// from `SA6D_API_KEY` and `SA6D_CA_CERT` (as for the other service commands).
 fn connect_options(url: &str) -> ConnectOptions {
@@ -173,10 +168,7 @@ async fn run_object(
         queries: 0,
         not_present: 0,
     };
-    let min_confidence = plan
-        .estimate
-        .min_confidence
-        .map(|c| c.max(WIRE_MIN_CONFIDENCE));
+    let min_confidence = plan.estimate.min_confidence;
     for q in &p.queries {
         let (s, im) = (q.scene_id, q.im_id);
         let frame = frame_of(&ds.scene(&plan.test_split, s)?, im)?;

@@ -84,7 +84,7 @@ log "# sa6d load figures $(date -u +%FT%TZ), $(nproc) cores, server flags: ${ser
 start_server
 log "empty start: ready in ${ready_ms} ms, RSS $(rss_mb) MB (load $(load_avg))"
 
-"$bin/sa6d" register --server "$url" --dataset "$out/synth-$first_seed" --split ref --scene 1 \
+"$bin/sa6d" register --server "$url" --dataset "$out/synth-$first_seed" \
   --object 1 --refs "$refs" --id load_obj >>"$out/register.log" 2>&1
 log "registered load_obj (synth seed $first_seed, object 1, $refs refs): $(tail -n1 "$out/register.log")"
 log "RSS with 1 object: $(rss_mb) MB"
@@ -105,7 +105,7 @@ while ((count < n_objects)); do
   for s in $seeds; do
     for o in 1 2 3 4 5 6 7 8; do
       ((count < n_objects)) || break 2
-      "$bin/sa6d" register --server "$url" --dataset "$out/synth-$s" --split ref --scene "$o" \
+      "$bin/sa6d" register --server "$url" --dataset "$out/synth-$s" \
         --object "$o" --refs "$refs" --seed "$round" --id "s${s}_o${o}_r${round}" \
         >>"$out/register.log" 2>&1
       count=$((count + 1))

@@ -88,6 +88,23 @@ mod tests {
     }
 
     #[test]
+    fn intrinsics_parse_as_one_comma_separated_list() {
+        let argv = [
+            "sa6d",
+            "estimate",
+            "--object",
+            "a",
+            "--rgb",
+            "c.png",
+            "--depth",
+            "d.png",
+            "--intrinsics",
+            "1066.8,1067.5,313.0,241.3",
+        ];
+        Cli::try_parse_from(argv).unwrap_or_else(|e| panic!("{argv:?}: {e}"));
+    }
+
+    #[test]
     fn eval_keeps_a_small_surface() {
         use clap::CommandFactory;
         let mut cli = Cli::command();

@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value_t = 1.0)]
     depth_scale: f64,
     /// `fx,fy,cx,cy` in pixels.
-    #[arg(long, value_delimiter = ',', num_args = 4)]
+    #[arg(long, value_delimiter = ',')]
     intrinsics: Option<Vec<f64>>,
     /// Below this confidence the server answers NOT_PRESENT (default: the engine's).
     #[arg(long)]
@@ -92,6 +92,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         (None, Some(rgb)) => {
             let k = args.intrinsics.as_deref().expect("clap requires it");
+            if k.len() != 4 {
+                bail!(
+                    "--intrinsics: give fx,fy,cx,cy (4 numbers), got {}",
+                    k.len()
+                );
+            }
             let k = Intrinsics {
                 fx: k[0],
                 fy: k[1],

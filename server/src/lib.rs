@@ -19,6 +19,7 @@ pub mod math;
 pub mod service;
 pub mod store;
 pub mod synth;
+pub mod units;
 pub mod vision;
 
 pub use error::{Error, Result};

@@ -17,6 +17,7 @@ use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::geometry::ransac::{ransac, RansacParams, Scoring};
 use crate::math::{Iso3, Mat3, Point3, Real};
+use crate::units::m_from_mm_f64;
 
 /// Side of every crop (EfficientNet's input; a multiple of 32 for XFeat), pixels.
 pub const CROP_SIDE_PX: u32 = 224;
@@ -125,7 +126,7 @@ pub fn lift_keypoints(
             if d_mm <= 0.0 {
                 return None;
             }
-            Some((frame.intrinsics.back_project(u, v, d_mm as f64 * 1e-3), i))
+            Some((frame.intrinsics.back_project(u, v, m_from_mm_f64(d_mm)), i))
         })
         .collect()
 }

@@ -30,6 +30,7 @@ use crate::geometry::fusion::segments::{select_object_segments, SegmentSelection
 use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
+use crate::units::mm_from_m;
 use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
 use crate::vision::features::{colour_geometry_features, FeatureGrid};
 use crate::vision::identify::identify;
@@ -39,8 +40,6 @@ use crate::vision::segment::{Segmentation, Segmentor};
 pub const POSITIVE_RADIUS_PX: u32 = 12;
 /// A target mask with fewer pixels is treated as no target in that reference.
 const MIN_MASK_PX: usize = 10;
-/// Millimetres per metre (the vision module's depths are in mm).
-const MM_PER_M: f32 = 1000.0;
 /// Cell size of the frozen features.
 pub const FEATURE_CELL_PX: u32 = 8;
 
@@ -212,7 +211,7 @@ pub fn adapt_whole_object(
         .zip(centre_refs)
         .zip(segments)
         .map(|((v, r), ids)| {
-            let centre_z_mm = v.camera_from_object.translation.vector.z * MM_PER_M;
+            let centre_z_mm = mm_from_m(v.camera_from_object.translation.vector.z);
             r.with_positive_segments(v.seg, ids, Some(centre_z_mm))
         })
         .collect::<Result<_>>()?;

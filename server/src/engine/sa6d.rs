@@ -18,28 +18,11 @@ use crate::engine::query::{query, QueryConfig, QueryOutcome};
 use crate::engine::register::{register, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
-use crate::math::{Iso3, Real};
 use crate::vision::adapt::AdaptConfig;
 use crate::vision::segment::{GeometricSegmentor, Segmentor, SegmentorConfig};
 
-/// Millimetres per metre, applied to translations only.
-const MM_PER_M: Real = 1000.0;
-
-/// A pose with its translation in mm (contract) turned into metres (pipeline).
-pub fn pose_mm_to_m(pose_mm: &Iso3) -> Iso3 {
-    Iso3::from_parts(
-        (pose_mm.translation.vector / MM_PER_M).into(),
-        pose_mm.rotation,
-    )
-}
-
-/// A pose with its translation in metres turned into mm.
-pub fn pose_m_to_mm(pose_m: &Iso3) -> Iso3 {
-    Iso3::from_parts(
-        (pose_m.translation.vector * MM_PER_M).into(),
-        pose_m.rotation,
-    )
-}
+use crate::units::mm_from_m;
+pub use crate::units::{pose_m_to_mm, pose_mm_to_m};
 
 /// Settings of the engine. A JSON file can override any subset of the defaults
 /// ([`EngineConfig::from_json_file`]); unknown keys and out-of-range values are refused.
@@ -242,7 +225,7 @@ impl PoseEngine for Sa6dEngine {
             loss: reg.loss,
             iterations: reg.iterations,
             canonical_points: reg.model.canonical.points_in_object.len() as u32,
-            diameter_mm: reg.model.diameter_m * MM_PER_M,
+            diameter_mm: mm_from_m(reg.model.diameter_m),
             time_ms: started.elapsed().as_secs_f64() * 1e3,
         };
         tracing::debug!(?reg.timings, "registered object");

@@ -19,6 +19,7 @@ use crate::math::{Intrinsics, Iso3, Real};
 
 use crate::engine::appearance::ColourSums;
 pub use crate::engine::appearance::{combined_score, Appearance, APPEARANCE_WEIGHT};
+use crate::units::m_from_mm;
 
 /// A target segment with its bounding box, computed once per query so that scoring only visits
 /// the pixels a pose can touch.
@@ -166,7 +167,7 @@ fn score_view(
             let (r, point) = rendered.at(x, y);
             let mut visible = false;
             if r > 0.0 {
-                let obs_m = observed.data[idx] * 1e-3;
+                let obs_m = m_from_mm(observed.data[idx]);
                 if obs_m > 0.0 {
                     let diff = obs_m - r;
                     if diff.abs() <= tolerance_m {

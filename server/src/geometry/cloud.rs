@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::math::{Intrinsics, Iso3, Point3, Vec3};
+use crate::units::m_from_mm_f64;
 
 /// An unorganised cloud; `normals` and `colors`, when present, have one entry per point.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -224,7 +225,7 @@ pub fn organized_from_depth(
                 return nan;
             }
             let (u, v) = ((i % w) as f64, (i / w) as f64);
-            intrinsics.back_project(u, v, d_mm as f64 * 1e-3)
+            intrinsics.back_project(u, v, m_from_mm_f64(d_mm))
         })
         .collect();
     Ok(OrganizedCloud {

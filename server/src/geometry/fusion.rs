@@ -11,6 +11,7 @@ use super::normals::{estimate_normals, NormalParams, Orientation};
 use crate::error::{Error, Result};
 use crate::frame::DepthMm;
 use crate::math::{Intrinsics, Iso3, Point3, Vec3};
+use crate::units::m_from_mm;
 
 /// One reference view: its (segmented) points, colours, pose and full depth for visibility checks.
 #[derive(Debug, Clone, Copy)]
@@ -200,7 +201,7 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
                 {
                     continue;
                 }
-                let z_obs = v.depth_mm.at(u as u32, vv as u32) * 1e-3;
+                let z_obs = m_from_mm(v.depth_mm.at(u as u32, vv as u32));
                 if z_obs.is_nan() || z_obs <= 0.0 {
                     continue;
                 }

@@ -19,6 +19,7 @@ use super::super::kdtree::KdTree;
 use crate::error::{Error, Result};
 use crate::frame::DepthMm;
 use crate::math::{Intrinsics, Iso3, Point3};
+use crate::units::{m_from_mm, m_from_mm_f64};
 
 /// One segmented reference view with its pose.
 #[derive(Debug, Clone, Copy)]
@@ -174,7 +175,7 @@ fn lift(v: &SegmentedView<'_>, object_from_camera: &Iso3, i: usize) -> Option<Po
     let w = v.depth_mm.width as usize;
     let p = v
         .intrinsics
-        .back_project((i % w) as f64, (i / w) as f64, d as f64 * 1e-3);
+        .back_project((i % w) as f64, (i / w) as f64, m_from_mm_f64(d));
     Some(object_from_camera * p)
 }
 
@@ -202,7 +203,7 @@ fn votes(
             continue;
         }
         let k = vv as usize * v.depth_mm.width as usize + u as usize;
-        let z_obs = v.depth_mm.data[k] * 1e-3;
+        let z_obs = m_from_mm(v.depth_mm.data[k]);
         if !(z_obs.is_finite() && z_obs > 0.0) {
             continue;
         }

@@ -48,9 +48,9 @@ mod tests {
 
     #[test]
     fn conversions_round_trip() {
-        assert_eq!(m_from_mm(1500.0), 1.5);
-        assert_eq!(m_from_mm_f64(250.0), 0.25);
-        assert_eq!(mm_from_m(0.25), 250.0);
+        assert!((m_from_mm(1500.0) - 1.5).abs() < 1e-6);
+        assert!((m_from_mm_f64(250.0) - 0.25).abs() < 1e-12);
+        assert!((mm_from_m(0.25) - 250.0).abs() < 1e-4);
         let pose = Iso3::translation(100.0, -20.0, 800.0);
         let back = pose_m_to_mm(&pose_mm_to_m(&pose));
         assert!((back.translation.vector - pose.translation.vector).norm() < 1e-3);

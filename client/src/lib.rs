@@ -108,8 +108,17 @@ impl Client {
         let req = pb::CreateObjectRequest {
             object_id: object_id.into(),
             display_name: display_name.into(),
+            labels: Default::default(),
         };
         Ok(self.raw.create_object(req).await?.into_inner())
+    }
+
+    /// Changes an object's display name and/or labels (see `UpdateObjectRequest`).
+    pub async fn update_object(
+        &mut self,
+        request: pb::UpdateObjectRequest,
+    ) -> Result<pb::Object, Status> {
+        Ok(self.raw.update_object(request).await?.into_inner())
     }
 
     /// Streams references to an object (all or nothing on the server).
@@ -194,14 +203,29 @@ impl Client {
         Ok(self.raw.get_object(req).await?.into_inner())
     }
 
-    /// Every object.
+    /// One page of objects.
+    pub async fn list_page(
+        &mut self,
+        request: pb::ListObjectsRequest,
+    ) -> Result<pb::ListObjectsResponse, Status> {
+        Ok(self.raw.list_objects(request).await?.into_inner())
+    }
+
+    /// Every object, following pages of the largest size.
     pub async fn list_objects(&mut self) -> Result<Vec<pb::Object>, Status> {
-        Ok(self
-            .raw
-            .list_objects(pb::ListObjectsRequest {})
-            .await?
-            .into_inner()
-            .objects)
+        let mut request = pb::ListObjectsRequest {
+            page_size: 1000,
+            ..Default::default()
+        };
+        let mut out = Vec::new();
+        loop {
+            let page = self.list_page(request.clone()).await?;
+            out.extend(page.objects);
+            if page.next_page_token.is_empty() {
+                return Ok(out);
+            }
+            request.page_token = page.next_page_token;
+        }
     }
 
     /// Deletes an object.

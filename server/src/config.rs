@@ -12,9 +12,20 @@ use crate::service::Limits;
 #[derive(Debug, Clone, Parser)]
 #[command(name = "sa6d-server", version, about)]
 pub struct Config {
-    /// Directory holding registered objects (created if missing).
+    /// Directory holding registered objects (created if missing); the catalogue when `--store`
+    /// is not given.
     #[arg(long, env = "SA6D_DATA_DIR", default_value = "sa6d-data")]
     pub data_dir: PathBuf,
+
+    /// Shared catalogue for several replicas: `postgres://USER[:PASSWORD]@HOST:PORT/DB`
+    /// (`?sslmode=require` for TLS). Without it, objects live in files under `--data-dir`.
+    #[arg(long, env = "SA6D_STORE", hide_env_values = true)]
+    pub store: Option<String>,
+
+    /// Memory for decoded models, MiB; the least recently used are dropped past it and read
+    /// back from the store on their next estimate.
+    #[arg(long, env = "SA6D_MODEL_CACHE_MB", default_value_t = 2048)]
+    pub model_cache_mb: usize,
 
     /// gRPC listen address (port 0 picks a free port).
     #[arg(long, env = "SA6D_GRPC_ADDR", default_value = "127.0.0.1:50051")]
@@ -99,12 +110,31 @@ impl Config {
     pub fn for_loopback(data_dir: PathBuf) -> Self {
         let mut c = Self::parse_from(["sa6d-server"]);
         c.data_dir = data_dir;
+        c.store = None;
         c.grpc_addr = "127.0.0.1:0".parse().expect("literal address");
         c.http_addr = "127.0.0.1:0".parse().expect("literal address");
         c.api_key = None;
         c.tls_cert = None;
         c.tls_key = None;
         c
+    }
+
+    /// The catalogue these flags name; a `--store` that is not a PostgreSQL URL is refused.
+    pub fn store_spec(&self) -> crate::error::Result<crate::store::StoreSpec> {
+        use crate::store::StoreSpec;
+        match &self.store {
+            None => Ok(StoreSpec::Files(self.data_dir.clone())),
+            Some(url) if url.starts_with("postgres://") || url.starts_with("postgresql://") => {
+                Ok(StoreSpec::Postgres(url.clone()))
+            }
+            Some(other) => Err(crate::error::Error::invalid(
+                "store",
+                format!(
+                    "{:?} is not a postgres:// URL (leave --store out for files under --data-dir)",
+                    crate::store::postgres::redacted(other)
+                ),
+            )),
+        }
     }
 
     /// The service limits these flags describe.
@@ -118,6 +148,7 @@ impl Config {
             max_objects_per_estimate: self.max_objects_per_estimate.max(1),
             request_timeout: Duration::from_millis(self.request_timeout_ms),
             register_timeout: Duration::from_millis(self.register_timeout_ms),
+            model_cache_bytes: self.model_cache_mb.saturating_mul(1 << 20),
         }
     }
 

@@ -21,6 +21,10 @@ pub enum Error {
     /// The operation needs a precondition that does not hold (e.g. estimate before register).
     #[error("failed precondition: {0}")]
     FailedPrecondition(String),
+    /// Another request holds what this one needs (a registration of the same object runs,
+    /// possibly on another replica); retry later.
+    #[error("aborted: {0}")]
+    Aborted(String),
     /// The caller went away or its deadline passed, so the work stopped (see `engine::contract::CancelFlag`).
     #[error("cancelled: {0}")]
     Cancelled(String),

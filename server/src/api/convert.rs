@@ -14,7 +14,8 @@ use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3};
 use crate::service::input::{prefixed, MAX_IMAGE_SIDE};
 use crate::service::{
-    validate_object_id, ColorInput, DepthInput, FrameInput, ObjectInfo, ObjectState, ReferenceInput,
+    validate_object_id, ColorInput, DepthInput, FrameInput, ListQuery, ObjectInfo, ObjectPage,
+    ObjectState, ObjectUpdate, ReferenceInput,
 };
 
 fn check_size(field: &str, width: u32, height: u32) -> Result<()> {
@@ -347,6 +348,72 @@ pub fn object_to_pb(o: &ObjectInfo) -> pb::Object {
         report: o.report.as_ref().map(report_to_pb),
         model_size_bytes: o.model_size_bytes as u64,
         created_unix_ms: o.meta.created_unix_ms,
+        labels: o.meta.labels.clone().into_iter().collect(),
+        model_version: o.model_version,
+    }
+}
+
+/// Labels from the wire, ordered by key.
+pub fn labels(map: HashMap<String, String>) -> crate::store::Labels {
+    map.into_iter().collect()
+}
+
+/// An `UpdateObject` request as a service update; an unknown mask path is refused.
+pub fn object_update(r: pb::UpdateObjectRequest) -> Result<(String, ObjectUpdate)> {
+    let id = object_id("object_id", &r.object_id)?;
+    let mut update = ObjectUpdate::default();
+    if r.update_mask.is_empty() {
+        update.display_name = (!r.display_name.is_empty()).then_some(r.display_name);
+        update.labels = (!r.labels.is_empty()).then(|| labels(r.labels));
+    } else {
+        let (mut name, mut labels_in) = (Some(r.display_name), Some(r.labels));
+        for path in &r.update_mask {
+            match path.as_str() {
+                "display_name" => update.display_name = name.take(),
+                "labels" => update.labels = labels_in.take().map(labels),
+                other => {
+                    return Err(Error::invalid(
+                        "update_mask",
+                        format!("unknown field {other:?} (use display_name, labels)"),
+                    ))
+                }
+            }
+        }
+    }
+    if update == ObjectUpdate::default() {
+        return Err(Error::invalid(
+            "update_mask",
+            "nothing to change: set display_name or labels, or name them in update_mask",
+        ));
+    }
+    Ok((id, update))
+}
+
+/// A `ListObjects` request as a service query.
+pub fn list_query(r: pb::ListObjectsRequest) -> Result<ListQuery> {
+    let state = match pb::ObjectState::try_from(r.state) {
+        Ok(pb::ObjectState::Unspecified) => None,
+        Ok(pb::ObjectState::Collecting) => Some(ObjectState::Collecting),
+        Ok(pb::ObjectState::Registered) => Some(ObjectState::Registered),
+        Err(_) => {
+            return Err(Error::invalid(
+                "state",
+                format!("unknown object state {}", r.state),
+            ))
+        }
+    };
+    Ok(ListQuery {
+        page_size: r.page_size as usize,
+        page_token: r.page_token,
+        state,
+    })
+}
+
+/// One page of objects on the wire.
+pub fn page_to_pb(page: &ObjectPage) -> pb::ListObjectsResponse {
+    pb::ListObjectsResponse {
+        objects: page.objects.iter().map(object_to_pb).collect(),
+        next_page_token: page.next_page_token.clone(),
     }
 }
 

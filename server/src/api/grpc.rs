@@ -41,6 +41,7 @@ pub fn to_status(e: Error) -> Status {
         }
         Error::NotReady(m) => Status::unavailable(m),
         Error::FailedPrecondition(m) => Status::failed_precondition(m),
+        Error::Aborted(m) => Status::aborted(m),
         Error::Cancelled(m) => Status::deadline_exceeded(m),
         Error::Internal(m) => {
             tracing::error!(error = %m, "internal error");
@@ -155,7 +156,7 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
             let r = req.into_inner();
             let info = self
                 .service
-                .create_object(r.object_id, r.display_name)
+                .create_object(r.object_id, r.display_name, convert::labels(r.labels))
                 .await
                 .map_err(to_status)?;
             Ok(convert::object_to_pb(&info))
@@ -323,7 +324,7 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
         self.observe("GetObject", async {
             let id =
                 convert::object_id("object_id", &req.get_ref().object_id).map_err(to_status)?;
-            let info = self.service.get_object(&id).map_err(to_status)?;
+            let info = self.service.get_object(&id).await.map_err(to_status)?;
             Ok(convert::object_to_pb(&info))
         })
         .await
@@ -331,17 +332,28 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
 
     async fn list_objects(
         &self,
-        _req: Request<pb::ListObjectsRequest>,
+        req: Request<pb::ListObjectsRequest>,
     ) -> Result<Response<pb::ListObjectsResponse>, Status> {
         self.observe("ListObjects", async {
-            Ok(pb::ListObjectsResponse {
-                objects: self
-                    .service
-                    .list_objects()
-                    .iter()
-                    .map(convert::object_to_pb)
-                    .collect(),
-            })
+            let query = convert::list_query(req.into_inner()).map_err(to_status)?;
+            let page = self.service.list_objects(query).await.map_err(to_status)?;
+            Ok(convert::page_to_pb(&page))
+        })
+        .await
+    }
+
+    async fn update_object(
+        &self,
+        req: Request<pb::UpdateObjectRequest>,
+    ) -> Result<Response<pb::Object>, Status> {
+        self.observe("UpdateObject", async {
+            let (id, update) = convert::object_update(req.into_inner()).map_err(to_status)?;
+            let info = self
+                .service
+                .update_object(&id, update)
+                .await
+                .map_err(to_status)?;
+            Ok(convert::object_to_pb(&info))
         })
         .await
     }

@@ -8,8 +8,8 @@
 use std::time::Instant;
 
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{Path, Request, State};
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{Path, Query, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -87,6 +87,7 @@ impl From<Error> for Problem {
             Error::FailedPrecondition(_) => {
                 Problem::new(StatusCode::BAD_REQUEST, "FAILED_PRECONDITION", detail)
             }
+            Error::Aborted(_) => Problem::new(StatusCode::CONFLICT, "ABORTED", detail),
             Error::Cancelled(_) => {
                 Problem::new(StatusCode::GATEWAY_TIMEOUT, "DEADLINE_EXCEEDED", detail)
             }
@@ -196,22 +197,95 @@ async fn create_object<E: PoseEngine>(
     let started = Instant::now();
     let r: HttpResult<_> = async {
         let req: pb::CreateObjectRequest = parse(body, false)?;
-        let info = s.create_object(req.object_id, req.display_name).await?;
+        let info = s
+            .create_object(req.object_id, req.display_name, convert::labels(req.labels))
+            .await?;
         Ok((StatusCode::CREATED, convert::object_to_pb(&info)))
     }
     .await;
     finish(&s, "CreateObject", started, r)
 }
 
-async fn list_objects<E: PoseEngine>(State(s): State<Service<E>>) -> Response {
+/// Query parameters of `GET /v1/objects`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListParams {
+    page_size: Option<String>,
+    page_token: Option<String>,
+    state: Option<String>,
+}
+
+impl ListParams {
+    fn into_request(self) -> Result<pb::ListObjectsRequest, Error> {
+        let page_size = match self.page_size.as_deref() {
+            None | Some("") => 0,
+            Some(v) => v.parse::<u32>().map_err(|_| {
+                Error::invalid("page_size", format!("{v:?} is not a non-negative integer"))
+            })?,
+        };
+        let state = match self
+            .state
+            .as_deref()
+            .map(str::to_ascii_lowercase)
+            .as_deref()
+        {
+            None | Some("") => pb::ObjectState::Unspecified,
+            Some("collecting") | Some("object_state_collecting") => pb::ObjectState::Collecting,
+            Some("registered") | Some("object_state_registered") => pb::ObjectState::Registered,
+            Some(other) => {
+                return Err(Error::invalid(
+                    "state",
+                    format!("{other:?} is not collecting or registered"),
+                ))
+            }
+        };
+        Ok(pb::ListObjectsRequest {
+            page_size,
+            page_token: self.page_token.unwrap_or_default(),
+            state: state as i32,
+        })
+    }
+}
+
+async fn list_objects<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    query: Result<Query<ListParams>, QueryRejection>,
+) -> Response {
     let started = Instant::now();
-    let objects = s.list_objects().iter().map(convert::object_to_pb).collect();
-    finish(
-        &s,
-        "ListObjects",
-        started,
-        Ok((StatusCode::OK, pb::ListObjectsResponse { objects })),
-    )
+    let r: HttpResult<_> = async {
+        let Query(params) = query.map_err(|e| Error::invalid("query", e.body_text()))?;
+        let query = convert::list_query(params.into_request()?)?;
+        let page = s.list_objects(query).await?;
+        Ok((StatusCode::OK, convert::page_to_pb(&page)))
+    }
+    .await;
+    finish(&s, "ListObjects", started, r)
+}
+
+async fn update_object<E: PoseEngine>(
+    State(s): State<Service<E>>,
+    Path(id): Path<String>,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
+    let started = Instant::now();
+    let r: HttpResult<_> = async {
+        let mut req: pb::UpdateObjectRequest = parse(body, false)?;
+        if !req.object_id.is_empty() && req.object_id != id {
+            return Err(Error::invalid(
+                "object_id",
+                format!("body names {:?}, the path {id:?}", req.object_id),
+            )
+            .into());
+        }
+        req.object_id = id;
+        let (id, update) = convert::object_update(req)?;
+        Ok((
+            StatusCode::OK,
+            convert::object_to_pb(&s.update_object(&id, update).await?),
+        ))
+    }
+    .await;
+    finish(&s, "UpdateObject", started, r)
 }
 
 async fn get_object<E: PoseEngine>(
@@ -219,10 +293,14 @@ async fn get_object<E: PoseEngine>(
     Path(id): Path<String>,
 ) -> Response {
     let started = Instant::now();
-    let r: HttpResult<_> = (|| {
+    let r: HttpResult<_> = async {
         let id = convert::object_id("object_id", &id)?;
-        Ok((StatusCode::OK, convert::object_to_pb(&s.get_object(&id)?)))
-    })();
+        Ok((
+            StatusCode::OK,
+            convert::object_to_pb(&s.get_object(&id).await?),
+        ))
+    }
+    .await;
     finish(&s, "GetObject", started, r)
 }
 
@@ -539,7 +617,9 @@ pub fn router<E: PoseEngine>(service: Service<E>, key: ApiKey, max_body_bytes: u
         )
         .route(
             "/v1/objects/{object_id}",
-            get(get_object::<E>).delete(delete_object::<E>),
+            get(get_object::<E>)
+                .delete(delete_object::<E>)
+                .patch(update_object::<E>),
         )
         .route(
             "/v1/objects/{object_id}/references",

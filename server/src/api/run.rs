@@ -18,7 +18,7 @@ use crate::api::http;
 use crate::config::Config;
 use crate::engine::contract::PoseEngine;
 use crate::service::Service;
-use crate::store::Store;
+use crate::store;
 
 /// Name under which gRPC health reports the pose service.
 const SERVICE_NAME: &str = "sa6d.v1.PoseService";
@@ -94,13 +94,10 @@ pub async fn start<E: PoseEngine>(config: Config, engine: E) -> anyhow::Result<S
     #[allow(deprecated)]
     let _ = rustls::crypto::ring::default_provider().install_default();
     let limits = config.limits();
-    let data_dir = config.data_dir.clone();
-    let service = tokio::task::spawn_blocking(move || {
-        let store = Store::open(&data_dir)?;
-        Service::open(engine, store, limits)
-    })
-    .await
-    .context("loading the store")??;
+    let spec = config.store_spec()?;
+    let store = store::open(&spec).await.context("opening the store")?;
+    tracing::info!(store = store.kind(), "store open");
+    let service = Service::new(engine, store, limits);
 
     let grpc_listener = tokio::net::TcpListener::bind(config.grpc_addr)
         .await

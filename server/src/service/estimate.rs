@@ -1,11 +1,12 @@
 //! The query path: admission, queueing, deadline and cancellation around `PoseEngine::estimate`.
 
 use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use super::guards::{CancelOnDrop, GaugeGuard};
 use super::metrics::{PresenceLabels, StageLabels};
-use super::session::{CancelOnDrop, GaugeGuard};
-use super::{blocking, FrameInput, Service};
+use super::{blocking, validate_object_id, FrameInput, Service};
 use crate::engine::contract::{CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence};
 use crate::error::{Error, Result};
 
@@ -37,18 +38,8 @@ impl<E: PoseEngine> Service<E> {
         if options.len() != object_ids.len() {
             return Err(Error::Internal("one option set per object expected".into()));
         }
-        let mut targets = Vec::with_capacity(object_ids.len());
-        for id in object_ids {
-            let session = self.session(&id)?;
-            let model = session.read().registered.as_ref().map(|r| r.model.clone());
-            match model {
-                Some(m) => targets.push((id, m)),
-                None => {
-                    return Err(Error::FailedPrecondition(format!(
-                        "object {id} is not registered"
-                    )))
-                }
-            }
+        for id in &object_ids {
+            validate_object_id("object_ids", id)?;
         }
         let slot = i
             .admission
@@ -62,7 +53,13 @@ impl<E: PoseEngine> Service<E> {
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
         let started = Instant::now();
         let inner = i.clone();
+        let service = self.clone();
         let work = async move {
+            let mut targets = Vec::with_capacity(object_ids.len());
+            for id in object_ids {
+                let model = service.model_for(&id).await?;
+                targets.push((id, model));
+            }
             let worker = inner
                 .workers
                 .clone()
@@ -99,6 +96,55 @@ impl<E: PoseEngine> Service<E> {
         };
         self.record_estimates(&out, started.elapsed());
         Ok(out)
+    }
+
+    /// The object's current model: from the cache, or read from the store and decoded (a cold
+    /// load, timed in `/metrics`).
+    async fn model_for(&self, object_id: &str) -> Result<Arc<E::Model>> {
+        let i = &self.inner;
+        if let Some((model, _)) = i.models.get(object_id) {
+            i.metrics.model_cache_hits.inc();
+            return Ok(model);
+        }
+        i.metrics.model_cache_misses.inc();
+        let started = Instant::now();
+        let epoch = i.models.epoch();
+        let stored = i.store.load_model(object_id).await?;
+        let current = i.engine.model_version();
+        let stored = match stored {
+            Some(m) if m.engine_model_version == current => m,
+            Some(m) => {
+                return Err(Error::FailedPrecondition(format!(
+                    "object {object_id} was registered by engine model version {}, this server \
+                     runs {current}: register it again",
+                    m.engine_model_version
+                )))
+            }
+            None => {
+                return Err(Error::FailedPrecondition(format!(
+                    "object {object_id} is not registered"
+                )))
+            }
+        };
+        let model_version = stored.model_version;
+        let engine_side = i.clone();
+        let id = object_id.to_owned();
+        let (model, bytes) = blocking(move || {
+            let model = postcard::from_bytes::<E::Model>(&stored.bytes).map_err(|e| {
+                engine_side.metrics.store_corrupt_files.inc();
+                Error::Internal(format!(
+                    "stored model of object {id} does not decode ({e}); register it again"
+                ))
+            })?;
+            let bytes = engine_side.engine.model_size_bytes(&model);
+            Ok((Arc::new(model), bytes))
+        })
+        .await?;
+        self.cache_model(object_id, model.clone(), model_version, bytes, epoch);
+        i.metrics
+            .model_cold_load_duration
+            .observe(started.elapsed().as_secs_f64());
+        Ok(model)
     }
 
     fn record_estimates(&self, out: &[(String, Estimate)], elapsed: Duration) {

@@ -42,13 +42,6 @@ pub struct PresenceLabels {
     pub status: &'static str,
 }
 
-/// Label of object counts.
-#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
-pub struct StateLabels {
-    /// `collecting` or `registered`.
-    pub state: &'static str,
-}
-
 fn duration_histogram() -> Histogram {
     // 1 ms … ~65 s.
     Histogram::new(exponential_buckets(0.001, 2.0, 17))
@@ -69,11 +62,21 @@ pub struct Metrics {
     pub queue_depth: Gauge,
     /// Estimates running on the blocking pool.
     pub estimates_in_flight: Gauge,
-    /// Objects by state.
-    pub objects: Family<StateLabels, Gauge>,
-    /// Sum of `PoseEngine::model_size_bytes` over registered objects.
+    /// Objects in the catalogue (all replicas' store).
+    pub objects: Gauge,
+    /// Decoded models held in this process's cache.
+    pub models_cached: Gauge,
+    /// Sum of `PoseEngine::model_size_bytes` over cached models.
     pub model_bytes: Gauge,
-    /// Object files skipped at start-up because they were damaged.
+    /// Estimates whose model was in the cache.
+    pub model_cache_hits: Counter,
+    /// Estimates whose model had to be read from the store and decoded.
+    pub model_cache_misses: Counter,
+    /// Models dropped from the cache to stay within its budget.
+    pub model_cache_evictions: Counter,
+    /// Time to read and decode a model on a cache miss, seconds.
+    pub model_cold_load_duration: Histogram,
+    /// Stored objects or models skipped because they were damaged.
     pub store_corrupt_files: Counter,
     /// 1 while the service accepts traffic.
     pub ready: Gauge,
@@ -90,8 +93,13 @@ impl Metrics {
             estimates: Family::default(),
             queue_depth: Gauge::default(),
             estimates_in_flight: Gauge::default(),
-            objects: Family::default(),
+            objects: Gauge::default(),
+            models_cached: Gauge::default(),
             model_bytes: Gauge::default(),
+            model_cache_hits: Counter::default(),
+            model_cache_misses: Counter::default(),
+            model_cache_evictions: Counter::default(),
+            model_cold_load_duration: duration_histogram(),
             store_corrupt_files: Counter::default(),
             ready: Gauge::default(),
             registry: Registry::default(),
@@ -122,15 +130,40 @@ impl Metrics {
             "Estimates running on the blocking pool",
             m.estimates_in_flight.clone(),
         );
-        registry.register("objects", "Objects by state", m.objects.clone());
+        registry.register("objects", "Objects in the catalogue", m.objects.clone());
+        registry.register(
+            "models_cached",
+            "Decoded models in this process's cache",
+            m.models_cached.clone(),
+        );
         registry.register(
             "model_bytes",
-            "Approximate memory of registered models",
+            "Approximate memory of cached models",
             m.model_bytes.clone(),
         );
         registry.register(
+            "model_cache_hits",
+            "Estimates whose model was cached",
+            m.model_cache_hits.clone(),
+        );
+        registry.register(
+            "model_cache_misses",
+            "Estimates whose model was read from the store",
+            m.model_cache_misses.clone(),
+        );
+        registry.register(
+            "model_cache_evictions",
+            "Models dropped to stay within the cache budget",
+            m.model_cache_evictions.clone(),
+        );
+        registry.register(
+            "model_cold_load_duration_seconds",
+            "Time to read and decode a model on a cache miss",
+            m.model_cold_load_duration.clone(),
+        );
+        registry.register(
             "store_corrupt_files",
-            "Object files skipped at start-up because they were damaged",
+            "Stored objects or models skipped because they were damaged",
             m.store_corrupt_files.clone(),
         );
         registry.register("ready", "1 while accepting traffic", m.ready.clone());

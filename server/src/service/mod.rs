@@ -1,40 +1,44 @@
-//! The one core both edges call: object sessions, admission, deadlines, persistence.
+//! The one core both edges call: the catalogue, admission, deadlines, the model cache.
 //!
 //! Edges (`api::grpc`, `api::http`) only convert; every rule (limits, states, what is stored when)
-//! lives here, once. Engine work and store I/O run on the blocking pool; each mutation of an
-//! object holds that object's lock from start to durable write, and its in-memory state changes
-//! only after the file is on disk, so memory and disk agree whatever the client does.
+//! lives here, once. The catalogue (objects, references, models) lives in the store, which may be
+//! shared with other replicas; this process keeps only decoded models of recently used objects
+//! ([`models::ModelCache`], a byte budget), dropped when the store says they changed. Engine work
+//! runs on the blocking pool.
 
 mod estimate;
+mod guards;
 pub mod input;
 pub mod metrics;
-mod session;
+mod models;
+mod object;
 
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use dashmap::mapref::entry::Entry;
-use dashmap::DashMap;
-use tokio::sync::Semaphore;
+use tokio::sync::{broadcast, Semaphore};
 
 pub use input::{ColorInput, DepthInput, FrameInput, ReferenceInput};
 pub use metrics::Metrics;
-pub use session::{ObjectInfo, ObjectState};
+pub use object::{
+    validate_display_name, validate_labels, validate_object_id, ListQuery, ObjectInfo, ObjectPage,
+    ObjectState, ObjectUpdate, DEFAULT_PAGE_SIZE, MAX_OBJECT_ID_LEN, MAX_PAGE_SIZE,
+};
 
 use crate::engine::contract::{CancelFlag, PoseEngine, RegisterOptions};
 use crate::error::{Error, Result};
-use crate::store::{ObjectMeta, Registration, Store, StoredObject};
-use metrics::StateLabels;
-use session::{CancelOnDrop, Registered, Session, SessionState};
+use crate::store::{Change, Labels, ListFilter, ObjectMeta, ObjectRecord, ObjectStore};
+use guards::CancelOnDrop;
+use models::ModelCache;
 
-/// Longest object id accepted.
-pub const MAX_OBJECT_ID_LEN: usize = 64;
+/// How often the store's health and the object count are read for `/ready` and `/metrics`.
+const HEALTH_PERIOD: Duration = Duration::from_secs(1);
 
 /// The service's limits (from `Config`).
 #[derive(Debug, Clone)]
 pub struct Limits {
-    /// Objects the service holds at most.
+    /// Objects the catalogue holds at most.
     pub max_objects: usize,
     /// References one object holds at most.
     pub max_references: usize,
@@ -50,34 +54,14 @@ pub struct Limits {
     pub request_timeout: Duration,
     /// Deadline of a registration.
     pub register_timeout: Duration,
-}
-
-/// Checks an object id: 1–64 characters from `[A-Za-z0-9_-]` (it names a file on disk).
-pub fn validate_object_id(field: &str, id: &str) -> Result<()> {
-    if id.is_empty() || id.len() > MAX_OBJECT_ID_LEN {
-        return Err(Error::invalid(
-            field,
-            format!("must be 1–{MAX_OBJECT_ID_LEN} characters, got {}", id.len()),
-        ));
-    }
-    if let Some(c) = id
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
-    {
-        return Err(Error::invalid(
-            field,
-            format!("character {c:?} not allowed (use A-Z a-z 0-9 _ -)"),
-        ));
-    }
-    Ok(())
+    /// Decoded models kept in memory at most, bytes.
+    pub model_cache_bytes: usize,
 }
 
 struct Inner<E: PoseEngine> {
     engine: E,
-    store: Store,
-    sessions: DashMap<String, Arc<Session<E::Model>>>,
-    /// Objects held or being created; reserved before insertion so the limit is exact.
-    object_count: AtomicUsize,
+    store: Arc<dyn ObjectStore>,
+    models: ModelCache<E::Model>,
     limits: Limits,
     /// Estimates admitted (running or queued); `try_acquire` failing means overload.
     admission: Arc<Semaphore>,
@@ -88,6 +72,8 @@ struct Inner<E: PoseEngine> {
     metrics: Metrics,
     /// False once shutdown began.
     accepting: AtomicBool,
+    /// Whether the store answered its last health check.
+    store_healthy: AtomicBool,
     /// Smoothed estimate wall time, µs, for the retry-after hint.
     estimate_ewma_us: AtomicU64,
 }
@@ -119,87 +105,34 @@ fn now_unix_ms() -> u64 {
 }
 
 impl<E: PoseEngine> Service<E> {
-    /// Opens the store and loads every object (blocking I/O: call before serving or from the
-    /// blocking pool). Damaged files are logged, counted and skipped.
-    pub fn open(engine: E, store: Store, limits: Limits) -> Result<Self> {
-        let started = Instant::now();
+    /// The service over an open store. Reads nothing of the catalogue: models load on first
+    /// use. Starts two background tasks (change notifications, health), which end with the
+    /// last clone of the service.
+    pub fn new(engine: E, store: Arc<dyn ObjectStore>, limits: Limits) -> Self {
         let metrics = Metrics::new();
-        let sessions = DashMap::new();
-        let version = engine.model_version();
-        // One file at a time: its reference images are dropped as soon as the session is built.
-        let report = store.load_each(&mut |loaded| {
-            let StoredObject {
-                meta,
-                references,
-                registration,
-            } = loaded.object;
-            let registered = match registration {
-                None => None,
-                Some(_) if loaded.engine_model_version != version => {
-                    tracing::warn!(object_id = %meta.object_id, stored = loaded.engine_model_version,
-                        current = version, "model written by another engine version; register again");
-                    None
-                }
-                Some(reg) => match postcard::from_bytes::<E::Model>(&reg.model) {
-                    Ok(model) => Some(Registered {
-                        model_size_bytes: engine.model_size_bytes(&model),
-                        model: Arc::new(model),
-                        report: reg.report,
-                    }),
-                    Err(e) => {
-                        tracing::warn!(object_id = %meta.object_id, error = %e,
-                            "stored model does not decode; register again");
-                        metrics.store_corrupt_files.inc();
-                        None
-                    }
-                },
-            };
-            let id = meta.object_id.clone();
-            let state = SessionState {
-                meta,
-                reference_count: references.len(),
-                registered,
-                deleted: false,
-            };
-            sessions.insert(id, Arc::new(Session::new(state)));
-        })?;
-        for c in &report.corrupt {
-            tracing::warn!(path = %c.path.display(), reason = %c.reason, "skipping damaged object file");
-            metrics.store_corrupt_files.inc();
-        }
-        let n = sessions.len();
-        if n > limits.max_objects {
-            tracing::warn!(
-                objects = n,
-                max = limits.max_objects,
-                "more objects stored than the limit; creating new ones is refused"
-            );
-        }
-        tracing::info!(
-            objects = n,
-            corrupt = report.corrupt.len(),
-            removed_temp_files = report.removed_temp_files,
-            ms = started.elapsed().as_millis() as u64,
-            "store loaded"
-        );
+        metrics
+            .store_corrupt_files
+            .inc_by(store.damaged_at_open() as u64);
         let workers = limits.max_concurrent_estimates.max(1);
+        let changes = store.subscribe();
         let service = Self {
             inner: Arc::new(Inner {
                 engine,
+                models: ModelCache::new(limits.model_cache_bytes),
                 store,
-                sessions,
-                object_count: AtomicUsize::new(n),
                 admission: Arc::new(Semaphore::new(workers + limits.max_queued_estimates)),
                 workers: Arc::new(Semaphore::new(workers)),
                 registrations: Arc::new(Semaphore::new(limits.max_concurrent_registrations.max(1))),
                 limits,
                 metrics,
                 accepting: AtomicBool::new(true),
+                store_healthy: AtomicBool::new(true),
                 estimate_ewma_us: AtomicU64::new(100_000),
             }),
         };
-        service.refresh_object_gauges();
-        Ok(service)
+        tokio::spawn(follow_changes(Arc::downgrade(&service.inner), changes));
+        tokio::spawn(follow_health(Arc::downgrade(&service.inner)));
+        service
     }
 
     /// The metrics, for the edges and `/metrics`.
@@ -212,10 +145,16 @@ impl<E: PoseEngine> Service<E> {
         &self.inner.limits
     }
 
-    /// `Ok` while the service accepts traffic and the engine is ready.
+    /// `Ok` while the service accepts traffic, the store answers and the engine is ready.
     pub fn readiness(&self) -> Result<()> {
         if !self.inner.accepting.load(Ordering::SeqCst) {
             return Err(Error::NotReady("shutting down".into()));
+        }
+        if !self.inner.store_healthy.load(Ordering::SeqCst) {
+            return Err(Error::NotReady(format!(
+                "the {} store does not answer",
+                self.inner.store.kind()
+            )));
         }
         self.inner.engine.ready()
     }
@@ -232,8 +171,8 @@ impl<E: PoseEngine> Service<E> {
         self.inner.metrics.ready.set(ready as i64);
     }
 
-    /// Waits until no engine work or store write is running (or `timeout` passes); returns
-    /// whether everything finished.
+    /// Waits until no engine work is running (or `timeout` passes); returns whether everything
+    /// finished. Store writes are single transactions or atomic renames: nothing to wait for.
     pub async fn drain(&self, timeout: Duration) -> bool {
         let i = &self.inner;
         let workers = i.limits.max_concurrent_estimates.max(1) as u32;
@@ -241,11 +180,6 @@ impl<E: PoseEngine> Service<E> {
         let all = async {
             let _w = i.workers.acquire_many(workers).await;
             let _r = i.registrations.acquire_many(regs).await;
-            // Mutations hold their object's lock until their write is durable.
-            let sessions: Vec<_> = i.sessions.iter().map(|e| e.value().clone()).collect();
-            for s in sessions {
-                let _g = s.op_lock.lock().await;
-            }
         };
         tokio::time::timeout(timeout, all).await.is_ok()
     }
@@ -258,46 +192,22 @@ impl<E: PoseEngine> Service<E> {
         }
     }
 
-    fn session(&self, object_id: &str) -> Result<Arc<Session<E::Model>>> {
-        // Clone the Arc out so no map guard outlives this line.
-        let session = self
-            .inner
-            .sessions
-            .get(object_id)
-            .map(|e| e.value().clone());
-        session.ok_or_else(|| Error::NotFound(format!("object {object_id}")))
-    }
-
-    fn refresh_object_gauges(&self) {
-        let (mut collecting, mut registered, mut bytes) = (0i64, 0i64, 0i64);
-        let sessions: Vec<_> = self
-            .inner
-            .sessions
-            .iter()
-            .map(|e| e.value().clone())
-            .collect();
-        for s in sessions {
-            let st = s.read();
-            match &st.registered {
-                Some(r) => {
-                    registered += 1;
-                    bytes += r.model_size_bytes as i64;
-                }
-                None => collecting += 1,
-            }
+    /// The public view of a stored record.
+    fn info_of(&self, record: ObjectRecord) -> ObjectInfo {
+        let version = self.inner.engine.model_version();
+        let usable = record.model.filter(|m| m.engine_model_version == version);
+        ObjectInfo {
+            meta: record.meta,
+            state: if usable.is_some() {
+                ObjectState::Registered
+            } else {
+                ObjectState::Collecting
+            },
+            reference_count: record.reference_count,
+            report: usable.map(|m| m.report),
+            model_size_bytes: usable.map_or(0, |m| m.stored_bytes as usize),
+            model_version: record.model.map_or(0, |m| m.model_version),
         }
-        let m = &self.inner.metrics;
-        m.objects
-            .get_or_create(&StateLabels {
-                state: "collecting",
-            })
-            .set(collecting);
-        m.objects
-            .get_or_create(&StateLabels {
-                state: "registered",
-            })
-            .set(registered);
-        m.model_bytes.set(bytes);
     }
 
     /// Creates an empty object and persists it.
@@ -305,73 +215,49 @@ impl<E: PoseEngine> Service<E> {
         &self,
         object_id: String,
         display_name: String,
+        labels: Labels,
     ) -> Result<ObjectInfo> {
         self.check_accepting()?;
         validate_object_id("object_id", &object_id)?;
-        let i = self.inner.clone();
-        let max = i.limits.max_objects;
-        i.object_count
-            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
-                (n < max).then_some(n + 1)
-            })
-            .map_err(|_| {
-                Error::FailedPrecondition(format!(
-                    "object limit of {max} reached; delete objects first"
-                ))
-            })?;
+        validate_display_name("display_name", &display_name)?;
+        validate_labels("labels", &labels)?;
         let meta = ObjectMeta {
-            object_id: object_id.clone(),
+            object_id,
             display_name,
+            labels,
             created_unix_ms: now_unix_ms(),
         };
-        let session = Arc::new(Session::new(SessionState {
-            meta: meta.clone(),
-            reference_count: 0,
-            registered: None,
-            deleted: false,
-        }));
-        let guard = session
-            .op_lock
-            .clone()
-            .try_lock_owned()
-            .expect("a new lock is free");
-        match i.sessions.entry(object_id.clone()) {
-            Entry::Occupied(_) => {
-                i.object_count.fetch_sub(1, Ordering::SeqCst);
-                return Err(Error::AlreadyExists(format!("object {object_id}")));
-            }
-            Entry::Vacant(v) => {
-                v.insert(session.clone());
-            }
-        }
-        let version = i.engine.model_version();
-        let inner = i.clone();
-        let s = session.clone();
-        blocking(move || {
-            let _guard = guard;
-            let stored = StoredObject {
-                meta,
-                references: Vec::new(),
-                registration: None,
-            };
-            if let Err(e) = inner.store.save(&stored, version) {
-                s.write().deleted = true;
-                inner
-                    .sessions
-                    .remove_if(&object_id, |_, v| Arc::ptr_eq(v, &s));
-                inner.object_count.fetch_sub(1, Ordering::SeqCst);
-                return Err(e);
-            }
-            Ok(())
-        })
-        .await?;
-        self.refresh_object_gauges();
-        tracing::debug!(object_id = %session.read().meta.object_id, "object created");
-        Ok(session.info())
+        let record = self
+            .inner
+            .store
+            .create(meta, self.inner.limits.max_objects)
+            .await?;
+        tracing::debug!(object_id = %record.meta.object_id, "object created");
+        self.refresh_object_count().await;
+        Ok(self.info_of(record))
     }
 
-    /// Appends references, all or nothing: every one is decoded and validated before the file
-    /// is rewritten. Returns (added, total).
+    /// Changes an object's display name and/or labels.
+    pub async fn update_object(&self, object_id: &str, update: ObjectUpdate) -> Result<ObjectInfo> {
+        self.check_accepting()?;
+        validate_object_id("object_id", object_id)?;
+        if let Some(name) = &update.display_name {
+            validate_display_name("display_name", name)?;
+        }
+        if let Some(labels) = &update.labels {
+            validate_labels("labels", labels)?;
+        }
+        let record = self
+            .inner
+            .store
+            .update(object_id, update.display_name, update.labels)
+            .await?;
+        Ok(self.info_of(record))
+    }
+
+    /// Appends references, all or nothing: every one is decoded and validated first. A
+    /// registered object keeps answering with its current model until the next `register`.
+    /// Returns (added, total).
     pub async fn add_references(
         &self,
         object_id: &str,
@@ -384,111 +270,96 @@ impl<E: PoseEngine> Service<E> {
                 "at least one reference is needed",
             ));
         }
-        let session = self.session(object_id)?;
-        let guard = session.op_lock.clone().lock_owned().await;
-        let i = self.inner.clone();
-        let id = object_id.to_owned();
-        let s = session.clone();
-        let result = blocking(move || {
-            let _guard = guard;
-            {
-                let st = s.read();
-                if st.deleted {
-                    return Err(Error::NotFound(format!("object {id}")));
-                }
-                if st.registered.is_some() {
-                    return Err(Error::FailedPrecondition(format!(
-                        "object {id} is registered; delete and create it again to change its references"
-                    )));
-                }
-                let total = st.reference_count + references.len();
-                if total > i.limits.max_references {
-                    return Err(Error::invalid(
-                        "references",
-                        format!("object would hold {total} references, limit {}", i.limits.max_references),
-                    ));
-                }
-            }
-            let added = references.len();
-            let records = references
+        let i = &self.inner;
+        let before = i.store.get(object_id).await?.reference_count;
+        let total = before + references.len();
+        if total > i.limits.max_references {
+            return Err(crate::store::too_many_references(
+                total,
+                i.limits.max_references,
+            ));
+        }
+        let added = references.len();
+        let records = blocking(move || {
+            references
                 .into_iter()
                 .enumerate()
                 .map(|(n, r)| r.into_record(&format!("references[{n}]")))
-                .collect::<Result<Vec<_>>>()?;
-            let mut stored = i.store.load(&id)?.object;
-            // A model of another engine version (kept on disk, not in memory) goes stale here.
-            stored.registration = None;
-            stored.references.extend(records);
-            i.store.save(&stored, i.engine.model_version())?;
-            let total = stored.references.len();
-            s.write().reference_count = total;
-            Ok((added, total))
+                .collect::<Result<Vec<_>>>()
         })
-        .await;
-        if let Ok((added, total)) = &result {
-            tracing::debug!(object_id, added, total, "references added");
-        }
-        result
+        .await?;
+        let total = i
+            .store
+            .add_references(object_id, records, i.limits.max_references)
+            .await?;
+        tracing::debug!(object_id, added, total, "references added");
+        Ok((added, total))
     }
 
-    /// Registers the object from its stored references and persists the model.
+    /// Builds a new model from every stored reference and swaps it in atomically; the previous
+    /// model (if any) answers estimates until then. One registration per object at a time,
+    /// across replicas: a second one gets `Aborted`.
     pub async fn register(&self, object_id: &str, options: RegisterOptions) -> Result<ObjectInfo> {
         self.check_accepting()?;
-        let session = self.session(object_id)?;
-        let guard = session.op_lock.clone().lock_owned().await;
-        {
-            let st = session.read();
-            if st.deleted {
-                return Err(Error::NotFound(format!("object {object_id}")));
-            }
-            if st.reference_count == 0 {
-                return Err(Error::FailedPrecondition(format!(
-                    "object {object_id} has no references"
-                )));
-            }
+        let i = self.inner.clone();
+        let record = i.store.get(object_id).await?;
+        if record.reference_count == 0 {
+            return Err(Error::FailedPrecondition(format!(
+                "object {object_id} has no references"
+            )));
         }
-        let permit = self
-            .inner
-            .registrations
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| Error::Overloaded {
-                retry_after_ms: 1000,
-            })?;
+        let permit =
+            i.registrations
+                .clone()
+                .try_acquire_owned()
+                .map_err(|_| Error::Overloaded {
+                    retry_after_ms: 1000,
+                })?;
+        let _lease = i.store.lease_registration(object_id).await?;
         let cancel = CancelFlag::new();
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
-        let i = self.inner.clone();
-        let id = object_id.to_owned();
-        let s = session.clone();
-        let work = blocking(move || {
-            let (_guard, _permit) = (guard, permit);
-            let mut stored = i.store.load(&id)?.object;
-            let references = stored
-                .references
-                .iter()
-                .enumerate()
-                .map(|(n, r)| input::decode_record(r, &format!("references[{n}]")))
-                .collect::<Result<Vec<_>>>()
-                .map_err(|e| Error::Internal(format!("stored reference does not decode: {e}")))?;
-            cancel.check("registration")?;
-            let (model, report) = i.engine.register(&references, &options, &cancel)?;
+        let limit = i.limits.register_timeout;
+        let work = async {
+            let records = i.store.references(object_id).await?;
+            let engine_side = i.clone();
+            let engine_cancel = cancel.clone();
+            let (model, report, bytes) = blocking(move || {
+                let cancel = engine_cancel;
+                let _permit = permit;
+                let references = records
+                    .iter()
+                    .enumerate()
+                    .map(|(n, r)| input::decode_record(r, &format!("references[{n}]")))
+                    .collect::<Result<Vec<_>>>()
+                    .map_err(|e| {
+                        Error::Internal(format!("stored reference does not decode: {e}"))
+                    })?;
+                cancel.check("registration")?;
+                let (model, report) =
+                    engine_side
+                        .engine
+                        .register(&references, &options, &cancel)?;
+                let bytes = postcard::to_stdvec(&model)
+                    .map_err(|e| Error::Internal(format!("model does not serialize: {e}")))?;
+                Ok((model, report, bytes))
+            })
+            .await?;
             cancel.check("saving the model")?;
-            let bytes = postcard::to_stdvec(&model)
-                .map_err(|e| Error::Internal(format!("model does not serialize: {e}")))?;
-            stored.registration = Some(Registration {
-                report,
-                model: bytes,
-            });
-            i.store.save(&stored, i.engine.model_version())?;
+            let epoch = i.models.epoch();
             let model_size_bytes = i.engine.model_size_bytes(&model);
-            s.write().registered = Some(Registered {
-                model: Arc::new(model),
-                report,
+            let model_version = i
+                .store
+                .save_model(object_id, i.engine.model_version(), report, bytes)
+                .await?;
+            self.cache_model(
+                object_id,
+                Arc::new(model),
+                model_version,
                 model_size_bytes,
-            });
-            Ok(())
-        });
-        let limit = self.inner.limits.register_timeout;
+                epoch,
+            );
+            Ok::<_, Error>(())
+        };
         match tokio::time::timeout(limit, work).await {
             Ok(r) => r?,
             Err(_) => {
@@ -498,57 +369,147 @@ impl<E: PoseEngine> Service<E> {
                 )))
             }
         }
-        self.refresh_object_gauges();
-        let info = session.info();
-        tracing::debug!(object_id, report = ?info.report, "object registered");
+        let info = self.info_of(i.store.get(object_id).await?);
+        tracing::debug!(object_id, model_version = info.model_version, report = ?info.report,
+            "object registered");
         Ok(info)
     }
 
     /// One object's state.
-    pub fn get_object(&self, object_id: &str) -> Result<ObjectInfo> {
-        Ok(self.session(object_id)?.info())
+    pub async fn get_object(&self, object_id: &str) -> Result<ObjectInfo> {
+        validate_object_id("object_id", object_id)?;
+        Ok(self.info_of(self.inner.store.get(object_id).await?))
     }
 
-    /// Every object, ordered by id.
-    pub fn list_objects(&self) -> Vec<ObjectInfo> {
-        let sessions: Vec<_> = self
+    /// One page of objects, ordered by id.
+    pub async fn list_objects(&self, query: ListQuery) -> Result<ObjectPage> {
+        let after = object::parse_page_token(&query.page_token)?;
+        let page_size = match query.page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n => n.min(MAX_PAGE_SIZE),
+        };
+        let engine_model_version = self.inner.engine.model_version();
+        let filter = match query.state {
+            None => ListFilter::All,
+            Some(ObjectState::Registered) => ListFilter::Registered {
+                engine_model_version,
+            },
+            Some(ObjectState::Collecting) => ListFilter::Collecting {
+                engine_model_version,
+            },
+        };
+        let mut records = self
             .inner
-            .sessions
-            .iter()
-            .map(|e| e.value().clone())
-            .collect();
-        let mut out: Vec<_> = sessions.iter().map(|s| s.info()).collect();
-        out.sort_by(|a, b| a.meta.object_id.cmp(&b.meta.object_id));
-        out
+            .store
+            .list(after.as_deref(), page_size + 1, filter)
+            .await?;
+        let more = records.len() > page_size;
+        records.truncate(page_size);
+        let next_page_token = match (more, records.last()) {
+            (true, Some(last)) => object::page_token_after(&last.meta.object_id),
+            _ => String::new(),
+        };
+        Ok(ObjectPage {
+            objects: records.into_iter().map(|r| self.info_of(r)).collect(),
+            next_page_token,
+        })
     }
 
-    /// Deletes the object and its file, durably; estimates already running finish on their copy
-    /// of the model.
+    /// Deletes the object, its references and its model, durably; estimates already running
+    /// finish on their copy of the model.
     pub async fn delete_object(&self, object_id: &str) -> Result<()> {
         self.check_accepting()?;
-        let session = self.session(object_id)?;
-        let guard = session.op_lock.clone().lock_owned().await;
-        let i = self.inner.clone();
-        let id = object_id.to_owned();
-        let s = session.clone();
-        blocking(move || {
-            let _guard = guard;
-            if s.read().deleted {
-                return Err(Error::NotFound(format!("object {id}")));
-            }
-            match i.store.delete(&id) {
-                // A file already gone (removed by hand) still deletes the object.
-                Ok(()) | Err(Error::NotFound(_)) => {}
-                Err(e) => return Err(e),
-            }
-            s.write().deleted = true;
-            i.sessions.remove_if(&id, |_, v| Arc::ptr_eq(v, &s));
-            i.object_count.fetch_sub(1, Ordering::SeqCst);
-            Ok(())
-        })
-        .await?;
-        self.refresh_object_gauges();
+        validate_object_id("object_id", object_id)?;
+        self.inner.store.delete(object_id).await?;
+        self.inner.models.invalidate(object_id, None);
+        self.refresh_cache_gauges();
+        self.refresh_object_count().await;
         tracing::debug!(object_id, "object deleted");
         Ok(())
+    }
+
+    fn cache_model(
+        &self,
+        object_id: &str,
+        model: Arc<E::Model>,
+        model_version: u64,
+        bytes: usize,
+        epoch: u64,
+    ) {
+        let i = &self.inner;
+        if let Some(change) = i
+            .models
+            .insert(object_id, model, model_version, bytes, epoch)
+        {
+            i.metrics
+                .model_cache_evictions
+                .inc_by(change.evicted as u64);
+        }
+        self.refresh_cache_gauges();
+    }
+
+    fn refresh_cache_gauges(&self) {
+        let (models, bytes) = self.inner.models.usage();
+        self.inner.metrics.models_cached.set(models as i64);
+        self.inner.metrics.model_bytes.set(bytes as i64);
+    }
+
+    async fn refresh_object_count(&self) {
+        if let Ok(n) = self.inner.store.count().await {
+            self.inner.metrics.objects.set(n as i64);
+        }
+    }
+}
+
+/// Drops cached models the store says changed, for as long as the service lives.
+async fn follow_changes<E: PoseEngine>(
+    inner: std::sync::Weak<Inner<E>>,
+    mut changes: broadcast::Receiver<Change>,
+) {
+    loop {
+        let change = changes.recv().await;
+        let Some(i) = inner.upgrade() else { return };
+        match change {
+            Ok(Change::Model {
+                object_id,
+                model_version,
+            }) => i.models.invalidate(&object_id, Some(model_version)),
+            Ok(Change::Deleted(object_id)) => i.models.invalidate(&object_id, None),
+            // Missed notifications (here or at the database): nothing cached can be trusted.
+            Ok(Change::Everything) | Err(broadcast::error::RecvError::Lagged(_)) => {
+                i.models.clear()
+            }
+            Err(broadcast::error::RecvError::Closed) => return,
+        }
+        let (models, bytes) = i.models.usage();
+        i.metrics.models_cached.set(models as i64);
+        i.metrics.model_bytes.set(bytes as i64);
+    }
+}
+
+/// Reads the store's health and object count every [`HEALTH_PERIOD`].
+async fn follow_health<E: PoseEngine>(inner: std::sync::Weak<Inner<E>>) {
+    loop {
+        let store = match inner.upgrade() {
+            Some(i) => i.store.clone(),
+            None => return,
+        };
+        let started = Instant::now();
+        let healthy = tokio::time::timeout(HEALTH_PERIOD, store.health()).await;
+        let count = store.count().await;
+        let Some(i) = inner.upgrade() else { return };
+        let ok = matches!(healthy, Ok(Ok(())));
+        if i.store_healthy.swap(ok, Ordering::SeqCst) != ok {
+            match &healthy {
+                Ok(Ok(())) => tracing::info!(store = store.kind(), "store answers again"),
+                Ok(Err(e)) => tracing::warn!(store = store.kind(), error = %e, "store unhealthy"),
+                Err(_) => tracing::warn!(store = store.kind(), "store health check timed out"),
+            }
+        }
+        if let Ok(n) = count {
+            i.metrics.objects.set(n as i64);
+        }
+        drop((i, store));
+        tokio::time::sleep(HEALTH_PERIOD.saturating_sub(started.elapsed())).await;
     }
 }

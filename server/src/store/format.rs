@@ -3,12 +3,15 @@
 //! ```text
 //! offset  size  field
 //!      0     8  magic  b"SA6DOBJ\0"
-//!      8     4  format version (u32 LE) — this layout; bump on any change
+//!      8     4  format version (u32 LE) — of the payload; 1 is still read (no labels, no
+//!               model versions)
 //!     12     4  engine model version (u32 LE) — `PoseEngine::model_version` of the model inside
 //!     16     8  payload length in bytes (u64 LE)
 //!     24     4  CRC-32 (IEEE) of the payload (u32 LE)
 //!     28     …  payload: postcard(`StoredObject`)
 //! ```
+
+use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
@@ -17,8 +20,13 @@ use crate::math::{Intrinsics, Iso3, Real};
 
 /// First bytes of every object file.
 pub const MAGIC: &[u8; 8] = b"SA6DOBJ\0";
-/// Version of the layout described in the module docs.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the payload this build writes.
+pub const FORMAT_VERSION: u32 = 2;
+/// The oldest payload version this build still reads.
+const OLDEST_READ_VERSION: u32 = 1;
+
+/// Free-form key/value tags of an object (SKU, bin, customer), ordered by key.
+pub type Labels = BTreeMap<String, String>;
 /// Bytes before the payload.
 pub const HEADER_LEN: usize = 28;
 
@@ -29,6 +37,8 @@ pub struct ObjectMeta {
     pub object_id: String,
     /// Free text from the client.
     pub display_name: String,
+    /// Tags set on create and by updates.
+    pub labels: Labels,
     /// Creation time, ms since the Unix epoch.
     pub created_unix_ms: u64,
 }
@@ -73,6 +83,8 @@ impl ReferenceRecord {
 /// A registration result: the report and the engine's serialized model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Registration {
+    /// Counts registrations of this object from 1; a new one replaces the model atomically.
+    pub model_version: u64,
     /// What registration reported.
     pub report: RegisterReport,
     /// postcard(`PoseEngine::Model`), written under the header's engine model version.
@@ -91,10 +103,57 @@ pub struct StoredObject {
     pub registration: Option<Registration>,
 }
 
+/// Payload version 1: the same object without labels and model versions.
+mod v1 {
+    use serde::Deserialize;
+
+    use super::{ReferenceRecord, RegisterReport};
+
+    #[derive(Deserialize)]
+    pub struct ObjectMeta {
+        pub object_id: String,
+        pub display_name: String,
+        pub created_unix_ms: u64,
+    }
+
+    #[derive(Deserialize)]
+    pub struct Registration {
+        pub report: RegisterReport,
+        #[serde(with = "super::byte_buf")]
+        pub model: Vec<u8>,
+    }
+
+    #[derive(Deserialize)]
+    pub struct StoredObject {
+        pub meta: ObjectMeta,
+        pub references: Vec<ReferenceRecord>,
+        pub registration: Option<Registration>,
+    }
+
+    impl From<StoredObject> for super::StoredObject {
+        fn from(o: StoredObject) -> Self {
+            Self {
+                meta: super::ObjectMeta {
+                    object_id: o.meta.object_id,
+                    display_name: o.meta.display_name,
+                    labels: super::Labels::new(),
+                    created_unix_ms: o.meta.created_unix_ms,
+                },
+                references: o.references,
+                registration: o.registration.map(|r| super::Registration {
+                    model_version: 1,
+                    report: r.report,
+                    model: r.model,
+                }),
+            }
+        }
+    }
+}
+
 /// Byte fields as one serde byte string instead of a sequence of `u8`: postcard writes both as
 /// a varint length and the raw bytes (the files are the same), but reads a byte string with one
 /// copy instead of one call per byte, which is what makes start-up with many objects fast.
-mod byte_buf {
+pub(crate) mod byte_buf {
     use serde::de::{Error, SeqAccess, Visitor};
     use serde::{Deserializer, Serializer};
 
@@ -137,7 +196,7 @@ pub enum DecodeError {
     #[error("bad magic bytes")]
     BadMagic,
     /// Written by another layout version.
-    #[error("format version {found}, this build reads {FORMAT_VERSION}")]
+    #[error("format version {found}, this build reads {OLDEST_READ_VERSION}–{FORMAT_VERSION}")]
     UnsupportedVersion {
         /// Version in the file.
         found: u32,
@@ -182,7 +241,7 @@ pub fn decode(bytes: &[u8]) -> Result<(StoredObject, u32), DecodeError> {
     }
     let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().expect("4 bytes"));
     let version = u32_at(8);
-    if version != FORMAT_VERSION {
+    if !(OLDEST_READ_VERSION..=FORMAT_VERSION).contains(&version) {
         return Err(DecodeError::UnsupportedVersion { found: version });
     }
     let engine_model_version = u32_at(12);
@@ -199,7 +258,14 @@ pub fn decode(bytes: &[u8]) -> Result<(StoredObject, u32), DecodeError> {
     if computed != stored {
         return Err(DecodeError::Checksum { stored, computed });
     }
-    let object = postcard::from_bytes(payload).map_err(|e| DecodeError::Payload(e.to_string()))?;
+    let payload_error = |e: postcard::Error| DecodeError::Payload(e.to_string());
+    let object = if version == 1 {
+        postcard::from_bytes::<v1::StoredObject>(payload)
+            .map_err(payload_error)?
+            .into()
+    } else {
+        postcard::from_bytes(payload).map_err(payload_error)?
+    };
     Ok((object, engine_model_version))
 }
 
@@ -214,6 +280,7 @@ mod tests {
             meta: ObjectMeta {
                 object_id: "mug".into(),
                 display_name: "a mug".into(),
+                labels: Labels::from([("sku".into(), "M-1".into())]),
                 created_unix_ms: 42,
             },
             references: vec![ReferenceRecord {
@@ -230,6 +297,7 @@ mod tests {
                 translation_mm,
             }],
             registration: Some(Registration {
+                model_version: 3,
                 report: RegisterReport {
                     loss: 0.005,
                     iterations: 12,
@@ -286,6 +354,57 @@ mod tests {
         assert_eq!(seq, strs, "files written before and after read the same");
         let whole = encode(&sample(), 3);
         assert_eq!(decode(&whole).unwrap().0, sample());
+    }
+
+    #[derive(Serialize)]
+    struct V1Meta<'a> {
+        object_id: &'a str,
+        display_name: &'a str,
+        created_unix_ms: u64,
+    }
+
+    #[derive(Serialize)]
+    struct V1Registration<'a> {
+        report: RegisterReport,
+        #[serde(with = "byte_buf")]
+        model: &'a Vec<u8>,
+    }
+
+    #[derive(Serialize)]
+    struct V1Object<'a> {
+        meta: V1Meta<'a>,
+        references: &'a [ReferenceRecord],
+        registration: Option<V1Registration<'a>>,
+    }
+
+    #[test]
+    fn version_1_files_still_read() {
+        let now = sample();
+        let reg = now.registration.as_ref().unwrap();
+        let payload = postcard::to_stdvec(&V1Object {
+            meta: V1Meta {
+                object_id: &now.meta.object_id,
+                display_name: &now.meta.display_name,
+                created_unix_ms: now.meta.created_unix_ms,
+            },
+            references: &now.references,
+            registration: Some(V1Registration {
+                report: reg.report,
+                model: &reg.model,
+            }),
+        })
+        .unwrap();
+        let mut file = encode(&now, 5)[..HEADER_LEN].to_vec();
+        file[8..12].copy_from_slice(&1u32.to_le_bytes());
+        file[16..24].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+        file[24..28].copy_from_slice(&crc32fast::hash(&payload).to_le_bytes());
+        file.extend_from_slice(&payload);
+        let (old, v) = decode(&file).unwrap();
+        assert_eq!(v, 5);
+        assert!(old.meta.labels.is_empty());
+        assert_eq!(old.registration.as_ref().unwrap().model_version, 1);
+        assert_eq!(old.references, now.references);
+        assert_eq!(old.registration.unwrap().model, reg.model);
     }
 
     #[test]

@@ -1,297 +1,324 @@
-//! Durable object sessions: atomic, checksummed, versioned files in the data directory.
+//! The catalogue: objects, their references and their models, behind one trait with two backends.
 //!
-//! One file per object, `<data-dir>/objects/<object_id>.sa6dobj` (layout in [`format`]). A write
-//! goes to a temporary file in the same directory, is fsynced, renamed over the old file and the
-//! directory is fsynced, so a crash at any point leaves either the old or the new file whole. A
-//! delete removes the file and fsyncs the directory. Everything here is blocking I/O: the service
-//! calls it from the blocking pool.
+//! - [`files::FileStore`] (the default, `--data-dir`): one checksummed file per object, for one
+//!   server and nothing to install.
+//! - [`postgres::PgStore`] (`--store postgres://…`): rows in PostgreSQL, shared by any number of
+//!   replicas; changes reach every replica through LISTEN/NOTIFY and registrations are leased
+//!   with advisory locks that die with their connection.
+//!
+//! Both keep the same rules: a mutation is durable when it returns, a model is replaced
+//! atomically with a new `model_version`, and [`ObjectStore::subscribe`] tells every holder of
+//! cached models what changed.
 
+pub mod files;
 pub mod format;
+pub mod postgres;
 
-use std::fs::{self, File, OpenOptions};
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
-pub use format::{ObjectMeta, ReferenceRecord, Registration, StoredObject};
+use tokio::sync::broadcast;
 
+pub use format::{Labels, ObjectMeta, ReferenceRecord, Registration, StoredObject};
+
+use crate::engine::contract::RegisterReport;
 use crate::error::{Error, Result};
 
-/// File name suffix of object files.
-const SUFFIX: &str = "sa6dobj";
-/// Prefix of in-progress writes; leftovers of a crash are removed at open.
-const TEMP_PREFIX: &str = ".tmp-";
-
-/// A file that could not be read back at start-up; it is left in place and skipped.
-#[derive(Debug, Clone)]
-pub struct CorruptFile {
-    /// The file.
-    pub path: PathBuf,
-    /// What was wrong with it.
-    pub reason: String,
+/// Where the catalogue lives, from `--store` / `--data-dir`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StoreSpec {
+    /// Files under this directory.
+    Files(std::path::PathBuf),
+    /// A PostgreSQL URL (`postgres://USER@HOST:PORT/DB`, `?sslmode=require` for TLS).
+    Postgres(String),
 }
 
-/// An object read back at start-up, with the engine model version it was written under.
-#[derive(Debug, Clone)]
-pub struct LoadedObject {
-    /// The stored contents.
-    pub object: StoredObject,
-    /// `PoseEngine::model_version` recorded in the header.
+/// Opens the catalogue the spec names (creating or migrating it).
+pub async fn open(spec: &StoreSpec) -> Result<Arc<dyn ObjectStore>> {
+    Ok(match spec {
+        StoreSpec::Files(dir) => {
+            let dir = dir.clone();
+            let store = tokio::task::spawn_blocking(move || files::FileStore::open(&dir))
+                .await
+                .map_err(|e| Error::Internal(format!("store task failed: {e}")))??;
+            Arc::new(store)
+        }
+        StoreSpec::Postgres(url) => Arc::new(postgres::PgStore::connect(url).await?),
+    })
+}
+
+/// A model as stored, summarised (no bytes): what listing and state need.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelSummary {
+    /// Counts registrations of the object from 1.
+    pub model_version: u64,
+    /// `PoseEngine::model_version` of the engine that wrote it.
     pub engine_model_version: u32,
+    /// What registration reported.
+    pub report: RegisterReport,
+    /// Size of the serialized model, bytes.
+    pub stored_bytes: u64,
 }
 
-/// Result of scanning the data directory.
-#[derive(Debug, Default)]
-pub struct LoadReport {
-    /// Objects that read back whole, ordered by id.
-    pub objects: Vec<LoadedObject>,
-    /// Files skipped because they are damaged or foreign.
-    pub corrupt: Vec<CorruptFile>,
-    /// Temporary files of interrupted writes that were removed.
-    pub removed_temp_files: usize,
+/// Everything about an object but its references' and model's bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObjectRecord {
+    /// Identity, name and labels.
+    pub meta: ObjectMeta,
+    /// References stored.
+    pub reference_count: usize,
+    /// The current model, if any.
+    pub model: Option<ModelSummary>,
 }
 
-/// The object directory.
-#[derive(Debug)]
-pub struct Store {
-    /// `<data-dir>/objects`.
-    dir: PathBuf,
-    /// Makes temporary names unique within this process.
-    temp_counter: AtomicU64,
+/// A model with its bytes, as read back for decoding.
+#[derive(Debug, Clone)]
+pub struct StoredModel {
+    /// Counts registrations of the object from 1.
+    pub model_version: u64,
+    /// `PoseEngine::model_version` of the engine that wrote it.
+    pub engine_model_version: u32,
+    /// What registration reported.
+    pub report: RegisterReport,
+    /// postcard(`PoseEngine::Model`).
+    pub bytes: Vec<u8>,
 }
 
-impl Store {
-    /// Opens (creating if needed) the object directory under `data_dir`.
-    pub fn open(data_dir: &Path) -> Result<Self> {
-        let dir = data_dir.join("objects");
-        fs::create_dir_all(&dir).map_err(|e| {
-            Error::Internal(format!(
-                "cannot create data directory {}: {e}",
-                dir.display()
-            ))
-        })?;
-        Ok(Self {
-            dir,
-            temp_counter: AtomicU64::new(0),
+/// Which objects a listing returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ListFilter {
+    /// All of them.
+    All,
+    /// Only those with a model this engine version can use.
+    Registered {
+        /// The running engine's `PoseEngine::model_version`.
+        engine_model_version: u32,
+    },
+    /// Only those without such a model.
+    Collecting {
+        /// The running engine's `PoseEngine::model_version`.
+        engine_model_version: u32,
+    },
+}
+
+impl ListFilter {
+    /// Whether a record passes.
+    pub fn accepts(&self, record: &ObjectRecord) -> bool {
+        let usable = |v: u32| record.model.is_some_and(|m| m.engine_model_version == v);
+        match *self {
+            ListFilter::All => true,
+            ListFilter::Registered {
+                engine_model_version,
+            } => usable(engine_model_version),
+            ListFilter::Collecting {
+                engine_model_version,
+            } => !usable(engine_model_version),
+        }
+    }
+}
+
+/// What changed in the catalogue, as told to every subscriber (every replica, for PostgreSQL).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Change {
+    /// The object has a new model: cached copies of older versions are stale.
+    Model {
+        /// The object.
+        object_id: String,
+        /// Its new `model_version`.
+        model_version: u64,
+    },
+    /// The object was deleted: drop cached copies.
+    Deleted(String),
+    /// Changes may have been missed (the notification connection was lost): drop every copy.
+    Everything,
+}
+
+impl Change {
+    /// The NOTIFY payload of a change (`m <version> <id>`, `d <id>`); ids hold no spaces.
+    pub fn to_payload(&self) -> String {
+        match self {
+            Change::Model {
+                object_id,
+                model_version,
+            } => format!("m {model_version} {object_id}"),
+            Change::Deleted(object_id) => format!("d {object_id}"),
+            Change::Everything => "*".into(),
+        }
+    }
+
+    /// Reads a payload back; anything unknown means "drop everything", which is always safe.
+    pub fn from_payload(payload: &str) -> Self {
+        let mut parts = payload.splitn(3, ' ');
+        match (parts.next(), parts.next(), parts.next()) {
+            (Some("m"), Some(v), Some(id)) => match v.parse() {
+                Ok(model_version) => Change::Model {
+                    object_id: id.to_owned(),
+                    model_version,
+                },
+                Err(_) => Change::Everything,
+            },
+            (Some("d"), Some(id), None) => Change::Deleted(id.to_owned()),
+            _ => Change::Everything,
+        }
+    }
+}
+
+/// Held while one registration of an object runs; dropping it lets the next one in.
+pub trait RegistrationLease: Send {}
+
+/// The catalogue operations the service needs; every mutation is durable when it returns.
+#[async_trait::async_trait]
+pub trait ObjectStore: Send + Sync + 'static {
+    /// Short name for logs and `/metrics` (`files`, `postgres`).
+    fn kind(&self) -> &'static str;
+
+    /// Creates an empty object; `AlreadyExists` if the id is taken, `FailedPrecondition` when
+    /// `max_objects` are stored.
+    async fn create(&self, meta: ObjectMeta, max_objects: usize) -> Result<ObjectRecord>;
+
+    /// One object; `NotFound` if there is none.
+    async fn get(&self, object_id: &str) -> Result<ObjectRecord>;
+
+    /// Up to `limit` objects with ids after `after` (all when `None`), ordered by id.
+    async fn list(
+        &self,
+        after: Option<&str>,
+        limit: usize,
+        filter: ListFilter,
+    ) -> Result<Vec<ObjectRecord>>;
+
+    /// Number of objects stored.
+    async fn count(&self) -> Result<usize>;
+
+    /// Replaces the display name and/or the labels.
+    async fn update(
+        &self,
+        object_id: &str,
+        display_name: Option<String>,
+        labels: Option<Labels>,
+    ) -> Result<ObjectRecord>;
+
+    /// Appends references, all or none; `InvalidInput` (field `references`) past
+    /// `max_references`. Returns the new total. The current model stays until the next
+    /// registration replaces it.
+    async fn add_references(
+        &self,
+        object_id: &str,
+        references: Vec<ReferenceRecord>,
+        max_references: usize,
+    ) -> Result<usize>;
+
+    /// Every reference of the object, in the order added.
+    async fn references(&self, object_id: &str) -> Result<Vec<ReferenceRecord>>;
+
+    /// Replaces the model atomically and returns its new `model_version`.
+    async fn save_model(
+        &self,
+        object_id: &str,
+        engine_model_version: u32,
+        report: RegisterReport,
+        bytes: Vec<u8>,
+    ) -> Result<u64>;
+
+    /// The current model with its bytes; `Ok(None)` when the object has none.
+    async fn load_model(&self, object_id: &str) -> Result<Option<StoredModel>>;
+
+    /// Deletes the object, its references and its model.
+    async fn delete(&self, object_id: &str) -> Result<()>;
+
+    /// Takes the registration lease of the object, or `Aborted` when another registration
+    /// (on any replica) holds it.
+    async fn lease_registration(&self, object_id: &str) -> Result<Box<dyn RegistrationLease>>;
+
+    /// Objects skipped at open because they were damaged (file store only).
+    fn damaged_at_open(&self) -> usize {
+        0
+    }
+
+    /// Changes made by anyone (this process included) from now on.
+    fn subscribe(&self) -> broadcast::Receiver<Change>;
+
+    /// `Ok` while the store can serve (the database answers).
+    async fn health(&self) -> Result<()>;
+}
+
+/// In-process registration leases by object id: the whole lease for the file store, the first
+/// half of it for PostgreSQL (two requests on one replica never reach the database lock).
+#[derive(Default)]
+pub(crate) struct LocalLeases {
+    held: Arc<dashmap::DashSet<String>>,
+}
+
+/// Releases a [`LocalLeases`] entry when dropped.
+pub(crate) struct LocalLease {
+    held: Arc<dashmap::DashSet<String>>,
+    object_id: String,
+}
+
+impl LocalLeases {
+    /// Takes the lease of `object_id`, or `Aborted`.
+    pub fn take(&self, object_id: &str) -> Result<LocalLease> {
+        if !self.held.insert(object_id.to_owned()) {
+            return Err(being_registered(object_id));
+        }
+        Ok(LocalLease {
+            held: self.held.clone(),
+            object_id: object_id.to_owned(),
         })
     }
+}
 
-    /// Where the object's file lives; `object_id` must already be validated (no separators).
-    pub fn path_of(&self, object_id: &str) -> PathBuf {
-        self.dir.join(format!("{object_id}.{SUFFIX}"))
-    }
-
-    /// Writes the object atomically, replacing any previous version of it.
-    pub fn save(&self, object: &StoredObject, engine_model_version: u32) -> Result<()> {
-        let bytes = format::encode(object, engine_model_version);
-        let target = self.path_of(&object.meta.object_id);
-        let n = self.temp_counter.fetch_add(1, Ordering::Relaxed);
-        let temp = self.dir.join(format!(
-            "{TEMP_PREFIX}{}-{}-{n}",
-            object.meta.object_id,
-            std::process::id()
-        ));
-        let written = (|| -> std::io::Result<()> {
-            let mut f = OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .open(&temp)?;
-            f.write_all(&bytes)?;
-            f.sync_all()?;
-            drop(f);
-            fs::rename(&temp, &target)?;
-            sync_dir(&self.dir)
-        })();
-        if let Err(e) = written {
-            let _ = fs::remove_file(&temp);
-            return Err(Error::Internal(format!(
-                "cannot write {}: {e}",
-                target.display()
-            )));
-        }
-        Ok(())
-    }
-
-    /// Removes the object's file durably; `NotFound` if there is none.
-    pub fn delete(&self, object_id: &str) -> Result<()> {
-        let path = self.path_of(object_id);
-        match fs::remove_file(&path) {
-            Ok(()) => sync_dir(&self.dir)
-                .map_err(|e| Error::Internal(format!("cannot sync {}: {e}", self.dir.display()))),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                Err(Error::NotFound(format!("object {object_id}")))
-            }
-            Err(e) => Err(Error::Internal(format!(
-                "cannot delete {}: {e}",
-                path.display()
-            ))),
-        }
-    }
-
-    /// Reads one object back (used to register again from stored references).
-    pub fn load(&self, object_id: &str) -> Result<LoadedObject> {
-        let path = self.path_of(object_id);
-        let bytes = match fs::read(&path) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(Error::NotFound(format!(
-                    "stored file of object {object_id}"
-                )))
-            }
-            Err(e) => {
-                return Err(Error::Internal(format!(
-                    "cannot read {}: {e}",
-                    path.display()
-                )))
-            }
-        };
-        let (object, engine_model_version) = format::decode(&bytes)
-            .map_err(|e| Error::Internal(format!("{}: {e}", path.display())))?;
-        Ok(LoadedObject {
-            object,
-            engine_model_version,
-        })
-    }
-
-    /// Scans the directory: removes leftovers of interrupted writes, reads every object file,
-    /// and reports (without failing) the ones that are damaged.
-    pub fn load_all(&self) -> Result<LoadReport> {
-        let mut objects = Vec::new();
-        let mut report = self.load_each(&mut |o| objects.push(o))?;
-        objects.sort_by(|a, b| a.object.meta.object_id.cmp(&b.object.meta.object_id));
-        report.objects = objects;
-        Ok(report)
-    }
-
-    /// Like [`Store::load_all`], but hands each object to `visit` as soon as it is read (in
-    /// directory order) instead of collecting them, so that at start-up only one file's bytes
-    /// (mostly reference images) are in memory at a time. `report.objects` stays empty.
-    pub fn load_each(&self, visit: &mut dyn FnMut(LoadedObject)) -> Result<LoadReport> {
-        let mut report = LoadReport::default();
-        let entries = fs::read_dir(&self.dir)
-            .map_err(|e| Error::Internal(format!("cannot list {}: {e}", self.dir.display())))?;
-        for entry in entries {
-            let entry = entry?;
-            let path = entry.path();
-            let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with(TEMP_PREFIX) {
-                if fs::remove_file(&path).is_ok() {
-                    report.removed_temp_files += 1;
-                }
-                continue;
-            }
-            if path.extension().and_then(|e| e.to_str()) != Some(SUFFIX) {
-                continue;
-            }
-            let stem = path
-                .file_stem()
-                .and_then(|s| s.to_str())
-                .unwrap_or_default()
-                .to_owned();
-            match fs::read(&path)
-                .map_err(|e| e.to_string())
-                .and_then(|b| format::decode(&b).map_err(|e| e.to_string()))
-            {
-                Ok((object, _)) if object.meta.object_id != stem => {
-                    report.corrupt.push(CorruptFile {
-                        path,
-                        reason: format!("holds object {:?}, not {stem:?}", object.meta.object_id),
-                    })
-                }
-                Ok((object, engine_model_version)) => visit(LoadedObject {
-                    object,
-                    engine_model_version,
-                }),
-                Err(reason) => report.corrupt.push(CorruptFile { path, reason }),
-            }
-        }
-        if report.removed_temp_files > 0 {
-            sync_dir(&self.dir)?;
-        }
-        Ok(report)
+impl Drop for LocalLease {
+    fn drop(&mut self) {
+        self.held.remove(&self.object_id);
     }
 }
 
-/// Makes a rename or unlink in `dir` durable.
-fn sync_dir(dir: &Path) -> std::io::Result<()> {
-    File::open(dir)?.sync_all()
+impl RegistrationLease for LocalLease {}
+
+/// The error of a registration refused because another one runs.
+pub(crate) fn being_registered(object_id: &str) -> Error {
+    Error::Aborted(format!(
+        "object {object_id} is being registered by another request; retry when it finishes"
+    ))
+}
+
+/// The error of a missing object.
+pub(crate) fn not_found(object_id: &str) -> Error {
+    Error::NotFound(format!("object {object_id}"))
+}
+
+/// The error of a full catalogue.
+pub(crate) fn catalogue_full(max_objects: usize) -> Error {
+    Error::FailedPrecondition(format!(
+        "object limit of {max_objects} reached; delete objects first"
+    ))
+}
+
+/// The error of too many references.
+pub(crate) fn too_many_references(total: usize, max_references: usize) -> Error {
+    Error::invalid(
+        "references",
+        format!("object would hold {total} references, limit {max_references}"),
+    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn object(id: &str, refs: usize) -> StoredObject {
-        StoredObject {
-            meta: ObjectMeta {
-                object_id: id.into(),
-                display_name: String::new(),
-                created_unix_ms: 1,
+    #[test]
+    fn change_payloads_round_trip() {
+        for c in [
+            Change::Model {
+                object_id: "a-1_b".into(),
+                model_version: 12,
             },
-            references: (0..refs)
-                .map(|i| ReferenceRecord {
-                    rgb_encoded: vec![i as u8; 100],
-                    depth_png16: vec![7; 50],
-                    depth_scale_mm: 1.0,
-                    intrinsics: crate::math::Intrinsics {
-                        fx: 1.0,
-                        fy: 1.0,
-                        cx: 0.0,
-                        cy: 0.0,
-                    },
-                    rotation_ijkw: [0.0, 0.0, 0.0, 1.0],
-                    translation_mm: [0.0, 0.0, 500.0],
-                })
-                .collect(),
-            registration: None,
+            Change::Deleted("x".into()),
+            Change::Everything,
+        ] {
+            assert_eq!(Change::from_payload(&c.to_payload()), c);
         }
-    }
-
-    fn temp_dir(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("sa6d-store-{name}-{}", std::process::id()));
-        let _ = fs::remove_dir_all(&d);
-        d
-    }
-
-    #[test]
-    fn save_load_delete() {
-        let dir = temp_dir("sld");
-        let store = Store::open(&dir).unwrap();
-        store.save(&object("a", 2), 3).unwrap();
-        store.save(&object("b", 1), 3).unwrap();
-        store.save(&object("a", 3), 3).unwrap(); // replaces
-        let report = store.load_all().unwrap();
-        assert_eq!(report.objects.len(), 2);
-        assert_eq!(report.objects[0].object.references.len(), 3);
-        assert_eq!(report.objects[0].engine_model_version, 3);
-        store.delete("a").unwrap();
-        assert!(matches!(store.delete("a"), Err(Error::NotFound(_))));
-        let report = Store::open(&dir).unwrap().load_all().unwrap();
-        assert_eq!(report.objects.len(), 1);
-        assert_eq!(report.objects[0].object.meta.object_id, "b");
-        fs::remove_dir_all(dir).unwrap();
-    }
-
-    #[test]
-    fn interrupted_write_and_corruption_leave_other_objects_whole() {
-        let dir = temp_dir("crash");
-        let store = Store::open(&dir).unwrap();
-        store.save(&object("kept", 2), 1).unwrap();
-        // A crash mid-write: a half-written temporary file that never got renamed.
-        let full = format::encode(&object("kept", 5), 1);
-        fs::write(store.dir.join(".tmp-kept-1-0"), &full[..full.len() / 2]).unwrap();
-        // A damaged file of another object, and a file of a foreign format.
-        let mut bad = format::encode(&object("bad", 1), 1);
-        let n = bad.len();
-        bad[n - 5] ^= 0xff;
-        fs::write(store.path_of("bad"), bad).unwrap();
-        fs::write(store.path_of("junk"), b"not an object").unwrap();
-        let report = store.load_all().unwrap();
-        assert_eq!(report.removed_temp_files, 1);
-        assert_eq!(report.objects.len(), 1);
-        assert_eq!(report.objects[0].object, object("kept", 2));
-        assert_eq!(report.corrupt.len(), 2);
-        assert!(report.corrupt.iter().any(|c| c.reason.contains("checksum")));
-        fs::remove_dir_all(dir).unwrap();
+        assert_eq!(Change::from_payload("m x y"), Change::Everything);
+        assert_eq!(Change::from_payload(""), Change::Everything);
     }
 }

@@ -1,5 +1,7 @@
-# One replica per data volume: objects live on the pod's persistent volume.
-# Apply: kubectl apply -f deploy/k8s/  (create the secret first, see ../secret.example.yaml)
+# The file store: one replica per data volume, objects live on the pod's persistent volume.
+# The alternative to the replicated set of kustomization.yaml (PostgreSQL); apply one, not both:
+#   kubectl apply -f deploy/k8s/service.yaml -f deploy/k8s/statefulset.yaml
+# (create the secret first, see ../secret.example.yaml)
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:

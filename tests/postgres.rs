@@ -58,7 +58,7 @@ impl TempPostgres {
             None
         };
         let dir = tempfile::Builder::new()
-            .prefix("sa6d-pg-")
+            .prefix(&format!("sa6d-pg-{}-", std::process::id()))
             .tempdir_in(base_dir(run_as.is_some()))
             .context("creating the cluster directory")?;
         if let Some((uid, gid)) = run_as {
@@ -79,7 +79,7 @@ impl TempPostgres {
             port: 0,
             run_as,
         };
-        pg.initdb()?;
+        pg.copy_template()?;
         pg.start_server()?;
         pg.create_database(DATABASE)?;
         Ok(pg)
@@ -127,38 +127,24 @@ impl TempPostgres {
         self.dir().join("data")
     }
 
-    /// A command for a binary of the cluster, as the server account, without the caller's
-    /// `PG*` environment (which would redirect the client tools elsewhere).
     fn command(&self, program: &str) -> Command {
-        let mut c = Command::new(self.bindir.join(program));
-        for (k, _) in std::env::vars_os() {
-            if k.to_string_lossy().starts_with("PG") {
-                c.env_remove(k);
-            }
-        }
-        c.env("LC_ALL", "C")
-            .env_remove("LANG")
-            .current_dir(self.dir());
-        if let Some((uid, gid)) = self.run_as {
-            c.uid(uid).gid(gid);
-        }
-        c.stdin(Stdio::null());
-        c
+        tool(&self.bindir, self.run_as, self.dir(), program)
     }
 
-    fn initdb(&self) -> Result<()> {
-        let mut c = self.command("initdb");
-        c.arg("-D")
+    /// The data directory, copied from the process's template (one `initdb` per process).
+    fn copy_template(&self) -> Result<()> {
+        let template = template(&self.bindir, self.run_as)?;
+        // `cp -a` keeps the owner (the server account when root) and the 0700 mode.
+        let out = Command::new("cp")
+            .arg("-a")
+            .arg(template)
             .arg(self.data_dir())
-            .args(["-U", USER, "--auth=trust", "--encoding=UTF8", "--locale=C"])
-            .arg("--no-sync");
-        let out = run_to_end(c).context("running initdb")?;
+            .output()
+            .context("running cp")?;
         if !out.status.success() {
             bail!(
-                "initdb failed ({}): {}{}",
-                out.status,
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
+                "copying the template data directory failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
             );
         }
         Ok(())
@@ -423,6 +409,96 @@ fn base_dir(unprivileged: bool) -> PathBuf {
     }
 }
 
+/// A command for a PostgreSQL binary, as the server account, in `cwd`, without the caller's
+/// `PG*` environment (which would redirect the client tools elsewhere).
+fn tool(bindir: &Path, run_as: Option<(u32, u32)>, cwd: &Path, program: &str) -> Command {
+    let mut c = Command::new(bindir.join(program));
+    for (k, _) in std::env::vars_os() {
+        if k.to_string_lossy().starts_with("PG") {
+            c.env_remove(k);
+        }
+    }
+    c.env("LC_ALL", "C").env_remove("LANG").current_dir(cwd);
+    if let Some((uid, gid)) = run_as {
+        c.uid(uid).gid(gid);
+    }
+    c.stdin(Stdio::null());
+    c
+}
+
+/// The freshly initialised data directory every cluster of this process starts from:
+/// `initdb` takes most of a cluster's start, a copy a fraction of it.
+static TEMPLATE: OnceLock<std::result::Result<tempfile::TempDir, String>> = OnceLock::new();
+
+/// The template's data directory, created on first use and removed at process exit.
+fn template(bindir: &Path, run_as: Option<(u32, u32)>) -> Result<PathBuf> {
+    let made = TEMPLATE.get_or_init(|| {
+        let made = init_template(bindir, run_as).map_err(|e| format!("{e:#}"));
+        if made.is_ok() {
+            // SAFETY: registers a plain function without captures.
+            unsafe { libc::atexit(remove_template) };
+        }
+        made
+    });
+    match made {
+        Ok(dir) => Ok(dir.path().join("data")),
+        Err(e) => bail!("{e}"),
+    }
+}
+
+fn init_template(bindir: &Path, run_as: Option<(u32, u32)>) -> Result<tempfile::TempDir> {
+    let base = base_dir(run_as.is_some());
+    remove_stale(&base);
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("sa6d-pg-template-{}-", std::process::id()))
+        .tempdir_in(&base)
+        .context("creating the template directory")?;
+    if let Some((uid, gid)) = run_as {
+        std::os::unix::fs::chown(dir.path(), Some(uid), Some(gid))
+            .with_context(|| format!("giving {} to {ROOT_RUNS_AS}", dir.path().display()))?;
+    }
+    let mut c = tool(bindir, run_as, dir.path(), "initdb");
+    c.arg("-D")
+        .arg(dir.path().join("data"))
+        .args(["-U", USER, "--auth=trust", "--encoding=UTF8", "--locale=C"])
+        .arg("--no-sync");
+    let out = run_to_end(c).context("running initdb")?;
+    if !out.status.success() {
+        bail!(
+            "initdb failed ({}): {}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(dir)
+}
+
+/// Removes what killed test processes left in `base` (their directory names carry their pid),
+/// so that a `kill -9` costs disk space only until the next run.
+fn remove_stale(base: &Path) {
+    for entry in std::fs::read_dir(base).into_iter().flatten().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix("sa6d-pg-") else {
+            continue;
+        };
+        let rest = rest.strip_prefix("template-").unwrap_or(rest);
+        let Some(Ok(pid)) = rest.split('-').next().map(str::parse::<u32>) else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// Removes the template directory at process exit.
+extern "C" fn remove_template() {
+    if let Some(Ok(dir)) = TEMPLATE.get() {
+        let _ = std::fs::remove_dir_all(dir.path());
+    }
+}
+
 /// A port that was free a moment ago on 127.0.0.1.
 fn free_port() -> Result<u16> {
     let l = TcpListener::bind("127.0.0.1:0").context("probing for a free port")?;
@@ -452,7 +528,8 @@ fn spawn_with_parent_death(mut c: Command, signal: libc::c_int) -> Result<Child>
                 return Err(io::Error::last_os_error());
             }
             if libc::getppid() as u32 != parent {
-                return Err(io::Error::other("parent exited before exec"));
+                // The parent died before the signal was armed.
+                return Err(io::Error::from_raw_os_error(libc::ESRCH));
             }
             Ok(())
         });

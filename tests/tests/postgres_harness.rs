@@ -139,11 +139,18 @@ fn no_server_outlives_a_killed_test_process() {
     let dir = Path::new(parts.next().unwrap()).to_path_buf();
     assert!(alive(pid));
 
+    let holder_pid = holder.id();
     holder.kill().expect("SIGKILL the holder");
     holder.wait().expect("reap the holder");
     let gone = gone_within(pid, Duration::from_secs(15));
-    // A killed process runs no destructors: the directory is this test's to remove.
+    // A killed process runs no destructors: its cluster and template are this test's to remove.
     let _ = std::fs::remove_dir_all(&dir);
+    let template = format!("sa6d-pg-template-{holder_pid}-");
+    for e in std::fs::read_dir(dir.parent().unwrap()).unwrap().flatten() {
+        if e.file_name().to_string_lossy().starts_with(&template) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
     assert!(gone, "server {pid} outlived its killed test process");
 }
 
@@ -175,13 +182,16 @@ fn shared_cluster_is_removed_when_the_process_exits() {
         let _ = require_postgres(); // prints the skip, or fails under CI
         return;
     }
-    let out = Command::new(std::env::current_exe().expect("test binary"))
+    let holder = Command::new(std::env::current_exe().expect("test binary"))
         .args(["--ignored", "--exact", "holder_of_the_shared_cluster"])
         .arg("--nocapture")
         .env(HOLDER_ENV, "1")
+        .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
-        .output()
-        .expect("run the holder");
+        .spawn()
+        .expect("start the holder");
+    let holder_pid = holder.id();
+    let out = holder.wait_with_output().expect("run the holder");
     assert!(out.status.success(), "holder failed: {}", out.status);
     let stdout = String::from_utf8_lossy(&out.stdout);
     let line = stdout
@@ -193,4 +203,12 @@ fn shared_cluster_is_removed_when_the_process_exits() {
     let dir = Path::new(parts.next().unwrap());
     assert!(!alive(pid), "shared server {pid} outlived its process");
     assert!(!dir.exists(), "{} outlived its process", dir.display());
+    let template = format!("sa6d-pg-template-{holder_pid}-");
+    let left: Vec<_> = std::fs::read_dir(dir.parent().unwrap())
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&template))
+        .map(|e| e.path())
+        .collect();
+    assert!(left.is_empty(), "template outlived its process: {left:?}");
 }

@@ -1,5 +1,6 @@
-//! Throwaway PostgreSQL clusters for the tests: `initdb` into a temporary directory, `postgres`
-//! on 127.0.0.1 on a free port, everything stopped and removed on drop. No mock database.
+//! Throwaway PostgreSQL clusters for the tests: a data directory in a temporary directory (a copy
+//! of one `initdb` per process), `postgres` on 127.0.0.1 on a free port, everything stopped and
+//! removed on drop. No mock database.
 //!
 //! A test either owns a cluster ([`require_postgres`]) or takes a fresh database on the one
 //! cluster its test binary shares ([`fresh_database`], removed when the process exits).

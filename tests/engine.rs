@@ -55,6 +55,9 @@ pub struct CentroidTestEngine {
     pub version_bump: u32,
     /// Set to play an engine whose inference died: `ready` then fails.
     pub broken: Arc<AtomicBool>,
+    /// Extra time spent in every registration (checking the cancel flag), for tests of
+    /// registrations that overlap or die half-way.
+    pub register_delay: Duration,
 }
 
 impl CentroidTestEngine {
@@ -145,6 +148,10 @@ impl PoseEngine for CentroidTestEngine {
         cancel: &CancelFlag,
     ) -> Result<(CentroidModel, RegisterReport)> {
         let started = Instant::now();
+        while started.elapsed() < self.register_delay {
+            cancel.check("test engine registration delay")?;
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let mut colour = [0f64; 3];
         let mut n_colour = 0usize;
         let (mut offsets, mut radius, mut total_points) = (Vec::new(), 0f32, 0usize);

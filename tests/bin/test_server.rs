@@ -15,6 +15,10 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     tracing::warn!("serving the CentroidTestEngine test double, not the SA6D engine");
-    tokio::runtime::Runtime::new()?
-        .block_on(sa6d::api::run::run(config, CentroidTestEngine::default()))
+    let mut engine = CentroidTestEngine::default();
+    // Tests of overlapping or interrupted registrations slow registration down.
+    if let Ok(ms) = std::env::var("SA6D_TEST_REGISTER_DELAY_MS") {
+        engine.register_delay = std::time::Duration::from_millis(ms.parse()?);
+    }
+    tokio::runtime::Runtime::new()?.block_on(sa6d::api::run::run(config, engine))
 }

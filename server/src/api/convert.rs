@@ -7,15 +7,14 @@ use std::collections::{HashMap, HashSet};
 use sa6d_proto::v1 as pb;
 
 use crate::engine::contract::{
-    pose_from_rotation_matrix, Estimate, EstimateOptions, MaskRle, Presence, RegisterOptions,
-    RegisterReport,
+    pose_from_rotation_matrix, EstimateOptions, MaskRle, Presence, RegisterOptions, RegisterReport,
 };
 use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3};
 use crate::service::input::{prefixed, MAX_IMAGE_SIDE};
 use crate::service::{
-    validate_object_id, ColorInput, DepthInput, FrameInput, ListQuery, ObjectInfo, ObjectPage,
-    ObjectState, ObjectUpdate, ReferenceInput,
+    validate_object_id, ColorInput, DepthInput, FrameInput, ListQuery, ObjectAnswer, ObjectInfo,
+    ObjectPage, ObjectState, ObjectUpdate, ReferenceInput,
 };
 
 fn check_size(field: &str, width: u32, height: u32) -> Result<()> {
@@ -426,13 +425,15 @@ fn mask_to_pb(m: &MaskRle) -> pb::Mask {
 }
 
 /// One object's estimate on the wire.
-pub fn estimate_to_pb(object_id: &str, e: &Estimate) -> pb::ObjectEstimate {
+pub fn answer_to_pb(a: &ObjectAnswer) -> pb::ObjectEstimate {
+    let e = &a.estimate;
     let status = match e.status {
         Presence::Found => pb::Presence::Found,
         Presence::NotPresent => pb::Presence::NotPresent,
     };
     pb::ObjectEstimate {
-        object_id: object_id.to_owned(),
+        object_id: a.object_id.clone(),
+        model_version: a.model_version,
         status: status as i32,
         camera_from_object: e.camera_from_object.as_ref().map(pose_to_pb),
         confidence: e.confidence,

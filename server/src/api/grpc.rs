@@ -254,10 +254,7 @@ impl<E: PoseEngine> pb::pose_service_server::PoseService for GrpcApi<E> {
                 .await
                 .map_err(to_status)?;
             Ok(pb::EstimateResponse {
-                estimates: out
-                    .iter()
-                    .map(|(id, e)| convert::estimate_to_pb(id, e))
-                    .collect(),
+                estimates: out.iter().map(convert::answer_to_pb).collect(),
                 total_ms: started.elapsed().as_secs_f64() * 1000.0,
                 frame_index: 0,
             })

@@ -402,10 +402,7 @@ async fn estimate<E: PoseEngine>(
         Ok((
             StatusCode::OK,
             pb::EstimateResponse {
-                estimates: out
-                    .iter()
-                    .map(|(id, e)| convert::estimate_to_pb(id, e))
-                    .collect(),
+                estimates: out.iter().map(convert::answer_to_pb).collect(),
                 total_ms: started.elapsed().as_secs_f64() * 1000.0,
                 frame_index: 0,
             },

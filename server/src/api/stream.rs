@@ -46,21 +46,18 @@ impl StreamState {
         let out = service
             .estimate(input.object_ids, input.frame, input.options, deadline)
             .await?;
-        for (id, e) in &out {
-            match (e.status, e.camera_from_object) {
+        for a in &out {
+            match (a.estimate.status, a.estimate.camera_from_object) {
                 (Presence::Found, Some(p)) => {
-                    self.poses.insert(id.clone(), p);
+                    self.poses.insert(a.object_id.clone(), p);
                 }
                 _ => {
-                    self.poses.remove(id);
+                    self.poses.remove(&a.object_id);
                 }
             }
         }
         Ok(pb::EstimateResponse {
-            estimates: out
-                .iter()
-                .map(|(id, e)| convert::estimate_to_pb(id, e))
-                .collect(),
+            estimates: out.iter().map(convert::answer_to_pb).collect(),
             total_ms: started.elapsed().as_secs_f64() * 1000.0,
             frame_index,
         })

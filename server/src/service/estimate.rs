@@ -10,6 +10,17 @@ use super::{blocking, validate_object_id, FrameInput, Service};
 use crate::engine::contract::{CancelFlag, Estimate, EstimateOptions, PoseEngine, Presence};
 use crate::error::{Error, Result};
 
+/// One object's answer, with the model version that gave it.
+#[derive(Debug, Clone)]
+pub struct ObjectAnswer {
+    /// The object asked for.
+    pub object_id: String,
+    /// `model_version` of the model used.
+    pub model_version: u64,
+    /// What the engine found.
+    pub estimate: Estimate,
+}
+
 impl<E: PoseEngine> Service<E> {
     /// Estimates every named object in one frame, in request order. `options` has one entry per
     /// object. `deadline` bounds queueing and work together.
@@ -19,7 +30,7 @@ impl<E: PoseEngine> Service<E> {
         frame: FrameInput,
         options: Vec<EstimateOptions>,
         deadline: Duration,
-    ) -> Result<Vec<(String, Estimate)>> {
+    ) -> Result<Vec<ObjectAnswer>> {
         self.check_accepting()?;
         let i = &self.inner;
         if object_ids.is_empty() {
@@ -57,8 +68,8 @@ impl<E: PoseEngine> Service<E> {
         let work = async move {
             let mut targets = Vec::with_capacity(object_ids.len());
             for id in object_ids {
-                let model = service.model_for(&id).await?;
-                targets.push((id, model));
+                let (model, model_version) = service.model_for(&id).await?;
+                targets.push((id, model, model_version));
             }
             let worker = inner
                 .workers
@@ -74,12 +85,16 @@ impl<E: PoseEngine> Service<E> {
                 cancel.check("decoding")?;
                 let frame = frame.decode("frame")?;
                 let mut out = Vec::with_capacity(targets.len());
-                for ((id, model), opts) in targets.into_iter().zip(options) {
+                for ((object_id, model, model_version), opts) in targets.into_iter().zip(options) {
                     cancel.check("estimation")?;
                     let estimate = engine_side
                         .engine
                         .estimate(&model, &frame, &opts, &cancel)?;
-                    out.push((id, estimate));
+                    out.push(ObjectAnswer {
+                        object_id,
+                        model_version,
+                        estimate,
+                    });
                 }
                 Ok(out)
             })
@@ -100,11 +115,11 @@ impl<E: PoseEngine> Service<E> {
 
     /// The object's current model: from the cache, or read from the store and decoded (a cold
     /// load, timed in `/metrics`).
-    async fn model_for(&self, object_id: &str) -> Result<Arc<E::Model>> {
+    async fn model_for(&self, object_id: &str) -> Result<(Arc<E::Model>, u64)> {
         let i = &self.inner;
-        if let Some((model, _)) = i.models.get(object_id) {
+        if let Some(hit) = i.models.get(object_id) {
             i.metrics.model_cache_hits.inc();
-            return Ok(model);
+            return Ok(hit);
         }
         i.metrics.model_cache_misses.inc();
         let started = Instant::now();
@@ -144,12 +159,12 @@ impl<E: PoseEngine> Service<E> {
         i.metrics
             .model_cold_load_duration
             .observe(started.elapsed().as_secs_f64());
-        Ok(model)
+        Ok((model, model_version))
     }
 
-    fn record_estimates(&self, out: &[(String, Estimate)], elapsed: Duration) {
+    fn record_estimates(&self, out: &[ObjectAnswer], elapsed: Duration) {
         let m = &self.inner.metrics;
-        for (_, e) in out {
+        for e in out.iter().map(|a| &a.estimate) {
             let status = match e.status {
                 Presence::Found => "found",
                 Presence::NotPresent => "not_present",

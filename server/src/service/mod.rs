@@ -19,6 +19,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::{broadcast, Semaphore};
 
+pub use estimate::ObjectAnswer;
 pub use input::{ColorInput, DepthInput, FrameInput, ReferenceInput};
 pub use metrics::Metrics;
 pub use object::{

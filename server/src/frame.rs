@@ -23,14 +23,11 @@ impl DepthMm {
                 format!("must be finite and > 0, got {depth_scale_mm}"),
             ));
         }
-        let expected = width as usize * height as usize;
-        if raw.len() != expected {
+        let expected = (width as usize).checked_mul(height as usize);
+        if expected != Some(raw.len()) {
             return Err(Error::invalid(
                 "depth",
-                format!(
-                    "buffer has {} values, expected {width}×{height} = {expected}",
-                    raw.len()
-                ),
+                format!("buffer has {} values, expected {width}×{height}", raw.len()),
             ));
         }
         let data = raw

@@ -94,6 +94,12 @@ impl Reader<'_> {
         }
         Ok(ty.read_le(&a))
     }
+
+    /// `count` capped by the bytes left: every row takes at least one, so a header's count
+    /// never sizes an allocation larger than the file.
+    fn capacity_for(&self, count: usize) -> usize {
+        count.min(self.bytes.len().saturating_sub(self.pos))
+    }
 }
 
 /// Reads a PLY file from disk.
@@ -177,7 +183,11 @@ pub fn parse_ply(bytes: &[u8]) -> Result<ModelMesh> {
         tokens: text.split_ascii_whitespace(),
     };
     let mut mesh = ModelMesh::default();
-    for el in &elements {
+    for (k, el) in elements.iter().enumerate() {
+        // A second vertex element would leave colours, normals and uvs shorter than the vertices.
+        if el.name == "vertex" && elements[..k].iter().any(|e| e.name == "vertex") {
+            return Err(Error::invalid("ply.element", "vertex appears twice"));
+        }
         match el.name.as_str() {
             "vertex" => read_vertices(&mut rd, el, &mut mesh)?,
             "face" => read_faces(&mut rd, el, &mut mesh)?,
@@ -235,7 +245,7 @@ fn read_vertices(rd: &mut Reader, el: &Element, mesh: &mut ModelMesh) -> Result<
     let mut colors = Vec::new();
     let mut normals = Vec::new();
     let mut uvs = Vec::new();
-    mesh.vertices_mm.reserve(el.count);
+    mesh.vertices_mm.reserve(rd.capacity_for(el.count));
     for _ in 0..el.count {
         for (k, p) in el.props.iter().enumerate() {
             values[k] = match p {
@@ -275,7 +285,10 @@ fn read_vertices(rd: &mut Reader, el: &Element, mesh: &mut ModelMesh) -> Result<
 }
 
 fn read_faces(rd: &mut Reader, el: &Element, mesh: &mut ModelMesh) -> Result<()> {
-    mesh.faces.reserve(el.count);
+    if el.props.is_empty() {
+        return Ok(());
+    }
+    mesh.faces.reserve(rd.capacity_for(el.count));
     let mut poly = Vec::new();
     for _ in 0..el.count {
         for p in &el.props {
@@ -312,6 +325,10 @@ fn read_faces(rd: &mut Reader, el: &Element, mesh: &mut ModelMesh) -> Result<()>
 }
 
 fn skip_element(rd: &mut Reader, el: &Element) -> Result<()> {
+    // Rows without properties hold no bytes, however many the header claims.
+    if el.props.is_empty() {
+        return Ok(());
+    }
     for _ in 0..el.count {
         for p in &el.props {
             match p {

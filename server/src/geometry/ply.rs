@@ -80,6 +80,15 @@ fn bad(reason: impl Into<String>) -> Error {
     Error::invalid("ply", reason)
 }
 
+/// Most vertices reserved up front: a header's count alone never sizes an allocation.
+const MAX_PREALLOCATED_VERTICES: usize = 1 << 20;
+
+/// Reads one line; a read error (such as bytes that are not UTF-8) is the file's fault.
+fn read_line<R: BufRead>(r: &mut R, line: &mut String) -> Result<usize> {
+    r.read_line(line)
+        .map_err(|e| bad(format!("unreadable line: {e}")))
+}
+
 /// Reads a PLY file's vertices.
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let f = std::fs::File::open(path)
@@ -92,7 +101,7 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
     let mut line = String::new();
     let next = |r: &mut R, line: &mut String| -> Result<()> {
         line.clear();
-        if r.read_line(line)? == 0 {
+        if read_line(r, line)? == 0 {
             return Err(bad("header ended early"));
         }
         Ok(())
@@ -159,23 +168,30 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
     };
     let nprops = elements[vi].props.len();
     let mut values = vec![0f64; nprops];
+    let reserve = elements[vi].count.min(MAX_PREALLOCATED_VERTICES);
     let mut cloud = PointCloud {
-        points: Vec::with_capacity(elements[vi].count),
-        normals: normals_at.map(|_| Vec::with_capacity(elements[vi].count)),
-        colors: colors_at.map(|_| Vec::with_capacity(elements[vi].count)),
+        points: Vec::with_capacity(reserve),
+        normals: normals_at.map(|_| Vec::with_capacity(reserve)),
+        colors: colors_at.map(|_| Vec::with_capacity(reserve)),
     };
     let mut body = String::new();
     let mut raw = Vec::new();
     // Skip non-vertex elements that precede the vertices.
     for e in &elements[..vi] {
-        for _ in 0..e.count {
+        let n: usize = e.props.iter().map(|p| p.1.size()).sum();
+        if format == PlyFormat::BinaryLittleEndian && n == 0 {
+            // Rows without properties hold no bytes, however many the header claims.
+            continue;
+        }
+        for k in 0..e.count {
             match format {
                 PlyFormat::Ascii => {
                     body.clear();
-                    r.read_line(&mut body)?;
+                    if read_line(&mut r, &mut body)? == 0 {
+                        return Err(bad(format!("file ends at {} {k}", e.name)));
+                    }
                 }
                 PlyFormat::BinaryLittleEndian => {
-                    let n: usize = e.props.iter().map(|p| p.1.size()).sum();
                     raw.resize(n, 0);
                     r.read_exact(&mut raw).map_err(|_| bad("file truncated"))?;
                 }
@@ -188,7 +204,7 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
         match format {
             PlyFormat::Ascii => {
                 body.clear();
-                if r.read_line(&mut body)? == 0 {
+                if read_line(&mut r, &mut body)? == 0 {
                     return Err(bad(format!("file ends at vertex {i}")));
                 }
                 let mut it = body.split_whitespace();

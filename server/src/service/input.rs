@@ -17,6 +17,9 @@ use crate::store::ReferenceRecord;
 /// Largest image side accepted, pixels (guards against decompression bombs).
 pub const MAX_IMAGE_SIDE: u32 = 8192;
 
+/// Most bytes a PNG/JPEG decoder may allocate: a largest-side frame at 8 bytes per pixel (RGBA16).
+pub const MAX_DECODE_BYTES: u64 = MAX_IMAGE_SIDE as u64 * MAX_IMAGE_SIDE as u64 * 8;
+
 /// A colour image as received.
 #[derive(Debug, Clone)]
 pub enum ColorInput {
@@ -151,8 +154,38 @@ fn reader<'a>(bytes: &'a [u8], field: &str) -> Result<ImageReader<Cursor<&'a [u8
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
     r.limits(limits);
     Ok(r)
+}
+
+/// Checks a raw image's header against its buffer before anything is allocated: each side in
+/// 1..=`MAX_IMAGE_SIDE` (else `field` is named) and exactly `width × height × channels` elements
+/// (else `field.data` is named).
+fn check_raw(
+    field: &str,
+    data: &str,
+    width: u32,
+    height: u32,
+    channels: usize,
+    len: usize,
+) -> Result<()> {
+    if width == 0 || height == 0 || width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+        return Err(Error::invalid(
+            field,
+            format!("size {width}×{height} must be between 1 and {MAX_IMAGE_SIDE} per side"),
+        ));
+    }
+    let expected = (width as usize)
+        .checked_mul(height as usize)
+        .and_then(|n| n.checked_mul(channels));
+    if expected != Some(len) {
+        return Err(Error::invalid(
+            format!("{field}.{data}"),
+            format!("{len} values, expected {width}×{height}×{channels}"),
+        ));
+    }
+    Ok(())
 }
 
 fn decode_rgb(input: &ColorInput, prefix: &str) -> Result<RgbImage> {
@@ -178,12 +211,13 @@ fn decode_rgb(input: &ColorInput, prefix: &str) -> Result<RgbImage> {
             width,
             height,
             rgb8,
-        } => RgbImage::from_raw(*width, *height, rgb8.clone()).ok_or_else(|| {
-            Error::invalid(
-                join(prefix, "rgb.raw.rgb8"),
-                "length is not width × height × 3",
-            )
-        }),
+        } => {
+            let field = join(prefix, "rgb.raw");
+            check_raw(&field, "rgb8", *width, *height, 3, rgb8.len())?;
+            RgbImage::from_raw(*width, *height, rgb8.clone()).ok_or_else(|| {
+                Error::invalid(format!("{field}.rgb8"), "length is not width × height × 3")
+            })
+        }
     }
 }
 
@@ -213,7 +247,11 @@ fn decode_depth_raw(input: &DepthInput, prefix: &str) -> Result<(u32, u32, Vec<u
             width,
             height,
             values,
-        } => Ok((*width, *height, values.clone())),
+        } => {
+            let field = join(prefix, "depth.raw");
+            check_raw(&field, "u16_le", *width, *height, 1, values.len())?;
+            Ok((*width, *height, values.clone()))
+        }
     }
 }
 
@@ -327,6 +365,85 @@ mod tests {
         assert!(
             matches!(e, Error::InvalidInput { ref field, .. } if field == "frame.rgb.encoded"),
             "{e}"
+        );
+    }
+
+    fn field_of(e: Error) -> String {
+        match e {
+            Error::InvalidInput { field, .. } => field,
+            other => panic!("expected InvalidInput, got {other}"),
+        }
+    }
+
+    #[test]
+    fn a_huge_raw_header_is_refused_before_allocating() {
+        let frame = FrameInput {
+            rgb: ColorInput::Raw {
+                width: 100_000,
+                height: 100_000,
+                rgb8: vec![0; 12],
+            },
+            depth: DepthInput::Raw {
+                width: 2,
+                height: 2,
+                values: vec![0; 4],
+            },
+            depth_scale_mm: 1.0,
+            intrinsics: k(),
+        };
+        assert_eq!(
+            field_of(frame.decode("frame").unwrap_err()),
+            "frame.rgb.raw"
+        );
+        let depth = FrameInput {
+            rgb: ColorInput::Raw {
+                width: 2,
+                height: 2,
+                rgb8: vec![0; 12],
+            },
+            depth: DepthInput::Raw {
+                width: 100_000,
+                height: 100_000,
+                values: vec![0; 4],
+            },
+            ..frame.clone()
+        };
+        assert_eq!(
+            field_of(depth.decode("frame").unwrap_err()),
+            "frame.depth.raw"
+        );
+        let short = FrameInput {
+            rgb: ColorInput::Raw {
+                width: 2,
+                height: 2,
+                rgb8: vec![0; 11],
+            },
+            ..depth
+        };
+        assert_eq!(
+            field_of(short.decode("frame").unwrap_err()),
+            "frame.rgb.raw.rgb8"
+        );
+    }
+
+    #[test]
+    fn a_png_claiming_huge_dimensions_is_refused() {
+        let rgb = RgbImage::from_fn(8, 6, |x, _| image::Rgb([x as u8, 0, 0]));
+        let mut png = encode_png_rgb(&rgb).unwrap();
+        // IHDR data (width, height) starts at byte 16; its CRC covers bytes 12..29.
+        png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32fast::hash(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        let frame = FrameInput {
+            rgb: ColorInput::Encoded(png.clone()),
+            depth: DepthInput::Png16(png),
+            depth_scale_mm: 1.0,
+            intrinsics: k(),
+        };
+        assert_eq!(
+            field_of(frame.decode("frame").unwrap_err()),
+            "frame.rgb.encoded"
         );
     }
 }

@@ -128,14 +128,15 @@ fn fuzz(family: &Family, target: &dyn Fn(&[u8])) -> u64 {
     );
     for (k, s) in family.seeds.iter().enumerate() {
         // The seeds themselves must decode without trouble too.
-        run_one(family.name, seed, k as u64, s, target);
+        run_one(family.name, &format!("valid seed {k}"), s, target);
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let started = Instant::now();
     let mut iteration = 0u64;
     while started.elapsed() < budget {
         let input = generate(&mut rng, family);
-        run_one(family.name, seed, iteration, &input, target);
+        let at = format!("seed {seed:#018x}, iteration {iteration}");
+        run_one(family.name, &at, &input, target);
         iteration += 1;
     }
     eprintln!(
@@ -146,19 +147,20 @@ fn fuzz(family: &Family, target: &dyn Fn(&[u8])) -> u64 {
     iteration
 }
 
-fn run_one(name: &str, seed: u64, iteration: u64, input: &[u8], target: &dyn Fn(&[u8])) {
+/// Runs one input; `at` says where it came from (seed and iteration) for the failure message.
+fn run_one(name: &str, at: &str, input: &[u8], target: &dyn Fn(&[u8])) {
     let started = Instant::now();
     let outcome = catch_unwind(AssertUnwindSafe(|| target(input)));
     let took = started.elapsed();
     if outcome.is_err() {
         panic!(
-            "fuzz {name}: decoder panicked (seed {seed:#018x}, iteration {iteration}), input {}",
+            "fuzz {name}: decoder panicked ({at}), input {}",
             hex_prefix(input)
         );
     }
     assert!(
         took < MAX_INPUT_TIME,
-        "fuzz {name}: one input took {took:?} (seed {seed:#018x}, iteration {iteration}), input {}",
+        "fuzz {name}: one input took {took:?} ({at}), input {}",
         hex_prefix(input)
     );
 }

@@ -438,4 +438,30 @@ mod tests {
         let err = parse_ply(text.as_bytes()).unwrap_err();
         assert!(err.to_string().contains("out of range"), "{err}");
     }
+
+    #[test]
+    fn header_counts_never_size_an_allocation_or_a_loop() {
+        let huge = "ply\nformat binary_little_endian 1.0\nelement vertex 18446744073709551615\n\
+                    property float x\nproperty float y\nproperty float z\nend_header\n";
+        let err = parse_ply(huge.as_bytes()).unwrap_err();
+        assert!(err.to_string().contains("ends early"), "{err}");
+        let empty_rows = "ply\nformat ascii 1.0\nelement nothing 18446744073709551615\n\
+                          element face 18446744073709551615\nend_header\n";
+        let started = std::time::Instant::now();
+        assert_eq!(
+            parse_ply(empty_rows.as_bytes()).unwrap(),
+            ModelMesh::default()
+        );
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    }
+
+    #[test]
+    fn a_second_vertex_element_is_rejected() {
+        let text = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n\
+                    property float z\nproperty uchar red\nproperty uchar green\n\
+                    property uchar blue\nelement vertex 1\nproperty float x\nproperty float y\n\
+                    property float z\nend_header\n0 0 0 1 2 3\n1 1 1\n";
+        let err = parse_ply(text.as_bytes()).unwrap_err();
+        assert!(err.to_string().contains("vertex appears twice"), "{err}");
+    }
 }

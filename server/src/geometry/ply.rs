@@ -351,4 +351,29 @@ mod tests {
         let noz = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n";
         assert!(read_ply_from(std::io::Cursor::new(noz.to_vec())).is_err());
     }
+
+    #[test]
+    fn header_counts_never_size_an_allocation_or_a_loop() {
+        let read = |b: &[u8]| read_ply_from(std::io::Cursor::new(b.to_vec()));
+        let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 4294967296\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+        assert!(read(huge).unwrap_err().to_string().contains("file ends"));
+        let started = std::time::Instant::now();
+        let ascii_eof = b"ply\nformat ascii 1.0\nelement camera 18446744073709551615\nproperty float f\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+        assert!(read(ascii_eof)
+            .unwrap_err()
+            .to_string()
+            .contains("file ends at camera"));
+        let empty_rows = b"ply\nformat binary_little_endian 1.0\nelement nothing 18446744073709551615\nelement vertex 1\nproperty uchar x\nproperty uchar y\nproperty uchar z\nend_header\n\x01\x02\x03";
+        assert_eq!(
+            read(empty_rows).unwrap().points,
+            vec![Point3::new(1.0, 2.0, 3.0)]
+        );
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    }
+
+    #[test]
+    fn a_header_that_is_not_utf8_is_invalid_input() {
+        let e = read_ply_from(std::io::Cursor::new(b"ply\n\xff\xfe\n".to_vec())).unwrap_err();
+        assert!(matches!(e, Error::InvalidInput { .. }), "{e}");
+    }
 }

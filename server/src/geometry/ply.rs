@@ -80,6 +80,15 @@ fn bad(reason: impl Into<String>) -> Error {
     Error::invalid("ply", reason)
 }
 
+/// Most vertices reserved up front: a header's count alone never sizes an allocation.
+const MAX_PREALLOCATED_VERTICES: usize = 1 << 20;
+
+/// Reads one line; a read error (such as bytes that are not UTF-8) is the file's fault.
+fn read_line<R: BufRead>(r: &mut R, line: &mut String) -> Result<usize> {
+    r.read_line(line)
+        .map_err(|e| bad(format!("unreadable line: {e}")))
+}
+
 /// Reads a PLY file's vertices.
 pub fn read_ply(path: &Path) -> Result<PointCloud> {
     let f = std::fs::File::open(path)
@@ -92,7 +101,7 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
     let mut line = String::new();
     let next = |r: &mut R, line: &mut String| -> Result<()> {
         line.clear();
-        if r.read_line(line)? == 0 {
+        if read_line(r, line)? == 0 {
             return Err(bad("header ended early"));
         }
         Ok(())
@@ -159,23 +168,30 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
     };
     let nprops = elements[vi].props.len();
     let mut values = vec![0f64; nprops];
+    let reserve = elements[vi].count.min(MAX_PREALLOCATED_VERTICES);
     let mut cloud = PointCloud {
-        points: Vec::with_capacity(elements[vi].count),
-        normals: normals_at.map(|_| Vec::with_capacity(elements[vi].count)),
-        colors: colors_at.map(|_| Vec::with_capacity(elements[vi].count)),
+        points: Vec::with_capacity(reserve),
+        normals: normals_at.map(|_| Vec::with_capacity(reserve)),
+        colors: colors_at.map(|_| Vec::with_capacity(reserve)),
     };
     let mut body = String::new();
     let mut raw = Vec::new();
     // Skip non-vertex elements that precede the vertices.
     for e in &elements[..vi] {
-        for _ in 0..e.count {
+        let n: usize = e.props.iter().map(|p| p.1.size()).sum();
+        if format == PlyFormat::BinaryLittleEndian && n == 0 {
+            // Rows without properties hold no bytes, however many the header claims.
+            continue;
+        }
+        for k in 0..e.count {
             match format {
                 PlyFormat::Ascii => {
                     body.clear();
-                    r.read_line(&mut body)?;
+                    if read_line(&mut r, &mut body)? == 0 {
+                        return Err(bad(format!("file ends at {} {k}", e.name)));
+                    }
                 }
                 PlyFormat::BinaryLittleEndian => {
-                    let n: usize = e.props.iter().map(|p| p.1.size()).sum();
                     raw.resize(n, 0);
                     r.read_exact(&mut raw).map_err(|_| bad("file truncated"))?;
                 }
@@ -188,7 +204,7 @@ pub fn read_ply_from<R: BufRead>(mut r: R) -> Result<PointCloud> {
         match format {
             PlyFormat::Ascii => {
                 body.clear();
-                if r.read_line(&mut body)? == 0 {
+                if read_line(&mut r, &mut body)? == 0 {
                     return Err(bad(format!("file ends at vertex {i}")));
                 }
                 let mut it = body.split_whitespace();
@@ -334,5 +350,30 @@ mod tests {
         assert!(read_ply_from(std::io::Cursor::new(trunc.to_vec())).is_err());
         let noz = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n";
         assert!(read_ply_from(std::io::Cursor::new(noz.to_vec())).is_err());
+    }
+
+    #[test]
+    fn header_counts_never_size_an_allocation_or_a_loop() {
+        let read = |b: &[u8]| read_ply_from(std::io::Cursor::new(b.to_vec()));
+        let huge = b"ply\nformat binary_little_endian 1.0\nelement vertex 4294967296\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+        assert!(read(huge).unwrap_err().to_string().contains("file ends"));
+        let started = std::time::Instant::now();
+        let ascii_eof = b"ply\nformat ascii 1.0\nelement camera 18446744073709551615\nproperty float f\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
+        assert!(read(ascii_eof)
+            .unwrap_err()
+            .to_string()
+            .contains("file ends at camera"));
+        let empty_rows = b"ply\nformat binary_little_endian 1.0\nelement nothing 18446744073709551615\nelement vertex 1\nproperty uchar x\nproperty uchar y\nproperty uchar z\nend_header\n\x01\x02\x03";
+        assert_eq!(
+            read(empty_rows).unwrap().points,
+            vec![Point3::new(1.0, 2.0, 3.0)]
+        );
+        assert!(started.elapsed() < std::time::Duration::from_secs(1));
+    }
+
+    #[test]
+    fn a_header_that_is_not_utf8_is_invalid_input() {
+        let e = read_ply_from(std::io::Cursor::new(b"ply\n\xff\xfe\n".to_vec())).unwrap_err();
+        assert!(matches!(e, Error::InvalidInput { .. }), "{e}");
     }
 }

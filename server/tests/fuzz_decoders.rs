@@ -659,6 +659,7 @@ fn json_seeds() -> Vec<Vec<u8>> {
         serde_json::to_vec(&pb::CreateObjectRequest {
             object_id: "mug".into(),
             display_name: "a mug".into(),
+            labels: [("sku".to_string(), "M-1".to_string())].into(),
         })
         .unwrap(),
     );
@@ -865,10 +866,12 @@ fn stored_object(references: usize, registered: bool) -> StoredObject {
         meta: ObjectMeta {
             object_id: "mug".into(),
             display_name: "a mug".into(),
+            labels: [("sku".to_string(), "M-1".to_string())].into(),
             created_unix_ms: 1_700_000_000_000,
         },
         references: vec![record; references],
         registration: registered.then(|| Registration {
+            model_version: 2,
             report: RegisterReport {
                 loss: 0.1,
                 iterations: 3,
@@ -899,7 +902,9 @@ fn store_header_extremes(rng: &mut ChaCha8Rng, file: &mut Vec<u8>) {
         return;
     }
     match rng.gen_range(0..3) {
-        0 => file[8..12].copy_from_slice(&[0u32, 2, u32::MAX][rng.gen_range(0..3)].to_le_bytes()),
+        0 => {
+            file[8..12].copy_from_slice(&[0u32, 1, 3, u32::MAX][rng.gen_range(0..4)].to_le_bytes())
+        }
         1 => file[16..24]
             .copy_from_slice(&[0u64, u64::MAX, 1 << 40][rng.gen_range(0..3)].to_le_bytes()),
         _ => {
@@ -931,6 +936,31 @@ fn store_file_decoder() {
             for (n, r) in object.references.iter().enumerate() {
                 let _ = sa6d::service::input::decode_record(r, &format!("references[{n}]"));
             }
+        }
+    });
+}
+
+/// The PostgreSQL store's rows: a reference's postcard bytes (`sa6d_references.record`).
+#[test]
+fn store_reference_rows() {
+    let object = stored_object(1, false);
+    let row = format::encode_reference_row(&object.references[0]);
+    let family = Family {
+        name: "store_reference_row",
+        seeds: vec![row],
+        structured: &|rng, bytes| {
+            // A maximal varint where a length prefix may sit.
+            let at = rng.gen_range(0..=bytes.len());
+            bytes.splice(
+                at..at,
+                [0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01],
+            );
+        },
+        repair: &no_repair,
+    };
+    fuzz(&family, &|bytes| {
+        if let Ok(r) = format::decode_reference_row(bytes) {
+            let _ = sa6d::service::input::decode_record(&r, "references[0]");
         }
     });
 }

@@ -99,11 +99,7 @@ async fn answer(c: &mut Client, id: &str) -> Result<u64, Code> {
 }
 
 /// Polls until `check` holds, returning how long it took; fails past `limit`.
-async fn within<F, Fut>(limit: Duration, what: &str, mut check: F) -> Duration
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
+async fn within(limit: Duration, what: &str, mut check: impl AsyncFnMut() -> bool) -> Duration {
     let started = Instant::now();
     loop {
         if check().await {
@@ -137,9 +133,8 @@ async fn replicas_serve_one_catalogue_and_see_each_others_changes() {
     );
     let again = ca.register("s").await.unwrap();
     assert_eq!((again.model_version, again.reference_count), (2, 6));
-    let took = within(PROPAGATION, "new model on B", || {
-        let cb = &mut cb;
-        async move { answer(cb, "s").await == Ok(2) }
+    let took = within(PROPAGATION, "new model on B", async || {
+        answer(&mut cb, "s").await == Ok(2)
     })
     .await;
     eprintln!("new model reached the other replica in {took:?}");
@@ -147,9 +142,8 @@ async fn replicas_serve_one_catalogue_and_see_each_others_changes() {
     // Deleted on B: A says NOT_FOUND within 1 s.
     assert_eq!(answer(&mut ca, "s").await, Ok(2));
     cb.delete_object("s").await.unwrap();
-    let took = within(PROPAGATION, "delete on A", || {
-        let ca = &mut ca;
-        async move { answer(ca, "s").await == Err(Code::NotFound) }
+    let took = within(PROPAGATION, "delete on A", async || {
+        answer(&mut ca, "s").await == Err(Code::NotFound)
     })
     .await;
     eprintln!("delete reached the other replica in {took:?}");

@@ -34,7 +34,7 @@ fn reference(fill: u8) -> ReferenceRecord {
             cy: 240.0,
         },
         rotation_ijkw: [0.0, 0.0, 0.0, 1.0],
-        translation_mm: [1.0, 2.0, 600.0 + fill as f64],
+        translation_mm: [1.0, 2.0, 600.0 + fill as f32],
     }
 }
 

@@ -309,6 +309,8 @@ impl<E: PoseEngine> Service<E> {
                 "object {object_id} has no references"
             )));
         }
+        // The lease first: a second registration of the same object is ABORTED, not overload.
+        let _lease = i.store.lease_registration(object_id).await?;
         let permit =
             i.registrations
                 .clone()
@@ -316,7 +318,6 @@ impl<E: PoseEngine> Service<E> {
                 .map_err(|_| Error::Overloaded {
                     retry_after_ms: 1000,
                 })?;
-        let _lease = i.store.lease_registration(object_id).await?;
         let cancel = CancelFlag::new();
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
         let limit = i.limits.register_timeout;

@@ -214,6 +214,16 @@ pub enum DecodeError {
     Payload(String),
 }
 
+/// A reference as stored in one database row (postcard of the record).
+pub fn encode_reference_row(record: &ReferenceRecord) -> Vec<u8> {
+    postcard::to_stdvec(record).expect("postcard encodes plain data")
+}
+
+/// Reads a reference row back; anything else is a `Payload` error.
+pub fn decode_reference_row(bytes: &[u8]) -> Result<ReferenceRecord, DecodeError> {
+    postcard::from_bytes(bytes).map_err(|e| DecodeError::Payload(e.to_string()))
+}
+
 /// Serializes an object into the full file contents.
 pub fn encode(object: &StoredObject, engine_model_version: u32) -> Vec<u8> {
     // postcard into a Vec cannot fail for these plain types.

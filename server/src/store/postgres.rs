@@ -490,8 +490,7 @@ impl ObjectStore for PgStore {
             .await
             .map_err(db_error)?;
         for (n, r) in references.iter().enumerate() {
-            let bytes = postcard::to_stdvec(r)
-                .map_err(|e| Error::Internal(format!("reference does not serialize: {e}")))?;
+            let bytes = super::format::encode_reference_row(r);
             tx.execute(&insert, &[&object_id, &(before + n as i32), &bytes])
                 .await
                 .map_err(db_error)?;
@@ -522,7 +521,7 @@ impl ObjectStore for PgStore {
         rows.iter()
             .map(|row| {
                 let idx: i32 = row.get(0);
-                postcard::from_bytes(row.get::<_, &[u8]>(1)).map_err(|e| {
+                super::format::decode_reference_row(row.get::<_, &[u8]>(1)).map_err(|e| {
                     Error::Internal(format!(
                         "stored reference {idx} of object {object_id} does not decode: {e}"
                     ))

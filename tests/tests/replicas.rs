@@ -214,17 +214,25 @@ async fn one_registration_per_object_across_replicas_and_a_killed_one_lets_go() 
         "the killed replica's call fails"
     );
     let started = Instant::now();
+    let mut refused = 0;
     let registered = loop {
+        let attempt = Instant::now();
         match cb.register("o").await {
             Ok(o) => break o,
             Err(s) if s.code() == Code::Aborted && started.elapsed() < Duration::from_secs(5) => {
+                refused += 1;
                 tokio::time::sleep(Duration::from_millis(50)).await
             }
             Err(s) => panic!("registration after the kill: {s:?}"),
         }
+        assert!(attempt.elapsed() < Duration::from_secs(1));
     };
     assert_eq!(registered.model_version, 3);
-    eprintln!("lease free {:?} after the kill", started.elapsed());
+    eprintln!(
+        "after the kill: {refused} attempts refused, then one ran ({:?} in all, 3 s of it the \
+         registration)",
+        started.elapsed()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

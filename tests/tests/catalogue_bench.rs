@@ -314,3 +314,76 @@ async fn bench_ten_thousand_objects_in_postgres() {
         metric(&server.http, "sa6d_model_cache_evictions_total").await
     );
 }
+
+/// `target/<profile>/sa6d`, the bundled client.
+fn cli_binary() -> PathBuf {
+    server_binary().with_file_name("sa6d")
+}
+
+/// Runs `sa6d load` against one replica for `seconds`, returning its report.
+fn load(grpc: &str, data: &Path, concurrency: usize, seconds: u32) -> std::process::Child {
+    Command::new(cli_binary())
+        .args(["load", "--server", grpc, "--object", "load_obj", "--quiet"])
+        .args(["--concurrency", &concurrency.to_string()])
+        .args(["--duration", &seconds.to_string()])
+        .arg("--dataset")
+        .arg(data)
+        .args(["--split", "test", "--frames", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("sa6d load starts")
+}
+
+fn report(child: std::process::Child) -> String {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "sa6d load failed");
+    String::from_utf8_lossy(&out.stdout)
+        .trim()
+        .replace('\n', "\n    ")
+}
+
+/// The bundled load client against one replica, then against two replicas at once (one client
+/// process each) on one database: correctness under load (errors by code), not scaling — both
+/// replicas share this machine's cores.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "measurement; run with --release --ignored --nocapture"]
+async fn bench_load_on_one_and_two_replicas() {
+    let pg = TempPostgres::start().expect("PostgreSQL cluster");
+    let url = pg.url();
+    let data = tempfile::tempdir().unwrap();
+    let synth = SynthConfig {
+        seed: 3,
+        objects: 1,
+        refs: REFS,
+        tests: 1,
+        distractors: 3,
+        ..SynthConfig::default()
+    };
+    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    let scratch = tempfile::tempdir().unwrap();
+    let a = start(&url, scratch.path()).await;
+    let b = start(&url, scratch.path()).await;
+    let mut c = Client::connect(ConnectOptions::new(a.grpc.clone()))
+        .await
+        .unwrap();
+    c.create_object("load_obj", "").await.unwrap();
+    c.add_references("load_obj", references(data.path()))
+        .await
+        .unwrap();
+    c.register("load_obj").await.unwrap();
+    let seconds = 20;
+    println!(
+        "one replica, 2 clients, {seconds} s:\n    {}",
+        report(load(&a.grpc, data.path(), 2, seconds))
+    );
+    let (on_a, on_b) = (
+        load(&a.grpc, data.path(), 1, seconds),
+        load(&b.grpc, data.path(), 1, seconds),
+    );
+    println!(
+        "two replicas, 1 client each, {seconds} s:\n  replica A:\n    {}\n  replica B:\n    {}",
+        report(on_a),
+        report(on_b)
+    );
+}

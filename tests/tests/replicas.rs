@@ -269,3 +269,30 @@ async fn a_thousand_objects_page_through_both_replicas_without_gaps() {
     }
     assert_eq!(seen, ids, "every object once, in order");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_database_makes_the_replica_unready_but_cached_models_answer() {
+    let Some(pg) = sa6d_tests::postgres::require_postgres() else {
+        return;
+    };
+    let r = Replica::start(&pg.url(), 0).await;
+    let mut c = r.client().await;
+    create_with_references(&mut c, "s", 3, 8).await;
+    c.register("s").await.unwrap();
+    assert_eq!(answer(&mut c, "s").await, Ok(1));
+    drop(pg);
+    let http = r.http.clone();
+    within(Duration::from_secs(5), "/ready says 503", async || {
+        let ready = reqwest::get(format!("{http}/ready")).await.unwrap();
+        ready.status() == 503
+    })
+    .await;
+    assert_eq!(
+        answer(&mut c, "s").await,
+        Ok(1),
+        "the cached model still answers"
+    );
+    let e = c.get_object("s").await.unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable, "{e:?}");
+    assert!(e.message().contains("database"), "{}", e.message());
+}

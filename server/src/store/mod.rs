@@ -128,7 +128,8 @@ pub enum Change {
     },
     /// The object was deleted: drop cached copies.
     Deleted(String),
-    /// Changes may have been missed (the notification connection was lost): drop every copy.
+    /// Changes may have been missed (the notification connection was lost and is back): drop
+    /// every copy.
     Everything,
 }
 

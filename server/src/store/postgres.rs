@@ -4,8 +4,9 @@
 //!   together migrate once; `sa6d_schema_version` records what was applied.
 //! - Every change that invalidates a cached model (`save_model`, `delete`) sends
 //!   `NOTIFY sa6d_objects, '<object_id>'` in its own transaction, so it is seen exactly when it
-//!   commits. One connection per replica LISTENs; when it drops, subscribers are told to drop
-//!   everything (notifications may have been missed) and it reconnects.
+//!   commits. One connection per replica LISTENs; when it drops, the store reports unhealthy and
+//!   reconnects, and once LISTEN is back subscribers are told to drop everything (notifications
+//!   may have been missed).
 //! - A registration lease is a session advisory lock on a connection taken out of the pool:
 //!   if the replica dies, the database closes the connection and the lock is gone.
 //! - TLS (rustls, the web PKI roots) when the URL says `sslmode=require`.
@@ -235,10 +236,9 @@ async fn listen(
             Tls::Off => listen_once(&config, NoTls, &changes, &listening).await,
             Tls::Rustls(t) => listen_once(&config, t, &changes, &listening).await,
         };
-        if listening.swap(false, Ordering::SeqCst) {
-            // Whatever was sent while the connection was down is lost.
-            let _ = changes.send(Change::Everything);
-        }
+        // Cached models keep answering while the connection is down (the replica reports
+        // unready meanwhile); what was missed is dropped when LISTEN is back (`listen_once`).
+        listening.store(false, Ordering::SeqCst);
         if let Err(e) = result {
             tracing::warn!(error = %e, "database change notifications interrupted; reconnecting");
         }

@@ -24,9 +24,12 @@ pub fn render(openapi: &Value) -> String {
     );
     out.push_str("<h2>Endpoints</h2>");
     if let Some(paths) = openapi["paths"].as_object() {
-        for (path, ops) in paths {
-            for (method, op) in ops.as_object().into_iter().flatten() {
-                operation(&mut out, path, method, op);
+        for (path, item) in paths {
+            let shared = item["parameters"].as_array().map_or(&[][..], Vec::as_slice);
+            for (method, op) in item.as_object().into_iter().flatten() {
+                if METHODS.contains(&method.as_str()) {
+                    operation(&mut out, path, method, op, shared);
+                }
             }
         }
     }
@@ -49,7 +52,13 @@ section{background:#fff;border:1px solid #ddd;border-radius:6px;padding:.5rem 1r
 code{font:13px ui-monospace,monospace}table{border-collapse:collapse;width:100%}\
 td,th{text-align:left;border-top:1px solid #eee;padding:.2rem .5rem;vertical-align:top}";
 
-fn operation(out: &mut String, path: &str, method: &str, op: &Value) {
+/// The keys of an OpenAPI path item that are operations (the others, such as `parameters`, are
+/// shared by them).
+const METHODS: [&str; 8] = [
+    "get", "put", "post", "delete", "options", "head", "patch", "trace",
+];
+
+fn operation(out: &mut String, path: &str, method: &str, op: &Value, shared: &[Value]) {
     let _ = write!(
         out,
         "<section><h3><span class=\"m {m}\">{m}</span> <code>{p}</code></h3><p>{s}</p>",
@@ -60,9 +69,10 @@ fn operation(out: &mut String, path: &str, method: &str, op: &Value) {
     if let Some(d) = op["description"].as_str() {
         let _ = write!(out, "<p>{}</p>", escape(d));
     }
-    if let Some(params) = op["parameters"].as_array() {
+    let own = op["parameters"].as_array().map_or(&[][..], Vec::as_slice);
+    if !shared.is_empty() || !own.is_empty() {
         out.push_str("<table><tr><th>parameter</th><th>in</th><th>type</th><th></th></tr>");
-        for p in params {
+        for p in shared.iter().chain(own) {
             let _ = write!(
                 out,
                 "<tr><td><code>{}</code></td><td>{}</td><td>{}</td><td>{}</td></tr>",
@@ -220,6 +230,12 @@ mod tests {
             assert!(html.contains(&format!("id=\"schema-{name}\"")), "{name}");
         }
         assert!(!html.contains("<script"));
+        assert!(
+            !html.contains(">parameters</span>"),
+            "a path's parameters read as a method"
+        );
+        assert!(html.contains("<code>page_token</code></td><td>query</td>"));
+        assert!(html.contains("<code>object_id</code></td><td>path</td>"));
         let tricky = serde_json::json!({"info": {"title": "<b>&"}, "paths": {}});
         assert!(render(&tricky).contains("&lt;b&gt;&amp;"));
     }

@@ -653,17 +653,127 @@ mod tests {
     fn openapi_document_parses_and_lists_every_route() {
         let doc: serde_json::Value = serde_json::from_str(OPENAPI_JSON).unwrap();
         let paths = doc["paths"].as_object().unwrap();
+        for (p, method, operation) in [
+            ("/v1/objects", "post", "CreateObject"),
+            ("/v1/objects", "get", "ListObjects"),
+            ("/v1/objects/{object_id}", "get", "GetObject"),
+            ("/v1/objects/{object_id}", "patch", "UpdateObject"),
+            ("/v1/objects/{object_id}", "delete", "DeleteObject"),
+            (
+                "/v1/objects/{object_id}/references",
+                "post",
+                "AddReferences",
+            ),
+            ("/v1/objects/{object_id}/register", "post", "Register"),
+            ("/v1/estimate", "post", "Estimate"),
+            ("/v1/estimate/stream", "post", "EstimateStream"),
+        ] {
+            assert_eq!(
+                paths[p][method]["operationId"], operation,
+                "{method} {p} missing from openapi.json"
+            );
+        }
         for p in [
-            "/v1/objects",
-            "/v1/objects/{object_id}",
-            "/v1/objects/{object_id}/references",
-            "/v1/objects/{object_id}/register",
-            "/v1/estimate",
             "/health",
             "/ready",
             "/metrics",
+            "/docs",
+            "/docs/openapi.json",
         ] {
-            assert!(paths.contains_key(p), "{p} missing from openapi.json");
+            assert!(paths[p]["get"].is_object(), "{p} missing from openapi.json");
+        }
+        let register = &paths["/v1/objects/{object_id}/register"]["post"]["responses"];
+        assert_eq!(register["409"]["$ref"], "#/components/responses/Aborted");
+    }
+
+    #[test]
+    fn openapi_query_parameters_are_the_ones_list_accepts() {
+        let doc: serde_json::Value = serde_json::from_str(OPENAPI_JSON).unwrap();
+        let params = doc["paths"]["/v1/objects"]["get"]["parameters"]
+            .as_array()
+            .unwrap();
+        let names: Vec<&str> = params.iter().filter_map(|p| p["name"].as_str()).collect();
+        assert_eq!(names, ["page_size", "page_token", "state"]);
+        let all: serde_json::Map<_, _> = names
+            .iter()
+            .map(|n| (n.to_string(), serde_json::Value::from("")))
+            .collect();
+        let parsed: ListParams = serde_json::from_value(all.into()).unwrap();
+        parsed.into_request().unwrap();
+        for state in doc["paths"]["/v1/objects"]["get"]["parameters"][2]["schema"]["enum"]
+            .as_array()
+            .unwrap()
+        {
+            let p = ListParams {
+                state: state.as_str().map(str::to_owned),
+                ..Default::default()
+            };
+            assert_ne!(p.into_request().unwrap().state, 0, "{state}");
+        }
+    }
+
+    #[test]
+    fn openapi_schemas_name_every_field_of_the_catalogue_messages() {
+        let doc: serde_json::Value = serde_json::from_str(OPENAPI_JSON).unwrap();
+        let labels: std::collections::HashMap<String, String> =
+            [("sku".to_string(), "A-1".to_string())].into();
+        let object = pb::Object {
+            object_id: "a".into(),
+            display_name: "a".into(),
+            state: pb::ObjectState::Registered as i32,
+            reference_count: 1,
+            report: Some(pb::RegisterReport {
+                loss: 1.0,
+                iterations: 1,
+                canonical_points: 1,
+                diameter_mm: 1.0,
+                time_ms: 1.0,
+            }),
+            model_size_bytes: 1,
+            created_unix_ms: 1,
+            labels: labels.clone(),
+            model_version: 1,
+        };
+        let messages = [
+            ("Object", serde_json::to_value(&object).unwrap()),
+            (
+                "CreateObjectRequest",
+                serde_json::to_value(pb::CreateObjectRequest {
+                    object_id: "a".into(),
+                    display_name: "a".into(),
+                    labels: labels.clone(),
+                })
+                .unwrap(),
+            ),
+            (
+                "UpdateObjectRequest",
+                serde_json::to_value(pb::UpdateObjectRequest {
+                    object_id: "a".into(),
+                    display_name: "a".into(),
+                    labels,
+                    update_mask: vec!["labels".into()],
+                })
+                .unwrap(),
+            ),
+            (
+                "ListObjectsResponse",
+                serde_json::to_value(pb::ListObjectsResponse {
+                    objects: vec![object],
+                    next_page_token: "t".into(),
+                })
+                .unwrap(),
+            ),
+        ];
+        for (name, message) in messages {
+            let documented = doc["components"]["schemas"][name]["properties"]
+                .as_object()
+                .unwrap_or_else(|| panic!("schema {name} missing"));
+            for field in message.as_object().unwrap().keys() {
+                assert!(
+                    documented.contains_key(field),
+                    "{name}.{field} missing from openapi.json"
+                );
+            }
         }
     }
 

@@ -3,6 +3,7 @@
 
 mod api;
 mod bench;
+mod catalogue;
 mod limits;
 mod ndjson;
 mod persistence;

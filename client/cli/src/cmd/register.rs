@@ -34,6 +34,9 @@ pub struct Args {
     /// Delete an existing object of that id first.
     #[arg(long)]
     replace: bool,
+    /// A label of the created object (repeatable).
+    #[arg(long = "label", value_name = "KEY=VALUE", value_parser = crate::cmd::objects::parse_label)]
+    labels: Vec<(String, String)>,
 }
 
 /// The views registered for `object`: (their split, the views), as `sa6d eval` draws them.
@@ -48,6 +51,7 @@ fn chosen_views(
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let labels = crate::cmd::objects::label_map("--label", &args.labels)?;
     let ds = Dataset::open(&args.dataset)
         .with_context(|| format!("opening {}", args.dataset.display()))?;
     let (ref_split, views) = chosen_views(&ds, &args.split, &args.references, args.object)?;
@@ -72,7 +76,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Err(s) => return Err(s).context("delete"),
             }
         }
-        client.create_object(&id, &format!("BOP object {}", args.object)).await.context("create")?;
+        let create = sa6d_client::pb::CreateObjectRequest {
+            object_id: id.clone(),
+            display_name: format!("BOP object {}", args.object),
+            labels,
+        };
+        client.raw().create_object(create).await.context("create")?;
         let added = client.add_references(&id, references).await.context("add references")?;
         eprintln!("{} references stored", added.reference_count);
         let started = std::time::Instant::now();
@@ -105,6 +114,36 @@ mod tests {
     use sa6d::engine::RefSelect;
     use sa6d::eval::protocol::{plan, ProtocolConfig};
     use sa6d::synth::{generate, SynthConfig};
+
+    #[test]
+    fn labels_are_repeatable_and_bad_ones_name_the_flag() {
+        use clap::Parser;
+        let argv = ["sa6d", "register", "--dataset", "d", "--object", "1"];
+        let parsed = crate::Cli::try_parse_from(
+            argv.iter()
+                .chain(&["--label", "sku=A-1", "--label", "bin=3"]),
+        );
+        let Ok(crate::Cli {
+            command: crate::Command::Register(args),
+        }) = parsed
+        else {
+            panic!("register did not parse");
+        };
+        assert_eq!(
+            args.labels,
+            [("sku".into(), "A-1".into()), ("bin".into(), "3".into())]
+        );
+        let e = crate::Cli::try_parse_from(argv.iter().chain(&["--label", "sku"]))
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("--label"), "{e}");
+        let twice = [
+            ("a".to_string(), "1".to_string()),
+            ("a".to_string(), "2".to_string()),
+        ];
+        let e = crate::cmd::objects::label_map("--label", &twice).unwrap_err();
+        assert!(e.to_string().starts_with("--label"), "{e}");
+    }
 
     #[test]
     fn register_and_eval_draw_the_same_views() {

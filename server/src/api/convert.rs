@@ -367,15 +367,28 @@ pub fn object_update(r: pb::UpdateObjectRequest) -> Result<(String, ObjectUpdate
     } else {
         let (mut name, mut labels_in) = (Some(r.display_name), Some(r.labels));
         for path in &r.update_mask {
-            match path.as_str() {
-                "display_name" => update.display_name = name.take(),
-                "labels" => update.labels = labels_in.take().map(labels),
+            // The proto name or its proto3-JSON (camelCase) spelling.
+            let taken = match path.as_str() {
+                "display_name" | "displayName" => {
+                    update.display_name = name.take();
+                    update.display_name.is_some()
+                }
+                "labels" => {
+                    update.labels = labels_in.take().map(labels);
+                    update.labels.is_some()
+                }
                 other => {
                     return Err(Error::invalid(
                         "update_mask",
                         format!("unknown field {other:?} (use display_name, labels)"),
                     ))
                 }
+            };
+            if !taken {
+                return Err(Error::invalid(
+                    "update_mask",
+                    format!("field {path:?} named twice"),
+                ));
             }
         }
     }
@@ -458,6 +471,23 @@ pub fn answer_to_pb(a: &ObjectAnswer) -> pb::ObjectEstimate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_update_mask_names_each_field_once_in_either_spelling() {
+        let request = |mask: &[&str]| pb::UpdateObjectRequest {
+            object_id: "mug".into(),
+            display_name: "Mug".into(),
+            labels: [("sku".to_string(), "1".to_string())].into(),
+            update_mask: mask.iter().map(|m| m.to_string()).collect(),
+        };
+        let (_, u) = object_update(request(&["displayName"])).unwrap();
+        assert_eq!((u.display_name.as_deref(), u.labels), (Some("Mug"), None));
+        let e = object_update(request(&["labels", "display_name", "labels"])).unwrap_err();
+        assert!(
+            e.to_string().contains("update_mask") && e.to_string().contains("twice"),
+            "{e}"
+        );
+    }
 
     fn identity() -> pb::Pose {
         pb::Pose {

@@ -219,9 +219,13 @@ impl ListParams {
     fn into_request(self) -> Result<pb::ListObjectsRequest, Error> {
         let page_size = match self.page_size.as_deref() {
             None | Some("") => 0,
-            Some(v) => v.parse::<u32>().map_err(|_| {
-                Error::invalid("page_size", format!("{v:?} is not a non-negative integer"))
-            })?,
+            // Any size past the largest page means the largest page.
+            Some(v) => v
+                .parse::<u64>()
+                .map_err(|_| {
+                    Error::invalid("page_size", format!("{v:?} is not a non-negative integer"))
+                })?
+                .min(u64::from(u32::MAX)) as u32,
         };
         let state = match self
             .state

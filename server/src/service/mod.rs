@@ -311,13 +311,14 @@ impl<E: PoseEngine> Service<E> {
         }
         // The lease first: a second registration of the same object is ABORTED, not overload.
         let _lease = i.store.lease_registration(object_id).await?;
-        let permit =
-            i.registrations
-                .clone()
-                .try_acquire_owned()
-                .map_err(|_| Error::Overloaded {
-                    retry_after_ms: 1000,
-                })?;
+        // Held by the engine work and by this call until the model is saved, so that neither a
+        // client that went away nor a drain at shutdown lets a registration be half counted.
+        let permit = Arc::new(i.registrations.clone().try_acquire_owned().map_err(|_| {
+            Error::Overloaded {
+                retry_after_ms: 1000,
+            }
+        })?);
+        let engine_permit = permit.clone();
         let cancel = CancelFlag::new();
         let _cancel_on_drop = CancelOnDrop(cancel.clone());
         let limit = i.limits.register_timeout;
@@ -326,8 +327,7 @@ impl<E: PoseEngine> Service<E> {
             let engine_side = i.clone();
             let engine_cancel = cancel.clone();
             let (model, report, bytes) = blocking(move || {
-                let cancel = engine_cancel;
-                let _permit = permit;
+                let (cancel, _permit) = (engine_cancel, engine_permit);
                 let references = records
                     .iter()
                     .enumerate()
@@ -371,6 +371,7 @@ impl<E: PoseEngine> Service<E> {
                 )))
             }
         }
+        drop(permit);
         let info = self.info_of(i.store.get(object_id).await?);
         tracing::debug!(object_id, model_version = info.model_version, report = ?info.report,
             "object registered");

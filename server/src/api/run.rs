@@ -261,7 +261,7 @@ async fn follow_readiness<E: PoseEngine>(
             let status = if serving {
                 ServingStatus::Serving
             } else {
-                tracing::error!(reason = %ready.unwrap_err(), "engine not ready");
+                tracing::error!(reason = %ready.unwrap_err(), "not ready");
                 ServingStatus::NotServing
             };
             reporter.set_service_status(SERVICE_NAME, status).await;

@@ -174,13 +174,25 @@ impl PgStore {
             changes.clone(),
             listening.clone(),
         ));
-        Ok(Self {
+        let store = Self {
             pool,
             changes,
             listening,
             leases: LocalLeases::default(),
             listener,
-        })
+        };
+        // Serve only once changes are heard, so that nothing is cached unwatched.
+        let deadline = tokio::time::Instant::now() + CONNECT_TIMEOUT;
+        while !store.listening.load(Ordering::SeqCst) {
+            if tokio::time::Instant::now() > deadline {
+                return Err(Error::NotReady(format!(
+                    "cannot LISTEN on database {}",
+                    redacted(url)
+                )));
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        Ok(store)
     }
 
     async fn client(&self) -> Result<deadpool_postgres::Object> {

@@ -60,8 +60,9 @@ pub struct Config {
     #[arg(long, env = "SA6D_MAX_CONCURRENT_REGISTRATIONS", default_value_t = 1)]
     pub max_concurrent_registrations: usize,
 
-    /// Objects held at most.
-    #[arg(long, env = "SA6D_MAX_OBJECTS", default_value_t = 1000)]
+    /// Objects in the catalogue at most (a guard on the store's disk, not on memory: models
+    /// beyond `--model-cache-mb` are read back on demand).
+    #[arg(long, env = "SA6D_MAX_OBJECTS", default_value_t = 100_000)]
     pub max_objects: usize,
 
     /// References per object at most.

@@ -278,10 +278,15 @@ async fn postgres_replicas_share_changes_and_leases() {
             Err(e) => panic!("lease not released within 5 s: {e}"),
         }
     }
-    b.delete("x").await.unwrap();
     let mut heard_by_a = a.subscribe();
+    b.delete("x").await.unwrap();
     b.create(meta("y"), 10).await.unwrap();
     b.delete("y").await.unwrap();
+    // In commit order, on the other replica.
+    assert_eq!(
+        next_change(&mut heard_by_a).await,
+        Change::Deleted("x".into())
+    );
     assert_eq!(
         next_change(&mut heard_by_a).await,
         Change::Deleted("y".into())

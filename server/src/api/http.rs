@@ -714,7 +714,7 @@ mod tests {
     }
 
     #[test]
-    fn openapi_schemas_name_every_field_of_the_catalogue_messages() {
+    fn openapi_schemas_name_every_field_of_the_catalogue_messages_and_answers() {
         let doc: serde_json::Value = serde_json::from_str(OPENAPI_JSON).unwrap();
         let labels: std::collections::HashMap<String, String> =
             [("sku".to_string(), "A-1".to_string())].into();
@@ -761,6 +761,15 @@ mod tests {
                 serde_json::to_value(pb::ListObjectsResponse {
                     objects: vec![object],
                     next_page_token: "t".into(),
+                })
+                .unwrap(),
+            ),
+            (
+                "ObjectEstimate",
+                serde_json::to_value(pb::ObjectEstimate {
+                    object_id: "a".into(),
+                    model_version: 2,
+                    ..Default::default()
                 })
                 .unwrap(),
             ),

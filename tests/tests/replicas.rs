@@ -32,8 +32,18 @@ fn free_port() -> u16 {
 }
 
 impl Replica {
-    /// Starts a replica on `store` and waits until `/ready` says so.
+    /// Starts a replica on `store` and waits until `/ready` says so. A free port can be taken
+    /// by someone else between the probe and the bind: the start is then tried on new ports.
     async fn start(store: &str, register_delay_ms: u64) -> Replica {
+        for _ in 0..5 {
+            if let Some(r) = Self::try_start(store, register_delay_ms).await {
+                return r;
+            }
+        }
+        panic!("replica did not start in 5 tries");
+    }
+
+    async fn try_start(store: &str, register_delay_ms: u64) -> Option<Replica> {
         let data_dir = tempfile::tempdir().unwrap();
         let (grpc_port, http_port) = (free_port(), free_port());
         let child = Command::new(env!("CARGO_BIN_EXE_sa6d-test-server"))
@@ -47,7 +57,7 @@ impl Replica {
             .stdout(Stdio::null())
             .spawn()
             .expect("sa6d-test-server starts");
-        let r = Replica {
+        let mut r = Replica {
             child,
             grpc: format!("http://127.0.0.1:{grpc_port}"),
             http: format!("http://127.0.0.1:{http_port}"),
@@ -57,7 +67,10 @@ impl Replica {
         loop {
             let ready = reqwest::get(format!("{}/ready", r.http)).await;
             if ready.is_ok_and(|a| a.status().is_success()) {
-                return r;
+                return Some(r);
+            }
+            if r.child.try_wait().ok().flatten().is_some() {
+                return None; // exited: its log says why (a port taken, most likely)
             }
             assert!(Instant::now() < deadline, "replica not ready within 30 s");
             tokio::time::sleep(Duration::from_millis(50)).await;
@@ -108,6 +121,32 @@ async fn within(limit: Duration, what: &str, mut check: impl AsyncFnMut() -> boo
         assert!(started.elapsed() < limit, "{what}: not within {limit:?}");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+}
+
+/// Waits until exactly `n` registration leases (granted advisory locks in the database) are
+/// held, so that a test starts its competing request while the first one surely runs.
+async fn wait_for_leases(url: &str, n: i64) {
+    let (db, conn) = tokio_postgres::connect(url, tokio_postgres::NoTls)
+        .await
+        .expect("test connection");
+    tokio::spawn(conn);
+    within(
+        Duration::from_secs(10),
+        "registration leases held",
+        async || {
+            let held: i64 = db
+                .query_one(
+                    "SELECT count(*) FROM pg_locks WHERE locktype = 'advisory' AND granted \
+                 AND database = (SELECT oid FROM pg_database WHERE datname = current_database())",
+                    &[],
+                )
+                .await
+                .unwrap()
+                .get(0);
+            held == n
+        },
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -174,7 +213,7 @@ async fn one_registration_per_object_across_replicas_and_a_killed_one_lets_go() 
     // A registers (3 s); B's attempt over gRPC and HTTP is refused at once, with the reason.
     let mut running = a.client().await;
     let first = tokio::spawn(async move { running.register("o").await });
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    wait_for_leases(&url, 1).await;
     let refused = cb.register("o").await.unwrap_err();
     assert_eq!(refused.code(), Code::Aborted, "{refused:?}");
     assert!(
@@ -205,8 +244,9 @@ async fn one_registration_per_object_across_replicas_and_a_killed_one_lets_go() 
 
     // A dies half-way through a registration: B can register the object right after.
     let mut running = a.client().await;
+    wait_for_leases(&url, 0).await;
     let doomed = tokio::spawn(async move { running.register("o").await });
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    wait_for_leases(&url, 1).await;
     assert_eq!(cb.register("o").await.unwrap_err().code(), Code::Aborted);
     a.kill();
     assert!(

@@ -5,5 +5,6 @@
 
 pub mod engine;
 pub mod fixtures;
+pub mod generated;
 pub mod harness;
 pub mod postgres;

@@ -17,10 +17,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use sa6d::dataset::{Dataset, Scene};
+use sa6d::dataset::Dataset;
 use sa6d::synth::{generate, SynthConfig};
-use sa6d_cli::wire;
 use sa6d_client::{pb, Client, ConnectOptions};
+use sa6d_tests::generated::{frame_of, references};
 use sa6d_tests::postgres::TempPostgres;
 
 const OBJECTS: usize = 10_000;
@@ -41,36 +41,19 @@ fn server_binary() -> PathBuf {
     bin
 }
 
-fn frame_of(scene: &Scene, im_id: u32) -> pb::Frame {
-    let cam = scene.camera(im_id).expect("camera");
-    wire::frame_from_files(
-        &scene.dir.join(format!("rgb/{im_id:06}.png")),
-        &scene.dir.join(format!("depth/{im_id:06}.png")),
-        cam.depth_scale_mm,
-        &cam.intrinsics,
-    )
-    .expect("frame files")
-}
-
-fn references(root: &Path) -> Vec<pb::ReferenceFrame> {
-    let ds = Dataset::open(root).expect("dataset");
-    let scene = ds.scene("ref", 1).expect("ref scene");
-    scene
-        .image_ids()
-        .into_iter()
-        .map(|im| {
-            let gt = scene
-                .gt_of(im)
-                .iter()
-                .find(|g| g.obj_id == 1)
-                .cloned()
-                .unwrap();
-            pb::ReferenceFrame {
-                frame: Some(frame_of(&scene, im)),
-                camera_from_object: Some(wire::pose(&gt.camera_from_object)),
-            }
-        })
-        .collect()
+/// One generated target with `REFS` references, one test frame and three distractors.
+fn generated_object() -> tempfile::TempDir {
+    let data = tempfile::tempdir().unwrap();
+    let synth = SynthConfig {
+        seed: 3,
+        objects: 1,
+        refs: REFS,
+        tests: 1,
+        distractors: 3,
+        ..SynthConfig::default()
+    };
+    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    data
 }
 
 fn query(root: &Path) -> pb::Frame {
@@ -173,16 +156,7 @@ async fn timed_estimate(c: &mut Client, id: &str, frame: &pb::Frame) -> f64 {
 async fn bench_ten_thousand_objects_in_postgres() {
     let pg = TempPostgres::start().expect("PostgreSQL cluster");
     let url = pg.url();
-    let data = tempfile::tempdir().unwrap();
-    let synth = SynthConfig {
-        seed: 3,
-        objects: 1,
-        refs: REFS,
-        tests: 1,
-        distractors: 3,
-        ..SynthConfig::default()
-    };
-    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    let data = generated_object();
     let frame = query(data.path());
     let scratch = tempfile::tempdir().unwrap();
 
@@ -351,16 +325,7 @@ fn report(child: std::process::Child) -> String {
 async fn bench_load_on_one_and_two_replicas() {
     let pg = TempPostgres::start().expect("PostgreSQL cluster");
     let url = pg.url();
-    let data = tempfile::tempdir().unwrap();
-    let synth = SynthConfig {
-        seed: 3,
-        objects: 1,
-        refs: REFS,
-        tests: 1,
-        distractors: 3,
-        ..SynthConfig::default()
-    };
-    generate(&synth, data.path(), &|_, _| {}).expect("generate");
+    let data = generated_object();
     let scratch = tempfile::tempdir().unwrap();
     let a = start(&url, scratch.path()).await;
     let b = start(&url, scratch.path()).await;

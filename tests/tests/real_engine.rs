@@ -5,15 +5,15 @@
 //! Skips with a message when the set-up cache (ONNX Runtime, converted models) is absent;
 //! with `SA6D_REQUIRE_MODELS=1` a missing cache fails instead.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-use sa6d::dataset::{Dataset, Scene};
+use sa6d::dataset::Dataset;
 use sa6d::engine::{EngineConfig, Sa6dEngine};
 use sa6d::infer::{self, InferConfig, Inference};
 use sa6d::synth::{generate, SynthConfig};
-use sa6d_cli::wire;
 use sa6d_client::pb;
+use sa6d_tests::generated::{frame_of, references};
 use sa6d_tests::harness::{boot, client, config, http_url};
 
 /// References per object: few, to keep the test short in the dev profile.
@@ -68,39 +68,6 @@ fn generated() -> tempfile::TempDir {
     };
     generate(&synth, data.path(), &|_, _| {}).expect("generate");
     data
-}
-
-/// A dataset image as a wire frame, the files' bytes as they are.
-fn frame_of(scene: &Scene, im_id: u32) -> pb::Frame {
-    let cam = scene.camera(im_id).expect("camera");
-    wire::frame_from_files(
-        &scene.dir.join(format!("rgb/{im_id:06}.png")),
-        &scene.dir.join(format!("depth/{im_id:06}.png")),
-        cam.depth_scale_mm,
-        &cam.intrinsics,
-    )
-    .expect("frame files")
-}
-
-/// The generated object's reference frames (split `ref`, scene 1) with their poses.
-fn references(root: &Path) -> Vec<pb::ReferenceFrame> {
-    let ds = Dataset::open(root).expect("dataset");
-    let scene = ds.scene("ref", 1).expect("ref scene");
-    scene
-        .image_ids()
-        .into_iter()
-        .map(|im| {
-            let gt = scene
-                .gt_of(im)
-                .iter()
-                .find(|g| g.obj_id == 1)
-                .expect("target annotated");
-            pb::ReferenceFrame {
-                frame: Some(frame_of(&scene, im)),
-                camera_from_object: Some(wire::pose(&gt.camera_from_object)),
-            }
-        })
-        .collect()
 }
 
 async fn post(url: &str, body: &serde_json::Value) -> (u16, serde_json::Value) {

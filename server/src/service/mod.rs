@@ -33,8 +33,11 @@ use crate::store::{Change, Labels, ListFilter, ObjectMeta, ObjectRecord, ObjectS
 use guards::CancelOnDrop;
 use models::ModelCache;
 
-/// How often the store's health and the object count are read for `/ready` and `/metrics`.
+/// How often the store's health is read for `/ready`.
 const HEALTH_PERIOD: Duration = Duration::from_secs(1);
+/// Health checks between two readings of the catalogue's size for `/metrics` (a count over
+/// every object is not free on a large catalogue).
+const COUNT_EVERY: u32 = 10;
 
 /// The service's limits (from `Config`).
 #[derive(Debug, Clone)]
@@ -490,16 +493,20 @@ async fn follow_changes<E: PoseEngine>(
     }
 }
 
-/// Reads the store's health and object count every [`HEALTH_PERIOD`].
+/// Reads the store's health every [`HEALTH_PERIOD`] and the object count every
+/// [`COUNT_EVERY`] of those.
 async fn follow_health<E: PoseEngine>(inner: std::sync::Weak<Inner<E>>) {
-    loop {
+    for round in 0u32.. {
         let store = match inner.upgrade() {
             Some(i) => i.store.clone(),
             None => return,
         };
         let started = Instant::now();
         let healthy = tokio::time::timeout(HEALTH_PERIOD, store.health()).await;
-        let count = store.count().await;
+        let count = match round % COUNT_EVERY {
+            0 => Some(store.count().await),
+            _ => None,
+        };
         let Some(i) = inner.upgrade() else { return };
         let ok = matches!(healthy, Ok(Ok(())));
         if i.store_healthy.swap(ok, Ordering::SeqCst) != ok {
@@ -509,7 +516,7 @@ async fn follow_health<E: PoseEngine>(inner: std::sync::Weak<Inner<E>>) {
                 Err(_) => tracing::warn!(store = store.kind(), "store health check timed out"),
             }
         }
-        if let Ok(n) = count {
+        if let Some(Ok(n)) = count {
             i.metrics.objects.set(n as i64);
         }
         drop((i, store));

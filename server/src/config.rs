@@ -18,7 +18,8 @@ pub struct Config {
     pub data_dir: PathBuf,
 
     /// Shared catalogue for several replicas: `postgres://USER[:PASSWORD]@HOST:PORT/DB`
-    /// (`?sslmode=require` for TLS). Without it, objects live in files under `--data-dir`.
+    /// (`?sslmode=require` for TLS, `&sslrootcert=FILE` to trust a PEM CA too). Without it,
+    /// objects live in files under `--data-dir`.
     #[arg(long, env = "SA6D_STORE", hide_env_values = true)]
     pub store: Option<String>,
 

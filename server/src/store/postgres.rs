@@ -9,7 +9,8 @@
 //!   may have been missed).
 //! - A registration lease is a session advisory lock on a connection taken out of the pool:
 //!   if the replica dies, the database closes the connection and the lock is gone.
-//! - TLS (rustls, the web PKI roots) when the URL says `sslmode=require`.
+//! - TLS (rustls) when the URL says `sslmode=require`, trusting the web PKI roots and, with
+//!   `sslrootcert=FILE` (PEM), the certificates in that file (a managed database's own CA).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -91,13 +92,51 @@ enum Tls {
     Rustls(tokio_postgres_rustls::MakeRustlsConnect),
 }
 
-fn tls_for(config: &tokio_postgres::Config) -> Result<Tls> {
+/// Splits libpq's `sslrootcert=FILE` out of a URL's query, which tokio-postgres does not parse.
+fn split_root_cert(url: &str) -> (String, Option<String>) {
+    let Some((base, query)) = url.split_once('?') else {
+        return (url.to_owned(), None);
+    };
+    let mut root_cert = None;
+    let kept: Vec<&str> = query
+        .split('&')
+        .filter(|p| match p.strip_prefix("sslrootcert=") {
+            Some(file) => {
+                root_cert = Some(file.to_owned());
+                false
+            }
+            None => true,
+        })
+        .collect();
+    let url = if kept.is_empty() {
+        base.to_owned()
+    } else {
+        format!("{base}?{}", kept.join("&"))
+    };
+    (url, root_cert)
+}
+
+fn tls_for(config: &tokio_postgres::Config, root_cert: Option<&str>) -> Result<Tls> {
     if config.get_ssl_mode() != SslMode::Require {
         return Ok(Tls::Off);
     }
-    let roots = rustls::RootCertStore {
+    let mut roots = rustls::RootCertStore {
         roots: webpki_roots::TLS_SERVER_ROOTS.to_vec(),
     };
+    if let Some(file) = root_cert {
+        use rustls::pki_types::pem::PemObject;
+        let bad = |e: String| Error::invalid("store", format!("sslrootcert {file}: {e}"));
+        let certs = rustls::pki_types::CertificateDer::pem_file_iter(file)
+            .map_err(|e| bad(e.to_string()))?
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| bad(e.to_string()))?;
+        if certs.is_empty() {
+            return Err(bad("no certificate in the file".into()));
+        }
+        for cert in certs {
+            roots.add(cert).map_err(|e| bad(e.to_string()))?;
+        }
+    }
     // ring, as everywhere in this server (see `api::run::start`).
     #[allow(deprecated)]
     let provider = Arc::new(rustls::crypto::ring::default_provider());
@@ -139,10 +178,11 @@ pub fn redacted(url: &str) -> String {
 impl PgStore {
     /// Connects, creates or migrates the schema, and starts listening for changes.
     pub async fn connect(url: &str) -> Result<Self> {
-        let config: tokio_postgres::Config = url
+        let (driver_url, root_cert) = split_root_cert(url);
+        let config: tokio_postgres::Config = driver_url
             .parse()
             .map_err(|e| Error::invalid("store", format!("{}: {e}", redacted(url))))?;
-        let tls = tls_for(&config)?;
+        let tls = tls_for(&config, root_cert.as_deref())?;
         let manager_config = ManagerConfig {
             recycling_method: RecyclingMethod::Fast,
         };
@@ -666,6 +706,31 @@ mod tests {
             "postgres://sa6d@db:5432/sa6d"
         );
         assert_eq!(redacted("postgres://db/sa6d"), "postgres://db/sa6d");
+    }
+
+    #[test]
+    fn a_root_certificate_file_is_taken_out_of_the_url() {
+        assert_eq!(
+            split_root_cert("postgres://u@h/db?sslmode=require&sslrootcert=/etc/ca.pem"),
+            (
+                "postgres://u@h/db?sslmode=require".into(),
+                Some("/etc/ca.pem".into())
+            )
+        );
+        assert_eq!(
+            split_root_cert("postgres://u@h/db?sslrootcert=ca.pem"),
+            ("postgres://u@h/db".into(), Some("ca.pem".into()))
+        );
+        assert_eq!(
+            split_root_cert("postgres://u@h/db"),
+            ("postgres://u@h/db".into(), None)
+        );
+        let config: tokio_postgres::Config = "postgres://u@h/db?sslmode=require".parse().unwrap();
+        let e = tls_for(&config, Some("/nonexistent/ca.pem")).err().unwrap();
+        assert!(
+            e.to_string().contains("store") && e.to_string().contains("sslrootcert"),
+            "{e}"
+        );
     }
 
     #[test]

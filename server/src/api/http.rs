@@ -274,14 +274,7 @@ async fn update_object<E: PoseEngine>(
     let started = Instant::now();
     let r: HttpResult<_> = async {
         let mut req: pb::UpdateObjectRequest = parse(body, false)?;
-        if !req.object_id.is_empty() && req.object_id != id {
-            return Err(Error::invalid(
-                "object_id",
-                format!("body names {:?}, the path {id:?}", req.object_id),
-            )
-            .into());
-        }
-        req.object_id = id;
+        req.object_id = path_id(&id, &req.object_id)?;
         let (id, update) = convert::object_update(req)?;
         Ok((
             StatusCode::OK,

@@ -21,6 +21,7 @@ pub mod sa6d;
 pub mod score;
 pub mod select;
 pub mod settings;
+pub mod verify;
 
 #[cfg(test)]
 pub(crate) mod testutil;

@@ -21,12 +21,15 @@ use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
     canonical_index, local_cloud, prepare_local, propose, registration_params,
 };
+use crate::engine::score::depth_tolerance_m;
+use crate::engine::verify::explained_segments;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
+use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
 use crate::math::{Iso3, Point3};
 use crate::vision::features::colour_geometry_features;
 use crate::vision::identify::{identify_with, IdentifyOptions};
-use crate::vision::segment::Segmentor;
+use crate::vision::segment::{Segmentation, Segmentor, NO_SEGMENT};
 
 /// Which parts of the pipeline run: the paper's ablations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -94,6 +97,12 @@ pub struct QueryConfig {
     pub(crate) retrieval_rescore_hits: usize,
     /// How the target segment is picked (its threshold is `min_confidence`).
     pub identify: IdentifyOptions,
+    /// Candidates scoring within this of identification's choice are judged by pose too.
+    pub(crate) verify_margin: f32,
+    /// Most candidates judged by pose per query (1: identification's choice alone).
+    pub(crate) verify_max_candidates: usize,
+    /// Weight of the segment's score beside the pose score in a candidate's fit.
+    pub(crate) verify_segment_weight: f32,
 }
 
 impl Default for QueryConfig {
@@ -109,6 +118,9 @@ impl Default for QueryConfig {
             retrieval_rescore_share: RESCORE_SHARE,
             retrieval_rescore_hits: RESCORED_EXTRA_HITS,
             identify: IdentifyOptions::default(),
+            verify_margin: VERIFY_MARGIN,
+            verify_max_candidates: VERIFY_MAX_CANDIDATES,
+            verify_segment_weight: VERIFY_SEGMENT_WEIGHT,
         }
     }
 }
@@ -149,6 +161,22 @@ impl Clock {
         self.last = now;
     }
 }
+
+/// Default of [`QueryConfig::verify_margin`] (identification score units: cosine to r*).
+const VERIFY_MARGIN: f32 = 0.1;
+
+/// Default of [`QueryConfig::verify_max_candidates`].
+const VERIFY_MAX_CANDIDATES: usize = 3;
+
+/// Default of [`QueryConfig::verify_segment_weight`].
+const VERIFY_SEGMENT_WEIGHT: f32 = 0.5;
+
+/// Refined poses of a candidate that seed the judgement of its grown version.
+const GROWN_STARTS: usize = 3;
+
+/// Smallest share of a candidate's depth pixels within one diameter of their median: below it
+/// the candidate is larger than the object can be.
+const MIN_KEPT_SHARE: f32 = 0.5;
 
 /// Retrieved references considered per kept hit by [`diverse_hits`] when they are ranked by
 /// similarity alone.
@@ -292,9 +320,108 @@ fn pick_by_score(
     out
 }
 
+/// One candidate target's pixels: the full mask (band pixels included), the geometry one
+/// (without them) and the candidate's identification score.
+struct CandidatePixels {
+    members: Vec<u32>,
+    mask: Vec<bool>,
+    geometry_mask: Vec<bool>,
+    segment_score: f32,
+}
+
+/// A candidate carried through the pose stages up to a first refinement.
+struct Judged {
+    pixels: CandidatePixels,
+    prepared: PreparedCloud,
+    refined: Vec<Refined>,
+    hypotheses: usize,
+    fit: f32,
+}
+
+/// The candidate fit that verification ranks by: the best refined pose's render-and-compare
+/// score (depth, free space, silhouette, colour) plus the segment's score against r*, weighted
+/// by [`QueryConfig::verify_segment_weight`].
+fn candidate_fit(config: &QueryConfig, segment_score: f32, pose_score: f32) -> f32 {
+    pose_score + config.verify_segment_weight * segment_score
+}
+
+/// The candidate targets of a query, best first, each flagged when it is close enough to the
+/// first to be judged by pose (the rest are fallbacks for when no close one has depth).
+fn shortlist(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    segmentor: &dyn Segmentor,
+    config: &QueryConfig,
+    given_mask: Option<&[bool]>,
+) -> Result<(Vec<(CandidatePixels, bool)>, Option<Segmentation>, f32, f32)> {
+    if let Some(m) = given_mask {
+        let pixels = frame.width() as usize * frame.height() as usize;
+        if m.len() != pixels {
+            return Err(Error::invalid(
+                "target_mask",
+                format!("has {} flags, the frame {pixels} pixels", m.len()),
+            ));
+        }
+        // The caller's mask has no band flags: all of it is geometry.
+        let list = if m.iter().any(|&b| b) {
+            vec![(
+                CandidatePixels {
+                    members: Vec::new(),
+                    mask: m.to_vec(),
+                    geometry_mask: m.to_vec(),
+                    segment_score: 1.0,
+                },
+                true,
+            )]
+        } else {
+            Vec::new()
+        };
+        return Ok((list, None, 1.0, 1.0));
+    }
+    // Independent of each other: the two cores compute them side by side.
+    let (features, seg) = rayon::join(
+        || colour_geometry_features(frame, FEATURE_CELL_PX),
+        || segmentor.segment(frame),
+    );
+    let (features, seg) = (features?, seg?);
+    let options = IdentifyOptions {
+        threshold: config.min_confidence,
+        ..config.identify
+    };
+    let id = identify_with(&model.adapted, &seg, &features, &options)?;
+    let thr = config
+        .min_confidence
+        .unwrap_or(model.adapted.present_threshold);
+    let max = if config.ablation == Ablation::Full {
+        config.verify_max_candidates
+    } else {
+        1
+    };
+    let list = id
+        .shortlist(config.verify_margin, max, thr)
+        .into_iter()
+        .map(|(c, near)| {
+            let mask = c.mask(&seg);
+            let geometry_mask = seg.without_band(&mask);
+            let pixels = CandidatePixels {
+                members: c.members.clone(),
+                mask,
+                geometry_mask,
+                segment_score: c.score,
+            };
+            (pixels, near)
+        })
+        .collect();
+    Ok((list, Some(seg), id.conf, id.conf_seg))
+}
+
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
 /// `given_mask` (one flag per pixel) replaces segmentation and identification when the caller
 /// already knows the target's pixels.
+///
+/// Identification's close candidates are each taken through the pose stages (global
+/// registration, initial poses, ICP) and the one whose pose best explains the frame wins the
+/// polish: the pose stage, not the segment's look alone, decides which pixels are the object.
 #[allow(clippy::too_many_arguments)]
 pub fn query(
     model: &ObjectModel,
@@ -311,49 +438,7 @@ pub fn query(
         last: Instant::now(),
         timings: Vec::new(),
     };
-    let (mask, conf, conf_seg, mut fallbacks) = match given_mask {
-        Some(m) => {
-            let pixels = frame.width() as usize * frame.height() as usize;
-            if m.len() != pixels {
-                return Err(Error::invalid(
-                    "target_mask",
-                    format!("has {} flags, the frame {pixels} pixels", m.len()),
-                ));
-            }
-            // The caller's mask has no band flags: all of it is geometry.
-            let both = m.iter().any(|&b| b).then(|| (m.to_vec(), m.to_vec()));
-            (both, 1.0, 1.0, None)
-        }
-        None => {
-            // Independent of each other: the two cores compute them side by side.
-            let (features, seg) = rayon::join(
-                || colour_geometry_features(frame, FEATURE_CELL_PX),
-                || segmentor.segment(frame),
-            );
-            let (features, seg) = (features?, seg?);
-            let options = IdentifyOptions {
-                threshold: config.min_confidence,
-                ..config.identify
-            };
-            let id = identify_with(&model.adapted, &seg, &features, &options)?;
-            // Present, but the chosen segment may lack depth: the next plausible ones follow.
-            let thr = config
-                .min_confidence
-                .unwrap_or(model.adapted.present_threshold);
-            let mut next = if id.present {
-                id.next_candidates(thr)
-            } else {
-                Vec::new()
-            };
-            next.reverse();
-            // The full mask (band pixels included) and the geometry one (without them).
-            let both = id.mask(&seg).map(|m| {
-                let geometry = seg.without_band(&m);
-                (m, geometry)
-            });
-            (both, id.conf, id.conf_seg, Some((seg, next)))
-        }
-    };
+    let (shortlist, seg, conf, conf_seg) = shortlist(model, frame, segmentor, config, given_mask)?;
     clock.lap("segment");
     let not_found = |clock: Clock, why: &str| {
         tracing::debug!(segment_confidence = conf, why, "query answered not present");
@@ -368,12 +453,12 @@ pub fn query(
             candidates: Vec::new(),
         }
     };
-    let Some((mut mask, mut geometry_mask)) = mask else {
+    if shortlist.is_empty() {
         return Ok(not_found(
             clock,
             "no segment reached the presence threshold",
         ));
-    };
+    }
     cancel.check("region proposal")?;
 
     let d = model.diameter_m;
@@ -387,32 +472,191 @@ pub fn query(
     } else {
         model.canonical_index()?
     };
+    let priors: Vec<Hypothesis> = prior
+        .iter()
+        .map(|p| Hypothesis {
+            camera_from_object: **p,
+            source: Source::Prior,
+        })
+        .collect();
+    let mut judged: Vec<Judged> = Vec::new();
+    let mut gated = 0usize;
+    for (pixels, near) in shortlist {
+        if !near && !judged.is_empty() {
+            break;
+        }
+        cancel.check("verification")?;
+        match judge(
+            model, frame, nets, config, &priors, &canonical, &params, pixels,
+        )? {
+            Some(j) => judged.push(j),
+            None => gated += 1,
+        }
+    }
+    let judged_count = judged.len();
+    let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
+    let best = match (best, seg.as_ref()) {
+        (Some(b), Some(seg)) => Some(grow(
+            model, frame, nets, config, &priors, &canonical, &params, seg, b,
+        )?),
+        (b, _) => b,
+    };
+    clock.lap("pose_candidates");
+    let Some(mut best) = best else {
+        let why = if gated > 0 {
+            "no candidate segment has enough depth or a plausible size"
+        } else {
+            "every candidate failed"
+        };
+        return Ok(not_found(clock, why));
+    };
+    cancel.check("refinement")?;
+    let icp = config.ablation != Ablation::NoRfm;
+    if icp && config.polish_top > 0 && !geometry_only {
+        let ctx = ScoringContext::new(
+            frame,
+            &best.pixels.geometry_mask,
+            &canonical,
+            d,
+            model.canonical.voxel_m,
+            8,
+        );
+        polish_top(
+            &ctx,
+            &best.prepared,
+            params.voxel_m,
+            &mut best.refined,
+            config.polish_top,
+            model.turn_axes().as_ref(),
+        )?;
+    }
+    clock.lap("refine");
+    let Some(winner) = best.refined.first() else {
+        return Ok(not_found(clock, "every pose hypothesis failed refinement"));
+    };
+    tracing::debug!(
+        winner = winner.source.name(),
+        score = winner.score.score,
+        hypotheses = best.hypotheses,
+        candidates = judged_count,
+        segment_score = best.pixels.segment_score,
+        "query answered"
+    );
+    Ok(QueryOutcome {
+        camera_from_object: Some(winner.camera_from_object),
+        segment_confidence: best.pixels.segment_score,
+        conf_seg,
+        pose_score: winner.score.score,
+        mask: Some(best.pixels.mask),
+        winner: Some(winner.source),
+        timings: clock.timings,
+        candidates: best.refined,
+    })
+}
+
+/// `best` grown by its pose: when the posed canonical cloud explains other segments too
+/// ([`explained_segments`]), the candidate with them is judged again (its poses joining the
+/// hypotheses) and kept when it fits better.
+#[allow(clippy::too_many_arguments)]
+fn grow(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    nets: &dyn Networks,
+    config: &QueryConfig,
+    priors: &[Hypothesis],
+    canonical: &PreparedCloud,
+    params: &PipelineParams,
+    seg: &Segmentation,
+    best: Judged,
+) -> Result<Judged> {
+    let Some(pose) = best.refined.first().map(|r| r.camera_from_object) else {
+        return Ok(best);
+    };
+    let joined = explained_segments(
+        seg,
+        frame,
+        canonical,
+        model.canonical.voxel_m,
+        &pose,
+        depth_tolerance_m(model.diameter_m),
+        &best.pixels.members,
+    );
+    if joined.is_empty() {
+        return Ok(best);
+    }
+    let mut members = best.pixels.members.clone();
+    members.extend(&joined);
+    let mask: Vec<bool> = seg
+        .labels
+        .iter()
+        .map(|&l| l != NO_SEGMENT && members.contains(&l))
+        .collect();
+    let geometry_mask = seg.without_band(&mask);
+    let pixels = CandidatePixels {
+        members,
+        mask,
+        geometry_mask,
+        segment_score: best.pixels.segment_score,
+    };
+    let mut hypotheses = priors.to_vec();
+    hypotheses.extend(best.refined.iter().take(GROWN_STARTS).map(|r| Hypothesis {
+        camera_from_object: r.camera_from_object,
+        source: r.source,
+    }));
+    let grown = judge(
+        model,
+        frame,
+        nets,
+        config,
+        &hypotheses,
+        canonical,
+        params,
+        pixels,
+    )?;
+    tracing::debug!(
+        joined = ?joined,
+        before = best.fit,
+        after = grown.as_ref().map(|g| g.fit),
+        "candidate grown by its pose"
+    );
+    Ok(match grown {
+        Some(g) if g.fit > best.fit => g,
+        _ => best,
+    })
+}
+
+/// Takes one candidate through region proposal, the initial poses and ICP, best refined pose
+/// first; `None` when the candidate cannot be the object: too few depth pixels to register, or
+/// most of them farther than one diameter from its median (a wall, the table, a large
+/// neighbour: larger than the fused model allows).
+#[allow(clippy::too_many_arguments)]
+fn judge(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    nets: &dyn Networks,
+    config: &QueryConfig,
+    priors: &[Hypothesis],
+    canonical: &PreparedCloud,
+    params: &PipelineParams,
+    pixels: CandidatePixels,
+) -> Result<Option<Judged>> {
+    let d = model.diameter_m;
+    let geometry_only = config.ablation == Ablation::GeometryOnly;
     let use_rpm = matches!(
         config.ablation,
         Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
     );
-    let (local, prepared) = loop {
-        let ready = local_cloud(frame, &geometry_mask, d)
-            .and_then(|l| prepare_local(&l, &params, use_rpm).map(|p| (l, p)));
-        match ready {
-            Ok(v) => break v,
-            Err(Error::InvalidInput { .. }) => {
-                match fallbacks
-                    .as_mut()
-                    .and_then(|(seg, next)| next.pop().map(|n| (seg.mask(n), seg.geometry_mask(n))))
-                {
-                    Some(next) => (mask, geometry_mask) = next,
-                    None => {
-                        return Ok(not_found(
-                            clock,
-                            "no candidate segment has enough depth to register",
-                        ))
-                    }
-                }
-            }
-            Err(e) => return Err(e),
-        }
+    let ready = local_cloud(frame, &pixels.geometry_mask, d)
+        .and_then(|(l, share)| prepare_local(&l, params, use_rpm).map(|p| (l, share, p)));
+    let (local, kept_share, prepared) = match ready {
+        Ok(v) => v,
+        Err(Error::InvalidInput { .. }) => return Ok(None),
+        Err(e) => return Err(e),
     };
+    if kept_share < MIN_KEPT_SHARE {
+        tracing::debug!(kept_share, "candidate larger than the object: skipped");
+        return Ok(None);
+    }
     let mut hypotheses: Vec<Hypothesis> = Vec::new();
     // Centre estimate: T_init's translation, else the local cloud's centroid pushed back by a
     // quarter diameter (the visible surface is in front of the centre).
@@ -427,7 +671,7 @@ pub fn query(
     let pushed_back = Point3::from(centroid.coords * (1.0 + 0.25 * d / centroid.coords.norm()));
     let mut center = pushed_back;
     if use_rpm {
-        if let Ok(p) = propose(&prepared, &canonical, &params) {
+        if let Ok(p) = propose(&prepared, canonical, params) {
             center = Point3::from(p.camera_from_object.translation.vector);
             hypotheses.push(Hypothesis {
                 camera_from_object: p.camera_from_object,
@@ -449,15 +693,14 @@ pub fn query(
     if (center - pushed_back).norm() > 0.1 * d {
         centres.push(pushed_back);
     }
-    clock.lap("rpm");
-    cancel.check("initial pose")?;
     // Scores the retrieval hits' implied poses below and every refined hypothesis after.
     // The silhouette term compares the render with the geometry mask too: band pixels that are
     // table would count as object pixels the model does not cover.
+    let geometry_mask = &pixels.geometry_mask;
     let ctx = ScoringContext::new(
         frame,
-        &geometry_mask,
-        &canonical,
+        geometry_mask,
+        canonical,
         d,
         model.canonical.voxel_m,
         8,
@@ -484,7 +727,7 @@ pub fn query(
     } else if !model.references.is_empty() && !geometry_only {
         let window = query_window(frame, &center, d, 0.0)?;
         // Cut with the geometry mask, as the references' crops are.
-        let crop = window.cut(&frame.rgb, Some(&geometry_mask))?;
+        let crop = window.cut(&frame.rgb, Some(geometry_mask))?;
         let embedding = nets.embed(std::slice::from_ref(&crop))?;
         let embedding = embedding
             .first()
@@ -518,7 +761,7 @@ pub fn query(
         for (k, h) in hits.iter().take(config.keypoint_references).enumerate() {
             // Its crop and the 3D lifting of its keypoints use the geometry mask.
             if let Some(kp) =
-                keypoint_pose(model, nets, frame, &geometry_mask, h, &center, k as u64)?
+                keypoint_pose(model, nets, frame, geometry_mask, h, &center, k as u64)?
             {
                 hypotheses.push(Hypothesis {
                     camera_from_object: kp.camera_from_object,
@@ -527,47 +770,26 @@ pub fn query(
             }
         }
     }
-    if let Some(p) = prior {
-        hypotheses.push(Hypothesis {
-            camera_from_object: *p,
-            source: Source::Prior,
-        });
-    }
-    clock.lap("initial_pose");
-    cancel.check("refinement")?;
-
+    hypotheses.extend_from_slice(priors);
     let icp = config.ablation != Ablation::NoRfm;
-    let mut refined: Vec<Refined> = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
-    if icp && config.polish_top > 0 && !geometry_only {
-        polish_top(
-            &ctx,
-            &prepared,
-            params.voxel_m,
-            &mut refined,
-            config.polish_top,
-            model.turn_axes().as_ref(),
-        )?;
-    }
-    clock.lap("refine");
-    let Some(best) = refined.first() else {
-        return Ok(not_found(clock, "every pose hypothesis failed refinement"));
-    };
+    let refined = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
+    let pose_score = refined.first().map_or(0.0, |r| r.score.score);
+    let fit = candidate_fit(config, pixels.segment_score, pose_score);
     tracing::debug!(
-        winner = best.source.name(),
-        score = best.score.score,
-        hypotheses = hypotheses.len(),
-        "query answered"
+        segment_score = pixels.segment_score,
+        pose_score,
+        fit,
+        kept_share,
+        t = ?refined.first().map(|r| r.camera_from_object.translation.vector),
+        "candidate judged"
     );
-    Ok(QueryOutcome {
-        camera_from_object: Some(best.camera_from_object),
-        segment_confidence: conf,
-        conf_seg,
-        pose_score: best.score.score,
-        mask: Some(mask),
-        winner: Some(best.source),
-        timings: clock.timings,
-        candidates: refined.clone(),
-    })
+    Ok(Some(Judged {
+        hypotheses: hypotheses.len(),
+        pixels,
+        prepared,
+        refined,
+        fit,
+    }))
 }
 
 #[cfg(test)]

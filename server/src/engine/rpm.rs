@@ -67,8 +67,13 @@ pub fn canonical_index(c: &CanonicalCloud) -> Result<PreparedCloud> {
 
 /// Back-projects the masked pixels (metres, camera frame) and drops flying pixels: points more
 /// than one diameter from the median point (mixed depth at segment borders, leaks into the
-/// background).
-pub fn local_cloud(frame: &RgbdFrame, mask: &[bool], diameter_m: Real) -> Result<PointCloud> {
+/// background). Also returns the share of the pixels with depth that were kept: a segment
+/// mostly beyond one diameter of its median (a wall, the table) cannot be the object.
+pub fn local_cloud(
+    frame: &RgbdFrame,
+    mask: &[bool],
+    diameter_m: Real,
+) -> Result<(PointCloud, f32)> {
     let raw = from_rgbd(frame, Some(mask))?;
     if raw.len() < 10 {
         return Err(Error::invalid(
@@ -97,18 +102,22 @@ pub fn local_cloud(frame: &RgbdFrame, mask: &[bool], diameter_m: Real) -> Result
             .map(|(c, _)| *c)
             .collect()
     });
-    let points = raw
+    let points: Vec<Point3> = raw
         .points
         .iter()
         .zip(&keep)
         .filter(|(_, &k)| k)
         .map(|(p, _)| *p)
         .collect();
-    Ok(PointCloud {
-        points,
-        normals: None,
-        colors,
-    })
+    let kept_share = points.len() as f32 / raw.len() as f32;
+    Ok((
+        PointCloud {
+            points,
+            normals: None,
+            colors,
+        },
+        kept_share,
+    ))
 }
 
 /// Downsamples the local cloud with camera-facing normals (for ICP and scoring) and, when
@@ -196,7 +205,7 @@ mod tests {
         .enumerate()
         {
             let (frame, mask) = scene(truth);
-            let local = local_cloud(&frame, &mask, diameter).unwrap();
+            let (local, _) = local_cloud(&frame, &mask, diameter).unwrap();
             let prepared = prepare_local(&local, &params, true).unwrap();
             let prop = propose(&prepared, &index, &params).unwrap();
             let (rot_deg, t_m) = pose_error(&prop.camera_from_object, truth);

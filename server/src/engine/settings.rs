@@ -47,6 +47,19 @@ impl EngineConfig {
         int("query.retrieval_hypotheses", q.retrieval_hypotheses, 1, 64)?;
         int("query.keypoint_references", q.keypoint_references, 0, 64)?;
         int("query.polish_top", q.polish_top, 0, 64)?;
+        real("query.verify_margin", q.verify_margin, 0.0, 2.0)?;
+        int(
+            "query.verify_max_candidates",
+            q.verify_max_candidates,
+            1,
+            16,
+        )?;
+        real(
+            "query.verify_segment_weight",
+            q.verify_segment_weight,
+            0.0,
+            10.0,
+        )?;
         real(
             "query.retrieval_separation_deg",
             q.retrieval_separation_deg,

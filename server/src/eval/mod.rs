@@ -11,14 +11,18 @@
 //! - [`plot`]: PNG line plots; [`overlay`]: boxes and masks drawn on frames.
 //! - [`metrics`]: the distance functions themselves.
 //! - [`confidence`]: whether the reported confidence separates right from wrong answers.
+//! - [`stability`]: whether consecutive frames of a video get the same answer.
+//! - [`presence`]: whether the engine says so when the object is not in the frame.
 
 pub mod confidence;
 pub mod metrics;
 pub mod overlay;
 pub mod plot;
+pub mod presence;
 pub mod protocol;
 pub mod report;
 pub mod runner;
 pub mod score;
+pub mod stability;
 
 pub use score::{evaluate, EvalOptions, TargetResult};

@@ -73,6 +73,9 @@ pub struct ProtocolConfig {
     /// Give the engine each target's ground-truth visible mask instead of its own segmentation
     /// (the geometry-only reference rows); needs the split's `mask_visib/`.
     pub gt_masks: bool,
+    /// Queries run with the engine's own presence test, and each object is also asked for in
+    /// as many frames of the test split that do not show it (see [`ObjectPlan::absent`]).
+    pub detect_presence: bool,
 }
 
 /// One annotated view of an object: (scene, image) and its ground-truth pose.
@@ -97,6 +100,9 @@ pub struct ObjectPlan {
     pub references: Vec<View>,
     /// Queries (from the plan's test split), in order.
     pub queries: Vec<View>,
+    /// (scene, image) of test frames that do not show the object, asked for it to see whether
+    /// the engine says it is not there; empty unless presence detection is evaluated.
+    pub absent: Vec<(u32, u32)>,
 }
 
 /// Everything a runner needs: what to register and query, with which options.
@@ -110,6 +116,8 @@ pub struct Plan {
     pub estimate: EstimateOptions,
     /// Queries are given the ground-truth visible mask (see [`ProtocolConfig::gt_masks`]).
     pub gt_masks: bool,
+    /// Presence detection is evaluated (see [`ProtocolConfig::detect_presence`]).
+    pub detect_presence: bool,
     /// Objects in run order.
     pub objects: Vec<ObjectPlan>,
 }
@@ -139,6 +147,23 @@ pub fn views_of(ds: &Dataset, split: &str, obj_id: u32, min_visib: f64) -> Resul
                     im_id: im,
                     camera_from_object: g.camera_from_object,
                 });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// (scene, image) of every image in `split` that does not annotate `obj_id` at all.
+fn frames_without(ds: &Dataset, split: &str, obj_id: u32) -> Result<Vec<(u32, u32)>> {
+    let mut out = Vec::new();
+    let Ok(scenes) = ds.scene_ids(split) else {
+        return Ok(out);
+    };
+    for s in scenes {
+        let scene = ds.scene(split, s)?;
+        for im in scene.image_ids() {
+            if scene.gt_of(im).iter().all(|g| g.obj_id != obj_id) {
+                out.push((s, im));
             }
         }
     }
@@ -201,7 +226,7 @@ pub fn references_of(
 }
 
 /// An evenly spaced subset of at most `limit` queries, so a cap does not favour the first scene.
-fn evenly_spaced(queries: &[View], limit: Option<usize>) -> Vec<View> {
+fn evenly_spaced<T: Copy>(queries: &[T], limit: Option<usize>) -> Vec<T> {
     let limit = limit.unwrap_or(usize::MAX).max(1);
     let step = (queries.len() as f64 / limit as f64).max(1.0);
     (0..queries.len().min(limit))
@@ -247,11 +272,19 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             }
             continue;
         }
+        let queries = evenly_spaced(&queries, cfg.max_queries_per_object);
+        let absent = if cfg.detect_presence {
+            let frames = frames_without(ds, &cfg.draw.test_split, obj_id)?;
+            evenly_spaced(&frames, Some(queries.len()))
+        } else {
+            Vec::new()
+        };
         objects.push(ObjectPlan {
             obj_id,
             references: draw_from(&candidates, &cfg.draw, obj_id)?,
             ref_split,
-            queries: evenly_spaced(&queries, cfg.max_queries_per_object),
+            queries,
+            absent,
         });
     }
     if objects.is_empty() {
@@ -266,10 +299,12 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             ..Default::default()
         },
         estimate: EstimateOptions {
-            min_confidence: Some(KNOWN_PRESENT_MIN_CONFIDENCE),
+            // The engine's own presence test when it is evaluated.
+            min_confidence: (!cfg.detect_presence).then_some(KNOWN_PRESENT_MIN_CONFIDENCE),
             ..Default::default()
         },
         gt_masks: cfg.gt_masks,
+        detect_presence: cfg.detect_presence,
         objects,
     })
 }
@@ -322,6 +357,19 @@ pub struct ProtocolRun {
     pub queried: Vec<(u32, u32, u32)>,
     /// Per-stage times over all queries, ms.
     pub stage_ms: BTreeMap<&'static str, Vec<f64>>,
+    /// The answers to the queries for absent objects ([`ObjectPlan::absent`]).
+    pub absent: Vec<AbsentAnswer>,
+}
+
+/// The answer to a query for an object the frame does not show.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AbsentAnswer {
+    /// The object asked for.
+    pub obj_id: u32,
+    /// The engine said it was found (a false positive).
+    pub found: bool,
+    /// The answer's confidence (0 when not found).
+    pub confidence: f32,
 }
 
 impl ProtocolRun {
@@ -421,6 +469,7 @@ mod tests {
             objects: Vec::new(),
             max_queries_per_object: Some(2),
             gt_masks: false,
+            detect_presence: false,
         };
         let p = plan(&ds, &cfg).unwrap();
         // The distractor (object 3) has no references and is left out.

@@ -9,7 +9,9 @@ use crate::engine::contract::{
 };
 use crate::engine::sa6d::Sa6dEngine;
 use crate::error::Result;
-use crate::eval::protocol::{gt_visible_mask, ObjectPlan, ObjectRun, Plan, ProtocolRun};
+use crate::eval::protocol::{
+    gt_visible_mask, AbsentAnswer, ObjectPlan, ObjectRun, Plan, ProtocolRun,
+};
 use crate::frame::RgbdFrame;
 
 /// What the protocol needs beyond the service contract: an estimate from a target mask the
@@ -99,6 +101,7 @@ fn run_object<E: EvalEngine>(
     for q in &object.queries {
         let (s, im) = (q.scene_id, q.im_id);
         let frame = ds.scene(&plan.test_split, s)?.load_frame(im)?;
+        tracing::debug!(scene_id = s, im_id = im, obj_id, "eval query");
         let t = Instant::now();
         let est = if plan.gt_masks {
             let mask = gt_visible_mask(ds, &plan.test_split, s, im, obj_id)?;
@@ -124,6 +127,16 @@ fn run_object<E: EvalEngine>(
             }),
             _ => obj.not_present += 1,
         }
+    }
+    for &(s, im) in &object.absent {
+        let frame = ds.scene(&plan.test_split, s)?.load_frame(im)?;
+        let est = engine.estimate(&model, &frame, &plan.estimate, cancel)?;
+        let found = est.status == Presence::Found;
+        run.absent.push(AbsentAnswer {
+            obj_id,
+            found,
+            confidence: if found { est.confidence } else { 0.0 },
+        });
     }
     Ok(obj)
 }

@@ -90,6 +90,29 @@ pub struct Identification {
     pub present: bool,
     /// `(segment id, score)` of every single segment, best first.
     pub scores: Vec<(u32, f32)>,
+    /// Every candidate considered (single segments and the unions grown from the best few),
+    /// the chosen one first, then by score: what verification by pose picks from.
+    #[serde(default)]
+    pub candidates: Vec<Candidate>,
+}
+
+/// One possible target: a segment or a union of touching segments, with its score.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Candidate {
+    /// Member segment ids (the union's start first).
+    pub members: Vec<u32>,
+    /// Cosine to r* minus the size penalty, as `Identification::conf`.
+    pub score: f32,
+}
+
+impl Candidate {
+    /// The candidate's full-resolution mask.
+    pub fn mask(&self, seg: &Segmentation) -> Vec<bool> {
+        seg.labels
+            .iter()
+            .map(|&l| l != NO_SEGMENT && self.members.contains(&l))
+            .collect()
+    }
 }
 
 impl Identification {
@@ -102,16 +125,29 @@ impl Identification {
         }
     }
 
-    /// Single segments after the chosen candidate, best first, that still score at least
-    /// `threshold`: what a caller who knows the object is there tries next when the chosen
-    /// segment is unusable (too few depth pixels to register).
-    pub fn next_candidates(&self, threshold: f32) -> Vec<u32> {
-        self.scores
+    /// The candidates worth judging by pose when present, best first: the chosen one, then
+    /// those scoring within `margin` of it (at most `max` in all), then those still at least
+    /// `threshold` (tried only when every earlier one is unusable, e.g. without depth). Each
+    /// comes with whether it is within the margin.
+    pub fn shortlist(&self, margin: f32, max: usize, threshold: f32) -> Vec<(&Candidate, bool)> {
+        if !self.present {
+            return Vec::new();
+        }
+        let Some(first) = self.candidates.first() else {
+            return Vec::new();
+        };
+        let mut close = 0usize;
+        self.candidates
             .iter()
-            .filter(|&&(id, score)| {
-                score >= threshold && Some(id) != self.segment_id && !self.joined.contains(&id)
+            .enumerate()
+            .filter(|(i, c)| *i == 0 || c.score >= threshold)
+            .map(|(i, c)| {
+                let near = i == 0 || (close < max && c.score >= first.score - margin);
+                if near {
+                    close += 1;
+                }
+                (c, near)
             })
-            .map(|&(id, _)| id)
             .collect()
     }
 
@@ -252,6 +288,7 @@ pub fn identify_with(
             conf_seg: 0.0,
             present: false,
             scores,
+            candidates: Vec::new(),
         });
     };
     let conf_seg = match scores.get(1) {
@@ -260,6 +297,7 @@ pub fn identify_with(
         Some(_) => CONF_SEG_CAP,
     };
     let (mut chosen, mut joined, mut conf) = (best_id, Vec::new(), best);
+    let mut unions: Vec<Candidate> = Vec::new();
     // Unions need a size bound: without one (a frozen state, `size_weight` 0) they would grow
     // over anything similar.
     if opts.union_margin >= 0.0 && state.size_prior.max_area_mm2 > 0.0 {
@@ -287,6 +325,12 @@ pub fn identify_with(
                 opts.union_close.max(0.0)
             };
             let bonus = opts.union_margin + close;
+            if members.len() > 1 && !unions.iter().any(|u| same_members(&u.members, &members)) {
+                unions.push(Candidate {
+                    members: members.clone(),
+                    score: s,
+                });
+            }
             if members.len() > 1 && s + bonus > ranked {
                 ranked = s + bonus;
                 (chosen, joined, conf) = (members[0], members[1..].to_vec(), s);
@@ -294,6 +338,16 @@ pub fn identify_with(
         }
     }
     tracing::trace!(chosen, ?joined, conf, conf_seg, "identified target");
+    let mut members = vec![chosen];
+    members.extend(&joined);
+    let candidates = ranked_candidates(
+        Candidate {
+            members,
+            score: conf,
+        },
+        &scores,
+        unions,
+    );
     Ok(Identification {
         segment_id: Some(chosen),
         joined,
@@ -301,7 +355,32 @@ pub fn identify_with(
         conf_seg,
         present: conf >= thr,
         scores,
+        candidates,
     })
+}
+
+/// Whether two member lists name the same segments.
+fn same_members(a: &[u32], b: &[u32]) -> bool {
+    a.len() == b.len() && a.iter().all(|m| b.contains(m))
+}
+
+/// `chosen` first, then every other single segment and union by score (best first).
+fn ranked_candidates(
+    chosen: Candidate,
+    singles: &[(u32, f32)],
+    unions: Vec<Candidate>,
+) -> Vec<Candidate> {
+    let mut rest: Vec<Candidate> = singles
+        .iter()
+        .map(|&(id, score)| Candidate {
+            members: vec![id],
+            score,
+        })
+        .chain(unions)
+        .filter(|c| !same_members(&c.members, &chosen.members))
+        .collect();
+    rest.sort_by(|a, b| b.score.total_cmp(&a.score));
+    std::iter::once(chosen).chain(rest).collect()
 }
 
 /// Greedy growth from `start`: among the touching segments (at a similar depth) that keep the
@@ -445,18 +524,58 @@ mod tests {
     }
 
     #[test]
-    fn next_candidates_skip_the_chosen_and_joined_segments_and_the_implausible() {
-        let id = Identification {
+    fn the_shortlist_keeps_close_candidates_and_then_the_plausible_ones() {
+        let scores = vec![(4, 0.9), (2, 0.8), (7, 0.5), (1, 0.1), (3, -0.4)];
+        let chosen = Candidate {
+            members: vec![4, 2],
+            score: 0.92,
+        };
+        let unions = vec![
+            chosen.clone(),
+            Candidate {
+                members: vec![7, 1],
+                score: 0.45,
+            },
+        ];
+        let mut id = Identification {
             segment_id: Some(4),
             joined: vec![2],
-            conf: 0.9,
+            conf: 0.92,
             conf_seg: 1.2,
             present: true,
-            scores: vec![(4, 0.9), (2, 0.8), (7, 0.5), (1, 0.1), (3, -0.4)],
+            scores: scores.clone(),
+            candidates: ranked_candidates(chosen, &scores, unions),
         };
-        assert_eq!(id.next_candidates(0.0), vec![7, 1]);
-        assert_eq!(id.next_candidates(f32::MIN), vec![7, 1, 3]);
-        assert!(id.next_candidates(0.95).is_empty());
+        let members = |list: Vec<(&Candidate, bool)>| -> Vec<(Vec<u32>, bool)> {
+            list.into_iter()
+                .map(|(c, n)| (c.members.clone(), n))
+                .collect()
+        };
+        // The union is first and not repeated; 4 and 2 are within 0.15, 7 is not.
+        assert_eq!(
+            members(id.shortlist(0.15, 3, 0.0)),
+            vec![
+                (vec![4, 2], true),
+                (vec![4], true),
+                (vec![2], true),
+                (vec![7], false),
+                (vec![7, 1], false),
+                (vec![1], false),
+            ]
+        );
+        // At most `max` close ones; the threshold drops the implausible.
+        assert_eq!(
+            members(id.shortlist(0.15, 2, 0.3)),
+            vec![
+                (vec![4, 2], true),
+                (vec![4], true),
+                (vec![2], false),
+                (vec![7], false),
+                (vec![7, 1], false)
+            ]
+        );
+        id.present = false;
+        assert!(id.shortlist(1.0, 3, f32::MIN).is_empty());
     }
 
     /// A 32×24 frame of 8-px cells: segment 1 (one cell on the left edge) looks exactly like

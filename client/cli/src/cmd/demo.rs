@@ -70,6 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         objects: (1..=summary.targets as u32).collect(),
         max_queries_per_object: None,
         gt_masks: false,
+        detect_presence: false,
     };
     let plan = plan(&ds, &cfg)?;
     let run = run_in_process(&ds, &engine, &plan, &mut |o| {

@@ -16,7 +16,9 @@ use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
 use sa6d::engine::Ablation;
 use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
+use sa6d::eval::presence::presence_report;
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
+use sa6d::eval::stability::flip_report;
 use sa6d::eval::{evaluate, EvalOptions, TargetResult};
 
 use crate::cmd::engine_config::EngineConfigArgs;
@@ -114,6 +116,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )?;
     }
     print_report(&ds, &results, &format!("{title} ({})", args.split));
+    if let Some(run) = run.as_ref().filter(|r| !r.absent.is_empty()) {
+        println!();
+        for line in presence_report(&results, &run.absent).lines() {
+            println!("{line}");
+        }
+    }
     Ok(())
 }
 
@@ -124,6 +132,7 @@ pub fn print_report(ds: &Dataset, results: &[TargetResult], title: &str) {
     for line in confidence_report(results).lines() {
         println!("{line}");
     }
+    println!("{}", flip_report(results).line());
     println!();
     println!("{}", markdown_table(&rows, &object_kinds(ds.root())));
     println!("{}", mean_line(&rows));

@@ -61,6 +61,10 @@ pub struct ProtocolArgs {
     /// (pose stages alone; in process only).
     #[arg(long)]
     pub gt_masks: bool,
+    /// Use the engine's own presence test, and also ask for each object in as many test frames
+    /// that do not show it; reports FOUND / NOT_PRESENT shares (in process only).
+    #[arg(long)]
+    pub detect_presence: bool,
 }
 
 impl ProtocolArgs {
@@ -71,6 +75,7 @@ impl ProtocolArgs {
             objects: self.objects.clone(),
             max_queries_per_object: self.max_queries,
             gt_masks: self.gt_masks,
+            detect_presence: self.detect_presence,
         };
         Ok(plan(ds, &cfg)?)
     }

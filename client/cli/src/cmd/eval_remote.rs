@@ -219,6 +219,9 @@ pub fn run(ds: &Dataset, plan: &Plan, url: &str) -> anyhow::Result<ProtocolRun> 
     if plan.gt_masks {
         bail!("--gt-masks runs in process only: the wire has no way to hand over a mask");
     }
+    if plan.detect_presence {
+        bail!("--detect-presence runs in process only");
+    }
     println!("## pipeline through {url}\n");
     let mut run = ProtocolRun::default();
     sa6d_cli::runtime()?.block_on(async {

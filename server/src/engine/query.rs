@@ -146,6 +146,7 @@ pub struct QueryOutcome {
     pub candidates: Vec<Refined>,
 }
 
+/// Wall time per stage; a stage that runs once per candidate adds up over the candidates.
 struct Clock {
     last: Instant,
     timings: Vec<StageTiming>,
@@ -154,11 +155,12 @@ struct Clock {
 impl Clock {
     fn lap(&mut self, stage: &'static str) {
         let now = Instant::now();
-        self.timings.push(StageTiming {
-            stage,
-            ms: (now - self.last).as_secs_f64() * 1e3,
-        });
+        let ms = (now - self.last).as_secs_f64() * 1e3;
         self.last = now;
+        match self.timings.iter_mut().find(|t| t.stage == stage) {
+            Some(t) => t.ms += ms,
+            None => self.timings.push(StageTiming { stage, ms }),
+        }
     }
 }
 
@@ -487,7 +489,7 @@ pub fn query(
         }
         cancel.check("verification")?;
         match judge(
-            model, frame, nets, config, &priors, &canonical, &params, pixels,
+            model, frame, nets, config, &priors, &canonical, &params, pixels, &mut clock,
         )? {
             Some(j) => judged.push(j),
             None => gated += 1,
@@ -497,11 +499,10 @@ pub fn query(
     let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
     let best = match (best, seg.as_ref()) {
         (Some(b), Some(seg)) => Some(grow(
-            model, frame, nets, config, &priors, &canonical, &params, seg, b,
+            model, frame, nets, config, &priors, &canonical, &params, seg, b, &mut clock,
         )?),
         (b, _) => b,
     };
-    clock.lap("pose_candidates");
     let Some(mut best) = best else {
         let why = if gated > 0 {
             "no candidate segment has enough depth or a plausible size"
@@ -568,6 +569,7 @@ fn grow(
     params: &PipelineParams,
     seg: &Segmentation,
     best: Judged,
+    clock: &mut Clock,
 ) -> Result<Judged> {
     let Some(pose) = best.refined.first().map(|r| r.camera_from_object) else {
         return Ok(best);
@@ -612,6 +614,7 @@ fn grow(
         canonical,
         params,
         pixels,
+        clock,
     )?;
     tracing::debug!(
         joined = ?joined,
@@ -639,6 +642,7 @@ fn judge(
     canonical: &PreparedCloud,
     params: &PipelineParams,
     pixels: CandidatePixels,
+    clock: &mut Clock,
 ) -> Result<Option<Judged>> {
     let d = model.diameter_m;
     let geometry_only = config.ablation == Ablation::GeometryOnly;
@@ -693,6 +697,7 @@ fn judge(
     if (center - pushed_back).norm() > 0.1 * d {
         centres.push(pushed_back);
     }
+    clock.lap("rpm");
     // Scores the retrieval hits' implied poses below and every refined hypothesis after.
     // The silhouette term compares the render with the geometry mask too: band pixels that are
     // table would count as object pixels the model does not cover.
@@ -771,8 +776,10 @@ fn judge(
         }
     }
     hypotheses.extend_from_slice(priors);
+    clock.lap("initial_pose");
     let icp = config.ablation != Ablation::NoRfm;
     let refined = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
+    clock.lap("refine");
     let pose_score = refined.first().map_or(0.0, |r| r.score.score);
     let fit = candidate_fit(config, pixels.segment_score, pose_score);
     tracing::debug!(

@@ -77,7 +77,6 @@ mod tests {
     use crate::engine::rpm::{canonical_index, registration_params};
     use crate::engine::score::depth_tolerance_m;
     use crate::engine::testutil::{canonical, pose, scene};
-    use crate::math::Vec3;
 
     #[test]
     fn the_pose_joins_the_other_half_of_the_object_and_not_the_wall() {

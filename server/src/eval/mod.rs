@@ -10,8 +10,11 @@
 //! - [`report`]: per-object table, mean line, family means, accuracy vs references.
 //! - [`plot`]: PNG line plots; [`overlay`]: boxes and masks drawn on frames.
 //! - [`metrics`]: the distance functions themselves.
+//! - [`canonical`]: the registered canonical cloud against the true model (d̂ error, points off
+//!   the surface).
 //! - [`confidence`]: whether the reported confidence separates right from wrong answers.
 
+pub mod canonical;
 pub mod confidence;
 pub mod metrics;
 pub mod overlay;

@@ -16,6 +16,7 @@ use crate::dataset::{Dataset, PoseEstimate};
 use crate::engine::contract::{EstimateOptions, RegisterOptions};
 use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
+use crate::eval::canonical::FusionCheck;
 use crate::eval::score::{read_targets, TargetResult};
 use crate::math::Iso3;
 
@@ -287,6 +288,9 @@ pub struct ObjectRun {
     pub model_bytes: usize,
     /// Estimated diameter, mm.
     pub diameter_mm: f32,
+    /// The canonical cloud against the true model; `None` where the runner cannot see the
+    /// model (through a server).
+    pub fusion: Option<FusionCheck>,
     /// Queries run.
     pub queries: usize,
     /// Queries answered "not present".
@@ -296,8 +300,16 @@ pub struct ObjectRun {
 impl ObjectRun {
     /// The one-line progress report both runners print per object.
     pub fn summary(&self) -> String {
+        let fusion = self.fusion.map_or(String::new(), |f| {
+            format!(
+                ", true {:.0} mm, {:+.1} %, {:.1} % of points off the surface",
+                f.true_diameter_mm,
+                f.diameter_error_pct,
+                100.0 * f.off_surface_share
+            )
+        });
         format!(
-            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm), {} queries, {} not present",
+            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm{fusion}), {} queries, {} not present",
             self.obj_id,
             self.register_ms,
             self.model_bytes as f64 / 1e6,
@@ -325,6 +337,26 @@ pub struct ProtocolRun {
 }
 
 impl ProtocolRun {
+    /// The canonical clouds over the objects that have a [`FusionCheck`]: the largest |d̂ error|
+    /// and the mean share of points off the true surface; `None` where no object has one.
+    pub fn fusion_summary(&self) -> Option<String> {
+        let checks: Vec<FusionCheck> = self.objects.iter().filter_map(|o| o.fusion).collect();
+        if checks.is_empty() {
+            return None;
+        }
+        let max_err = checks
+            .iter()
+            .map(|c| c.diameter_error_pct.abs())
+            .fold(0.0f32, f32::max);
+        let mean_off =
+            checks.iter().map(|c| c.off_surface_share).sum::<f32>() / checks.len() as f32;
+        Some(format!(
+            "canonical clouds: max |d̂ error| {max_err:.1} %, mean {:.1} % of points off the surface over {} objects",
+            100.0 * mean_off,
+            checks.len()
+        ))
+    }
+
     /// Keeps the results of the targets this run queried: a capped run is scored on those.
     pub fn scored_on(&self, mut results: Vec<TargetResult>) -> Vec<TargetResult> {
         let queried: HashSet<(u32, u32, u32)> = self.queried.iter().copied().collect();

@@ -9,8 +9,10 @@ use crate::engine::contract::{
 };
 use crate::engine::sa6d::Sa6dEngine;
 use crate::error::Result;
+use crate::eval::canonical::check_against_dataset;
 use crate::eval::protocol::{gt_visible_mask, ObjectPlan, ObjectRun, Plan, ProtocolRun};
 use crate::frame::RgbdFrame;
+use crate::math::Point3;
 
 /// What the protocol needs beyond the service contract: an estimate from a target mask the
 /// caller already has, replacing segmentation and identification (the ground-truth-mask rows).
@@ -26,6 +28,10 @@ pub trait EvalEngine: PoseEngine {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<Estimate>;
+
+    /// The model's canonical cloud, object frame, metres: the protocol checks it against the
+    /// true model ([`check_against_dataset`]).
+    fn canonical_points_in_object<'a>(&self, model: &'a Self::Model) -> &'a [Point3];
 }
 
 impl EvalEngine for Sa6dEngine {
@@ -38,6 +44,10 @@ impl EvalEngine for Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
         Sa6dEngine::estimate_with_mask(self, model, frame, target_mask, options, cancel)
+    }
+
+    fn canonical_points_in_object<'a>(&self, model: &'a Self::Model) -> &'a [Point3] {
+        &model.canonical.points_in_object
     }
 }
 
@@ -93,6 +103,12 @@ fn run_object<E: EvalEngine>(
         register_ms,
         model_bytes: engine.model_size_bytes(&model),
         diameter_mm: report.diameter_mm,
+        fusion: Some(check_against_dataset(
+            ds,
+            obj_id,
+            report.diameter_mm,
+            engine.canonical_points_in_object(&model),
+        )?),
         queries: 0,
         not_present: 0,
     };

@@ -155,5 +155,9 @@ pub fn print_figures(run: &ProtocolRun) {
         .iter()
         .map(|(s, v)| format!("{s} {:.1}", v.iter().sum::<f64>() / v.len().max(1) as f64))
         .collect();
-    println!("mean per stage (ms): {}\n", stages.join(", "));
+    println!("mean per stage (ms): {}", stages.join(", "));
+    if let Some(line) = run.fusion_summary() {
+        println!("{line}");
+    }
+    println!();
 }

@@ -165,6 +165,7 @@ async fn run_object(
         register_ms,
         model_bytes: object.model_size_bytes as usize,
         diameter_mm: object.report.map_or(0.0, |r| r.diameter_mm),
+        fusion: None,
         queries: 0,
         not_present: 0,
     };

@@ -1,9 +1,10 @@
 //! Fusion of posed partial clouds into one canonical cloud in the object frame (registration step
-//! 4 of the design): voxel merge, multi-view support filtering against every view's depth,
-//! normals, colours, and a diameter estimate that a few stray points cannot inflate.
+//! 4 of the design): voxel merge, multi-view support filtering against every view's depth, the
+//! object's body kept apart from clusters that leaked in through one view's mask, normals, colours, and a diameter estimate that a few stray points cannot inflate.
 
 use rayon::prelude::*;
 
+use self::body::{object_body, BODY_LINK_VOXELS};
 use super::cloud::{check_points, voxel_runs, PointCloud};
 use super::kabsch::check_transform;
 use super::kdtree::KdTree;
@@ -69,6 +70,8 @@ pub struct CanonicalCloud {
     pub support: Vec<u16>,
     /// Points removed by the support filter.
     pub dropped: usize,
+    /// Points removed as clusters detached from the object's body ([`object_body`]).
+    pub detached: usize,
     /// Robust object diameter, metres.
     pub diameter_m: f32,
 }
@@ -219,7 +222,19 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
         })
         .collect();
     let dropped = merged.iter().filter(|m| !m.4).count();
-    let kept: Vec<_> = merged.into_iter().filter(|m| m.4).collect();
+    let supported: Vec<_> = merged.into_iter().filter(|m| m.4).collect();
+    let in_body = object_body(
+        &supported.iter().map(|m| m.0).collect::<Vec<_>>(),
+        &supported.iter().map(|m| m.3).collect::<Vec<_>>(),
+        BODY_LINK_VOXELS * params.voxel_m,
+        params.min_support,
+    )?;
+    let kept: Vec<_> = supported
+        .into_iter()
+        .zip(&in_body)
+        .filter_map(|(m, &b)| b.then_some(m))
+        .collect();
+    let detached = in_body.len() - kept.len();
     if kept.len() < 3 {
         return Err(Error::invalid(
             "views",
@@ -238,6 +253,7 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
     Ok(CanonicalCloud {
         support: kept.iter().map(|m| m.3).collect(),
         dropped,
+        detached,
         cloud: PointCloud {
             points: pts,
             normals: Some(normals),
@@ -355,6 +371,7 @@ pub fn extent_consistent_views(points_in_object: &[Option<&[Point3]>]) -> Result
         .collect())
 }
 
+pub mod body;
 pub mod segments;
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! Fusion of posed partial clouds into one canonical cloud in the object frame (registration step
 //! 4 of the design): voxel merge, multi-view support filtering against every view's depth, the
-//! object's body kept apart from clusters that leaked in through one view's mask, normals, colours, and a diameter estimate that a few stray points cannot inflate.
+//! object's body kept apart from clusters that leaked in through one view's mask, normals,
+//! colours, and a diameter estimate that a few stray points cannot inflate.
 
 use rayon::prelude::*;
 
@@ -263,9 +264,17 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
     })
 }
 
-/// Largest extent of a cloud, robust to a few outliers: drop statistical outliers (mean distance
-/// to 8 neighbours beyond mean + 3σ), then take, over points, the k-th largest of each point's
-/// k-th farthest distance (k = max(3, n/400)), so fewer than k stray points cannot inflate it.
+/// [`robust_diameter`] measures on at most this many points (an even subsample): dense enough
+/// that a thin extremity keeps the points that mark its end.
+const DIAMETER_MAX_POINTS: usize = 6000;
+
+/// Fewer stray points than this cannot inflate [`robust_diameter`].
+const DIAMETER_STRAY_POINTS: usize = 3;
+
+/// Largest extent of a cloud, robust to a few outliers: over points, the k-th largest of each
+/// point's k-th farthest distance (k = [`DIAMETER_STRAY_POINTS`]), so fewer than k stray points
+/// cannot inflate it. Larger groups are for the fusion to remove (support filter, body); a
+/// density-based outlier test here would trim the sparse ends of thin parts.
 pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
     check_points(points, "points")?;
     if points.len() < 2 {
@@ -274,37 +283,16 @@ pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
             "need at least 2 points for a diameter",
         ));
     }
-    const MAX: usize = 3000;
-    let step = points.len().div_ceil(MAX);
-    let sub: Vec<Point3> = points.iter().step_by(step).copied().collect();
-    let inliers: Vec<Point3> = if sub.len() > 16 {
-        let tree = KdTree::new(&sub)?;
-        let mean_d: Vec<f64> = sub
-            .par_iter()
-            .map_init(Vec::new, |buf, p| {
-                tree.knn_into(p, 9, buf);
-                buf.iter().skip(1).map(|r| (r.1 as f64).sqrt()).sum::<f64>() / 8.0
-            })
-            .collect();
-        let mu = mean_d.iter().sum::<f64>() / mean_d.len() as f64;
-        let sd =
-            (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / mean_d.len() as f64).sqrt();
-        sub.iter()
-            .zip(&mean_d)
-            .filter(|(_, &d)| d <= mu + 3.0 * sd)
-            .map(|(p, _)| *p)
-            .collect()
-    } else {
-        sub
-    };
+    let step = points.len().div_ceil(DIAMETER_MAX_POINTS);
+    let inliers: Vec<Point3> = points.iter().step_by(step).copied().collect();
     let n = inliers.len();
     if n < 2 {
         return Err(Error::invalid(
             "points",
-            "too few points after outlier removal",
+            "need at least 2 points for a diameter",
         ));
     }
-    let k = (n / 400).max(3).min(n - 1);
+    let k = DIAMETER_STRAY_POINTS.min(n - 1);
     let kth_far: Vec<f32> = inliers
         .par_iter()
         .map(|a| {

@@ -410,7 +410,8 @@ fn fuse_and_crop(
 
 /// Registration step 4 from the target masks (`None` = no target in that reference): the
 /// references' target clouds, less those `options` reject, fused in the object frame
-/// ([`fuse_views`], 3 mm voxels, a point kept on two views' support), then
+/// ([`fuse_views`], 3 mm voxels, a point kept on two views' support, clusters detached from the
+/// object's body dropped), then
 /// downsampled with normals and FPFH for registration. Hands back d̂ (m), the canonical cloud
 /// and how many references it was fused from.
 pub fn fuse_canonical(

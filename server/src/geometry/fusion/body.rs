@@ -145,7 +145,7 @@ mod tests {
     fn the_body_is_the_large_cluster_nearest_the_origin() {
         // A few stray points at the origin are not the body; of two large clusters the one
         // nearer the origin is, even when it is the smaller.
-        let strays = vec![Point3::origin(); 3];
+        let strays = [Point3::origin(); 3];
         let near = patch(0.02, 0.06, 0.0);
         let far = patch(0.3, 0.09, 0.0);
         let points: Vec<Point3> = [&strays[..], &near, &far].concat();

@@ -10,10 +10,13 @@
 //! - [`report`]: per-object table, mean line, family means, accuracy vs references.
 //! - [`plot`]: PNG line plots; [`overlay`]: boxes and masks drawn on frames.
 //! - [`metrics`]: the distance functions themselves.
+//! - [`canonical`]: the registered canonical cloud against the true model (d̂ error, points off
+//!   the surface).
 //! - [`confidence`]: whether the reported confidence separates right from wrong answers.
 //! - [`stability`]: whether consecutive frames of a video get the same answer.
 //! - [`presence`]: whether the engine says so when the object is not in the frame.
 
+pub mod canonical;
 pub mod confidence;
 pub mod metrics;
 pub mod overlay;

@@ -1,9 +1,11 @@
 //! Fusion of posed partial clouds into one canonical cloud in the object frame (registration step
-//! 4 of the design): voxel merge, multi-view support filtering against every view's depth,
-//! normals, colours, and a diameter estimate that a few stray points cannot inflate.
+//! 4 of the design): voxel merge, multi-view support filtering against every view's depth, the
+//! object's body kept apart from clusters that leaked in through one view's mask, normals,
+//! colours, and a diameter estimate that a few stray points cannot inflate.
 
 use rayon::prelude::*;
 
+use self::body::{object_body, BODY_LINK_VOXELS};
 use super::cloud::{check_points, voxel_runs, PointCloud};
 use super::kabsch::check_transform;
 use super::kdtree::KdTree;
@@ -69,6 +71,8 @@ pub struct CanonicalCloud {
     pub support: Vec<u16>,
     /// Points removed by the support filter.
     pub dropped: usize,
+    /// Points removed as clusters detached from the object's body ([`object_body`]).
+    pub detached: usize,
     /// Robust object diameter, metres.
     pub diameter_m: f32,
 }
@@ -219,7 +223,19 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
         })
         .collect();
     let dropped = merged.iter().filter(|m| !m.4).count();
-    let kept: Vec<_> = merged.into_iter().filter(|m| m.4).collect();
+    let supported: Vec<_> = merged.into_iter().filter(|m| m.4).collect();
+    let in_body = object_body(
+        &supported.iter().map(|m| m.0).collect::<Vec<_>>(),
+        &supported.iter().map(|m| m.3).collect::<Vec<_>>(),
+        BODY_LINK_VOXELS * params.voxel_m,
+        params.min_support,
+    )?;
+    let kept: Vec<_> = supported
+        .into_iter()
+        .zip(&in_body)
+        .filter_map(|(m, &b)| b.then_some(m))
+        .collect();
+    let detached = in_body.len() - kept.len();
     if kept.len() < 3 {
         return Err(Error::invalid(
             "views",
@@ -238,6 +254,7 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
     Ok(CanonicalCloud {
         support: kept.iter().map(|m| m.3).collect(),
         dropped,
+        detached,
         cloud: PointCloud {
             points: pts,
             normals: Some(normals),
@@ -247,9 +264,17 @@ pub fn fuse_views(views: &[PosedView<'_>], params: &FusionParams) -> Result<Cano
     })
 }
 
-/// Largest extent of a cloud, robust to a few outliers: drop statistical outliers (mean distance
-/// to 8 neighbours beyond mean + 3σ), then take, over points, the k-th largest of each point's
-/// k-th farthest distance (k = max(3, n/400)), so fewer than k stray points cannot inflate it.
+/// [`robust_diameter`] measures on at most this many points (an even subsample): dense enough
+/// that a thin extremity keeps the points that mark its end.
+const DIAMETER_MAX_POINTS: usize = 6000;
+
+/// Fewer stray points than this cannot inflate [`robust_diameter`].
+const DIAMETER_STRAY_POINTS: usize = 3;
+
+/// Largest extent of a cloud, robust to a few outliers: over points, the k-th largest of each
+/// point's k-th farthest distance (k = [`DIAMETER_STRAY_POINTS`]), so fewer than k stray points
+/// cannot inflate it. Larger groups are for the fusion to remove (support filter, body); a
+/// density-based outlier test here would trim the sparse ends of thin parts.
 pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
     check_points(points, "points")?;
     if points.len() < 2 {
@@ -258,37 +283,16 @@ pub fn robust_diameter(points: &[Point3]) -> Result<f32> {
             "need at least 2 points for a diameter",
         ));
     }
-    const MAX: usize = 3000;
-    let step = points.len().div_ceil(MAX);
-    let sub: Vec<Point3> = points.iter().step_by(step).copied().collect();
-    let inliers: Vec<Point3> = if sub.len() > 16 {
-        let tree = KdTree::new(&sub)?;
-        let mean_d: Vec<f64> = sub
-            .par_iter()
-            .map_init(Vec::new, |buf, p| {
-                tree.knn_into(p, 9, buf);
-                buf.iter().skip(1).map(|r| (r.1 as f64).sqrt()).sum::<f64>() / 8.0
-            })
-            .collect();
-        let mu = mean_d.iter().sum::<f64>() / mean_d.len() as f64;
-        let sd =
-            (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / mean_d.len() as f64).sqrt();
-        sub.iter()
-            .zip(&mean_d)
-            .filter(|(_, &d)| d <= mu + 3.0 * sd)
-            .map(|(p, _)| *p)
-            .collect()
-    } else {
-        sub
-    };
+    let step = points.len().div_ceil(DIAMETER_MAX_POINTS);
+    let inliers: Vec<Point3> = points.iter().step_by(step).copied().collect();
     let n = inliers.len();
     if n < 2 {
         return Err(Error::invalid(
             "points",
-            "too few points after outlier removal",
+            "need at least 2 points for a diameter",
         ));
     }
-    let k = (n / 400).max(3).min(n - 1);
+    let k = DIAMETER_STRAY_POINTS.min(n - 1);
     let kth_far: Vec<f32> = inliers
         .par_iter()
         .map(|a| {
@@ -355,6 +359,7 @@ pub fn extent_consistent_views(points_in_object: &[Option<&[Point3]>]) -> Result
         .collect())
 }
 
+pub mod body;
 pub mod segments;
 
 #[cfg(test)]

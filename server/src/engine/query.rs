@@ -347,6 +347,18 @@ fn candidate_fit(config: &QueryConfig, segment_score: f32, pose_score: f32) -> f
     pose_score + config.verify_segment_weight * segment_score
 }
 
+/// What [`shortlist`] hands to verification.
+struct Shortlist {
+    /// Candidates best first, each flagged when close enough to be judged by pose.
+    candidates: Vec<(CandidatePixels, bool)>,
+    /// The frame's segmentation (none with a given mask).
+    segmentation: Option<Segmentation>,
+    /// Identification's score of its choice.
+    conf: f32,
+    /// Best over second-best segment.
+    conf_seg: f32,
+}
+
 /// The candidate targets of a query, best first, each flagged when it is close enough to the
 /// first to be judged by pose (the rest are fallbacks for when no close one has depth).
 fn shortlist(
@@ -355,7 +367,7 @@ fn shortlist(
     segmentor: &dyn Segmentor,
     config: &QueryConfig,
     given_mask: Option<&[bool]>,
-) -> Result<(Vec<(CandidatePixels, bool)>, Option<Segmentation>, f32, f32)> {
+) -> Result<Shortlist> {
     if let Some(m) = given_mask {
         let pixels = frame.width() as usize * frame.height() as usize;
         if m.len() != pixels {
@@ -378,7 +390,12 @@ fn shortlist(
         } else {
             Vec::new()
         };
-        return Ok((list, None, 1.0, 1.0));
+        return Ok(Shortlist {
+            candidates: list,
+            segmentation: None,
+            conf: 1.0,
+            conf_seg: 1.0,
+        });
     }
     // Independent of each other: the two cores compute them side by side.
     let (features, seg) = rayon::join(
@@ -414,7 +431,12 @@ fn shortlist(
             (pixels, near)
         })
         .collect();
-    Ok((list, Some(seg), id.conf, id.conf_seg))
+    Ok(Shortlist {
+        candidates: list,
+        segmentation: Some(seg),
+        conf: id.conf,
+        conf_seg: id.conf_seg,
+    })
 }
 
 /// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
@@ -440,7 +462,12 @@ pub fn query(
         last: Instant::now(),
         timings: Vec::new(),
     };
-    let (shortlist, seg, conf, conf_seg) = shortlist(model, frame, segmentor, config, given_mask)?;
+    let Shortlist {
+        candidates: shortlist,
+        segmentation: seg,
+        conf,
+        conf_seg,
+    } = shortlist(model, frame, segmentor, config, given_mask)?;
     clock.lap("segment");
     let not_found = |clock: Clock, why: &str| {
         tracing::debug!(segment_confidence = conf, why, "query answered not present");

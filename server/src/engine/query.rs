@@ -509,34 +509,31 @@ pub fn query(
         })
         .collect();
     let mut judged: Vec<Judged> = Vec::new();
-    let mut gated = 0usize;
     for (pixels, near) in shortlist {
         if !near && !judged.is_empty() {
             break;
         }
         cancel.check("verification")?;
-        match judge(
+        if let Some(j) = judge(
             model, frame, nets, config, &priors, &canonical, &params, pixels, &mut clock,
         )? {
-            Some(j) => judged.push(j),
-            None => gated += 1,
+            judged.push(j);
         }
     }
     let judged_count = judged.len();
     let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
+    // Verification (the shortlist and this growth) belongs to the full method, not the ablations.
     let best = match (best, seg.as_ref()) {
-        (Some(b), Some(seg)) => Some(grow(
+        (Some(b), Some(seg)) if config.ablation == Ablation::Full => Some(grow(
             model, frame, nets, config, &priors, &canonical, &params, seg, b, &mut clock,
         )?),
         (b, _) => b,
     };
     let Some(mut best) = best else {
-        let why = if gated > 0 {
-            "no candidate segment has enough depth or a plausible size"
-        } else {
-            "every candidate failed"
-        };
-        return Ok(not_found(clock, why));
+        return Ok(not_found(
+            clock,
+            "no candidate segment has enough depth or a plausible size",
+        ));
     };
     cancel.check("refinement")?;
     let icp = config.ablation != Ablation::NoRfm;

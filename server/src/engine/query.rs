@@ -28,8 +28,8 @@ use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
 use crate::math::{Iso3, Point3};
 use crate::vision::features::colour_geometry_features;
-use crate::vision::identify::{identify_with, IdentifyOptions};
-use crate::vision::segment::{Segmentation, Segmentor, NO_SEGMENT};
+use crate::vision::identify::{identify_with, Candidate, IdentifyOptions};
+use crate::vision::segment::{Segmentation, Segmentor};
 
 /// Which parts of the pipeline run: the paper's ablations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -331,6 +331,20 @@ struct CandidatePixels {
     segment_score: f32,
 }
 
+impl CandidatePixels {
+    /// The pixels of identification's `candidate` in `seg`.
+    fn of(candidate: Candidate, seg: &Segmentation) -> Self {
+        let mask = candidate.mask(seg);
+        let geometry_mask = seg.without_band(&mask);
+        Self {
+            members: candidate.members,
+            mask,
+            geometry_mask,
+            segment_score: candidate.score,
+        }
+    }
+}
+
 /// A candidate carried through the pose stages up to a first refinement.
 struct Judged {
     pixels: CandidatePixels,
@@ -345,6 +359,19 @@ struct Judged {
 /// by [`QueryConfig::verify_segment_weight`].
 fn candidate_fit(config: &QueryConfig, segment_score: f32, pose_score: f32) -> f32 {
     pose_score + config.verify_segment_weight * segment_score
+}
+
+/// What every candidate of one query is judged against.
+#[derive(Clone, Copy)]
+struct Verifier<'a> {
+    model: &'a ObjectModel,
+    frame: &'a RgbdFrame,
+    nets: &'a dyn Networks,
+    config: &'a QueryConfig,
+    /// Hypotheses every candidate starts from besides its own (the caller's prior).
+    priors: &'a [Hypothesis],
+    canonical: &'a PreparedCloud,
+    params: &'a PipelineParams,
 }
 
 /// What [`shortlist`] hands to verification.
@@ -419,17 +446,7 @@ fn shortlist(
     let list = id
         .shortlist(config.verify_margin, max, thr)
         .into_iter()
-        .map(|(c, near)| {
-            let mask = c.mask(&seg);
-            let geometry_mask = seg.without_band(&mask);
-            let pixels = CandidatePixels {
-                members: c.members.clone(),
-                mask,
-                geometry_mask,
-                segment_score: c.score,
-            };
-            (pixels, near)
-        })
+        .map(|(c, near)| (CandidatePixels::of(c.clone(), &seg), near))
         .collect();
     Ok(Shortlist {
         candidates: list,
@@ -508,15 +525,22 @@ pub fn query(
             source: Source::Prior,
         })
         .collect();
+    let verifier = Verifier {
+        model,
+        frame,
+        nets,
+        config,
+        priors: &priors,
+        canonical: &canonical,
+        params: &params,
+    };
     let mut judged: Vec<Judged> = Vec::new();
     for (pixels, near) in shortlist {
         if !near && !judged.is_empty() {
             break;
         }
         cancel.check("verification")?;
-        if let Some(j) = judge(
-            model, frame, nets, config, &priors, &canonical, &params, pixels, &mut clock,
-        )? {
+        if let Some(j) = judge(&verifier, pixels, &mut clock)? {
             judged.push(j);
         }
     }
@@ -524,9 +548,9 @@ pub fn query(
     let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
     // Verification (the shortlist and this growth) belongs to the full method, not the ablations.
     let best = match (best, seg.as_ref()) {
-        (Some(b), Some(seg)) if config.ablation == Ablation::Full => Some(grow(
-            model, frame, nets, config, &priors, &canonical, &params, seg, b, &mut clock,
-        )?),
+        (Some(b), Some(seg)) if config.ablation == Ablation::Full => {
+            Some(grow(&verifier, seg, b, &mut clock)?)
+        }
         (b, _) => b,
     };
     let Some(mut best) = best else {
@@ -582,19 +606,14 @@ pub fn query(
 /// `best` grown by its pose: when the posed canonical cloud explains other segments too
 /// ([`explained_segments`]), the candidate with them is judged again (its poses joining the
 /// hypotheses) and kept when it fits better.
-#[allow(clippy::too_many_arguments)]
-fn grow(
-    model: &ObjectModel,
-    frame: &RgbdFrame,
-    nets: &dyn Networks,
-    config: &QueryConfig,
-    priors: &[Hypothesis],
-    canonical: &PreparedCloud,
-    params: &PipelineParams,
-    seg: &Segmentation,
-    best: Judged,
-    clock: &mut Clock,
-) -> Result<Judged> {
+fn grow(v: &Verifier<'_>, seg: &Segmentation, best: Judged, clock: &mut Clock) -> Result<Judged> {
+    let Verifier {
+        model,
+        frame,
+        canonical,
+        priors,
+        ..
+    } = *v;
     let Some(pose) = best.refined.first().map(|r| r.camera_from_object) else {
         return Ok(best);
     };
@@ -612,34 +631,23 @@ fn grow(
     }
     let mut members = best.pixels.members.clone();
     members.extend(&joined);
-    let mask: Vec<bool> = seg
-        .labels
-        .iter()
-        .map(|&l| l != NO_SEGMENT && members.contains(&l))
-        .collect();
-    let geometry_mask = seg.without_band(&mask);
-    let pixels = CandidatePixels {
-        members,
-        mask,
-        geometry_mask,
-        segment_score: best.pixels.segment_score,
-    };
+    let pixels = CandidatePixels::of(
+        Candidate {
+            members,
+            score: best.pixels.segment_score,
+        },
+        seg,
+    );
     let mut hypotheses = priors.to_vec();
     hypotheses.extend(best.refined.iter().take(GROWN_STARTS).map(|r| Hypothesis {
         camera_from_object: r.camera_from_object,
         source: r.source,
     }));
-    let grown = judge(
-        model,
-        frame,
-        nets,
-        config,
-        &hypotheses,
-        canonical,
-        params,
-        pixels,
-        clock,
-    )?;
+    let seeded = Verifier {
+        priors: &hypotheses,
+        ..*v
+    };
+    let grown = judge(&seeded, pixels, clock)?;
     tracing::debug!(
         joined = ?joined,
         before = best.fit,
@@ -656,18 +664,16 @@ fn grow(
 /// first; `None` when the candidate cannot be the object: too few depth pixels to register, or
 /// most of them farther than one diameter from its median (a wall, the table, a large
 /// neighbour: larger than the fused model allows).
-#[allow(clippy::too_many_arguments)]
-fn judge(
-    model: &ObjectModel,
-    frame: &RgbdFrame,
-    nets: &dyn Networks,
-    config: &QueryConfig,
-    priors: &[Hypothesis],
-    canonical: &PreparedCloud,
-    params: &PipelineParams,
-    pixels: CandidatePixels,
-    clock: &mut Clock,
-) -> Result<Option<Judged>> {
+fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result<Option<Judged>> {
+    let Verifier {
+        model,
+        frame,
+        nets,
+        config,
+        priors,
+        canonical,
+        params,
+    } = *v;
     let d = model.diameter_m;
     let geometry_only = config.ablation == Ablation::GeometryOnly;
     let use_rpm = matches!(

@@ -12,7 +12,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
-use crate::dataset::{Dataset, PoseEstimate};
+use crate::dataset::{Dataset, GtInstance, PoseEstimate};
 use crate::engine::contract::{EstimateOptions, RegisterOptions};
 use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
@@ -123,9 +123,13 @@ pub struct Plan {
     pub objects: Vec<ObjectPlan>,
 }
 
-/// (scene, image, pose in mm) of every image in `split` annotating `obj_id` with at least
-/// `min_visib` visible (no visib_fract counts as visible): the first such instance per image.
-pub fn views_of(ds: &Dataset, split: &str, obj_id: u32, min_visib: f64) -> Result<Vec<View>> {
+/// What `pick` makes of every image of `split` (scene id, image id, its annotations), in scene
+/// and image order, keeping the `Some`s; nothing when the split does not exist.
+fn scan_images<T>(
+    ds: &Dataset,
+    split: &str,
+    mut pick: impl FnMut(u32, u32, &[GtInstance]) -> Option<T>,
+) -> Result<Vec<T>> {
     let mut out = Vec::new();
     let Ok(scenes) = ds.scene_ids(split) else {
         return Ok(out);
@@ -133,42 +137,36 @@ pub fn views_of(ds: &Dataset, split: &str, obj_id: u32, min_visib: f64) -> Resul
     for s in scenes {
         let scene = ds.scene(split, s)?;
         for im in scene.image_ids() {
-            let gt = scene
-                .gt_of(im)
-                .iter()
-                .find(|g| g.obj_id == obj_id)
-                .filter(|g| {
-                    g.info
-                        .and_then(|i| i.visib_fract)
-                        .is_none_or(|v| v >= min_visib)
-                });
-            if let Some(g) = gt {
-                out.push(View {
-                    scene_id: s,
-                    im_id: im,
-                    camera_from_object: g.camera_from_object,
-                });
-            }
+            out.extend(pick(s, im, scene.gt_of(im)));
         }
     }
     Ok(out)
 }
 
+/// (scene, image, pose in mm) of every image in `split` annotating `obj_id` with at least
+/// `min_visib` visible (no visib_fract counts as visible): the first such instance per image.
+pub fn views_of(ds: &Dataset, split: &str, obj_id: u32, min_visib: f64) -> Result<Vec<View>> {
+    scan_images(ds, split, |s, im, gts| {
+        gts.iter()
+            .find(|g| g.obj_id == obj_id)
+            .filter(|g| {
+                g.info
+                    .and_then(|i| i.visib_fract)
+                    .is_none_or(|v| v >= min_visib)
+            })
+            .map(|g| View {
+                scene_id: s,
+                im_id: im,
+                camera_from_object: g.camera_from_object,
+            })
+    })
+}
+
 /// (scene, image) of every image in `split` that does not annotate `obj_id` at all.
 fn frames_without(ds: &Dataset, split: &str, obj_id: u32) -> Result<Vec<(u32, u32)>> {
-    let mut out = Vec::new();
-    let Ok(scenes) = ds.scene_ids(split) else {
-        return Ok(out);
-    };
-    for s in scenes {
-        let scene = ds.scene(split, s)?;
-        for im in scene.image_ids() {
-            if scene.gt_of(im).iter().all(|g| g.obj_id != obj_id) {
-                out.push((s, im));
-            }
-        }
-    }
-    Ok(out)
+    scan_images(ds, split, |s, im, gts| {
+        gts.iter().all(|g| g.obj_id != obj_id).then_some((s, im))
+    })
 }
 
 /// The reference candidates and the queries of one object: (reference split, candidates,

@@ -10,7 +10,11 @@
 use rayon::prelude::*;
 
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
+pub use crate::geometry::symmetry::{principal_axes, revolution_axis};
 use crate::error::Result;
+use crate::geometry::colored_icp::{
+    colored_icp, rotational_ambiguity, ColourField, ColourTarget, AMBIGUOUS_STIFFNESS_SHARE,
+};
 use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
@@ -56,34 +60,6 @@ pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined, centre: &Point3
     best
 }
 
-/// Principal axes and centre of a cloud (object frame): the axes about which a shape is most
-/// likely to look the same when turned. The centre is the middle of the cloud's extent along
-/// each axis (2nd to 98th percentile), not its centroid: a box or can whose canonical cloud
-/// misses a face keeps its true middle, so a half turn about it lands on the same silhouette.
-pub fn principal_axes(points: &[Point3]) -> Option<(Point3, [Vec3; 3])> {
-    if points.len() < 3 {
-        return None;
-    }
-    let n = points.len() as Real;
-    let c = points.iter().fold(Vec3::zeros(), |a, p| a + p.coords) / n;
-    let mut cov = crate::math::Mat3::zeros();
-    for p in points {
-        let d = p.coords - c;
-        cov += d * d.transpose();
-    }
-    let eig = (cov / n).symmetric_eigen();
-    let axes = [0, 1, 2].map(|i| eig.eigenvectors.column(i).into_owned());
-    let mut centre = c;
-    for axis in &axes {
-        let mut t: Vec<Real> = points.iter().map(|p| (p.coords - c).dot(axis)).collect();
-        t.sort_by(|a, b| a.total_cmp(b));
-        let lo = t[(t.len() - 1) / 50];
-        let hi = t[t.len() - 1 - (t.len() - 1) / 50];
-        centre += axis * (0.5 * (lo + hi));
-    }
-    Some((Point3::from(centre), axes))
-}
-
 /// The pose turned by `angle_rad` about `axis` through `centre` (both in the object frame).
 fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
     let r = Iso3::rotation(axis.normalize() * angle_rad);
@@ -126,133 +102,6 @@ impl TurnAxes {
     }
 }
 
-/// Side-wall normals whose component across the axis is shorter than this are caps (ignored).
-const MIN_SIDE_NORMAL: Real = 0.7;
-/// Largest smallest-eigenvalue of the normals' second moment for a cloud to count as a surface
-/// of revolution (its side normals all lie across the axis; a cube has 1/3).
-const MAX_AXIAL_NORMAL_MOMENT: Real = 0.2;
-
-/// The axis of a surface of revolution fitted to a cloud with normals: the direction that the
-/// normals are most nearly perpendicular to (smallest eigenvector of their second moment), and
-/// the point where the side-wall normal lines meet, by iteratively reweighted least squares so
-/// that a handle's or a spout's normals (which meet elsewhere) fall out. Where flat ends push
-/// the axial share over [`MAX_AXIAL_NORMAL_MOMENT`] (a can's or a bottle's caps: ~0.26 on the
-/// generated can), the caps are left out and the side normals tested instead
-/// ([`capped_revolution`]). `None` when the normals do not look like a surface of revolution's.
-pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, Vec3)> {
-    if points.len() < 10 || normals.len() != points.len() {
-        return None;
-    }
-    let mut moment = crate::math::Mat3::zeros();
-    for n in normals {
-        moment += n * n.transpose();
-    }
-    let eig = (moment / normals.len() as Real).symmetric_eigen();
-    let k = (0..3).min_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))?;
-    let axial = eig.eigenvalues[k];
-    if axial.is_nan() {
-        return None;
-    }
-    let mut axis = eig.eigenvectors.column(k).into_owned().normalize();
-    if axial > MAX_AXIAL_NORMAL_MOMENT {
-        // Caps: large flat ends can make the axis any of the three eigenvectors (a squat can's
-        // is the largest), so each is tried without its caps, smallest moment first.
-        let mut order = [0usize, 1, 2];
-        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-        axis = order
-            .into_iter()
-            .map(|j| eig.eigenvectors.column(j).into_owned().normalize())
-            .find(|a| capped_revolution(normals, a))?;
-    }
-    let across = |v: &Vec3| v - axis * v.dot(&axis);
-    // Side points with their normals' direction across the axis.
-    let side: Vec<(Vec3, Vec3)> = points
-        .iter()
-        .zip(normals)
-        .filter_map(|(p, n)| {
-            let m = across(n);
-            let len = m.norm();
-            (len >= MIN_SIDE_NORMAL).then(|| (across(&p.coords), m / len))
-        })
-        .collect();
-    if side.len() < 10 {
-        return None;
-    }
-    let extent = side
-        .iter()
-        .map(|(q, _)| q.norm())
-        .fold(0.0 as Real, Real::max)
-        .max(1e-3);
-    let mut centre = side.iter().fold(Vec3::zeros(), |a, (q, _)| a + q) / side.len() as Real;
-    let mut scale = extent;
-    for _ in 0..6 {
-        // Minimise the weighted squared distances of the centre from the normal lines; the
-        // `axis axisᵀ` term pins the component along the axis (which a turn ignores) to 0.
-        let (mut lhs, mut rhs) = (axis * axis.transpose(), Vec3::zeros());
-        for (q, m) in &side {
-            let off = across(&(q - centre));
-            let r = (off - m * off.dot(m)).norm();
-            let w = 1.0 / (1.0 + (r / scale).powi(2));
-            let proj = crate::math::Mat3::identity() - m * m.transpose() - axis * axis.transpose();
-            lhs += proj * w;
-            rhs += proj * q * w;
-        }
-        centre = lhs.try_inverse()? * rhs;
-        scale = (scale * 0.5).max(0.05 * extent);
-    }
-    centre
-        .iter()
-        .all(|c| c.is_finite())
-        .then(|| (Point3::from(centre), axis))
-}
-
-/// Whether normals whose axial moment is too large for [`revolution_axis`] still describe a
-/// capped surface of revolution about `axis` (a can, a bottle: flat ends add axial normals).
-/// Without the caps (normals within 45° of the axis) the side normals must lie across the axis
-/// (axial moment ≤ [`MAX_SIDE_AXIAL_MOMENT`]), make up most of the cloud, and point evenly all
-/// around it: the second and fourth circular harmonics of their directions stay small, which a
-/// box (four directions) fails.
-fn capped_revolution(normals: &[Vec3], axis: &Vec3) -> bool {
-    let (u, v) = {
-        let t = if axis.x.abs() < 0.9 {
-            Vec3::x()
-        } else {
-            Vec3::y()
-        };
-        let u = (t - axis * t.dot(axis)).normalize();
-        (u, axis.cross(&u))
-    };
-    let (mut n_side, mut axial, mut h2, mut h4) = (0usize, 0.0f64, [0.0f64; 2], [0.0f64; 2]);
-    for n in normals {
-        let a = n.dot(axis);
-        if a.abs() > std::f32::consts::FRAC_1_SQRT_2 {
-            continue;
-        }
-        n_side += 1;
-        axial += (a * a) as f64;
-        let theta = (n.dot(&v) as f64).atan2(n.dot(&u) as f64);
-        h2[0] += (2.0 * theta).cos();
-        h2[1] += (2.0 * theta).sin();
-        h4[0] += (4.0 * theta).cos();
-        h4[1] += (4.0 * theta).sin();
-    }
-    if n_side < 10 || (n_side as f64) < MIN_SIDE_SHARE * normals.len() as f64 {
-        return false;
-    }
-    let m = n_side as f64;
-    let harmonic = |h: [f64; 2]| (h[0] * h[0] + h[1] * h[1]).sqrt() / m;
-    axial / m <= MAX_SIDE_AXIAL_MOMENT as f64
-        && harmonic(h2) <= MAX_SIDE_HARMONIC
-        && harmonic(h4) <= MAX_SIDE_HARMONIC
-}
-
-/// Share of side normals (away from the caps) a capped surface of revolution needs.
-const MIN_SIDE_SHARE: f64 = 0.5;
-/// Largest axial moment of the side normals of a capped surface of revolution.
-const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
-/// Largest magnitude of the side normals' second and fourth circular harmonics.
-const MAX_SIDE_HARMONIC: f64 = 0.35;
-
 /// Turn step of the sweep about each axis, degrees: coarse enough to stay cheap (33 scored
 /// poses per polished hypothesis), fine enough that the rotation climb's first step (16°)
 /// reaches the optimum from the nearest turn.
@@ -288,11 +137,77 @@ fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes) -> Refi
     best
 }
 
+/// What the colour-aware refinement needs: the model's colour detail with its intensity field,
+/// and the query's target pixels as points at the detail's spacing (camera frame) with their
+/// intensities.
+pub struct ColourRefine<'a> {
+    /// The colour detail, prepared (points, normals, kd-tree).
+    pub detail: &'a PreparedCloud,
+    /// Its intensity field.
+    pub field: &'a ColourField,
+    /// The target's points, camera frame.
+    pub source_points: &'a [Point3],
+    /// One intensity per source point.
+    pub source_intensity: &'a [f32],
+    /// The detail's point spacing, metres.
+    pub spacing_m: Real,
+}
+
+/// Iterations of the coloured ICP: from the climb's last 2° step it settles within them.
+const COLOURED_ICP_ITERATIONS: usize = 20;
+
+impl ColourRefine<'_> {
+    /// Whether geometry leaves a rotation of `pose` nearly free (see [`rotational_ambiguity`]),
+    /// so that the colour must fix it.
+    fn needed(&self, local: &PreparedCloud, ctx: &ScoringContext<'_>, pose: &Iso3, voxel_m: Real) -> bool {
+        let Some(normals) = ctx.canonical.cloud.normals.as_deref() else {
+            return false;
+        };
+        rotational_ambiguity(
+            &local.cloud.points,
+            &ctx.canonical.cloud.points,
+            normals,
+            &ctx.canonical.tree,
+            &pose.inverse(),
+            2.0 * voxel_m,
+        )
+        .is_some_and(|(share, _)| share < AMBIGUOUS_STIFFNESS_SHARE)
+    }
+
+    /// Coloured ICP of the target's points onto the colour detail from `pose`; the refined
+    /// pose and its fitness.
+    fn refine(&self, pose: &Iso3) -> Result<(Iso3, f64)> {
+        let Some(normals) = self.detail.cloud.normals.as_deref() else {
+            return Ok((*pose, 0.0));
+        };
+        let target = ColourTarget {
+            points: &self.detail.cloud.points,
+            normals,
+            field: self.field,
+            tree: &self.detail.tree,
+        };
+        let r = colored_icp(
+            self.source_points,
+            self.source_intensity,
+            &target,
+            &pose.inverse(),
+            2.0 * self.spacing_m,
+            COLOURED_ICP_ITERATIONS,
+        )?;
+        Ok((r.target_from_source.inverse(), r.fitness))
+    }
+}
+
 /// Polishes the first `top` refined poses (best first on input): turn sweep about `axes` (the
 /// canonical cloud's [`TurnAxes`]; without them only a re-sort), rotation climb, fine ICP of
-/// the local cloud, re-score; keeps whichever of before/after scores higher, then re-sorts.
+/// the local cloud; keeps whichever of before/after scores higher. The turns are judged by
+/// `detail` (the model's finer colour cloud, when it has one; else `ctx`), whose print the
+/// registration cloud averages away. The polished poses come first, best by that judgement,
+/// and carry `ctx`'s score (the one confidence is calibrated on).
 pub fn polish_top(
     ctx: &ScoringContext<'_>,
+    detail: Option<&ScoringContext<'_>>,
+    colour: Option<&ColourRefine<'_>>,
     local: &PreparedCloud,
     voxel_m: Real,
     refined: &mut [Refined],
@@ -304,29 +219,45 @@ pub fn polish_top(
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
+    let judge = detail.unwrap_or(ctx);
     // Each of the top poses is polished on its own: all of them at once, over all cores.
-    refined[..n]
-        .par_iter_mut()
-        .try_for_each(|r| -> Result<()> {
-            let turned = best_turn(ctx, r, axes);
-            let climbed = climb_rotation(ctx, &turned, &axes.centre);
-            if climbed.camera_from_object == r.camera_from_object {
-                return Ok(());
+    let judged: Vec<(Refined, f32)> = refined[..n]
+        .par_iter()
+        .map(|r| -> Result<(Refined, f32)> {
+            let start = Refined {
+                score: judge.score(&r.camera_from_object),
+                ..*r
+            };
+            let turned = best_turn(judge, &start, axes);
+            let climbed = climb_rotation(judge, &turned, &axes.centre);
+            if climbed.camera_from_object == start.camera_from_object {
+                return Ok((*r, start.score.score));
             }
-            let (pose, icp_fitness) =
-                icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
-            let score = ctx.score(&pose);
-            if score.score > r.score.score {
-                *r = Refined {
+            let pose = &climbed.camera_from_object;
+            let (pose, icp_fitness) = match colour.filter(|c| c.needed(local, ctx, pose, voxel_m)) {
+                Some(c) => c.refine(pose)?,
+                None => icp_fine(local, ctx.canonical, pose, voxel_m)?,
+            };
+            let after = judge.score(&pose);
+            if after.score > start.score.score {
+                let polished = Refined {
                     camera_from_object: pose,
                     source: r.source,
-                    score,
+                    score: ctx.score(&pose),
                     icp_fitness,
                 };
+                Ok((polished, after.score))
+            } else {
+                Ok((*r, start.score.score))
             }
-            Ok(())
-        })?;
-    refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
+        })
+        .collect::<Result<_>>()?;
+    let mut judged = judged;
+    judged.sort_by(|a, b| b.1.total_cmp(&a.1));
+    for (slot, (r, _)) in refined[..n].iter_mut().zip(judged) {
+        *slot = r;
+    }
+    refined[n..].sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
     Ok(())
 }
 

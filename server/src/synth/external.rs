@@ -63,7 +63,91 @@ pub fn load_mesh_object(path: &Path, scale: f32, name: String) -> Result<ObjectM
         symmetry: Symmetry::None,
     };
     model.recentre();
+    model.symmetry = detected_symmetry(&model);
     Ok(model)
+}
+
+/// Spacing of the surface samples the symmetry of a loaded mesh is judged on, metres.
+const SYMMETRY_SAMPLE_M: f32 = 0.003;
+
+/// The symmetry of a loaded mesh as [`crate::geometry::symmetry::detect`] finds it on its
+/// sampled surface (colours from vertex colours, texture and albedo): a scan of a plain can is
+/// continuous about its axis, a plain box has half turns, a printed one has none. What the
+/// dataset's `models_info.json` must say for ADD-S to score the object fairly.
+fn detected_symmetry(model: &ObjectModel) -> Symmetry {
+    use crate::geometry::symmetry::{detect, SymmetryClass};
+    let (mut points, mut normals, mut colors) = (Vec::new(), Vec::new(), Vec::new());
+    for m in &model.parts {
+        sample_surface(m, SYMMETRY_SAMPLE_M * 1e3 / 2.0, &mut points, &mut normals, &mut colors);
+    }
+    let cloud = crate::geometry::cloud::PointCloud {
+        points,
+        normals: Some(normals),
+        colors: Some(colors),
+    };
+    let Ok(down) = crate::geometry::cloud::voxel_downsample(&cloud, SYMMETRY_SAMPLE_M) else {
+        return Symmetry::None;
+    };
+    let Some(normals) = down.normals.as_deref() else {
+        return Symmetry::None;
+    };
+    let s = detect(&down.points, normals, down.colors.as_deref(), SYMMETRY_SAMPLE_M);
+    match s.class {
+        SymmetryClass::Continuous => Symmetry::Continuous {
+            axis: s.axis_dir,
+            offset_mm: s.axis_point.coords * 1e3,
+        },
+        SymmetryClass::Discrete => Symmetry::Discrete(vec![UnitQuaternion::from_axis_angle(
+            &nalgebra::Unit::new_normalize(s.axis_dir),
+            std::f32::consts::PI,
+        )]),
+        SymmetryClass::None | SymmetryClass::TextureFixed => Symmetry::None,
+    }
+}
+
+/// Appends points on every triangle of `mesh` (object frame, metres) about `step_mm` apart,
+/// with interpolated normals and their colours (albedo × texture × vertex colour, 8-bit).
+fn sample_surface(
+    mesh: &Mesh,
+    step_mm: f32,
+    points: &mut Vec<Point3>,
+    normals: &mut Vec<Vec3>,
+    colors: &mut Vec<[u8; 3]>,
+) {
+    if mesh.normals.len() != mesh.positions.len() {
+        return;
+    }
+    for f in &mesh.faces {
+        let [a, b, c] = f.map(|i| i as usize);
+        let (pa, pb, pc) = (mesh.positions[a], mesh.positions[b], mesh.positions[c]);
+        let longest = (pb - pa).norm().max((pc - pb).norm()).max((pa - pc).norm());
+        let n = ((longest / step_mm).ceil() as usize).clamp(1, 200);
+        for i in 0..=n {
+            for j in 0..=(n - i) {
+                let (u, v) = (i as f32 / n as f32, j as f32 / n as f32);
+                let w = 1.0 - u - v;
+                let p = pa.coords * w + pb.coords * u + pc.coords * v;
+                let nrm = mesh.normals[a] * w + mesh.normals[b] * u + mesh.normals[c] * v;
+                let mut col = mesh.material.albedo;
+                if let Some(t) = &mesh.material.texture {
+                    let uv = |k: usize| mesh.uvs[k];
+                    let tu = uv(a)[0] * w + uv(b)[0] * u + uv(c)[0] * v;
+                    let tv = uv(a)[1] * w + uv(b)[1] * u + uv(c)[1] * v;
+                    let tc = t.sample(tu, tv);
+                    col = [col[0] * tc[0], col[1] * tc[1], col[2] * tc[2]];
+                }
+                if !mesh.colors.is_empty() {
+                    let vc = |k: usize| mesh.colors[k];
+                    for (ch, x) in col.iter_mut().enumerate() {
+                        *x *= vc(a)[ch] * w + vc(b)[ch] * u + vc(c)[ch] * v;
+                    }
+                }
+                points.push(Point3::from(p * 1e-3));
+                normals.push(nrm.try_normalize(1e-9).unwrap_or(Vec3::z()));
+                colors.push(col.map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8));
+            }
+        }
+    }
 }
 
 fn ply_part(path: &Path) -> Result<Mesh> {

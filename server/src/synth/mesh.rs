@@ -206,6 +206,13 @@ pub enum Symmetry {
     None,
     /// Any rotation about the object's z axis (through the origin).
     ContinuousZ,
+    /// Any rotation about `axis` (unit, object frame) through `offset_mm`.
+    Continuous {
+        /// Unit direction.
+        axis: Vec3,
+        /// A point on the axis, mm.
+        offset_mm: Vec3,
+    },
     /// The listed rotations (besides identity) map the object onto itself.
     Discrete(Vec<UnitQuaternion<Real>>),
 }

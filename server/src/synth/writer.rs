@@ -233,6 +233,12 @@ pub fn write_models(models_dir: &Path, models: &[ObjectModel]) -> Result<Vec<f64
             Symmetry::ContinuousZ => {
                 e["symmetries_continuous"] = json!([{"axis": [0, 0, 1], "offset": [0, 0, 0]}]);
             }
+            Symmetry::Continuous { axis, offset_mm } => {
+                e["symmetries_continuous"] = json!([{
+                    "axis": [axis.x, axis.y, axis.z],
+                    "offset": [offset_mm.x, offset_mm.y, offset_mm.z],
+                }]);
+            }
             Symmetry::Discrete(rots) => {
                 let list: Vec<Value> = rots
                     .iter()

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use sa6d::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport, Roi, StageTiming,
+    RegisterOptions, RegisterReport, Roi, StageTiming, SymmetryReport,
 };
 use sa6d::error::{Error, Result};
 use sa6d::frame::RgbdFrame;
@@ -207,6 +207,7 @@ impl PoseEngine for CentroidTestEngine {
             canonical_points: total_points as u32,
             diameter_mm: 2.0 * radius,
             time_ms: started.elapsed().as_secs_f64() * 1000.0,
+            symmetry: SymmetryReport::default(),
         };
         Ok((model, report))
     }

@@ -26,7 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sa6d::api::convert;
 use sa6d::dataset::ply::{parse_ply, ModelMesh};
-use sa6d::engine::contract::RegisterReport;
+use sa6d::engine::contract::{RegisterReport, SymmetryReport};
 use sa6d::geometry::cloud::PointCloud;
 use sa6d::geometry::ply::{read_ply_from, write_ply_to, PlyFormat};
 use sa6d::math::{Intrinsics, Point3, Vec3};
@@ -878,6 +878,7 @@ fn stored_object(references: usize, registered: bool) -> StoredObject {
                 canonical_points: 100,
                 diameter_mm: 90.0,
                 time_ms: 12.0,
+                symmetry: SymmetryReport::default(),
             },
             model: vec![1, 2, 3, 4, 5],
         }),
@@ -903,7 +904,8 @@ fn store_header_extremes(rng: &mut ChaCha8Rng, file: &mut Vec<u8>) {
     }
     match rng.gen_range(0..3) {
         0 => {
-            file[8..12].copy_from_slice(&[0u32, 1, 3, u32::MAX][rng.gen_range(0..4)].to_le_bytes())
+            let versions = [0u32, 1, 2, format::FORMAT_VERSION + 1, u32::MAX];
+            file[8..12].copy_from_slice(&versions[rng.gen_range(0..versions.len())].to_le_bytes())
         }
         1 => file[16..24]
             .copy_from_slice(&[0u64, u64::MAX, 1 << 40][rng.gen_range(0..3)].to_le_bytes()),

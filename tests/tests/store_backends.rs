@@ -5,7 +5,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use sa6d::engine::contract::RegisterReport;
+use sa6d::engine::contract::{RegisterReport, SymmetryKind, SymmetryReport};
 use sa6d::error::Error;
 use sa6d::math::Intrinsics;
 use sa6d::store::{
@@ -45,6 +45,11 @@ fn report(loss: f32) -> RegisterReport {
         canonical_points: 100,
         diameter_mm: 80.0,
         time_ms: 12.0,
+        symmetry: SymmetryReport {
+            kind: SymmetryKind::TextureFixed,
+            axis_in_object: [0.0, 0.0, 1.0],
+            axis_point_mm: [1.5, -2.0, 40.0],
+        },
     }
 }
 

@@ -8,6 +8,7 @@ use sa6d_proto::v1 as pb;
 
 use crate::engine::contract::{
     pose_from_rotation_matrix, EstimateOptions, MaskRle, Presence, RegisterOptions, RegisterReport,
+    SymmetryKind, SymmetryReport,
 };
 use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3};
@@ -330,6 +331,28 @@ fn report_to_pb(r: &RegisterReport) -> pb::RegisterReport {
         canonical_points: r.canonical_points,
         diameter_mm: r.diameter_mm,
         time_ms: r.time_ms,
+        symmetry: Some(symmetry_to_pb(&r.symmetry)),
+    }
+}
+
+fn symmetry_to_pb(s: &SymmetryReport) -> pb::Symmetry {
+    let kind = match s.kind {
+        SymmetryKind::Unknown => pb::SymmetryKind::Unspecified,
+        SymmetryKind::None => pb::SymmetryKind::None,
+        SymmetryKind::TextureFixed => pb::SymmetryKind::TextureFixed,
+        SymmetryKind::Continuous => pb::SymmetryKind::Continuous,
+        SymmetryKind::Discrete => pb::SymmetryKind::Discrete,
+    };
+    let [axis_x, axis_y, axis_z] = s.axis_in_object;
+    let [point_x_mm, point_y_mm, point_z_mm] = s.axis_point_mm;
+    pb::Symmetry {
+        kind: kind as i32,
+        axis_x,
+        axis_y,
+        axis_z,
+        point_x_mm,
+        point_y_mm,
+        point_z_mm,
     }
 }
 
@@ -471,6 +494,41 @@ pub fn answer_to_pb(a: &ObjectAnswer) -> pb::ObjectEstimate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_report_carries_its_symmetry_to_the_wire_and_json() {
+        let report = RegisterReport {
+            loss: 0.1,
+            iterations: 3,
+            canonical_points: 100,
+            diameter_mm: 80.0,
+            time_ms: 5.0,
+            symmetry: SymmetryReport {
+                kind: SymmetryKind::TextureFixed,
+                axis_in_object: [0.0, 0.0, 1.0],
+                axis_point_mm: [1.0, 2.0, 3.0],
+            },
+        };
+        let wire = report_to_pb(&report).symmetry.unwrap();
+        assert_eq!(wire.kind(), pb::SymmetryKind::TextureFixed);
+        assert_eq!((wire.axis_x, wire.axis_y, wire.axis_z), (0.0, 0.0, 1.0));
+        assert_eq!(
+            (wire.point_x_mm, wire.point_y_mm, wire.point_z_mm),
+            (1.0, 2.0, 3.0)
+        );
+        let json = serde_json::to_value(report_to_pb(&report)).unwrap();
+        assert_eq!(json["symmetry"]["kind"], "SYMMETRY_KIND_TEXTURE_FIXED");
+        assert_eq!(json["symmetry"]["axisZ"], 1.0);
+        assert_eq!(json["symmetry"]["pointYMm"], 2.0);
+        let unknown = report_to_pb(&RegisterReport {
+            symmetry: SymmetryReport::default(),
+            ..report
+        });
+        assert_eq!(
+            unknown.symmetry.unwrap().kind(),
+            pb::SymmetryKind::Unspecified
+        );
+    }
 
     #[test]
     fn an_update_mask_names_each_field_once_in_either_spelling() {

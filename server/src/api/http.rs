@@ -722,14 +722,29 @@ mod tests {
                 canonical_points: 1,
                 diameter_mm: 1.0,
                 time_ms: 1.0,
+                symmetry: Some(pb::Symmetry {
+                    kind: pb::SymmetryKind::Continuous as i32,
+                    axis_x: 1.0,
+                    axis_y: 1.0,
+                    axis_z: 1.0,
+                    point_x_mm: 1.0,
+                    point_y_mm: 1.0,
+                    point_z_mm: 1.0,
+                }),
             }),
             model_size_bytes: 1,
             created_unix_ms: 1,
             labels: labels.clone(),
             model_version: 1,
         };
+        let report = object.report.unwrap();
         let messages = [
             ("Object", serde_json::to_value(&object).unwrap()),
+            ("RegisterReport", serde_json::to_value(report).unwrap()),
+            (
+                "Symmetry",
+                serde_json::to_value(report.symmetry.unwrap()).unwrap(),
+            ),
             (
                 "CreateObjectRequest",
                 serde_json::to_value(pb::CreateObjectRequest {

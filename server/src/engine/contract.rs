@@ -152,6 +152,37 @@ pub struct RegisterReport {
     pub diameter_mm: f32,
     /// Wall time of registration, ms.
     pub time_ms: f64,
+    /// Symmetry found in the fused cloud: whether ADD or ADD-S fits this object.
+    #[serde(default)]
+    pub symmetry: SymmetryReport,
+}
+
+/// How the object looks the same when turned, as registration found it from the fused cloud:
+/// tells a caller whether the rotation about an axis is defined, and so whether ADD or ADD-S is fair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum SymmetryKind {
+    /// Registered before the service detected symmetry (an older stored object).
+    #[default]
+    Unknown,
+    /// The shape alone fixes the rotation.
+    None,
+    /// The shape turns into itself about an axis but the print does not: colour fixes the rotation.
+    TextureFixed,
+    /// Neither shape nor colour changes when turned about the axis: the rotation about it is arbitrary.
+    Continuous,
+    /// A half turn about the axis changes neither shape nor colour (a plain box).
+    Discrete,
+}
+
+/// The symmetry registration found, with its axis.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct SymmetryReport {
+    /// What kind.
+    pub kind: SymmetryKind,
+    /// Unit direction of the axis, object frame (zero for `None` and `Unknown`).
+    pub axis_in_object: [f32; 3],
+    /// A point on the axis, object frame, mm.
+    pub axis_point_mm: [f32; 3],
 }
 
 /// A presence threshold at the cosine's floor turns the presence test off: the best segment

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport, PRESENCE_TEST_OFF,
+    RegisterOptions, RegisterReport, SymmetryReport, PRESENCE_TEST_OFF,
 };
 use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
@@ -227,6 +227,7 @@ impl PoseEngine for Sa6dEngine {
             canonical_points: reg.model.canonical.points_in_object.len() as u32,
             diameter_mm: mm_from_m(reg.model.diameter_m),
             time_ms: started.elapsed().as_secs_f64() * 1e3,
+            symmetry: SymmetryReport::default(),
         };
         tracing::debug!(?reg.timings, "registered object");
         Ok((reg.model, report))

@@ -461,6 +461,7 @@ fn sync_dir(dir: &Path) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::contract::SymmetryReport;
 
     fn object(id: &str, refs: usize) -> StoredObject {
         StoredObject {
@@ -531,6 +532,7 @@ mod tests {
             canonical_points: 10,
             diameter_mm: 100.0,
             time_ms: 1.0,
+            symmetry: SymmetryReport::default(),
         };
         let mut changes = store.subscribe();
         assert_eq!(store.save_model("a", 7, report, vec![1]).await.unwrap(), 1);

@@ -3,8 +3,8 @@
 //! ```text
 //! offset  size  field
 //!      0     8  magic  b"SA6DOBJ\0"
-//!      8     4  format version (u32 LE) — of the payload; 1 is still read (no labels, no
-//!               model versions)
+//!      8     4  format version (u32 LE) — of the payload: 3; still read are 2 (no symmetry
+//!               in the report) and 1 (nor labels, nor model versions)
 //!     12     4  engine model version (u32 LE) — `PoseEngine::model_version` of the model inside
 //!     16     8  payload length in bytes (u64 LE)
 //!     24     4  CRC-32 (IEEE) of the payload (u32 LE)
@@ -21,7 +21,7 @@ use crate::math::{Intrinsics, Iso3, Real};
 /// First bytes of every object file.
 pub const MAGIC: &[u8; 8] = b"SA6DOBJ\0";
 /// Version of the payload this build writes.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 /// The oldest payload version this build still reads.
 const OLDEST_READ_VERSION: u32 = 1;
 
@@ -103,11 +103,74 @@ pub struct StoredObject {
     pub registration: Option<Registration>,
 }
 
-/// Payload version 1: the same object without labels and model versions.
+/// Payload version 2: the same object with a report that has no symmetry.
+mod v2 {
+    use serde::{Deserialize, Serialize};
+
+    use super::ReferenceRecord;
+    use crate::engine::contract::{SymmetryKind, SymmetryReport};
+
+    #[derive(Clone, Copy, Serialize, Deserialize)]
+    pub struct RegisterReport {
+        pub loss: f32,
+        pub iterations: u32,
+        pub canonical_points: u32,
+        pub diameter_mm: f32,
+        pub time_ms: f64,
+    }
+
+    impl From<RegisterReport> for super::RegisterReport {
+        fn from(r: RegisterReport) -> Self {
+            Self {
+                loss: r.loss,
+                iterations: r.iterations,
+                canonical_points: r.canonical_points,
+                diameter_mm: r.diameter_mm,
+                time_ms: r.time_ms,
+                symmetry: SymmetryReport {
+                    kind: SymmetryKind::Unknown,
+                    ..SymmetryReport::default()
+                },
+            }
+        }
+    }
+
+    #[derive(Deserialize)]
+    pub struct Registration {
+        pub model_version: u64,
+        pub report: RegisterReport,
+        #[serde(with = "super::byte_buf")]
+        pub model: Vec<u8>,
+    }
+
+    #[derive(Deserialize)]
+    pub struct StoredObject {
+        pub meta: super::ObjectMeta,
+        pub references: Vec<ReferenceRecord>,
+        pub registration: Option<Registration>,
+    }
+
+    impl From<StoredObject> for super::StoredObject {
+        fn from(o: StoredObject) -> Self {
+            Self {
+                meta: o.meta,
+                references: o.references,
+                registration: o.registration.map(|r| super::Registration {
+                    model_version: r.model_version,
+                    report: r.report.into(),
+                    model: r.model,
+                }),
+            }
+        }
+    }
+}
+
+/// Payload version 1: the version-2 object without labels and model versions.
 mod v1 {
     use serde::Deserialize;
 
-    use super::{ReferenceRecord, RegisterReport};
+    use super::v2::RegisterReport;
+    use super::ReferenceRecord;
 
     #[derive(Deserialize)]
     pub struct ObjectMeta {
@@ -142,7 +205,7 @@ mod v1 {
                 references: o.references,
                 registration: o.registration.map(|r| super::Registration {
                     model_version: 1,
-                    report: r.report,
+                    report: r.report.into(),
                     model: r.model,
                 }),
             }
@@ -269,12 +332,14 @@ pub fn decode(bytes: &[u8]) -> Result<(StoredObject, u32), DecodeError> {
         return Err(DecodeError::Checksum { stored, computed });
     }
     let payload_error = |e: postcard::Error| DecodeError::Payload(e.to_string());
-    let object = if version == 1 {
-        postcard::from_bytes::<v1::StoredObject>(payload)
+    let object = match version {
+        1 => postcard::from_bytes::<v1::StoredObject>(payload)
             .map_err(payload_error)?
-            .into()
-    } else {
-        postcard::from_bytes(payload).map_err(payload_error)?
+            .into(),
+        2 => postcard::from_bytes::<v2::StoredObject>(payload)
+            .map_err(payload_error)?
+            .into(),
+        _ => postcard::from_bytes(payload).map_err(payload_error)?,
     };
     Ok((object, engine_model_version))
 }
@@ -282,6 +347,7 @@ pub fn decode(bytes: &[u8]) -> Result<(StoredObject, u32), DecodeError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::contract::{SymmetryKind, SymmetryReport};
 
     fn sample() -> StoredObject {
         let pose = Iso3::translation(1.0, 2.0, 300.0);
@@ -314,6 +380,11 @@ mod tests {
                     canonical_points: 1000,
                     diameter_mm: 120.0,
                     time_ms: 900.0,
+                    symmetry: SymmetryReport {
+                        kind: SymmetryKind::TextureFixed,
+                        axis_in_object: [0.0, 0.0, 1.0],
+                        axis_point_mm: [2.0, -1.0, 35.0],
+                    },
                 },
                 model: vec![9; 10],
             }),
@@ -324,9 +395,14 @@ mod tests {
     fn round_trips() {
         let obj = sample();
         let bytes = encode(&obj, 7);
+        assert_eq!(bytes[8..12], 3u32.to_le_bytes());
         let (back, v) = decode(&bytes).unwrap();
         assert_eq!(back, obj);
         assert_eq!(v, 7);
+        assert_eq!(
+            back.registration.unwrap().report.symmetry,
+            obj.registration.unwrap().report.symmetry
+        );
         assert_eq!(
             back.references[0].camera_from_object(),
             Iso3::translation(1.0, 2.0, 300.0)
@@ -373,9 +449,81 @@ mod tests {
         created_unix_ms: u64,
     }
 
+    /// The report as versions 1 and 2 wrote it.
+    fn old_report(r: &RegisterReport) -> v2::RegisterReport {
+        v2::RegisterReport {
+            loss: r.loss,
+            iterations: r.iterations,
+            canonical_points: r.canonical_points,
+            diameter_mm: r.diameter_mm,
+            time_ms: r.time_ms,
+        }
+    }
+
+    /// A file of payload `version` around `payload`, otherwise as `encode` writes it.
+    fn file_of(version: u32, payload: &[u8], engine_model_version: u32) -> Vec<u8> {
+        let mut file = encode(&sample(), engine_model_version)[..HEADER_LEN].to_vec();
+        file[8..12].copy_from_slice(&version.to_le_bytes());
+        file[16..24].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+        file[24..28].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        file.extend_from_slice(payload);
+        file
+    }
+
+    #[derive(Serialize)]
+    struct V2Registration<'a> {
+        model_version: u64,
+        report: v2::RegisterReport,
+        #[serde(with = "byte_buf")]
+        model: &'a Vec<u8>,
+    }
+
+    #[derive(Serialize)]
+    struct V2Object<'a> {
+        meta: &'a ObjectMeta,
+        references: &'a [ReferenceRecord],
+        registration: Option<V2Registration<'a>>,
+    }
+
+    #[test]
+    fn version_2_files_still_read_with_unknown_symmetry() {
+        let now = sample();
+        let reg = now.registration.as_ref().unwrap();
+        let payload = postcard::to_stdvec(&V2Object {
+            meta: &now.meta,
+            references: &now.references,
+            registration: Some(V2Registration {
+                model_version: reg.model_version,
+                report: old_report(&reg.report),
+                model: &reg.model,
+            }),
+        })
+        .unwrap();
+        let (old, v) = decode(&file_of(2, &payload, 6)).unwrap();
+        assert_eq!(v, 6);
+        let old_reg = old.registration.as_ref().unwrap();
+        assert_eq!(old_reg.report.symmetry.kind, SymmetryKind::Unknown);
+        assert_eq!(old_reg.report.symmetry, SymmetryReport::default());
+        let expected = StoredObject {
+            registration: Some(Registration {
+                report: RegisterReport {
+                    symmetry: SymmetryReport::default(),
+                    ..reg.report
+                },
+                ..reg.clone()
+            }),
+            ..now.clone()
+        };
+        assert_eq!(old, expected);
+        assert!(
+            decode(&file_of(3, &payload, 6)).is_err(),
+            "a version-2 payload is not a version-3 one"
+        );
+    }
+
     #[derive(Serialize)]
     struct V1Registration<'a> {
-        report: RegisterReport,
+        report: v2::RegisterReport,
         #[serde(with = "byte_buf")]
         model: &'a Vec<u8>,
     }
@@ -399,22 +547,20 @@ mod tests {
             },
             references: &now.references,
             registration: Some(V1Registration {
-                report: reg.report,
+                report: old_report(&reg.report),
                 model: &reg.model,
             }),
         })
         .unwrap();
-        let mut file = encode(&now, 5)[..HEADER_LEN].to_vec();
-        file[8..12].copy_from_slice(&1u32.to_le_bytes());
-        file[16..24].copy_from_slice(&(payload.len() as u64).to_le_bytes());
-        file[24..28].copy_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        file.extend_from_slice(&payload);
-        let (old, v) = decode(&file).unwrap();
+        let (old, v) = decode(&file_of(1, &payload, 5)).unwrap();
         assert_eq!(v, 5);
         assert!(old.meta.labels.is_empty());
         assert_eq!(old.registration.as_ref().unwrap().model_version, 1);
         assert_eq!(old.references, now.references);
-        assert_eq!(old.registration.unwrap().model, reg.model);
+        let old_reg = old.registration.unwrap();
+        assert_eq!(old_reg.model, reg.model);
+        assert_eq!(old_reg.report.diameter_mm, reg.report.diameter_mm);
+        assert_eq!(old_reg.report.symmetry.kind, SymmetryKind::Unknown);
     }
 
     #[test]

@@ -357,8 +357,7 @@ fn record_of(row: &Row) -> Result<ObjectRecord> {
         Some(report) => Some(ModelSummary {
             model_version: row.get::<_, i64>(5) as u64,
             engine_model_version: row.get::<_, Option<i32>>(6).unwrap_or_default() as u32,
-            report: serde_json::from_value(report)
-                .map_err(|e| Error::Internal(format!("stored report does not decode: {e}")))?,
+            report: report_of(report)?,
             stored_bytes: row.get::<_, i64>(8) as u64,
         }),
     };
@@ -372,6 +371,12 @@ fn record_of(row: &Row) -> Result<ObjectRecord> {
         reference_count: row.get::<_, i32>(4) as usize,
         model,
     })
+}
+
+/// Reads a stored report; rows written before a field existed decode with its default.
+fn report_of(json: serde_json::Value) -> Result<RegisterReport> {
+    serde_json::from_value(json)
+        .map_err(|e| Error::Internal(format!("stored report does not decode: {e}")))
 }
 
 fn labels_json(labels: &Labels) -> serde_json::Value {
@@ -639,8 +644,7 @@ impl ObjectStore for PgStore {
         Ok(Some(StoredModel {
             model_version: row.get::<_, i64>(0) as u64,
             engine_model_version: row.get::<_, Option<i32>>(1).unwrap_or_default() as u32,
-            report: serde_json::from_value(report)
-                .map_err(|e| Error::Internal(format!("stored report does not decode: {e}")))?,
+            report: report_of(report)?,
             bytes,
         }))
     }
@@ -698,6 +702,7 @@ impl ObjectStore for PgStore {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::contract::{SymmetryKind, SymmetryReport};
 
     #[test]
     fn passwords_stay_out_of_logs() {
@@ -731,6 +736,31 @@ mod tests {
             e.to_string().contains("store") && e.to_string().contains("sslrootcert"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn reports_stored_before_symmetry_decode_as_unknown() {
+        let old = serde_json::json!({
+            "loss": 0.01,
+            "iterations": 30,
+            "canonical_points": 5000,
+            "diameter_mm": 120.0,
+            "time_ms": 800.0,
+        });
+        let report = report_of(old).unwrap();
+        assert_eq!(report.symmetry, SymmetryReport::default());
+        assert_eq!(report.symmetry.kind, SymmetryKind::Unknown);
+        assert_eq!(report.diameter_mm, 120.0);
+        let now = RegisterReport {
+            symmetry: SymmetryReport {
+                kind: SymmetryKind::Continuous,
+                axis_in_object: [0.0, 1.0, 0.0],
+                axis_point_mm: [0.0, 0.0, 12.5],
+            },
+            ..report
+        };
+        assert_eq!(report_of(serde_json::to_value(now).unwrap()).unwrap(), now);
+        assert!(report_of(serde_json::json!({"loss": "x"})).is_err());
     }
 
     #[test]

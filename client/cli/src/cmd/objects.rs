@@ -120,6 +120,21 @@ fn state(o: &pb::Object) -> &'static str {
     }
 }
 
+/// The symmetry kind registration found, as one word (`unknown` before registration or for
+/// objects registered before the service detected symmetry).
+pub(crate) fn symmetry(r: &pb::RegisterReport) -> &'static str {
+    let kind = r.symmetry.map_or(Ok(pb::SymmetryKind::Unspecified), |s| {
+        pb::SymmetryKind::try_from(s.kind)
+    });
+    match kind {
+        Ok(pb::SymmetryKind::None) => "none",
+        Ok(pb::SymmetryKind::TextureFixed) => "texture_fixed",
+        Ok(pb::SymmetryKind::Continuous) => "continuous",
+        Ok(pb::SymmetryKind::Discrete) => "discrete",
+        Ok(pb::SymmetryKind::Unspecified) | Err(_) => "unknown",
+    }
+}
+
 /// Labels as `{key=value,…}`, ordered by key.
 fn labels_text(labels: &HashMap<String, String>) -> String {
     let sorted: BTreeMap<_, _> = labels.iter().collect();
@@ -130,13 +145,14 @@ fn labels_text(labels: &HashMap<String, String>) -> String {
 fn line(o: &pb::Object) -> String {
     let r = o.report.unwrap_or_default();
     format!(
-        "{:<24} {:<11} v={:<3} refs={:<3} diameter_mm={:<7.1} points={:<7} model_kb={:<7} labels={} {}",
+        "{:<24} {:<11} v={:<3} refs={:<3} diameter_mm={:<7.1} points={:<7} symmetry={:<13} model_kb={:<7} labels={} {}",
         o.object_id,
         state(o),
         o.model_version,
         o.reference_count,
         r.diameter_mm,
         r.canonical_points,
+        symmetry(&r),
         o.model_size_bytes / 1024,
         labels_text(&o.labels),
         o.display_name
@@ -387,6 +403,20 @@ mod tests {
         };
         let l = line(&o);
         assert!(l.contains(" v=2 "), "{l}");
+        assert!(l.contains(" symmetry=unknown "), "{l}");
         assert!(l.contains("labels={bin=3,sku=A-1} Red mug"), "{l}");
+        let registered = pb::Object {
+            report: Some(pb::RegisterReport {
+                symmetry: Some(pb::Symmetry {
+                    kind: pb::SymmetryKind::Continuous as i32,
+                    axis_z: 1.0,
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }),
+            ..o
+        };
+        let l = line(&registered);
+        assert!(l.contains(" symmetry=continuous "), "{l}");
     }
 }

@@ -96,11 +96,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .context("register")?;
         let r = object.report.unwrap_or_default();
         println!(
-            "registered {id}: loss={:.4} iterations={} canonical_points={} diameter_mm={:.1} time_ms={:.0} (round trip {:.0} ms)",
+            "registered {id}: loss={:.4} iterations={} canonical_points={} diameter_mm={:.1} symmetry={} time_ms={:.0} (round trip {:.0} ms)",
             r.loss,
             r.iterations,
             r.canonical_points,
             r.diameter_mm,
+            crate::cmd::objects::symmetry(&r),
             r.time_ms,
             started.elapsed().as_secs_f64() * 1000.0
         );

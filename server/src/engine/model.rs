@@ -297,6 +297,29 @@ impl ObjectModel {
         Ok(self.canonical_index.2.get_or_init(|| index).clone())
     }
 
+    /// How the object looks the same when turned ([`crate::geometry::symmetry::detect`]), judged
+    /// on the colour detail where the model has one (the registration cloud's colours are too
+    /// coarse to see print), else on the canonical cloud.
+    pub fn symmetry(&self) -> crate::geometry::symmetry::Symmetry {
+        let d = &self.canonical.detail;
+        let c = &self.canonical;
+        if d.points_in_object.len() >= 3 {
+            crate::geometry::symmetry::detect(
+                &d.points_in_object,
+                &d.normals_in_object,
+                Some(&d.colors),
+                d.spacing_m,
+            )
+        } else {
+            crate::geometry::symmetry::detect(
+                &c.points_in_object,
+                &c.normals_in_object,
+                Some(&c.colors),
+                c.voxel_m,
+            )
+        }
+    }
+
     /// The polish's turn axes of the canonical cloud (`None` when it has too few points),
     /// computed on the first call and then reused: they depend only on the cloud.
     pub fn turn_axes(&self) -> Option<TurnAxes> {

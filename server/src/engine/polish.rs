@@ -10,12 +10,12 @@
 use rayon::prelude::*;
 
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
-pub use crate::geometry::symmetry::{principal_axes, revolution_axis};
 use crate::error::Result;
 use crate::geometry::colored_icp::{
     colored_icp, rotational_ambiguity, ColourField, ColourTarget, AMBIGUOUS_STIFFNESS_SHARE,
 };
 use crate::geometry::pipeline::PreparedCloud;
+pub use crate::geometry::symmetry::{principal_axes, revolution_axis};
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Rotation steps of the search, degrees, coarse to fine.
@@ -107,35 +107,50 @@ impl TurnAxes {
 /// reaches the optimum from the nearest turn.
 const SWEEP_STEP_DEG: Real = 30.0;
 
-/// The best-scoring of a pose and its turns about the sweep axes (in [`SWEEP_STEP_DEG`] steps,
-/// which include the quarter and half turns): catches the turn about a can's or bottle's axis
-/// that only the print tells, a mug's turn that only the handle tells, and the end-for-end
-/// flips of boxes, which no local search reaches.
-fn best_turn(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes) -> Refined {
+/// The `k` best-scoring of a pose and its turns about the sweep axes (in [`SWEEP_STEP_DEG`]
+/// steps, which include the quarter and half turns), at least 1.5 steps apart: the basins a
+/// climb starts from. Catches the turn about a can's or bottle's axis that only the print
+/// tells, a mug's turn that only the handle tells, and the end-for-end flips of boxes, which
+/// no local search reaches; more than one start, because the best turn at that step is not
+/// always the basin that climbs highest.
+fn top_turns(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes, k: usize) -> Vec<Refined> {
     let turns = (360.0 / SWEEP_STEP_DEG).round() as usize;
-    let poses: Vec<Iso3> = axes
-        .lines
+    let mut poses: Vec<Iso3> = vec![start.camera_from_object];
+    for (point, axis) in &axes.lines {
+        poses.extend((1..turns).map(|j| {
+            let angle = j as Real * std::f32::consts::TAU / turns as Real;
+            turned(&start.camera_from_object, point, axis, angle)
+        }));
+    }
+    let mut all: Vec<Refined> = poses
         .iter()
-        .flat_map(|(point, axis)| {
-            (1..turns).map(move |k| {
-                turned(
-                    &start.camera_from_object,
-                    point,
-                    axis,
-                    k as Real * std::f32::consts::TAU / turns as Real,
-                )
-            })
+        .zip(ctx.score_all(&poses))
+        .map(|(pose, score)| Refined {
+            camera_from_object: *pose,
+            score,
+            ..*start
         })
         .collect();
-    let mut best = *start;
-    for (pose, score) in poses.iter().zip(ctx.score_all(&poses)) {
-        if score.score > best.score.score {
-            best.camera_from_object = *pose;
-            best.score = score;
+    all.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
+    let apart = 1.5 * SWEEP_STEP_DEG.to_radians();
+    let mut out: Vec<Refined> = Vec::with_capacity(k);
+    for r in all {
+        let rot = &r.camera_from_object.rotation;
+        if out
+            .iter()
+            .all(|o| o.camera_from_object.rotation.angle_to(rot) > apart)
+        {
+            out.push(r);
+            if out.len() == k {
+                break;
+            }
         }
     }
-    best
+    out
 }
+
+/// Basins the rotation climb starts from per polished pose ([`top_turns`]).
+const CLIMB_STARTS: usize = 3;
 
 /// What the colour-aware refinement needs: the model's colour detail with its intensity field,
 /// and the query's target pixels as points at the detail's spacing (camera frame) with their
@@ -159,7 +174,13 @@ const COLOURED_ICP_ITERATIONS: usize = 20;
 impl ColourRefine<'_> {
     /// Whether geometry leaves a rotation of `pose` nearly free (see [`rotational_ambiguity`]),
     /// so that the colour must fix it.
-    fn needed(&self, local: &PreparedCloud, ctx: &ScoringContext<'_>, pose: &Iso3, voxel_m: Real) -> bool {
+    fn needed(
+        &self,
+        local: &PreparedCloud,
+        ctx: &ScoringContext<'_>,
+        pose: &Iso3,
+        voxel_m: Real,
+    ) -> bool {
         let Some(normals) = ctx.canonical.cloud.normals.as_deref() else {
             return false;
         };
@@ -228,8 +249,11 @@ pub fn polish_top(
                 score: judge.score(&r.camera_from_object),
                 ..*r
             };
-            let turned = best_turn(judge, &start, axes);
-            let climbed = climb_rotation(judge, &turned, &axes.centre);
+            let climbed = top_turns(judge, &start, axes, CLIMB_STARTS)
+                .iter()
+                .map(|t| climb_rotation(judge, t, &axes.centre))
+                .max_by(|a, b| a.score.score.total_cmp(&b.score.score))
+                .unwrap_or(start);
             if climbed.camera_from_object == start.camera_from_object {
                 return Ok((*r, start.score.score));
             }
@@ -319,10 +343,9 @@ mod tests {
         }
     }
 
-    /// The sweep about the principal axes and the climb find a printed can's roll from a start
-    /// turned 110° about its axis, where ICP would stay.
-    #[test]
-    fn sweep_and_climb_recover_the_roll_of_a_printed_can() {
+    /// A frame of the fine printed can under `truth` (320×240, shaded left to right as the
+    /// references never were) and the can's mask.
+    fn printed_can_frame(truth: &Iso3) -> (RgbdFrame, Vec<bool>) {
         let k = Intrinsics {
             fx: 300.0,
             fy: 300.0,
@@ -330,11 +353,10 @@ mod tests {
             cy: 119.5,
         };
         let fine = printed_can(0.035, 0.05, 0.0015);
-        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
         let r = render_depth(
             &fine.points,
             fine.normals.as_deref(),
-            &truth,
+            truth,
             &k,
             (320, 240),
             1,
@@ -360,6 +382,15 @@ mod tests {
             data: depth,
         };
         let frame = RgbdFrame::new(rgb, depth, k).unwrap();
+        (frame, mask)
+    }
+
+    /// The sweep about the principal axes and the climb find a printed can's roll from a start
+    /// turned 110° about its axis, where ICP would stay.
+    #[test]
+    fn sweep_and_climb_recover_the_roll_of_a_printed_can() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let (frame, mask) = printed_can_frame(&truth);
         let coarse = printed_can(0.035, 0.05, 0.004);
         let canonical = PreparedCloud {
             tree: KdTree::new(&coarse.points).unwrap(),
@@ -381,7 +412,7 @@ mod tests {
             score: ctx.score(&start_pose),
             icp_fitness: 0.0,
         };
-        let turned = best_turn(&ctx, &start, &axes);
+        let turned = top_turns(&ctx, &start, &axes, 1)[0];
         let climbed = climb_rotation(&ctx, &turned, &axes.centre);
         let err = climbed
             .camera_from_object
@@ -389,6 +420,95 @@ mod tests {
             .angle_to(&truth.rotation);
         assert!(err < 8f32.to_radians(), "{} deg", err.to_degrees());
         assert!(climbed.score.score > start.score.score + 0.1, "{climbed:?}");
+    }
+
+    /// The whole polish with the colour detail and the coloured ICP: a printed can's pose
+    /// turned 90° about its axis comes back within 2°, while the same can unpainted reports a
+    /// continuous symmetry (so its roll is not a fact to be corrected).
+    #[test]
+    fn polish_corrects_a_quarter_turn_of_a_printed_can() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let (frame, mask) = printed_can_frame(&truth);
+        let prepare = |c: PointCloud| PreparedCloud {
+            tree: KdTree::new(&c.points).unwrap(),
+            features: Vec::new(),
+            cloud: c,
+        };
+        let canonical = prepare(printed_can(0.035, 0.05, 0.005));
+        let detail = prepare(printed_can(0.035, 0.05, 0.0025));
+        let field = ColourField::of_cloud(
+            &detail.cloud.points,
+            detail.cloud.normals.as_deref().unwrap(),
+            detail.cloud.colors.as_deref().unwrap(),
+            &detail.tree,
+        )
+        .unwrap();
+        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.005, 8);
+        let judge = ScoringContext::new(&frame, &mask, &detail, 0.12, 0.0025, 8);
+        let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
+        let source = crate::geometry::cloud::voxel_downsample(&raw, 0.0025).unwrap();
+        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.005).unwrap());
+        let intensity: Vec<f32> = source
+            .colors
+            .as_ref()
+            .unwrap()
+            .iter()
+            .map(|&c| crate::geometry::colored_icp::intensity(c))
+            .collect();
+        let colour = ColourRefine {
+            detail: &detail,
+            field: &field,
+            source_points: &source.points,
+            source_intensity: &intensity,
+            spacing_m: 0.0025,
+        };
+        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
+            .unwrap();
+        let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 90f32.to_radians()));
+        let mut refined = vec![Refined {
+            camera_from_object: start_pose,
+            source: Source::Rpm,
+            score: ctx.score(&start_pose),
+            icp_fitness: 0.0,
+        }];
+        polish_top(
+            &ctx,
+            Some(&judge),
+            Some(&colour),
+            &local,
+            0.005,
+            &mut refined,
+            1,
+            Some(&axes),
+        )
+        .unwrap();
+        let err = refined[0]
+            .camera_from_object
+            .rotation
+            .angle_to(&truth.rotation);
+        assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
+        let plain = printed_can(0.035, 0.05, 0.0025);
+        let grey = vec![[150u8, 150, 150]; plain.points.len()];
+        let s = crate::geometry::symmetry::detect(
+            &plain.points,
+            plain.normals.as_deref().unwrap(),
+            Some(&grey),
+            0.0025,
+        );
+        assert_eq!(
+            s.class,
+            crate::geometry::symmetry::SymmetryClass::Continuous
+        );
+        let printed = crate::geometry::symmetry::detect(
+            &detail.cloud.points,
+            detail.cloud.normals.as_deref().unwrap(),
+            detail.cloud.colors.as_deref(),
+            0.0025,
+        );
+        assert_eq!(
+            printed.class,
+            crate::geometry::symmetry::SymmetryClass::TextureFixed
+        );
     }
 
     /// The turning centre is the middle of the extent, not the centroid: a box missing one face

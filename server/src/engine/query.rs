@@ -52,6 +52,14 @@ pub enum Ablation {
     NoColourRefine,
 }
 
+impl Ablation {
+    /// Whether candidates are verified by pose (the shortlist and the growth): the full method
+    /// and its colour ablation, not the stage ablations.
+    pub fn verifies(self) -> bool {
+        matches!(self, Ablation::Full | Ablation::NoColourRefine)
+    }
+}
+
 impl std::str::FromStr for Ablation {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
@@ -442,7 +450,7 @@ fn shortlist(
     let thr = config
         .min_confidence
         .unwrap_or(model.adapted.present_threshold);
-    let max = if config.ablation == Ablation::Full {
+    let max = if config.ablation.verifies() {
         config.verify_max_candidates
     } else {
         1
@@ -552,7 +560,7 @@ pub fn query(
     let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
     // Verification (the shortlist and this growth) belongs to the full method, not the ablations.
     let best = match (best, seg.as_ref()) {
-        (Some(b), Some(seg)) if config.ablation == Ablation::Full => {
+        (Some(b), Some(seg)) if config.ablation.verifies() => {
             Some(grow(&verifier, seg, b, &mut clock)?)
         }
         (b, _) => b,
@@ -586,13 +594,16 @@ pub fn query(
             Some(_) => Some(colour_source(frame, &best.pixels.geometry_mask, spacing_m)?),
             None => None,
         };
-        let colour = detail_index.as_deref().zip(source.as_ref()).map(|(c, s)| ColourRefine {
-            detail: &c.cloud,
-            field: &c.field,
-            source_points: &s.0,
-            source_intensity: &s.1,
-            spacing_m,
-        });
+        let colour = detail_index
+            .as_deref()
+            .zip(source.as_ref())
+            .map(|(c, s)| ColourRefine {
+                detail: &c.cloud,
+                field: &c.field,
+                source_points: &s.0,
+                source_intensity: &s.1,
+                spacing_m,
+            });
         polish_top(
             &ctx,
             detail.as_ref(),
@@ -643,7 +654,11 @@ fn colour_source(
     let intensity = down
         .colors
         .as_deref()
-        .map(|c| c.iter().map(|&c| crate::geometry::colored_icp::intensity(c)).collect())
+        .map(|c| {
+            c.iter()
+                .map(|&c| crate::geometry::colored_icp::intensity(c))
+                .collect()
+        })
         .unwrap_or_else(|| vec![0.5; down.points.len()]);
     Ok((down.points, intensity))
 }
@@ -723,7 +738,7 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
     let geometry_only = config.ablation == Ablation::GeometryOnly;
     let use_rpm = matches!(
         config.ablation,
-        Ablation::Full | Ablation::NoRfm | Ablation::GeometryOnly
+        Ablation::Full | Ablation::NoColourRefine | Ablation::NoRfm | Ablation::GeometryOnly
     );
     let ready = local_cloud(frame, &pixels.geometry_mask, d)
         .and_then(|(l, share)| prepare_local(&l, params, use_rpm).map(|p| (l, share, p)));

@@ -18,7 +18,9 @@ use crate::engine::crops::CropWindow;
 use crate::engine::initial_pose::{
     lift_keypoints, roll_angles, CROP_EXTENT_DIAMETERS, CROP_SIDE_PX, KEYPOINTS_PER_CROP,
 };
-use crate::engine::model::{CanonicalCloud, ColourDetail, ObjectModel, ReferenceView, MODEL_VERSION};
+use crate::engine::model::{
+    CanonicalCloud, ColourDetail, ObjectModel, ReferenceView, MODEL_VERSION,
+};
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport, SymmetryReport, PRESENCE_TEST_OFF,
+    RegisterOptions, RegisterReport, SymmetryKind, SymmetryReport, PRESENCE_TEST_OFF,
 };
 use crate::engine::crops::roi_for_pose;
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
@@ -227,7 +227,7 @@ impl PoseEngine for Sa6dEngine {
             canonical_points: reg.model.canonical.points_in_object.len() as u32,
             diameter_mm: mm_from_m(reg.model.diameter_m),
             time_ms: started.elapsed().as_secs_f64() * 1e3,
-            symmetry: SymmetryReport::default(),
+            symmetry: symmetry_report(&reg.model.symmetry()),
         };
         tracing::debug!(?reg.timings, "registered object");
         Ok((reg.model, report))
@@ -246,5 +246,22 @@ impl PoseEngine for Sa6dEngine {
 
     fn model_size_bytes(&self, model: &ObjectModel) -> usize {
         model.size_bytes()
+    }
+}
+
+/// The contract's view of a model's symmetry (axis point in mm).
+fn symmetry_report(s: &crate::geometry::symmetry::Symmetry) -> SymmetryReport {
+    use crate::geometry::symmetry::SymmetryClass;
+    let kind = match s.class {
+        SymmetryClass::None => SymmetryKind::None,
+        SymmetryClass::TextureFixed => SymmetryKind::TextureFixed,
+        SymmetryClass::Continuous => SymmetryKind::Continuous,
+        SymmetryClass::Discrete => SymmetryKind::Discrete,
+    };
+    let p = s.axis_point.coords * 1e3;
+    SymmetryReport {
+        kind,
+        axis_in_object: [s.axis_dir.x, s.axis_dir.y, s.axis_dir.z],
+        axis_point_mm: [p.x, p.y, p.z],
     }
 }

@@ -13,7 +13,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use crate::dataset::{Dataset, GtInstance, PoseEstimate};
-use crate::engine::contract::{EstimateOptions, RegisterOptions};
+use crate::engine::contract::{EstimateOptions, RegisterOptions, SymmetryKind};
 use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
 use crate::eval::canonical::FusionCheck;
@@ -328,6 +328,10 @@ pub struct ObjectRun {
     pub queries: usize,
     /// Queries answered "not present".
     pub not_present: usize,
+    /// The symmetry registration reported.
+    pub symmetry: SymmetryKind,
+    /// Whether `models_info.json` marks the object symmetric (scored with ADD-S).
+    pub symmetric_in_dataset: bool,
 }
 
 impl ObjectRun {
@@ -342,14 +346,27 @@ impl ObjectRun {
             )
         });
         format!(
-            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm{fusion}), {} queries, {} not present",
+            "obj {:>3}: registered in {:.0} ms ({:.1} MB, d̂ {:.0} mm{fusion}, symmetry {}, {} in the dataset), {} queries, {} not present",
             self.obj_id,
             self.register_ms,
             self.model_bytes as f64 / 1e6,
             self.diameter_mm,
+            symmetry_name(self.symmetry),
+            if self.symmetric_in_dataset { "ADD-S" } else { "ADD" },
             self.queries,
             self.not_present
         )
+    }
+}
+
+/// How the per-object line names a reported symmetry.
+pub fn symmetry_name(kind: SymmetryKind) -> &'static str {
+    match kind {
+        SymmetryKind::Unknown => "unknown",
+        SymmetryKind::None => "none",
+        SymmetryKind::TextureFixed => "texture-fixed",
+        SymmetryKind::Continuous => "continuous",
+        SymmetryKind::Discrete => "discrete",
     }
 }
 

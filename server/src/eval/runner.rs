@@ -113,6 +113,8 @@ fn run_object<E: EvalEngine>(
         )?),
         queries: 0,
         not_present: 0,
+        symmetry: report.symmetry.kind,
+        symmetric_in_dataset: ds.model_info(obj_id).is_ok_and(|i| i.is_symmetric()),
     };
     for q in &object.queries {
         let (s, im) = (q.scene_id, q.im_id);

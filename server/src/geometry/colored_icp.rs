@@ -134,7 +134,10 @@ pub fn colored_icp(
             .par_iter()
             .map(|s| {
                 let p = m * s;
-                target.tree.nearest_within(&p, max2, None).map(|(j, _)| (j, p))
+                target
+                    .tree
+                    .nearest_within(&p, max2, None)
+                    .map(|(j, _)| (j, p))
             })
             .collect();
         let matched = pairs.iter().flatten().count();
@@ -199,8 +202,8 @@ fn normal_equations(
                 let n = target.normals[*j].cast::<f64>();
                 let d = target.field.gradient[*j].cast::<f64>();
                 let r_g = (p64 - q).dot(&n) / sigma_g;
-                let jg = Vector6::from_iterator(p64.cross(&n).iter().chain(n.iter()).copied())
-                    / sigma_g;
+                let jg =
+                    Vector6::from_iterator(p64.cross(&n).iter().chain(n.iter()).copied()) / sigma_g;
                 let predicted = target.field.intensity[*j] as f64 + d.dot(&(p64 - q));
                 let r_c = (gain * predicted + offset - i_s as f64) / INTENSITY_SCALE;
                 let jc = Vector6::from_iterator(p64.cross(&d).iter().chain(d.iter()).copied())
@@ -291,8 +294,16 @@ pub fn rotational_ambiguity(
     let eig = k.symmetric_eigen();
     let (lo, hi) = (0..3).fold((0usize, 0usize), |(lo, hi), i| {
         (
-            if eig.eigenvalues[i] < eig.eigenvalues[lo] { i } else { lo },
-            if eig.eigenvalues[i] > eig.eigenvalues[hi] { i } else { hi },
+            if eig.eigenvalues[i] < eig.eigenvalues[lo] {
+                i
+            } else {
+                lo
+            },
+            if eig.eigenvalues[i] > eig.eigenvalues[hi] {
+                i
+            } else {
+                hi
+            },
         )
     });
     let max = eig.eigenvalues[hi];
@@ -346,9 +357,15 @@ mod tests {
         // The source: the front half of the cylinder seen in a camera frame, darker light.
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(1.3, 0.0, 0.2));
         let object_from_camera = truth.inverse();
-        let front: Vec<usize> = (0..p.len()).step_by(3).filter(|&i| p[i].x > -0.01).collect();
+        let front: Vec<usize> = (0..p.len())
+            .step_by(3)
+            .filter(|&i| p[i].x > -0.01)
+            .collect();
         let source: Vec<Point3> = front.iter().map(|&i| truth * p[i]).collect();
-        let source_i: Vec<f32> = front.iter().map(|&i| 0.7 * intensity(c[i]) + 0.05).collect();
+        let source_i: Vec<f32> = front
+            .iter()
+            .map(|&i| 0.7 * intensity(c[i]) + 0.05)
+            .collect();
         let (ratio, axis) =
             rotational_ambiguity(&source, &p, &n, &tree, &object_from_camera, 0.003).unwrap();
         assert!(ratio < AMBIGUOUS_STIFFNESS_SHARE, "ratio {ratio}");

@@ -160,7 +160,6 @@ const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
 /// Largest magnitude of the side normals' second and fourth circular harmonics.
 const MAX_SIDE_HARMONIC: f64 = 0.35;
 
-
 /// What turning an object about an axis does to it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum SymmetryClass {
@@ -188,9 +187,8 @@ pub struct Symmetry {
 
 /// Angular sectors of the revolution test (30° each).
 const SECTORS: usize = 12;
-/// Share of points whose (height, radius) cell is seen around at least half of the observed
-/// sectors for a cloud to count as a surface of revolution: a mug's handle (a tenth of its
-/// points, seen in one or two sectors) fails it; a can with an unseen strip passes.
+/// Share of points on slices whose sectors agree on the radius ([`revolution_support`]) for a
+/// cloud to count as a surface of revolution: a mug's handle (a tenth of its points) fails it.
 const MIN_REVOLUTION_SUPPORT: f64 = 0.92;
 /// Share of a cloud's points that must land on it after a half turn for the turn to map the
 /// shape onto itself.
@@ -276,40 +274,47 @@ fn basis_across(axis: &Vec3) -> (Vec3, Vec3) {
     (u, axis.cross(&u))
 }
 
-/// Share of points whose (height along the axis, distance from it) cell, give or take a cell,
-/// is seen in at least half of the angular sectors the whole cloud covers: what a surface of
-/// revolution has and an off-axis part (a handle) lacks.
+/// Share of points in height slices (along the axis) where every angular sector sees the
+/// surface at the slice's radius: per slice and sector the median distance from the axis, and
+/// a point is supported when its sector's median lies within two point spacings (and 3 %) of
+/// the median over the slice's sectors. A surface of revolution passes whatever part of it is
+/// unseen; a box (corners farther out than faces) and a handle (farther out in its sectors)
+/// do not.
 fn revolution_support(points: &[Point3], point: &Point3, dir: &Vec3, spacing_m: Real) -> f64 {
     let (u, v) = basis_across(dir);
-    let cell = 2.0 * spacing_m.max(1e-4);
-    let key_sector = |p: &Point3| {
+    let slice = 2.0 * spacing_m.max(1e-4);
+    let mut by_cell: std::collections::BTreeMap<(i32, usize), Vec<Real>> = Default::default();
+    for p in points {
         let d = p - point;
         let t = d.dot(dir);
         let q = d - dir * t;
         let phi = q.dot(&v).atan2(q.dot(&u)).rem_euclid(std::f32::consts::TAU);
         let sector = ((phi / std::f32::consts::TAU * SECTORS as Real) as usize).min(SECTORS - 1);
-        ((t / cell).round() as i32, (q.norm() / cell).round() as i32, sector)
-    };
-    let mut cells: std::collections::HashMap<(i32, i32), u16> = Default::default();
-    let mut all = 0u16;
-    let keys: Vec<(i32, i32, usize)> = points.iter().map(key_sector).collect();
-    for &(t, r, s) in &keys {
-        *cells.entry((t, r)).or_default() |= 1 << s;
-        all |= 1 << s;
+        by_cell
+            .entry(((t / slice).round() as i32, sector))
+            .or_default()
+            .push(q.norm());
     }
-    let need = all.count_ones().div_ceil(2).max(1);
-    let supported = keys
-        .iter()
-        .filter(|&&(t, r, _)| {
-            let mut mask = 0u16;
-            for dt in -1..=1 {
-                for dr in -1..=1 {
-                    mask |= cells.get(&(t + dt, r + dr)).copied().unwrap_or(0);
-                }
-            }
-            mask.count_ones() >= need
-        })
-        .count();
+    let median = |v: &mut Vec<Real>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    let mut slices: std::collections::BTreeMap<i32, Vec<(Real, usize)>> = Default::default();
+    for ((t, _), radii) in by_cell.iter_mut() {
+        let n = radii.len();
+        slices.entry(*t).or_default().push((median(radii), n));
+    }
+    let mut supported = 0usize;
+    for sectors in slices.values() {
+        let mut medians: Vec<Real> = sectors.iter().map(|s| s.0).collect();
+        let centre = median(&mut medians);
+        let tolerance = 2.0 * spacing_m + 0.03 * centre;
+        supported += sectors
+            .iter()
+            .filter(|(m, _)| (m - centre).abs() <= tolerance)
+            .map(|(_, n)| n)
+            .sum::<usize>();
+    }
     supported as f64 / points.len().max(1) as f64
 }
 
@@ -413,7 +418,10 @@ mod tests {
                     if x * x + y * y <= radius * radius {
                         p.push(Point3::new(x, y, sign * half_height));
                         n.push(Vec3::new(0.0, 0.0, sign));
-                        c.push(paint(y.atan2(x).rem_euclid(std::f32::consts::TAU), sign * half_height));
+                        c.push(paint(
+                            y.atan2(x).rem_euclid(std::f32::consts::TAU),
+                            sign * half_height,
+                        ));
                     }
                     y += step;
                 }
@@ -446,9 +454,32 @@ mod tests {
         // Without colours the shape's symmetry is the look's too.
         assert_eq!(detect(&p, &n, None, 0.003).class, SymmetryClass::Continuous);
         let seen: Vec<usize> = (0..p.len()).filter(|&i| p[i].y > -0.03).collect();
-        let pick = |v: &[_]| seen.iter().map(|&i| v[i]).collect::<Vec<_>>();
-        let s = detect(&pick(&p), &pick(&n), Some(&pick(&c)), 0.003);
+        let seen_p: Vec<Point3> = seen.iter().map(|&i| p[i]).collect();
+        let seen_n: Vec<Vec3> = seen.iter().map(|&i| n[i]).collect();
+        let seen_c: Vec<[u8; 3]> = seen.iter().map(|&i| c[i]).collect();
+        let s = detect(&seen_p, &seen_n, Some(&seen_c), 0.003);
         assert_eq!(s.class, SymmetryClass::Continuous, "{s:?}");
+    }
+
+    /// The revolution test itself: a can passes about its axis, a box about its long axis does
+    /// not (its corners lie farther out than its faces), nor does a can with a handle.
+    #[test]
+    fn revolution_support_tells_cans_from_boxes_and_handles() {
+        let (p, _, _) = cylinder(0.035, 0.05, 0.003, |_, _| [0; 3]);
+        let z = Vec3::z();
+        assert!(revolution_support(&p, &Point3::origin(), &z, 0.003) >= MIN_REVOLUTION_SUPPORT);
+        let (b, _) =
+            crate::engine::score::tests::box_surface(Vec3::new(0.019, 0.045, 0.088), 0.003);
+        assert!(revolution_support(&b, &Point3::origin(), &z, 0.003) < MIN_REVOLUTION_SUPPORT);
+        let mut mug = p.clone();
+        for i in 0..400 {
+            let t = i as Real / 400.0 * std::f32::consts::PI - std::f32::consts::FRAC_PI_2;
+            for j in 0..4 {
+                let y = (j as Real - 1.5) * 0.003;
+                mug.push(Point3::new(0.035 + 0.03 * t.cos(), y, 0.03 * t.sin()));
+            }
+        }
+        assert!(revolution_support(&mug, &Point3::origin(), &z, 0.003) < MIN_REVOLUTION_SUPPORT);
     }
 
     /// Boxes: plain is symmetric under half turns; painted by octant, no half turn keeps the
@@ -470,7 +501,11 @@ mod tests {
         assert_eq!(s.class, SymmetryClass::TextureFixed, "{s:?}");
         let (q, m) = crate::engine::score::tests::box_surface(Vec3::new(0.02, 0.02, 0.05), 0.003);
         let shift = Vec3::new(0.04, 0.0, -0.03);
-        let l_points: Vec<Point3> = p.iter().copied().chain(q.iter().map(|x| x + shift)).collect();
+        let l_points: Vec<Point3> = p
+            .iter()
+            .copied()
+            .chain(q.iter().map(|x| x + shift))
+            .collect();
         let l_normals: Vec<Vec3> = n.iter().chain(m.iter()).copied().collect();
         let s = detect(&l_points, &l_normals, None, 0.003);
         assert_eq!(s.class, SymmetryClass::None, "{s:?}");

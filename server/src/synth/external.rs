@@ -78,7 +78,13 @@ fn detected_symmetry(model: &ObjectModel) -> Symmetry {
     use crate::geometry::symmetry::{detect, SymmetryClass};
     let (mut points, mut normals, mut colors) = (Vec::new(), Vec::new(), Vec::new());
     for m in &model.parts {
-        sample_surface(m, SYMMETRY_SAMPLE_M * 1e3 / 2.0, &mut points, &mut normals, &mut colors);
+        sample_surface(
+            m,
+            SYMMETRY_SAMPLE_M * 1e3 / 2.0,
+            &mut points,
+            &mut normals,
+            &mut colors,
+        );
     }
     let cloud = crate::geometry::cloud::PointCloud {
         points,
@@ -91,7 +97,12 @@ fn detected_symmetry(model: &ObjectModel) -> Symmetry {
     let Some(normals) = down.normals.as_deref() else {
         return Symmetry::None;
     };
-    let s = detect(&down.points, normals, down.colors.as_deref(), SYMMETRY_SAMPLE_M);
+    let s = detect(
+        &down.points,
+        normals,
+        down.colors.as_deref(),
+        SYMMETRY_SAMPLE_M,
+    );
     match s.class {
         SymmetryClass::Continuous => Symmetry::Continuous {
             axis: s.axis_dir,

@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use sa6d::dataset::{Dataset, PoseEstimate, Scene};
+use sa6d::engine::contract::SymmetryKind;
 use sa6d::eval::protocol::{ObjectPlan, ObjectRun, Plan, ProtocolRun, View};
 use sa6d_cli::wire;
 use sa6d_client::{pb, Client, ConnectOptions};
@@ -168,6 +169,18 @@ async fn run_object(
         fusion: None,
         queries: 0,
         not_present: 0,
+        symmetry: object
+            .report
+            .as_ref()
+            .and_then(|r| r.symmetry.as_ref())
+            .map_or(SymmetryKind::Unknown, |s| match s.kind() {
+                pb::SymmetryKind::Unspecified => SymmetryKind::Unknown,
+                pb::SymmetryKind::None => SymmetryKind::None,
+                pb::SymmetryKind::TextureFixed => SymmetryKind::TextureFixed,
+                pb::SymmetryKind::Continuous => SymmetryKind::Continuous,
+                pb::SymmetryKind::Discrete => SymmetryKind::Discrete,
+            }),
+        symmetric_in_dataset: ds.model_info(p.obj_id).is_ok_and(|i| i.is_symmetric()),
     };
     let min_confidence = plan.estimate.min_confidence;
     for q in &p.queries {

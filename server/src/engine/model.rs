@@ -13,7 +13,7 @@ use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Layout version of [`ObjectModel`]; bump whenever a field changes meaning or type.
-pub const MODEL_VERSION: u32 = 5;
+pub const MODEL_VERSION: u32 = 4;
 
 /// One reference view kept for the query stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,23 +47,6 @@ pub struct CanonicalCloud {
     pub fpfh: Vec<f32>,
     /// Voxel side the cloud was fused at, metres (also its point spacing).
     pub voxel_m: Real,
-    /// The same surface at the fusion's finer spacing, for colour.
-    pub detail: ColourDetail,
-}
-
-/// The fused surface at the fusion's own spacing, finer than the registration cloud: the print
-/// (labels, text, logos) that the polish needs to tell turns of a symmetric shape apart, which
-/// the registration voxel averages away. Empty when the references had no colour.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct ColourDetail {
-    /// Points, object frame, metres.
-    pub points_in_object: Vec<Point3>,
-    /// Outward unit normals, one per point.
-    pub normals_in_object: Vec<Vec3>,
-    /// Mean colour of the views that saw each point.
-    pub colors: Vec<[u8; 3]>,
-    /// Point spacing (the fusion voxel), metres.
-    pub spacing_m: Real,
 }
 
 /// A registered object.
@@ -100,16 +83,7 @@ pub struct ObjectModel {
 pub struct CanonicalIndexCache(
     OnceLock<Arc<PreparedCloud>>,
     OnceLock<(usize, Option<TurnAxes>)>,
-    OnceLock<Option<Arc<DetailIndex>>>,
 );
-
-/// The colour detail made ready for the polish: prepared cloud and intensity field.
-pub struct DetailIndex {
-    /// Points, normals, colours, kd-tree.
-    pub cloud: PreparedCloud,
-    /// Intensity and its gradient per point, for the coloured ICP.
-    pub field: crate::geometry::colored_icp::ColourField,
-}
 
 impl Clone for CanonicalIndexCache {
     fn clone(&self) -> Self {
@@ -154,10 +128,7 @@ impl ObjectModel {
         let canonical_bytes = c.points_in_object.len() * std::mem::size_of::<Point3>()
             + c.normals_in_object.len() * std::mem::size_of::<Vec3>()
             + c.colors.len() * 3
-            + c.fpfh.len() * 4
-            + c.detail.points_in_object.len() * std::mem::size_of::<Point3>()
-            + c.detail.normals_in_object.len() * std::mem::size_of::<Vec3>()
-            + c.detail.colors.len() * 3;
+            + c.fpfh.len() * 4;
         let embedding_bytes = self
             .references
             .iter()
@@ -208,20 +179,6 @@ impl ObjectModel {
                 "normals and colours must have one entry per point",
             ));
         }
-        let d = &c.detail;
-        let m = d.points_in_object.len();
-        if d.normals_in_object.len() != m || d.colors.len() != m {
-            return Err(Error::invalid(
-                "model.canonical.detail",
-                "normals and colours must have one entry per point",
-            ));
-        }
-        if m > 0 && !(d.spacing_m.is_finite() && d.spacing_m > 0.0) {
-            return Err(Error::invalid(
-                "model.canonical.detail.spacing_m",
-                "must be finite and > 0",
-            ));
-        }
         if !c.fpfh.is_empty() && c.fpfh.len() != n * 33 {
             return Err(Error::invalid(
                 "model.canonical.fpfh",
@@ -264,60 +221,16 @@ impl ObjectModel {
         Ok(index)
     }
 
-    /// The colour detail made ready for the polish ([`DetailIndex`]), built on the first call
-    /// and then shared; `None` when the model has no detail.
-    pub fn detail_index(&self) -> Result<Option<Arc<DetailIndex>>> {
-        if let Some(index) = self.canonical_index.2.get() {
-            return Ok(index.clone());
-        }
-        let d = &self.canonical.detail;
-        let index = if d.points_in_object.len() < 3 {
-            None
-        } else {
-            let tree = crate::geometry::kdtree::KdTree::new(&d.points_in_object)?;
-            let field = crate::geometry::colored_icp::ColourField::of_cloud(
-                &d.points_in_object,
-                &d.normals_in_object,
-                &d.colors,
-                &tree,
-            )?;
-            Some(Arc::new(DetailIndex {
-                cloud: PreparedCloud {
-                    tree,
-                    features: Vec::new(),
-                    cloud: crate::geometry::cloud::PointCloud {
-                        points: d.points_in_object.clone(),
-                        normals: Some(d.normals_in_object.clone()),
-                        colors: Some(d.colors.clone()),
-                    },
-                },
-                field,
-            }))
-        };
-        Ok(self.canonical_index.2.get_or_init(|| index).clone())
-    }
-
-    /// How the object looks the same when turned ([`crate::geometry::symmetry::detect`]), judged
-    /// on the colour detail where the model has one (the registration cloud's colours are too
-    /// coarse to see print), else on the canonical cloud.
+    /// How the object looks the same when turned ([`crate::geometry::symmetry::detect`] on the
+    /// canonical cloud); registration reports it.
     pub fn symmetry(&self) -> crate::geometry::symmetry::Symmetry {
-        let d = &self.canonical.detail;
         let c = &self.canonical;
-        if d.points_in_object.len() >= 3 {
-            crate::geometry::symmetry::detect(
-                &d.points_in_object,
-                &d.normals_in_object,
-                Some(&d.colors),
-                d.spacing_m,
-            )
-        } else {
-            crate::geometry::symmetry::detect(
-                &c.points_in_object,
-                &c.normals_in_object,
-                Some(&c.colors),
-                c.voxel_m,
-            )
-        }
+        crate::geometry::symmetry::detect(
+            &c.points_in_object,
+            &c.normals_in_object,
+            Some(&c.colors),
+            c.voxel_m,
+        )
     }
 
     /// The polish's turn axes of the canonical cloud (`None` when it has too few points),

@@ -11,9 +11,6 @@ use rayon::prelude::*;
 
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
 use crate::error::Result;
-use crate::geometry::colored_icp::{
-    colored_icp, rotational_ambiguity, ColourField, ColourTarget, AMBIGUOUS_STIFFNESS_SHARE,
-};
 use crate::geometry::pipeline::PreparedCloud;
 pub use crate::geometry::symmetry::{principal_axes, revolution_axis};
 use crate::math::{Iso3, Point3, Real, Vec3};
@@ -152,83 +149,12 @@ fn top_turns(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes, k: usiz
 /// Basins the rotation climb starts from per polished pose ([`top_turns`]).
 const CLIMB_STARTS: usize = 3;
 
-/// What the colour-aware refinement needs: the model's colour detail with its intensity field,
-/// and the query's target pixels as points at the detail's spacing (camera frame) with their
-/// intensities.
-pub struct ColourRefine<'a> {
-    /// The colour detail, prepared (points, normals, kd-tree).
-    pub detail: &'a PreparedCloud,
-    /// Its intensity field.
-    pub field: &'a ColourField,
-    /// The target's points, camera frame.
-    pub source_points: &'a [Point3],
-    /// One intensity per source point.
-    pub source_intensity: &'a [f32],
-    /// The detail's point spacing, metres.
-    pub spacing_m: Real,
-}
-
-/// Iterations of the coloured ICP: from the climb's last 2° step it settles within them.
-const COLOURED_ICP_ITERATIONS: usize = 20;
-
-impl ColourRefine<'_> {
-    /// Whether geometry leaves a rotation of `pose` nearly free (see [`rotational_ambiguity`]),
-    /// so that the colour must fix it.
-    fn needed(
-        &self,
-        local: &PreparedCloud,
-        ctx: &ScoringContext<'_>,
-        pose: &Iso3,
-        voxel_m: Real,
-    ) -> bool {
-        let Some(normals) = ctx.canonical.cloud.normals.as_deref() else {
-            return false;
-        };
-        rotational_ambiguity(
-            &local.cloud.points,
-            &ctx.canonical.cloud.points,
-            normals,
-            &ctx.canonical.tree,
-            &pose.inverse(),
-            2.0 * voxel_m,
-        )
-        .is_some_and(|(share, _)| share < AMBIGUOUS_STIFFNESS_SHARE)
-    }
-
-    /// Coloured ICP of the target's points onto the colour detail from `pose`; the refined
-    /// pose and its fitness.
-    fn refine(&self, pose: &Iso3) -> Result<(Iso3, f64)> {
-        let Some(normals) = self.detail.cloud.normals.as_deref() else {
-            return Ok((*pose, 0.0));
-        };
-        let target = ColourTarget {
-            points: &self.detail.cloud.points,
-            normals,
-            field: self.field,
-            tree: &self.detail.tree,
-        };
-        let r = colored_icp(
-            self.source_points,
-            self.source_intensity,
-            &target,
-            &pose.inverse(),
-            2.0 * self.spacing_m,
-            COLOURED_ICP_ITERATIONS,
-        )?;
-        Ok((r.target_from_source.inverse(), r.fitness))
-    }
-}
-
 /// Polishes the first `top` refined poses (best first on input): turn sweep about `axes` (the
-/// canonical cloud's [`TurnAxes`]; without them only a re-sort), rotation climb, fine ICP of
-/// the local cloud; keeps whichever of before/after scores higher. The turns are judged by
-/// `detail` (the model's finer colour cloud, when it has one; else `ctx`), whose print the
-/// registration cloud averages away. The polished poses come first, best by that judgement,
-/// and carry `ctx`'s score (the one confidence is calibrated on).
+/// canonical cloud's [`TurnAxes`]; without them only a re-sort), a rotation climb from each of
+/// the [`CLIMB_STARTS`] best turns, fine ICP of the local cloud, re-score; keeps whichever of
+/// before/after scores higher, then re-sorts.
 pub fn polish_top(
     ctx: &ScoringContext<'_>,
-    detail: Option<&ScoringContext<'_>>,
-    colour: Option<&ColourRefine<'_>>,
     local: &PreparedCloud,
     voxel_m: Real,
     refined: &mut [Refined],
@@ -240,48 +166,32 @@ pub fn polish_top(
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
-    let judge = detail.unwrap_or(ctx);
     // Each of the top poses is polished on its own: all of them at once, over all cores.
-    let judged: Vec<(Refined, f32)> = refined[..n]
-        .par_iter()
-        .map(|r| -> Result<(Refined, f32)> {
-            let start = Refined {
-                score: judge.score(&r.camera_from_object),
-                ..*r
-            };
-            let climbed = top_turns(judge, &start, axes, CLIMB_STARTS)
+    refined[..n]
+        .par_iter_mut()
+        .try_for_each(|r| -> Result<()> {
+            let climbed = top_turns(ctx, r, axes, CLIMB_STARTS)
                 .iter()
-                .map(|t| climb_rotation(judge, t, &axes.centre))
+                .map(|t| climb_rotation(ctx, t, &axes.centre))
                 .max_by(|a, b| a.score.score.total_cmp(&b.score.score))
-                .unwrap_or(start);
-            if climbed.camera_from_object == start.camera_from_object {
-                return Ok((*r, start.score.score));
+                .unwrap_or(*r);
+            if climbed.camera_from_object == r.camera_from_object {
+                return Ok(());
             }
-            let pose = &climbed.camera_from_object;
-            let (pose, icp_fitness) = match colour.filter(|c| c.needed(local, ctx, pose, voxel_m)) {
-                Some(c) => c.refine(pose)?,
-                None => icp_fine(local, ctx.canonical, pose, voxel_m)?,
-            };
-            let after = judge.score(&pose);
-            if after.score > start.score.score {
-                let polished = Refined {
+            let (pose, icp_fitness) =
+                icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
+            let score = ctx.score(&pose);
+            if score.score > r.score.score {
+                *r = Refined {
                     camera_from_object: pose,
                     source: r.source,
-                    score: ctx.score(&pose),
+                    score,
                     icp_fitness,
                 };
-                Ok((polished, after.score))
-            } else {
-                Ok((*r, start.score.score))
             }
-        })
-        .collect::<Result<_>>()?;
-    let mut judged = judged;
-    judged.sort_by(|a, b| b.1.total_cmp(&a.1));
-    for (slot, (r, _)) in refined[..n].iter_mut().zip(judged) {
-        *slot = r;
-    }
-    refined[n..].sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
+            Ok(())
+        })?;
+    refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
     Ok(())
 }
 
@@ -422,9 +332,9 @@ mod tests {
         assert!(climbed.score.score > start.score.score + 0.1, "{climbed:?}");
     }
 
-    /// The whole polish with the colour detail and the coloured ICP: a printed can's pose
-    /// turned 90° about its axis comes back within 2°, while the same can unpainted reports a
-    /// continuous symmetry (so its roll is not a fact to be corrected).
+    /// The whole polish: a printed can's pose turned 90° about its axis comes back (the turn
+    /// sweep, the climbs and the fine ICP), while the same can unpainted reports a continuous
+    /// symmetry (so its roll is not a fact to be corrected) and the printed one does not.
     #[test]
     fn polish_corrects_a_quarter_turn_of_a_printed_can() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
@@ -434,34 +344,10 @@ mod tests {
             features: Vec::new(),
             cloud: c,
         };
-        let canonical = prepare(printed_can(0.035, 0.05, 0.005));
-        let detail = prepare(printed_can(0.035, 0.05, 0.0025));
-        let field = ColourField::of_cloud(
-            &detail.cloud.points,
-            detail.cloud.normals.as_deref().unwrap(),
-            detail.cloud.colors.as_deref().unwrap(),
-            &detail.tree,
-        )
-        .unwrap();
-        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.005, 8);
-        let judge = ScoringContext::new(&frame, &mask, &detail, 0.12, 0.0025, 8);
+        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 8);
         let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
-        let source = crate::geometry::cloud::voxel_downsample(&raw, 0.0025).unwrap();
-        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.005).unwrap());
-        let intensity: Vec<f32> = source
-            .colors
-            .as_ref()
-            .unwrap()
-            .iter()
-            .map(|&c| crate::geometry::colored_icp::intensity(c))
-            .collect();
-        let colour = ColourRefine {
-            detail: &detail,
-            field: &field,
-            source_points: &source.points,
-            source_intensity: &intensity,
-            spacing_m: 0.0025,
-        };
+        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
         let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
             .unwrap();
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 90f32.to_radians()));
@@ -471,44 +357,26 @@ mod tests {
             score: ctx.score(&start_pose),
             icp_fitness: 0.0,
         }];
-        polish_top(
-            &ctx,
-            Some(&judge),
-            Some(&colour),
-            &local,
-            0.005,
-            &mut refined,
-            1,
-            Some(&axes),
-        )
-        .unwrap();
+        polish_top(&ctx, &local, 0.004, &mut refined, 1, Some(&axes)).unwrap();
         let err = refined[0]
             .camera_from_object
             .rotation
             .angle_to(&truth.rotation);
-        assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
-        let plain = printed_can(0.035, 0.05, 0.0025);
-        let grey = vec![[150u8, 150, 150]; plain.points.len()];
-        let s = crate::geometry::symmetry::detect(
-            &plain.points,
-            plain.normals.as_deref().unwrap(),
-            Some(&grey),
-            0.0025,
-        );
-        assert_eq!(
-            s.class,
-            crate::geometry::symmetry::SymmetryClass::Continuous
-        );
-        let printed = crate::geometry::symmetry::detect(
-            &detail.cloud.points,
-            detail.cloud.normals.as_deref().unwrap(),
-            detail.cloud.colors.as_deref(),
-            0.0025,
-        );
-        assert_eq!(
-            printed.class,
-            crate::geometry::symmetry::SymmetryClass::TextureFixed
-        );
+        assert!(err < 5f32.to_radians(), "{} deg", err.to_degrees());
+        let symmetry = |colors: &[[u8; 3]]| {
+            crate::geometry::symmetry::detect(
+                &canonical.cloud.points,
+                canonical.cloud.normals.as_deref().unwrap(),
+                Some(colors),
+                0.004,
+            )
+            .class
+        };
+        let grey = vec![[150u8, 150, 150]; canonical.cloud.points.len()];
+        use crate::geometry::symmetry::SymmetryClass;
+        assert_eq!(symmetry(&grey), SymmetryClass::Continuous);
+        let printed = canonical.cloud.colors.as_deref().unwrap();
+        assert_eq!(symmetry(printed), SymmetryClass::TextureFixed);
     }
 
     /// The turning centre is the middle of the extent, not the centroid: a box missing one face

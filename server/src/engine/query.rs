@@ -15,7 +15,7 @@ use crate::engine::initial_pose::{
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::polish::{polish_top, ColourRefine};
+use crate::engine::polish::polish_top;
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -26,7 +26,7 @@ use crate::engine::verify::explained_segments;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
-use crate::math::{Iso3, Point3, Real};
+use crate::math::{Iso3, Point3};
 use crate::vision::features::colour_geometry_features;
 use crate::vision::identify::{identify_with, Candidate, IdentifyOptions};
 use crate::vision::segment::{Segmentation, Segmentor};
@@ -47,8 +47,8 @@ pub enum Ablation {
     /// The geometry-only reference: global registration (FPFH + RANSAC/FGR) and ICP against the
     /// canonical cloud, scored by depth and silhouette alone; no appearance, no polish.
     GeometryOnly,
-    /// Everything but the colour-aware refinement: turns judged on the registration cloud's
-    /// colours, geometric ICP only.
+    /// Everything but the colour-aware refinement: no turn sweep and rotation climbs of the
+    /// colour-weighted score ([`polish_top`]), so the pose is geometric ICP's.
     NoColourRefine,
 }
 
@@ -573,7 +573,8 @@ pub fn query(
     };
     cancel.check("refinement")?;
     let icp = config.ablation != Ablation::NoRfm;
-    if icp && config.polish_top > 0 && !geometry_only {
+    let colour_refine = !geometry_only && config.ablation != Ablation::NoColourRefine;
+    if icp && config.polish_top > 0 && colour_refine {
         let ctx = ScoringContext::new(
             frame,
             &best.pixels.geometry_mask,
@@ -582,32 +583,8 @@ pub fn query(
             model.canonical.voxel_m,
             8,
         );
-        let detail_index = match config.ablation {
-            Ablation::NoColourRefine => None,
-            _ => model.detail_index()?,
-        };
-        let spacing_m = model.canonical.detail.spacing_m;
-        let detail = detail_index.as_deref().map(|c| {
-            ScoringContext::new(frame, &best.pixels.geometry_mask, &c.cloud, d, spacing_m, 8)
-        });
-        let source = match &detail_index {
-            Some(_) => Some(colour_source(frame, &best.pixels.geometry_mask, spacing_m)?),
-            None => None,
-        };
-        let colour = detail_index
-            .as_deref()
-            .zip(source.as_ref())
-            .map(|(c, s)| ColourRefine {
-                detail: &c.cloud,
-                field: &c.field,
-                source_points: &s.0,
-                source_intensity: &s.1,
-                spacing_m,
-            });
         polish_top(
             &ctx,
-            detail.as_ref(),
-            colour.as_ref(),
             &best.prepared,
             params.voxel_m,
             &mut best.refined,
@@ -637,30 +614,6 @@ pub fn query(
         timings: clock.timings,
         candidates: best.refined,
     })
-}
-
-/// The target's pixels as points (camera frame) at the colour detail's spacing, with their
-/// intensities: the source of the coloured ICP.
-fn colour_source(
-    frame: &RgbdFrame,
-    mask: &[bool],
-    spacing_m: Real,
-) -> Result<(Vec<Point3>, Vec<f32>)> {
-    let raw = crate::geometry::cloud::from_rgbd(frame, Some(mask))?;
-    if raw.len() < 10 {
-        return Ok((Vec::new(), Vec::new()));
-    }
-    let down = crate::geometry::cloud::voxel_downsample(&raw, spacing_m)?;
-    let intensity = down
-        .colors
-        .as_deref()
-        .map(|c| {
-            c.iter()
-                .map(|&c| crate::geometry::colored_icp::intensity(c))
-                .collect()
-        })
-        .unwrap_or_else(|| vec![0.5; down.points.len()]);
-    Ok((down.points, intensity))
 }
 
 /// `best` grown by its pose: when the posed canonical cloud explains other segments too

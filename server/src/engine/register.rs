@@ -18,9 +18,7 @@ use crate::engine::crops::CropWindow;
 use crate::engine::initial_pose::{
     lift_keypoints, roll_angles, CROP_EXTENT_DIAMETERS, CROP_SIDE_PX, KEYPOINTS_PER_CROP,
 };
-use crate::engine::model::{
-    CanonicalCloud, ColourDetail, ObjectModel, ReferenceView, MODEL_VERSION,
-};
+use crate::engine::model::{CanonicalCloud, ObjectModel, ReferenceView, MODEL_VERSION};
 use crate::engine::nets::Networks;
 use crate::engine::rpm::registration_params;
 use crate::engine::sa6d::pose_m_to_mm;
@@ -410,9 +408,6 @@ fn fuse_and_crop(
     Ok((diameter_m, canonical, references, fuse_ms, ms(t3)))
 }
 
-/// Voxel side of the references' fusion, metres (also the colour detail's spacing).
-const FUSION_VOXEL_M: f32 = 0.003;
-
 /// Registration step 4 from the target masks (`None` = no target in that reference): the
 /// references' target clouds, less those `options` reject, fused in the object frame
 /// ([`fuse_views`], 3 mm voxels, a point kept on two views' support, clusters detached from the
@@ -481,21 +476,12 @@ pub fn fuse_canonical(
     let fused = fuse_views(
         &views,
         &FusionParams {
-            voxel_m: FUSION_VOXEL_M,
+            voxel_m: 0.003,
             min_support: if views.len() >= 3 { 2 } else { 1 },
             ..Default::default()
         },
     )?;
     let diameter_m = fused.diameter_m;
-    let detail = match (&fused.cloud.normals, &fused.cloud.colors) {
-        (Some(normals), Some(colors)) => ColourDetail {
-            points_in_object: fused.cloud.points.clone(),
-            normals_in_object: normals.clone(),
-            colors: colors.clone(),
-            spacing_m: FUSION_VOXEL_M,
-        },
-        _ => ColourDetail::default(),
-    };
     let params = registration_params(diameter_m, 0);
     let (down, tree) = downsample_with_normals(
         &fused.cloud,
@@ -515,7 +501,6 @@ pub fn fuse_canonical(
         fpfh: prepared.features.iter().flatten().copied().collect(),
         points_in_object: prepared.cloud.points,
         voxel_m: params.voxel_m,
-        detail,
     };
     Ok((diameter_m, canonical, views.len()))
 }

@@ -75,7 +75,6 @@ pub fn canonical(voxel_m: f32) -> CanonicalCloud {
         colors: vec![[128, 128, 128]; n],
         fpfh: prepared.features.iter().flatten().copied().collect(),
         voxel_m,
-        detail: Default::default(),
     }
 }
 
@@ -93,7 +92,6 @@ pub fn placeholder_canonical() -> CanonicalCloud {
         colors: vec![[0; 3]; 3],
         fpfh: vec![],
         voxel_m: 0.005,
-        detail: Default::default(),
     }
 }
 

@@ -120,15 +120,7 @@ pub fn revolution_axis(points: &[Point3], normals: &[Vec3]) -> Option<(Point3, V
 /// around it: the second and fourth circular harmonics of their directions stay small, which a
 /// box (four directions) fails.
 fn capped_revolution(normals: &[Vec3], axis: &Vec3) -> bool {
-    let (u, v) = {
-        let t = if axis.x.abs() < 0.9 {
-            Vec3::x()
-        } else {
-            Vec3::y()
-        };
-        let u = (t - axis * t.dot(axis)).normalize();
-        (u, axis.cross(&u))
-    };
+    let (u, v) = basis_across(axis);
     let (mut n_side, mut axial, mut h2, mut h4) = (0usize, 0.0f64, [0.0f64; 2], [0.0f64; 2]);
     for n in normals {
         let a = n.dot(axis);
@@ -161,7 +153,7 @@ const MAX_SIDE_AXIAL_MOMENT: Real = 0.06;
 const MAX_SIDE_HARMONIC: f64 = 0.35;
 
 /// What turning an object about an axis does to it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SymmetryClass {
     /// The shape alone fixes the rotation.
     #[default]
@@ -175,7 +167,7 @@ pub enum SymmetryClass {
 }
 
 /// The symmetry [`detect`] found, with the axis it is about (object frame).
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Symmetry {
     /// What kind.
     pub class: SymmetryClass,

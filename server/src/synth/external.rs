@@ -408,4 +408,38 @@ mod tests {
         assert!(e.to_string().contains("out of range"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
+
+    /// The symmetry written for a loaded mesh: a plain cylinder is continuous about its axis,
+    /// a plain box has a half turn, the same box printed with a label has neither.
+    #[test]
+    fn mesh_symmetry_follows_shape_and_print() {
+        use crate::synth::shapes::{cuboid, cylinder};
+        use rand::SeedableRng;
+        let object = |mesh: Mesh| ObjectModel {
+            name: "m".into(),
+            kind: ObjectKind::External,
+            parts: vec![mesh],
+            rests: vec![UnitQuaternion::identity()],
+            symmetry: Symmetry::None,
+        };
+        let grey = Material::plain([0.6, 0.6, 0.6]);
+        match detected_symmetry(&object(cylinder(40.0, 120.0, 48, grey.clone()))) {
+            Symmetry::Continuous { axis, offset_mm } => {
+                assert!(axis.z.abs() > 0.99, "{axis:?}");
+                assert!(offset_mm.xy().norm() < 2.0, "{offset_mm:?}");
+            }
+            other => panic!("plain cylinder: {other:?}"),
+        }
+        let size = Vec3::new(90.0, 50.0, 150.0);
+        assert!(matches!(
+            detected_symmetry(&object(cuboid(size, grey))),
+            Symmetry::Discrete(_)
+        ));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let label = Material::textured(Arc::new(crate::synth::textures::label(&mut rng, 256)), 0.2);
+        assert!(matches!(
+            detected_symmetry(&object(cuboid(size, label))),
+            Symmetry::None
+        ));
+    }
 }

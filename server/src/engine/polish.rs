@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
 use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
-pub use crate::geometry::symmetry::{principal_axes, revolution_axis};
+use crate::geometry::symmetry::{principal_axes, revolution_axis};
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Rotation steps of the search, degrees, coarse to fine.

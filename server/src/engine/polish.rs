@@ -208,8 +208,6 @@ mod tests {
     /// A closed cylinder (axis z, centred at the origin) whose side is printed with hue sectors
     /// around the axis: geometry cannot tell its roll, the print can.
     fn printed_can(radius: Real, half_height: Real, step: Real) -> PointCloud {
-        let (mut points, mut normals, mut colors) = (Vec::new(), Vec::new(), Vec::new());
-        let around = (std::f32::consts::TAU * radius / step).round() as usize;
         let sector = |a: Real| -> [u8; 3] {
             match ((a.rem_euclid(std::f32::consts::TAU)) / 1.2) as usize {
                 0 => [210, 40, 40],
@@ -220,32 +218,15 @@ mod tests {
                 _ => [230, 230, 230],
             }
         };
-        for i in 0..around {
-            let a = i as Real * std::f32::consts::TAU / around as Real;
-            let (c, s) = (a.cos(), a.sin());
-            let mut z = -half_height;
-            while z <= half_height {
-                points.push(Point3::new(radius * c, radius * s, z));
-                normals.push(Vec3::new(c, s, 0.0));
-                colors.push(sector(a));
-                z += step;
+        let paint = |a: Real, _: &Point3, n: &Vec3| {
+            if n.z == 0.0 {
+                sector(a)
+            } else {
+                [128, 128, 128]
             }
-        }
-        for sign in [-1.0, 1.0] {
-            let mut x = -radius;
-            while x <= radius {
-                let mut y = -radius;
-                while y <= radius {
-                    if x * x + y * y <= radius * radius {
-                        points.push(Point3::new(x, y, sign * half_height));
-                        normals.push(Vec3::new(0.0, 0.0, sign));
-                        colors.push([128, 128, 128]);
-                    }
-                    y += step;
-                }
-                x += step;
-            }
-        }
+        };
+        let (points, normals, colors) =
+            crate::geometry::symmetry::tests::cylinder(radius, half_height, step, paint);
         PointCloud {
             points,
             normals: Some(normals),

@@ -379,16 +379,16 @@ fn neighbour_mismatch(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    /// A closed cylinder about z (radius, half height, point step), coloured by `paint(angle
-    /// about z, z)`.
-    fn cylinder(
+    /// A closed cylinder about z centred at the origin (radius, half height, point step), each
+    /// point coloured by `paint(angle about z, point, normal)`.
+    pub(crate) fn cylinder(
         radius: Real,
         half_height: Real,
         step: Real,
-        paint: impl Fn(Real, Real) -> [u8; 3],
+        paint: impl Fn(Real, &Point3, &Vec3) -> [u8; 3],
     ) -> (Vec<Point3>, Vec<Vec3>, Vec<[u8; 3]>) {
         let (mut p, mut n, mut c) = (Vec::new(), Vec::new(), Vec::new());
         let around = (std::f32::consts::TAU * radius / step).round() as usize;
@@ -396,9 +396,13 @@ mod tests {
             let a = i as Real * std::f32::consts::TAU / around as Real;
             let mut z = -half_height;
             while z <= half_height {
-                p.push(Point3::new(radius * a.cos(), radius * a.sin(), z));
-                n.push(Vec3::new(a.cos(), a.sin(), 0.0));
-                c.push(paint(a, z));
+                let (point, normal) = (
+                    Point3::new(radius * a.cos(), radius * a.sin(), z),
+                    Vec3::new(a.cos(), a.sin(), 0.0),
+                );
+                c.push(paint(a, &point, &normal));
+                p.push(point);
+                n.push(normal);
                 z += step;
             }
         }
@@ -408,12 +412,12 @@ mod tests {
                 let mut y = -radius;
                 while y <= radius {
                     if x * x + y * y <= radius * radius {
-                        p.push(Point3::new(x, y, sign * half_height));
-                        n.push(Vec3::new(0.0, 0.0, sign));
-                        c.push(paint(
-                            y.atan2(x).rem_euclid(std::f32::consts::TAU),
-                            sign * half_height,
-                        ));
+                        let point = Point3::new(x, y, sign * half_height);
+                        let normal = Vec3::new(0.0, 0.0, sign);
+                        let a = y.atan2(x).rem_euclid(std::f32::consts::TAU);
+                        c.push(paint(a, &point, &normal));
+                        p.push(point);
+                        n.push(normal);
                     }
                     y += step;
                 }
@@ -428,7 +432,7 @@ mod tests {
     /// a surface of revolution.
     #[test]
     fn cans_printed_and_plain() {
-        let label = |a: Real, _z: Real| match (a / 1.2) as usize {
+        let label = |a: Real, _: &Point3, _: &Vec3| match (a / 1.2) as usize {
             0 => [210, 40, 40],
             1 => [40, 180, 60],
             2 => [40, 70, 210],
@@ -438,7 +442,7 @@ mod tests {
         let s = detect(&p, &n, Some(&c), 0.003);
         assert_eq!(s.class, SymmetryClass::TextureFixed, "{s:?}");
         assert!(s.axis_dir.z.abs() > 0.99, "{s:?}");
-        let grey = |_a: Real, z: Real| [(120.0 + 400.0 * z) as u8; 3];
+        let grey = |_: Real, p: &Point3, _: &Vec3| [(120.0 + 400.0 * p.z) as u8; 3];
         let (p, n, c) = cylinder(0.035, 0.05, 0.003, grey);
         let s = detect(&p, &n, Some(&c), 0.003);
         assert_eq!(s.class, SymmetryClass::Continuous, "{s:?}");
@@ -457,7 +461,7 @@ mod tests {
     /// not (its corners lie farther out than its faces), nor does a can with a handle.
     #[test]
     fn revolution_support_tells_cans_from_boxes_and_handles() {
-        let (p, _, _) = cylinder(0.035, 0.05, 0.003, |_, _| [0; 3]);
+        let (p, _, _) = cylinder(0.035, 0.05, 0.003, |_, _, _| [0; 3]);
         let z = Vec3::z();
         assert!(revolution_support(&p, &Point3::origin(), &z, 0.003) >= MIN_REVOLUTION_SUPPORT);
         let (b, _) =

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use sa6d::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport, Roi, StageTiming, SymmetryReport,
+    RegisterOptions, RegisterReport, Roi, StageTiming, SymmetryReport, Track,
 };
 use sa6d::error::{Error, Result};
 use sa6d::frame::RgbdFrame;
@@ -277,6 +277,7 @@ impl PoseEngine for CentroidTestEngine {
                 mask: None,
                 roi: None,
                 stage_timings: timings(t1.elapsed().as_secs_f64() * 1000.0),
+                track: Track::Unspecified,
             });
         }
         let c = centroid(&ps);
@@ -305,6 +306,7 @@ impl PoseEngine for CentroidTestEngine {
             mask: Some(mask),
             roi: Some(roi),
             stage_timings: timings(t1.elapsed().as_secs_f64() * 1000.0),
+            track: Track::Unspecified,
         })
     }
 

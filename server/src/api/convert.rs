@@ -8,7 +8,7 @@ use sa6d_proto::v1 as pb;
 
 use crate::engine::contract::{
     pose_from_rotation_matrix, EstimateOptions, MaskRle, Presence, RegisterOptions, RegisterReport,
-    SymmetryKind, SymmetryReport,
+    SymmetryKind, SymmetryReport, Track,
 };
 use crate::error::{Error, Result};
 use crate::math::{Intrinsics, Iso3};
@@ -488,6 +488,17 @@ pub fn answer_to_pb(a: &ObjectAnswer) -> pb::ObjectEstimate {
                 ms: t.ms,
             })
             .collect(),
+        track: track_to_pb(e.track) as i32,
+    }
+}
+
+/// The wire's track state.
+fn track_to_pb(t: Track) -> pb::TrackState {
+    match t {
+        Track::Unspecified => pb::TrackState::Unspecified,
+        Track::Tracking => pb::TrackState::Tracking,
+        Track::Redetected => pb::TrackState::Redetected,
+        Track::Lost => pb::TrackState::Lost,
     }
 }
 

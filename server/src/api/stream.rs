@@ -1,9 +1,10 @@
 //! What one estimate stream remembers between frames, shared by gRPC `EstimateStream` and the
 //! HTTP NDJSON stream so both edges follow an object the same way: an empty `object_ids` repeats
 //! the previous frame's, and each object's last found pose is the next frame's prior (checked by
-//! the engine, not trusted); an explicit prior in the request wins.
+//! the engine, not trusted); an explicit prior in the request wins. Every answer after an
+//! object's first says how it was reached: tracked, re-detected or lost.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::time::Instant;
 
 use sa6d_proto::v1 as pb;
@@ -19,6 +20,8 @@ use crate::service::Service;
 pub struct StreamState {
     ids: Vec<String>,
     poses: HashMap<String, Iso3>,
+    /// Objects answered on an earlier frame: without a pose to follow now, they were lost.
+    answered: HashSet<String>,
     next_frame: u64,
 }
 
@@ -46,7 +49,12 @@ impl StreamState {
         let out = service
             .estimate(input.object_ids, input.frame, input.options, deadline)
             .await?;
-        for a in &out {
+        let mut out = out;
+        for a in &mut out {
+            // An object this stream followed before and holds no pose for now was lost: the
+            // full pipeline's answer is a re-detection, or the object is still lost.
+            let before = !self.answered.insert(a.object_id.clone());
+            a.estimate.track = a.estimate.track.in_stream(a.estimate.status, before);
             match (a.estimate.status, a.estimate.camera_from_object) {
                 (Presence::Found, Some(p)) => {
                     self.poses.insert(a.object_id.clone(), p);

@@ -210,6 +210,34 @@ pub enum Presence {
     NotPresent,
 }
 
+/// How an answer given a prior pose was reached: whether the prior still fits the frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Track {
+    /// No prior was given: the full pipeline answered.
+    #[default]
+    Unspecified,
+    /// The prior was refined against the depth around it and still fits: segmentation,
+    /// retrieval and global registration were skipped.
+    Tracking,
+    /// The prior no longer fit; the full pipeline found the object again.
+    Redetected,
+    /// The prior no longer fit and the full pipeline found no confident answer: `NotPresent`.
+    Lost,
+}
+
+impl Track {
+    /// The state a stream reports for an object it answered before: an answer reached
+    /// without a prior (the object was lost on an earlier frame) is a re-detection when
+    /// found and still lost when not.
+    pub fn in_stream(self, status: Presence, answered_before: bool) -> Track {
+        match (self, answered_before, status) {
+            (Track::Unspecified, true, Presence::Found) => Track::Redetected,
+            (Track::Unspecified, true, Presence::NotPresent) => Track::Lost,
+            (t, _, _) => t,
+        }
+    }
+}
+
 /// A binary mask, run-length encoded row-major: run lengths alternate background, foreground,
 /// background, …, starting with background (possibly a zero-length run).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -317,6 +345,8 @@ pub struct Estimate {
     pub roi: Option<Roi>,
     /// Per-stage wall times in pipeline order.
     pub stage_timings: Vec<StageTiming>,
+    /// Whether a prior was followed ([`Track::Unspecified`] without one).
+    pub track: Track,
 }
 
 /// Set by the service when the client goes away or the deadline passes; checked by the engine
@@ -387,6 +417,29 @@ pub trait PoseEngine: Send + Sync + 'static {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<Estimate>;
+
+    /// Finds several objects in one frame (`options` has one entry per model, answers come in
+    /// the same order). Engines that share per-frame work across objects override it; the
+    /// default asks [`PoseEngine::estimate`] object by object.
+    fn estimate_many(
+        &self,
+        models: &[&Self::Model],
+        frame: &RgbdFrame,
+        options: &[EstimateOptions],
+        cancel: &CancelFlag,
+    ) -> Result<Vec<Estimate>> {
+        if models.len() != options.len() {
+            return Err(Error::Internal("one option set per object expected".into()));
+        }
+        models
+            .iter()
+            .zip(options)
+            .map(|(m, o)| {
+                cancel.check("estimation")?;
+                self.estimate(m, frame, o, cancel)
+            })
+            .collect()
+    }
 
     /// Approximate heap size of a model, for the objects-memory metric and limits.
     fn model_size_bytes(&self, model: &Self::Model) -> usize;

@@ -10,6 +10,7 @@ pub mod confidence;
 pub mod contract;
 pub mod crops;
 pub mod initial_pose;
+pub mod many;
 pub mod model;
 pub mod nets;
 pub mod polish;
@@ -21,6 +22,7 @@ pub mod sa6d;
 pub mod score;
 pub mod select;
 pub mod settings;
+pub mod track;
 pub mod verify;
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::engine::contract::{CancelFlag, StageTiming};
+use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::crops::virtual_from_camera;
 use crate::engine::initial_pose::{
     keypoint_pose, pose_from_retrieval, query_window, retrieve, Retrieved,
@@ -22,12 +22,13 @@ use crate::engine::rpm::{
     canonical_index, local_cloud, prepare_local, propose, registration_params,
 };
 use crate::engine::score::depth_tolerance_m;
+use crate::engine::track::track;
 use crate::engine::verify::explained_segments;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
 use crate::math::{Iso3, Point3};
-use crate::vision::features::colour_geometry_features;
+use crate::vision::features::{colour_geometry_features, FeatureGrid};
 use crate::vision::identify::{identify_with, Candidate, IdentifyOptions};
 use crate::vision::segment::{Segmentation, Segmentor};
 
@@ -156,6 +157,44 @@ pub struct QueryOutcome {
     pub timings: Vec<StageTiming>,
     /// Every refined hypothesis, best first (the winner is the first): for diagnostics.
     pub candidates: Vec<Refined>,
+    /// Whether a prior was followed ([`Track::Unspecified`] without one).
+    pub track: Track,
+}
+
+/// Per-frame work that every object of one request shares: the segmentation and the features
+/// identification reads (about a quarter of a query), computed once per frame.
+pub struct FrameAnalysis {
+    features: FeatureGrid,
+    segmentation: Segmentation,
+}
+
+impl FrameAnalysis {
+    /// Segments `frame` and computes its features; the two cores compute them side by side.
+    pub fn of(frame: &RgbdFrame, segmentor: &dyn Segmentor) -> Result<Self> {
+        let (features, seg) = rayon::join(
+            || colour_geometry_features(frame, FEATURE_CELL_PX),
+            || segmentor.segment(frame),
+        );
+        Ok(Self {
+            features: features?,
+            segmentation: seg?,
+        })
+    }
+}
+
+/// What a query starts from besides the model and the frame.
+#[derive(Clone, Copy, Default)]
+pub struct QueryInputs<'a> {
+    /// A pose expected to be close (metres): tracked first, and a hypothesis of the full
+    /// pipeline when the track is lost.
+    pub prior: Option<&'a Iso3>,
+    /// The target's pixels when the caller knows them (replaces segmentation and
+    /// identification).
+    pub given_mask: Option<&'a [bool]>,
+    /// The frame's segmentation and features when another object of the request computed them.
+    pub analysis: Option<&'a FrameAnalysis>,
+    /// Pixels another object's answer holds: candidates mostly inside them are not this object.
+    pub excluded: Option<&'a [bool]>,
 }
 
 /// Wall time per stage; a stage that runs once per candidate adds up over the candidates.
@@ -387,11 +426,11 @@ struct Verifier<'a> {
 }
 
 /// What [`shortlist`] hands to verification.
-struct Shortlist {
+struct Shortlist<'a> {
     /// Candidates best first, each flagged when close enough to be judged by pose.
     candidates: Vec<(CandidatePixels, bool)>,
     /// The frame's segmentation (none with a given mask).
-    segmentation: Option<Segmentation>,
+    segmentation: Option<&'a Segmentation>,
     /// Identification's score of its choice.
     conf: f32,
     /// Best over second-best segment.
@@ -400,14 +439,14 @@ struct Shortlist {
 
 /// The candidate targets of a query, best first, each flagged when it is close enough to the
 /// first to be judged by pose (the rest are fallbacks for when no close one has depth).
-fn shortlist(
+fn shortlist<'a>(
     model: &ObjectModel,
     frame: &RgbdFrame,
-    segmentor: &dyn Segmentor,
     config: &QueryConfig,
-    given_mask: Option<&[bool]>,
-) -> Result<Shortlist> {
-    if let Some(m) = given_mask {
+    inputs: &QueryInputs<'_>,
+    analysis: Option<&'a FrameAnalysis>,
+) -> Result<Shortlist<'a>> {
+    if let Some(m) = inputs.given_mask {
         let pixels = frame.width() as usize * frame.height() as usize;
         if m.len() != pixels {
             return Err(Error::invalid(
@@ -436,17 +475,17 @@ fn shortlist(
             conf_seg: 1.0,
         });
     }
-    // Independent of each other: the two cores compute them side by side.
-    let (features, seg) = rayon::join(
-        || colour_geometry_features(frame, FEATURE_CELL_PX),
-        || segmentor.segment(frame),
-    );
-    let (features, seg) = (features?, seg?);
+    let Some(analysis) = analysis else {
+        return Err(Error::Internal(
+            "no frame analysis and no given mask".into(),
+        ));
+    };
+    let seg = &analysis.segmentation;
     let options = IdentifyOptions {
         threshold: config.min_confidence,
         ..config.identify
     };
-    let id = identify_with(&model.adapted, &seg, &features, &options)?;
+    let id = identify_with(&model.adapted, seg, &analysis.features, &options)?;
     let thr = config
         .min_confidence
         .unwrap_or(model.adapted.present_threshold);
@@ -458,7 +497,8 @@ fn shortlist(
     let list = id
         .shortlist(config.verify_margin, max, thr)
         .into_iter()
-        .map(|(c, near)| (CandidatePixels::of(c.clone(), &seg), near))
+        .map(|(c, near)| (CandidatePixels::of(c.clone(), seg), near))
+        .filter(|(c, _)| !inputs.excluded.is_some_and(|e| mostly_inside(&c.mask, e)))
         .collect();
     Ok(Shortlist {
         candidates: list,
@@ -468,22 +508,97 @@ fn shortlist(
     })
 }
 
-/// Runs one query; see the module docs. `prior` (metres) joins the hypotheses when given.
-/// `given_mask` (one flag per pixel) replaces segmentation and identification when the caller
-/// already knows the target's pixels.
+/// A candidate's pixels lie mostly (more than half of them) inside `excluded`.
+fn mostly_inside(mask: &[bool], excluded: &[bool]) -> bool {
+    let (mut inside, mut all) = (0usize, 0usize);
+    for (&m, &e) in mask.iter().zip(excluded) {
+        if m {
+            all += 1;
+            inside += e as usize;
+        }
+    }
+    2 * inside > all
+}
+
+/// Runs one query; see the module docs and [`QueryInputs`].
 ///
-/// Identification's close candidates are each taken through the pose stages (global
-/// registration, initial poses, ICP) and the one whose pose best explains the frame wins the
-/// polish: the pose stage, not the segment's look alone, decides which pixels are the object.
-#[allow(clippy::too_many_arguments)]
+/// With a prior (and no given mask) the prior is tracked first ([`track`]): while it fits, the
+/// answer skips segmentation, retrieval and global registration. Otherwise identification's
+/// close candidates are each taken through the pose stages (global registration, initial
+/// poses, ICP) and the one whose pose best explains the frame wins the polish: the pose stage,
+/// not the segment's look alone, decides which pixels are the object.
 pub fn query(
     model: &ObjectModel,
     frame: &RgbdFrame,
     segmentor: &dyn Segmentor,
     nets: &dyn Networks,
     config: &QueryConfig,
-    prior: Option<&Iso3>,
-    given_mask: Option<&[bool]>,
+    inputs: &QueryInputs<'_>,
+    cancel: &CancelFlag,
+) -> Result<QueryOutcome> {
+    if let Some(prior) = inputs.prior.filter(|_| inputs.given_mask.is_none()) {
+        if let Some(tracked) = track_prior(model, frame, config, prior)? {
+            return Ok(tracked);
+        }
+        cancel.check("tracking")?;
+        let out = detect(model, frame, segmentor, nets, config, inputs, cancel)?;
+        return Ok(redetected(out));
+    }
+    detect(model, frame, segmentor, nets, config, inputs, cancel)
+}
+
+/// The tracked answer when `prior` still fits the frame ([`track`]); `None` when it does not,
+/// or when the configuration is an ablation (they measure the full pipeline's stages).
+pub fn track_prior(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    config: &QueryConfig,
+    prior: &Iso3,
+) -> Result<Option<QueryOutcome>> {
+    if !config.ablation.verifies() {
+        return Ok(None);
+    }
+    let mut clock = Clock {
+        last: Instant::now(),
+        timings: Vec::new(),
+    };
+    model.validate()?;
+    let canonical = model.canonical_index()?;
+    let params = registration_params(model.diameter_m, 0);
+    let tracked = track(model, frame, &canonical, &params, prior)?;
+    clock.lap("track");
+    Ok(tracked.map(|t| QueryOutcome {
+        camera_from_object: Some(t.refined.camera_from_object),
+        // No segment was matched: the fit alone vouches for the answer.
+        segment_confidence: 1.0,
+        conf_seg: 0.0,
+        pose_score: t.refined.score.score,
+        mask: Some(t.mask),
+        winner: Some(Source::Prior),
+        timings: clock.timings,
+        candidates: vec![t.refined],
+        track: Track::Tracking,
+    }))
+}
+
+/// `out` of the full pipeline after a prior stopped fitting: found again, or lost.
+pub fn redetected(mut out: QueryOutcome) -> QueryOutcome {
+    out.track = match out.camera_from_object {
+        Some(_) => Track::Redetected,
+        None => Track::Lost,
+    };
+    out
+}
+
+/// The full pipeline of [`query`], without tracking: identification's shortlist judged by pose
+/// (the prior, when given, among every candidate's hypotheses), the winner polished.
+pub fn detect(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    segmentor: &dyn Segmentor,
+    nets: &dyn Networks,
+    config: &QueryConfig,
+    inputs: &QueryInputs<'_>,
     cancel: &CancelFlag,
 ) -> Result<QueryOutcome> {
     model.validate()?;
@@ -491,12 +606,21 @@ pub fn query(
         last: Instant::now(),
         timings: Vec::new(),
     };
+    let own;
+    let analysis = match (inputs.given_mask, inputs.analysis) {
+        (Some(_), _) => None,
+        (None, Some(a)) => Some(a),
+        (None, None) => {
+            own = FrameAnalysis::of(frame, segmentor)?;
+            Some(&own)
+        }
+    };
     let Shortlist {
         candidates: shortlist,
         segmentation: seg,
         conf,
         conf_seg,
-    } = shortlist(model, frame, segmentor, config, given_mask)?;
+    } = shortlist(model, frame, config, inputs, analysis)?;
     clock.lap("segment");
     let not_found = |clock: Clock, why: &str| {
         tracing::debug!(segment_confidence = conf, why, "query answered not present");
@@ -509,6 +633,7 @@ pub fn query(
             winner: None,
             timings: clock.timings,
             candidates: Vec::new(),
+            track: Track::Unspecified,
         }
     };
     if shortlist.is_empty() {
@@ -530,7 +655,8 @@ pub fn query(
     } else {
         model.canonical_index()?
     };
-    let priors: Vec<Hypothesis> = prior
+    let priors: Vec<Hypothesis> = inputs
+        .prior
         .iter()
         .map(|p| Hypothesis {
             camera_from_object: **p,
@@ -559,7 +685,7 @@ pub fn query(
     let judged_count = judged.len();
     let best = judged.into_iter().max_by(|a, b| a.fit.total_cmp(&b.fit));
     // Verification (the shortlist and this growth) belongs to the full method, not the ablations.
-    let best = match (best, seg.as_ref()) {
+    let best = match (best, seg) {
         (Some(b), Some(seg)) if config.ablation.verifies() => {
             Some(grow(&verifier, seg, b, &mut clock)?)
         }
@@ -613,6 +739,7 @@ pub fn query(
         winner: Some(winner.source),
         timings: clock.timings,
         candidates: best.refined,
+        track: Track::Unspecified,
     })
 }
 

@@ -12,12 +12,14 @@ use crate::engine::contract::{
     RegisterOptions, RegisterReport, SymmetryKind, SymmetryReport, PRESENCE_TEST_OFF,
 };
 use crate::engine::crops::roi_for_pose;
+use crate::engine::many::{query_many, ObjectQuery};
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
 use crate::engine::nets::Networks;
-use crate::engine::query::{query, QueryConfig, QueryOutcome};
+use crate::engine::query::{query, QueryConfig, QueryInputs, QueryOutcome};
 use crate::engine::register::{register, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
+use crate::math::Iso3;
 use crate::vision::adapt::AdaptConfig;
 use crate::vision::segment::{GeometricSegmentor, Segmentor, SegmentorConfig};
 
@@ -94,21 +96,50 @@ impl Sa6dEngine {
         options: &EstimateOptions,
         cancel: &CancelFlag,
     ) -> Result<QueryOutcome> {
+        let mut outs = self.query_many(&[model], frame, std::slice::from_ref(options), cancel)?;
+        outs.pop()
+            .ok_or_else(|| crate::Error::Internal("no answer for the object".into()))
+    }
+
+    /// [`Self::query_detailed`] for several objects of one frame, sharing the per-frame work
+    /// ([`query_many`]).
+    fn query_many(
+        &self,
+        models: &[&ObjectModel],
+        frame: &RgbdFrame,
+        options: &[EstimateOptions],
+        cancel: &CancelFlag,
+    ) -> Result<Vec<QueryOutcome>> {
+        let priors: Vec<Option<Iso3>> = options
+            .iter()
+            .map(|o| o.prior_camera_from_object.as_ref().map(pose_mm_to_m))
+            .collect();
+        let objects: Vec<ObjectQuery<'_>> = models
+            .iter()
+            .zip(options)
+            .zip(&priors)
+            .map(|((model, o), prior)| ObjectQuery {
+                model,
+                config: self.query_config(o),
+                prior: prior.as_ref(),
+            })
+            .collect();
+        query_many(
+            &objects,
+            frame,
+            self.segmentor.as_ref(),
+            self.nets.as_ref(),
+            cancel,
+        )
+    }
+
+    /// The query settings of one object's options (its presence threshold).
+    fn query_config(&self, options: &EstimateOptions) -> QueryConfig {
         let mut cfg = self.config.query;
         if let Some(c) = options.min_confidence {
             cfg.min_confidence = Some(if c <= PRESENCE_TEST_OFF { f32::MIN } else { c });
         }
-        let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
-        query(
-            model,
-            frame,
-            self.segmentor.as_ref(),
-            self.nets.as_ref(),
-            &cfg,
-            prior.as_ref(),
-            None,
-            cancel,
-        )
+        cfg
     }
 
     /// [`Self::query_detailed`] from a target mask the caller already has (one flag per frame
@@ -122,14 +153,18 @@ impl Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<QueryOutcome> {
         let prior = options.prior_camera_from_object.as_ref().map(pose_mm_to_m);
+        let inputs = QueryInputs {
+            prior: prior.as_ref(),
+            given_mask: Some(target_mask),
+            ..QueryInputs::default()
+        };
         query(
             model,
             frame,
             self.segmentor.as_ref(),
             self.nets.as_ref(),
             &self.config.query,
-            prior.as_ref(),
-            Some(target_mask),
+            &inputs,
             cancel,
         )
     }
@@ -167,6 +202,7 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
             mask,
             roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
             stage_timings: out.timings,
+            track: out.track,
         },
         None => Estimate {
             status: Presence::NotPresent,
@@ -176,6 +212,7 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
             mask: None,
             roi: None,
             stage_timings: out.timings,
+            track: out.track,
         },
     })
 }
@@ -242,6 +279,26 @@ impl PoseEngine for Sa6dEngine {
     ) -> Result<Estimate> {
         let out = self.query_detailed(model, frame, options, cancel)?;
         to_estimate(model, frame, out)
+    }
+
+    fn estimate_many(
+        &self,
+        models: &[&ObjectModel],
+        frame: &RgbdFrame,
+        options: &[EstimateOptions],
+        cancel: &CancelFlag,
+    ) -> Result<Vec<Estimate>> {
+        if models.len() != options.len() {
+            return Err(crate::Error::Internal(
+                "one option set per object expected".into(),
+            ));
+        }
+        let outs = self.query_many(models, frame, options, cancel)?;
+        models
+            .iter()
+            .zip(outs)
+            .map(|(m, out)| to_estimate(m, frame, out))
+            .collect()
     }
 
     fn model_size_bytes(&self, model: &ObjectModel) -> usize {

@@ -27,5 +27,6 @@ pub mod report;
 pub mod runner;
 pub mod score;
 pub mod stability;
+pub mod tracking;
 
 pub use score::{evaluate, EvalOptions, TargetResult};

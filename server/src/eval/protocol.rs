@@ -13,7 +13,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use crate::dataset::{Dataset, GtInstance, PoseEstimate};
-use crate::engine::contract::{EstimateOptions, RegisterOptions, SymmetryKind};
+use crate::engine::contract::{EstimateOptions, RegisterOptions, SymmetryKind, Track};
 use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
 use crate::eval::canonical::FusionCheck;
@@ -77,6 +77,21 @@ pub struct ProtocolConfig {
     /// Queries run with the engine's own presence test, and each object is also asked for in
     /// as many frames of the test split that do not show it (see [`ObjectPlan::absent`]).
     pub detect_presence: bool,
+    /// Each object's scenes are played as streams: every frame in order, the previous answer
+    /// the next one's prior, with the engine's own presence test (see
+    /// [`ObjectPlan::sequence`]).
+    pub stream: bool,
+}
+
+/// One frame of a streamed scene.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SequenceFrame {
+    /// Scene id.
+    pub scene_id: u32,
+    /// Image id.
+    pub im_id: u32,
+    /// Whether the frame shows the object (it is a query) or not (it should be NOT_PRESENT).
+    pub present: bool,
 }
 
 /// One annotated view of an object: (scene, image) and its ground-truth pose.
@@ -104,6 +119,9 @@ pub struct ObjectPlan {
     /// (scene, image) of test frames that do not show the object, asked for it to see whether
     /// the engine says it is not there; empty unless presence detection is evaluated.
     pub absent: Vec<(u32, u32)>,
+    /// Streamed runs: every frame of the query scenes from each scene's first query on, in
+    /// order (frames that do not show the object included); empty otherwise.
+    pub sequence: Vec<SequenceFrame>,
 }
 
 /// Everything a runner needs: what to register and query, with which options.
@@ -119,6 +137,8 @@ pub struct Plan {
     pub gt_masks: bool,
     /// Presence detection is evaluated (see [`ProtocolConfig::detect_presence`]).
     pub detect_presence: bool,
+    /// Scenes are streamed (see [`ProtocolConfig::stream`]).
+    pub stream: bool,
     /// Objects in run order.
     pub objects: Vec<ObjectPlan>,
 }
@@ -224,6 +244,43 @@ pub fn references_of(
     Ok((split, draw_from(&candidates, draw, obj_id)?))
 }
 
+/// The streamed frames of an object: for each scene of `queries` (in order), every image of
+/// the scene from its first query on, at most `max_queries_per_object` of them, each marked
+/// with whether it is a query.
+fn sequence_of(
+    ds: &Dataset,
+    split: &str,
+    queries: &[View],
+    cfg: &ProtocolConfig,
+) -> Result<Vec<SequenceFrame>> {
+    let mut scenes: Vec<u32> = queries.iter().map(|q| q.scene_id).collect();
+    scenes.dedup();
+    let limit = cfg.max_queries_per_object.unwrap_or(usize::MAX);
+    let mut out = Vec::new();
+    for scene_id in scenes {
+        let shown: Vec<u32> = queries
+            .iter()
+            .filter(|q| q.scene_id == scene_id)
+            .map(|q| q.im_id)
+            .collect();
+        let first = shown.iter().copied().min().unwrap_or(0);
+        let mut images = ds.scene(split, scene_id)?.image_ids();
+        images.sort_unstable();
+        out.extend(
+            images
+                .into_iter()
+                .filter(|&im| im >= first)
+                .take(limit)
+                .map(|im_id| SequenceFrame {
+                    scene_id,
+                    im_id,
+                    present: shown.contains(&im_id),
+                }),
+        );
+    }
+    Ok(out)
+}
+
 /// An evenly spaced subset of at most `limit` queries, so a cap does not favour the first scene.
 fn evenly_spaced<T: Copy>(queries: &[T], limit: Option<usize>) -> Vec<T> {
     let limit = limit.unwrap_or(usize::MAX).max(1);
@@ -271,7 +328,23 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             }
             continue;
         }
-        let queries = evenly_spaced(&queries, cfg.max_queries_per_object);
+        let (queries, sequence) = if cfg.stream {
+            let sequence = sequence_of(ds, &cfg.draw.test_split, &queries, cfg)?;
+            let present: Vec<View> = queries
+                .into_iter()
+                .filter(|q| {
+                    sequence
+                        .iter()
+                        .any(|f| (f.scene_id, f.im_id) == (q.scene_id, q.im_id))
+                })
+                .collect();
+            (present, sequence)
+        } else {
+            (
+                evenly_spaced(&queries, cfg.max_queries_per_object),
+                Vec::new(),
+            )
+        };
         let absent = if cfg.detect_presence {
             let frames = frames_without(ds, &cfg.draw.test_split, obj_id)?;
             evenly_spaced(&frames, Some(queries.len()))
@@ -284,6 +357,7 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             ref_split,
             queries,
             absent,
+            sequence,
         });
     }
     if objects.is_empty() {
@@ -298,12 +372,15 @@ pub fn plan(ds: &Dataset, cfg: &ProtocolConfig) -> Result<Plan> {
             ..Default::default()
         },
         estimate: EstimateOptions {
-            // The engine's own presence test when it is evaluated.
-            min_confidence: (!cfg.detect_presence).then_some(KNOWN_PRESENT_MIN_CONFIDENCE),
+            // The engine's own presence test when it is evaluated, and in streams (the
+            // object may leave the view).
+            min_confidence: (!cfg.detect_presence && !cfg.stream)
+                .then_some(KNOWN_PRESENT_MIN_CONFIDENCE),
             ..Default::default()
         },
         gt_masks: cfg.gt_masks,
         detect_presence: cfg.detect_presence,
+        stream: cfg.stream,
         objects,
     })
 }
@@ -386,6 +463,23 @@ pub struct ProtocolRun {
     pub stage_ms: BTreeMap<&'static str, Vec<f64>>,
     /// The answers to the queries for absent objects ([`ObjectPlan::absent`]).
     pub absent: Vec<AbsentAnswer>,
+    /// Every answer of a streamed run, in stream order ([`ObjectPlan::sequence`]).
+    pub stream: Vec<StreamAnswer>,
+}
+
+/// One answer of a streamed run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamAnswer {
+    /// The frame and whether it shows the object.
+    pub frame: SequenceFrame,
+    /// The object asked for.
+    pub obj_id: u32,
+    /// The engine said it was found.
+    pub found: bool,
+    /// How the answer was reached.
+    pub track: Track,
+    /// Engine wall time, ms.
+    pub ms: f64,
 }
 
 /// The answer to a query for an object the frame does not show.
@@ -517,6 +611,7 @@ mod tests {
             max_queries_per_object: Some(2),
             gt_masks: false,
             detect_presence: false,
+            stream: false,
         };
         let p = plan(&ds, &cfg).unwrap();
         // The distractor (object 3) has no references and is left out.

@@ -11,7 +11,7 @@ use crate::engine::sa6d::Sa6dEngine;
 use crate::error::Result;
 use crate::eval::canonical::check_against_dataset;
 use crate::eval::protocol::{
-    gt_visible_mask, AbsentAnswer, ObjectPlan, ObjectRun, Plan, ProtocolRun,
+    gt_visible_mask, AbsentAnswer, ObjectPlan, ObjectRun, Plan, ProtocolRun, StreamAnswer,
 };
 use crate::frame::RgbdFrame;
 use crate::math::Point3;
@@ -116,6 +116,10 @@ fn run_object<E: EvalEngine>(
         symmetry: report.symmetry.kind,
         symmetric_in_dataset: ds.model_info(obj_id).is_ok_and(|i| i.is_symmetric()),
     };
+    if plan.stream {
+        stream_object(ds, engine, plan, object, &model, cancel, run, &mut obj)?;
+        return Ok(obj);
+    }
     for q in &object.queries {
         let (s, im) = (q.scene_id, q.im_id);
         let frame = ds.scene(&plan.test_split, s)?.load_frame(im)?;
@@ -157,4 +161,71 @@ fn run_object<E: EvalEngine>(
         });
     }
     Ok(obj)
+}
+
+/// Plays `object`'s sequence as a stream: the previous frame's found pose (same scene) is the
+/// next frame's prior, as `EstimateStream` does; answers of frames that show the object become
+/// result rows, every answer a [`StreamAnswer`].
+#[allow(clippy::too_many_arguments)]
+fn stream_object<E: EvalEngine>(
+    ds: &Dataset,
+    engine: &E,
+    plan: &Plan,
+    object: &ObjectPlan,
+    model: &E::Model,
+    cancel: &CancelFlag,
+    run: &mut ProtocolRun,
+    obj: &mut ObjectRun,
+) -> Result<()> {
+    let obj_id = object.obj_id;
+    let mut scene = None;
+    let mut prior = None;
+    for f in &object.sequence {
+        let answered_before = scene == Some(f.scene_id);
+        if !answered_before {
+            prior = None;
+        }
+        scene = Some(f.scene_id);
+        let frame = ds
+            .scene(&plan.test_split, f.scene_id)?
+            .load_frame(f.im_id)?;
+        let options = EstimateOptions {
+            prior_camera_from_object: prior,
+            ..plan.estimate
+        };
+        let t = Instant::now();
+        let est = engine.estimate(model, &frame, &options, cancel)?;
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let track = est.track.in_stream(est.status, answered_before);
+        let found = est.status == Presence::Found;
+        prior = est.camera_from_object.filter(|_| found);
+        run.stream.push(StreamAnswer {
+            frame: *f,
+            obj_id,
+            found,
+            track,
+            ms,
+        });
+        if !f.present {
+            continue;
+        }
+        run.latencies_ms.push(ms);
+        run.queried.push((f.scene_id, f.im_id, obj_id));
+        for st in &est.stage_timings {
+            run.stage_ms.entry(st.stage).or_default().push(st.ms);
+        }
+        obj.queries += 1;
+        match (est.status, est.camera_from_object) {
+            (Presence::Found, Some(pose)) => run.estimates.push(PoseEstimate {
+                scene_id: f.scene_id,
+                im_id: f.im_id,
+                obj_id,
+                score: est.confidence as f64,
+                camera_from_object: pose,
+                time_s: ms / 1e3,
+            }),
+            _ => obj.not_present += 1,
+        }
+    }
+    Ok(())
 }

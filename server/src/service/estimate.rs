@@ -84,19 +84,23 @@ impl<E: PoseEngine> Service<E> {
                 let (_slot, _worker, _in_flight) = (slot, worker, in_flight);
                 cancel.check("decoding")?;
                 let frame = frame.decode("frame")?;
-                let mut out = Vec::with_capacity(targets.len());
-                for ((object_id, model, model_version), opts) in targets.into_iter().zip(options) {
-                    cancel.check("estimation")?;
-                    let estimate = engine_side
-                        .engine
-                        .estimate(&model, &frame, &opts, &cancel)?;
-                    out.push(ObjectAnswer {
+                cancel.check("estimation")?;
+                let models: Vec<&E::Model> = targets.iter().map(|(_, m, _)| m.as_ref()).collect();
+                let estimates = engine_side
+                    .engine
+                    .estimate_many(&models, &frame, &options, &cancel)?;
+                if estimates.len() != targets.len() {
+                    return Err(Error::Internal("one answer per object expected".into()));
+                }
+                Ok(targets
+                    .into_iter()
+                    .zip(estimates)
+                    .map(|((object_id, _, model_version), estimate)| ObjectAnswer {
                         object_id,
                         model_version,
                         estimate,
-                    });
-                }
-                Ok(out)
+                    })
+                    .collect::<Vec<_>>())
             })
             .await
         };

@@ -71,6 +71,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_queries_per_object: None,
         gt_masks: false,
         detect_presence: false,
+        stream: false,
     };
     let plan = plan(&ds, &cfg)?;
     let run = run_in_process(&ds, &engine, &plan, &mut |o| {

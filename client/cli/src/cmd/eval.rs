@@ -19,6 +19,7 @@ use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::presence::presence_report;
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::stability::flip_report;
+use sa6d::eval::tracking::tracking_report;
 use sa6d::eval::{evaluate, EvalOptions, TargetResult};
 
 use crate::cmd::engine_config::EngineConfigArgs;
@@ -121,6 +122,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         for line in presence_report(&results, &run.absent).lines() {
             println!("{line}");
         }
+    }
+    if let Some(run) = run.as_ref().filter(|r| !r.stream.is_empty()) {
+        println!();
+        println!("{}", tracking_report(&results, &run.stream));
     }
     Ok(())
 }

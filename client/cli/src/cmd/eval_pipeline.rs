@@ -65,6 +65,11 @@ pub struct ProtocolArgs {
     /// that do not show it; reports FOUND / NOT_PRESENT shares (in process only).
     #[arg(long)]
     pub detect_presence: bool,
+    /// Play each object's query scenes as streams: every frame in order, the previous answer
+    /// the next one's prior, the engine's own presence test; reports tracking figures
+    /// (`--max-queries` then caps the frames per scene).
+    #[arg(long)]
+    pub stream: bool,
 }
 
 impl ProtocolArgs {
@@ -76,6 +81,7 @@ impl ProtocolArgs {
             max_queries_per_object: self.max_queries,
             gt_masks: self.gt_masks,
             detect_presence: self.detect_presence,
+            stream: self.stream,
         };
         Ok(plan(ds, &cfg)?)
     }

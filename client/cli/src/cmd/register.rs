@@ -177,6 +177,7 @@ mod tests {
                 max_queries_per_object: None,
                 gt_masks: false,
                 detect_presence: false,
+                stream: false,
             };
             let Ok(planned) = plan(&ds, &cfg) else {
                 // `none` needs two test frames of an object in one scene; skip if the set lacks them.

@@ -1,0 +1,260 @@
+//! One request for several objects in one frame: priors are tracked first, the frame's
+//! segmentation and features are computed once for the objects that need the full pipeline,
+//! the objects are handled in parallel, and two answers that claim the same pixels are settled:
+//! the better fit keeps them and the other object is decided again without them.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::engine::contract::{CancelFlag, StageTiming};
+use crate::engine::model::ObjectModel;
+use crate::engine::nets::Networks;
+use crate::engine::query::{
+    detect, redetected, track_prior, FrameAnalysis, QueryConfig, QueryInputs, QueryOutcome,
+};
+use crate::error::Result;
+use crate::frame::RgbdFrame;
+use crate::math::Iso3;
+use crate::vision::segment::Segmentor;
+
+/// Two answers claim the same pixels when more than this share of the smaller mask is in both.
+const OVERLAP_SHARE: f32 = 0.5;
+
+/// One object of a request.
+#[derive(Clone, Copy)]
+pub struct ObjectQuery<'a> {
+    /// Its model.
+    pub model: &'a ObjectModel,
+    /// Its query settings (presence threshold included).
+    pub config: QueryConfig,
+    /// A pose expected to be close (metres), tracked first.
+    pub prior: Option<&'a Iso3>,
+}
+
+/// What every object of the request runs against.
+#[derive(Clone, Copy)]
+struct Shared<'a> {
+    frame: &'a RgbdFrame,
+    segmentor: &'a dyn Segmentor,
+    nets: &'a dyn Networks,
+    cancel: &'a CancelFlag,
+}
+
+/// The frame's segmentation and features, computed once; its time goes to the `segment` stage
+/// of every object that used it.
+struct Analysis {
+    frame: FrameAnalysis,
+    ms: f64,
+}
+
+impl Analysis {
+    fn of(s: &Shared<'_>) -> Result<Self> {
+        let started = Instant::now();
+        let frame = FrameAnalysis::of(s.frame, s.segmentor)?;
+        Ok(Self {
+            frame,
+            ms: started.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+}
+
+/// Answers every object of `objects` in `frame`, in order; see the module docs.
+pub fn query_many(
+    objects: &[ObjectQuery<'_>],
+    frame: &RgbdFrame,
+    segmentor: &dyn Segmentor,
+    nets: &dyn Networks,
+    cancel: &CancelFlag,
+) -> Result<Vec<QueryOutcome>> {
+    let s = Shared {
+        frame,
+        segmentor,
+        nets,
+        cancel,
+    };
+    let tracked: Vec<Option<QueryOutcome>> = objects
+        .par_iter()
+        .map(|o| match o.prior {
+            Some(p) => track_prior(o.model, frame, &o.config, p),
+            None => Ok(None),
+        })
+        .collect::<Result<_>>()?;
+    cancel.check("tracking")?;
+    let mut analysis = None;
+    if tracked.iter().any(Option::is_none) {
+        analysis = Some(Analysis::of(&s)?);
+    }
+    let mut outs: Vec<QueryOutcome> = objects
+        .par_iter()
+        .zip(tracked)
+        .map(|(o, t)| match t {
+            Some(t) => Ok(t),
+            None => full(&s, o, analysis.as_ref(), None),
+        })
+        .collect::<Result<_>>()?;
+    let losers = overlap_losers(&outs);
+    if losers.is_empty() {
+        return Ok(outs);
+    }
+    if analysis.is_none() {
+        analysis = Some(Analysis::of(&s)?);
+    }
+    let redone: Vec<(usize, QueryOutcome)> = losers
+        .par_iter()
+        .map(|(i, excluded)| {
+            let o = ObjectQuery {
+                prior: None,
+                ..objects[*i]
+            };
+            let mut out = full(&s, &o, analysis.as_ref(), Some(excluded))?;
+            if objects[*i].prior.is_some() {
+                out = redetected(out);
+            }
+            Ok((*i, out))
+        })
+        .collect::<Result<_>>()?;
+    for (i, out) in redone {
+        tracing::debug!(
+            object = i,
+            "answer re-decided without another object's pixels"
+        );
+        outs[i] = out;
+    }
+    Ok(outs)
+}
+
+/// The full pipeline for one object, on the shared analysis, without `excluded` pixels.
+fn full(
+    s: &Shared<'_>,
+    o: &ObjectQuery<'_>,
+    analysis: Option<&Analysis>,
+    excluded: Option<&[bool]>,
+) -> Result<QueryOutcome> {
+    let inputs = QueryInputs {
+        prior: o.prior,
+        given_mask: None,
+        analysis: analysis.map(|a| &a.frame),
+        excluded,
+    };
+    let mut out = detect(
+        o.model,
+        s.frame,
+        s.segmentor,
+        s.nets,
+        &o.config,
+        &inputs,
+        s.cancel,
+    )?;
+    if let Some(a) = analysis {
+        add_stage(&mut out.timings, "segment", a.ms);
+    }
+    if o.prior.is_some() {
+        out = redetected(out);
+    }
+    Ok(out)
+}
+
+/// Adds `ms` to `stage` (first in the list when new: the shared work ran first).
+fn add_stage(timings: &mut Vec<StageTiming>, stage: &'static str, ms: f64) {
+    match timings.iter_mut().find(|t| t.stage == stage) {
+        Some(t) => t.ms += ms,
+        None => timings.insert(0, StageTiming { stage, ms }),
+    }
+}
+
+/// Whether two masks claim the same pixels (see [`OVERLAP_SHARE`]).
+fn overlapping(a: &[bool], b: &[bool]) -> bool {
+    let (mut both, mut na, mut nb) = (0usize, 0usize, 0usize);
+    for (&x, &y) in a.iter().zip(b) {
+        na += x as usize;
+        nb += y as usize;
+        both += (x && y) as usize;
+    }
+    let smaller = na.min(nb);
+    smaller > 0 && both as f32 > OVERLAP_SHARE * smaller as f32
+}
+
+/// The answers that lose a pixel dispute to a better fit, each with the union of the winners'
+/// masks it must avoid.
+fn overlap_losers(outs: &[QueryOutcome]) -> Vec<(usize, Vec<bool>)> {
+    let mut losers: Vec<(usize, Vec<bool>)> = Vec::new();
+    for i in 0..outs.len() {
+        for j in i + 1..outs.len() {
+            let (Some(a), Some(b)) = (&outs[i].mask, &outs[j].mask) else {
+                continue;
+            };
+            if !overlapping(a, b) {
+                continue;
+            }
+            let (winner, loser) = if outs[i].pose_score >= outs[j].pose_score {
+                (i, j)
+            } else {
+                (j, i)
+            };
+            let winner_mask = outs[winner].mask.as_deref().unwrap_or_default();
+            match losers.iter_mut().find(|(k, _)| *k == loser) {
+                Some((_, excluded)) => {
+                    for (e, &w) in excluded.iter_mut().zip(winner_mask) {
+                        *e |= w;
+                    }
+                }
+                None => losers.push((loser, winner_mask.to_vec())),
+            }
+        }
+    }
+    losers
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::contract::Track;
+
+    fn outcome(mask: Vec<bool>, pose_score: f32) -> QueryOutcome {
+        QueryOutcome {
+            camera_from_object: Some(Iso3::identity()),
+            segment_confidence: 1.0,
+            conf_seg: 0.0,
+            pose_score,
+            mask: Some(mask),
+            winner: None,
+            timings: Vec::new(),
+            candidates: Vec::new(),
+            track: Track::Unspecified,
+        }
+    }
+
+    #[test]
+    fn the_worse_fit_of_two_answers_on_the_same_pixels_is_decided_again() {
+        let a = vec![true, true, true, false, false, false];
+        let b = vec![false, true, true, true, false, false];
+        let c = vec![false, false, false, false, true, true];
+        let outs = [outcome(a.clone(), 0.5), outcome(b, 0.8), outcome(c, 0.1)];
+        let losers = overlap_losers(&outs);
+        assert_eq!(
+            losers,
+            vec![(0, vec![false, true, true, true, false, false])]
+        );
+        // Touching is not claiming: one shared pixel of three is under half.
+        let d = vec![false, false, true, true, true, false];
+        assert!(!overlapping(&a, &d));
+        let none = QueryOutcome {
+            mask: None,
+            ..outcome(Vec::new(), 0.9)
+        };
+        assert!(overlap_losers(&[none, outcome(a, 0.1)]).is_empty());
+    }
+
+    #[test]
+    fn shared_work_is_booked_before_the_object_stages() {
+        let mut t = vec![StageTiming {
+            stage: "rpm",
+            ms: 2.0,
+        }];
+        add_stage(&mut t, "segment", 5.0);
+        add_stage(&mut t, "segment", 1.0);
+        assert_eq!(t[0].stage, "segment");
+        assert_eq!(t[0].ms, 6.0);
+    }
+}

@@ -1,0 +1,170 @@
+//! Tracking: a prior pose (a stream's previous answer, or the caller's) refined against the
+//! depth around the object's projection, without segmentation, retrieval or global
+//! registration. The fit of the refined pose decides whether the prior is still followed;
+//! the query falls back to the full pipeline when it is not.
+//!
+//! Metres inside, like the rest of the query stage.
+
+use crate::engine::model::ObjectModel;
+use crate::engine::refine::{icp_refine, Refined, ScoringContext, Source};
+use crate::engine::rpm::{local_cloud, prepare_local};
+use crate::engine::score::depth_tolerance_m;
+use crate::error::{Error, Result};
+use crate::frame::RgbdFrame;
+use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
+use crate::math::{Iso3, Point3, Real};
+use crate::units::m_from_mm;
+
+/// How far the object may have moved since the prior, as a share of d̂: observed points this
+/// far outside its bounding sphere under the prior are left out.
+const MOTION_SHARE: Real = 0.2;
+
+/// Smallest render-and-compare score of the refined pose that keeps the track.
+const MIN_TRACK_SCORE: f32 = 0.3;
+
+/// Smallest depth agreement of the refined pose: below it the camera sees through the posed
+/// surface (the object was taken away or moved off its prior).
+const MIN_TRACK_DEPTH_AGREEMENT: f32 = 0.8;
+
+/// Smallest share of the posed model's rendered pixels that the observed depth confirms: below
+/// it too little of the object is seen (occluded, or out of view) to vouch for the pose.
+const MIN_CONFIRMED_SHARE: f32 = 0.5;
+
+/// Largest move of the refined pose from the prior (share of d̂): ICP that slid farther has
+/// locked on to something else.
+const MAX_TRACK_STEP_SHARE: Real = 0.25;
+
+/// A prior that still fits the frame.
+#[derive(Debug, Clone)]
+pub struct Tracked {
+    /// The refined pose with its score (source [`Source::Prior`]).
+    pub refined: Refined,
+    /// The frame pixels the posed canonical cloud explains (full resolution).
+    pub mask: Vec<bool>,
+}
+
+/// The canonical cloud's bounding sphere in the object frame: the box centre and the largest
+/// distance from it.
+fn bounding_sphere(points: &[Point3]) -> (Point3, Real) {
+    let mut lo = Point3::new(Real::MAX, Real::MAX, Real::MAX);
+    let mut hi = Point3::new(Real::MIN, Real::MIN, Real::MIN);
+    for p in points {
+        lo = lo.inf(p);
+        hi = hi.sup(p);
+    }
+    let centre = nalgebra::center(&lo, &hi);
+    let radius = points
+        .iter()
+        .map(|p| (p - centre).norm())
+        .fold(0.0, Real::max);
+    (centre, radius)
+}
+
+/// Pixels whose observed point lies within `radius_m` of `centre` (camera frame): the window
+/// the object can be in, found from its projected box.
+fn pixels_near(frame: &RgbdFrame, centre: &Point3, radius_m: Real) -> Option<Vec<bool>> {
+    let k = &frame.intrinsics;
+    let (u, v) = k.project(centre)?;
+    let near_z = (centre.z - radius_m).max(0.05) as f64;
+    let half_px = k.fx.max(k.fy) * radius_m as f64 / near_z;
+    let (w, h) = (frame.width(), frame.height());
+    let clamp = |x: f64, n: u32| x.clamp(0.0, n as f64) as u32;
+    let (x0, x1) = (clamp(u - half_px, w), clamp(u + half_px + 1.0, w));
+    let (y0, y1) = (clamp(v - half_px, h), clamp(v + half_px + 1.0, h));
+    if x0 >= x1 || y0 >= y1 {
+        return None;
+    }
+    let mut mask = vec![false; w as usize * h as usize];
+    let r2 = radius_m * radius_m;
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let z = m_from_mm(frame.depth_mm.at(x, y));
+            if z <= 0.0 {
+                continue;
+            }
+            let p = k.back_project(x as f64, y as f64, z as f64);
+            if (p - centre).norm_squared() <= r2 {
+                mask[(y * w + x) as usize] = true;
+            }
+        }
+    }
+    Some(mask)
+}
+
+/// The pixels of `near` whose observed point lies within the depth tolerance of the canonical
+/// cloud posed at `camera_from_object`.
+fn explained_pixels(
+    frame: &RgbdFrame,
+    near: &[bool],
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+    tolerance_m: Real,
+) -> Vec<bool> {
+    let w = frame.width() as usize;
+    let object_from_camera = camera_from_object.inverse();
+    near.iter()
+        .enumerate()
+        .map(|(i, &n)| {
+            if !n {
+                return false;
+            }
+            let (x, y) = ((i % w) as u32, (i / w) as u32);
+            let z = m_from_mm(frame.depth_mm.at(x, y));
+            let p = frame.intrinsics.back_project(x as f64, y as f64, z as f64);
+            canonical.tree.nearest(&(object_from_camera * p)).1 <= tolerance_m * tolerance_m
+        })
+        .collect()
+}
+
+/// Refines `prior` against the depth around the object and keeps it when the fit holds (see
+/// the constants above); `None` when the prior no longer fits the frame.
+pub fn track(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    canonical: &PreparedCloud,
+    params: &PipelineParams,
+    prior: &Iso3,
+) -> Result<Option<Tracked>> {
+    let d = model.diameter_m;
+    let (centre_in_object, radius_m) = bounding_sphere(&canonical.cloud.points);
+    let centre = prior * centre_in_object;
+    let Some(near) = pixels_near(frame, &centre, radius_m + MOTION_SHARE * d) else {
+        return Ok(None);
+    };
+    let ready = local_cloud(frame, &near, d).and_then(|(l, _)| prepare_local(&l, params, false));
+    let local = match ready {
+        Ok(l) => l,
+        Err(Error::InvalidInput { .. }) => return Ok(None),
+        Err(e) => return Err(e),
+    };
+    let (pose, icp_fitness) = icp_refine(&local, canonical, prior, d, params.voxel_m)?;
+    let step = (pose.translation.vector - prior.translation.vector).norm();
+    let tolerance = depth_tolerance_m(d);
+    let mask = explained_pixels(frame, &near, canonical, &pose, tolerance);
+    let ctx = ScoringContext::new(frame, &mask, canonical, d, model.canonical.voxel_m, 8);
+    let score = ctx.score(&pose);
+    let rendered = (score.consistent + score.violations + score.occluded).max(1);
+    let confirmed_share = score.consistent as f32 / rendered as f32;
+    let fits = score.score >= MIN_TRACK_SCORE
+        && score.depth_agreement >= MIN_TRACK_DEPTH_AGREEMENT
+        && confirmed_share >= MIN_CONFIRMED_SHARE
+        && step <= MAX_TRACK_STEP_SHARE * d;
+    tracing::debug!(
+        score = score.score,
+        depth_agreement = score.depth_agreement,
+        silhouette_iou = score.silhouette_iou,
+        appearance = score.appearance,
+        step_m = step,
+        fits,
+        "prior tracked"
+    );
+    Ok(fits.then(|| Tracked {
+        refined: Refined {
+            camera_from_object: pose,
+            source: Source::Prior,
+            score,
+            icp_fitness,
+        },
+        mask,
+    }))
+}

@@ -104,6 +104,56 @@ pub fn random_viewpoint(rng: &mut ChaCha8Rng) -> Viewpoint {
     }
 }
 
+/// Largest camera travel between consecutive frames of a sweep (azimuth part), mm.
+const SWEEP_STEP_MAX_MM: f32 = 18.0;
+
+/// `n` poses (camera_from_world) of a 30 Hz camera on a slowly moving arm, for test sequences:
+/// from `start` around `aim`, the azimuth advancing 1–2.2° a frame in one direction (at most
+/// [`SWEEP_STEP_MAX_MM`] of travel), while elevation (±3°), distance (±3 %), roll (±1.5°) and
+/// the look-at point (±10 mm) drift on slow waves of 40–90 frames that start at zero.
+pub fn sweep_cameras(rng: &mut ChaCha8Rng, start: Viewpoint, aim: Point3, n: usize) -> Vec<Iso3> {
+    let radius_mm = start.distance_mm * start.elevation.cos();
+    let step = rng
+        .gen_range(1.0f32..2.2)
+        .to_radians()
+        .min(SWEEP_STEP_MAX_MM / radius_mm);
+    let step = if rng.gen_bool(0.5) { step } else { -step };
+    let roll = rng.gen_range(-0.1f32..0.1);
+    let mut wave = |amplitude: f32| {
+        let period = rng.gen_range(40.0f32..90.0);
+        let phase = rng.gen_range(0.0..std::f32::consts::TAU);
+        move |i: f32| amplitude * ((std::f32::consts::TAU * i / period + phase).sin() - phase.sin())
+    };
+    let elevation = wave(3f32.to_radians());
+    let distance = wave(0.03);
+    let roll_wave = wave(1.5f32.to_radians());
+    let (aim_x, aim_y) = (wave(10.0), wave(10.0));
+    (0..n)
+        .map(|i| {
+            let f = i as f32;
+            let vp = Viewpoint {
+                azimuth: start.azimuth + step * f,
+                elevation: start.elevation + elevation(f),
+                distance_mm: start.distance_mm * (1.0 + distance(f)),
+                roll: roll + roll_wave(f),
+            };
+            vp.camera_from_world(aim + Vec3::new(aim_x(f), aim_y(f), 0.0))
+        })
+        .collect()
+}
+
+/// Where `camera_from_world` stands as seen from `target` (roll 0): the start of a sweep that
+/// continues from a given camera.
+pub fn viewpoint_of(camera_from_world: &Iso3, target: Point3) -> Viewpoint {
+    let d = eye_in_world(camera_from_world) - target;
+    Viewpoint {
+        azimuth: d.y.atan2(d.x),
+        elevation: (d.z / d.norm()).asin(),
+        distance_mm: d.norm(),
+        roll: 0.0,
+    }
+}
+
 /// The camera's position in the world.
 pub fn eye_in_world(camera_from_world: &Iso3) -> Point3 {
     camera_from_world.inverse() * Point3::origin()

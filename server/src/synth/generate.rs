@@ -1,6 +1,7 @@
 //! The dataset generator: builds the objects, lays out one reference scene per target (a static
 //! table the camera circles) and cluttered test frames (each its own layout, with occluders put
-//! between camera and target), renders all frames in parallel and writes BOP.
+//! between camera and target) or, with [`SynthConfig::sequence`], one static cluttered scene
+//! per target seen by a slowly moving camera; renders all frames in parallel and writes BOP.
 //!
 //! Every random choice comes from an RNG seeded by (seed, what, ids), so the output is the same
 //! whatever the thread count or the order frames are rendered in.
@@ -25,6 +26,7 @@ use crate::synth::render::{render_clean, table_mesh, CleanView};
 use crate::synth::scene::{
     aim_point, random_light, rest_infos, ring_point, try_place, Layout, RestInfo,
 };
+use crate::synth::sequence::Sequence;
 use crate::synth::textures;
 use crate::synth::writer::{
     mask_bbox, write_depth, write_json, write_mask, write_models, write_rgb, write_scene_json,
@@ -52,6 +54,8 @@ pub struct SynthConfig {
     pub depth_scale_mm: f64,
     /// Apply sensor noise (off: depth and colour exactly as rendered).
     pub noise: bool,
+    /// Test frames of each target as one sequence (`None`: each frame its own layout).
+    pub sequence: Option<Sequence>,
 }
 
 impl Default for SynthConfig {
@@ -66,6 +70,7 @@ impl Default for SynthConfig {
             mesh_scale: 1.0,
             depth_scale_mm: 0.1,
             noise: true,
+            sequence: None,
         }
     }
 }
@@ -99,7 +104,7 @@ pub fn sub_seed(seed: u64, parts: &[u64]) -> u64 {
     z
 }
 
-fn rng_for(seed: u64, parts: &[u64]) -> ChaCha8Rng {
+pub(crate) fn rng_for(seed: u64, parts: &[u64]) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(sub_seed(seed, parts))
 }
 
@@ -109,6 +114,7 @@ const TAG_TEST: u64 = 3;
 const TAG_NOISE: u64 = 4;
 const TAG_TABLE: u64 = 5;
 const TAG_CAMERA: u64 = 6;
+pub(crate) const TAG_SEQUENCE: u64 = 7;
 
 /// Everything the frames share: models, their rests, tables, intrinsics.
 pub struct World {
@@ -207,7 +213,7 @@ impl World {
         })
     }
 
-    fn height_of(&self, p: &crate::synth::scene::Placement) -> f32 {
+    pub(crate) fn height_of(&self, p: &crate::synth::scene::Placement) -> f32 {
         // Height of the object above the table: twice the lift of its centre.
         2.0 * p.world_from_object.translation.vector.z
     }
@@ -370,7 +376,8 @@ struct Job {
     scene_id: u32,
     im_id: u32,
     target: usize,
-    /// Shared static layout and camera (reference frames); test frames make their own.
+    /// Shared static layout and camera (reference and sequence frames); other test frames
+    /// make their own.
     fixed: Option<(Arc<Layout>, Iso3)>,
 }
 
@@ -385,6 +392,12 @@ pub fn generate(
     }
     if !cfg.depth_scale_mm.is_finite() || cfg.depth_scale_mm <= 0.0 {
         return Err(Error::invalid("depth_scale", "must be > 0"));
+    }
+    if cfg.sequence == Some(Sequence::Removed) && cfg.tests < 3 {
+        return Err(Error::invalid(
+            "tests",
+            "a `removed` sequence needs at least 3 test frames",
+        ));
     }
     let world = World::build(cfg)?;
     write_models(&out.join("models"), &world.models)?;
@@ -411,13 +424,21 @@ pub fn generate(
                 });
             }
         }
-        for im in 0..cfg.tests {
+        let fixed: Vec<Option<(Arc<Layout>, Iso3)>> = match cfg.sequence {
+            None => vec![None; cfg.tests],
+            Some(mode) => world
+                .sequence(cfg.seed, t, cfg.tests, mode)
+                .into_iter()
+                .map(Some)
+                .collect(),
+        };
+        for (im, fixed) in fixed.into_iter().enumerate() {
             jobs.push(Job {
                 split: "test",
                 scene_id,
                 im_id: im as u32,
                 target: t,
-                fixed: None,
+                fixed,
             });
         }
     }
@@ -460,7 +481,12 @@ pub fn generate(
                 continue;
             }
             for f in &scene {
-                let v = f.instances[0].visib_fract();
+                // The target is listed first, unless a sequence took it away for this frame.
+                let Some(target) = f.instances.first().filter(|i| i.obj_id as usize == t + 1)
+                else {
+                    continue;
+                };
+                let v = target.visib_fract();
                 if split == "test" {
                     summary.test_target_visib.push(v);
                     targets_json.push(json!({"scene_id": t + 1, "im_id": f.im_id, "obj_id": t + 1, "inst_count": 1}));
@@ -481,17 +507,23 @@ pub fn generate(
         .enumerate()
         .map(|(i, m)| json!({"obj_id": i + 1, "name": m.name, "kind": m.kind, "target": i < world.targets}))
         .collect();
-    write_json(
-        &out.join("synth_info.json"),
-        &json!({
+    let mut info = json!({
             "generator": "sa6d synth",
             "seed": cfg.seed, "refs": cfg.refs, "tests": cfg.tests, "noise": cfg.noise,
             "depth_scale": cfg.depth_scale_mm,
             "cam_K": world.intrinsics.to_cam_k(), "width": WIDTH, "height": HEIGHT,
             "layout": "ref/<obj_id>/ = static reference scene of target obj_id; test/<obj_id>/ = cluttered test frames whose target is obj_id",
             "objects": objects,
-        }),
-    )?;
+    });
+    if let Some(mode) = cfg.sequence {
+        let absent = mode.absent_frames(cfg.tests);
+        info["sequence"] = json!({
+            "mode": mode.name(),
+            "frames": cfg.tests,
+            "target_absent_im_ids": [absent.start, absent.end],
+        });
+    }
+    write_json(&out.join("synth_info.json"), &info)?;
     Ok(summary)
 }
 

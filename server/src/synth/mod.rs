@@ -5,7 +5,8 @@
 //!   [`generate::World`] gives access to single noise-free renders for tests and tools.
 //! - Building blocks: [`raster`] (z-buffer), [`render`] (shading, masks), [`mesh`], [`shapes`],
 //!   [`objects`] (the catalogue), [`textures`], [`scene`] (layouts), [`camera`], [`noise`],
-//!   [`external`] (OBJ/PLY files), [`writer`] (BOP files).
+//!   [`external`] (OBJ/PLY files), [`writer`] (BOP files), [`sequence`] (test frames as one
+//!   moving-camera sequence).
 
 pub mod camera;
 pub mod contact;
@@ -17,6 +18,7 @@ pub mod objects;
 pub mod raster;
 pub mod render;
 pub mod scene;
+pub mod sequence;
 pub mod shapes;
 pub mod textures;
 pub mod writer;
@@ -25,3 +27,4 @@ pub mod writer;
 mod tests;
 
 pub use generate::{generate, SynthConfig, SynthSummary, World};
+pub use sequence::Sequence;

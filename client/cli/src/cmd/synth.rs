@@ -6,7 +6,7 @@ use std::time::Instant;
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use indicatif::{ProgressBar, ProgressStyle};
 use sa6d::synth::contact::contact_sheet;
-use sa6d::synth::{generate, SynthConfig};
+use sa6d::synth::{generate, Sequence, SynthConfig};
 
 /// Options of `sa6d synth`.
 #[derive(clap::Args)]
@@ -41,6 +41,10 @@ pub struct Args {
     /// Write noise-free depth and colour.
     #[arg(long)]
     no_noise: bool,
+    /// Make each target's test frames one sequence: a static cluttered scene seen by a slowly
+    /// moving camera; `removed` also takes the target away for the middle third of the frames.
+    #[arg(long, value_enum)]
+    sequence: Option<Sequence>,
     /// Also write a contact sheet PNG (two reference and two test frames: RGB, depth, masks).
     #[arg(long)]
     contact_sheet: Option<PathBuf>,
@@ -58,6 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         mesh_scale: args.mesh_scale,
         depth_scale_mm: args.depth_scale,
         noise: !args.no_noise,
+        sequence: args.sequence,
     };
     let start = Instant::now();
     let bar = ProgressBar::new(0);
@@ -82,6 +87,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display(),
         rayon::current_num_threads()
     );
+    if let Some(mode) = cfg.sequence {
+        println!("{}", sequence_line(mode, cfg.tests));
+    }
     for (name, v) in [
         ("test targets", &s.test_target_visib),
         ("ref targets", &s.ref_target_visib),
@@ -113,6 +121,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("contact sheet: {}", path.display());
     }
     Ok(())
+}
+
+/// What the test frames are when they form sequences.
+fn sequence_line(mode: Sequence, frames: usize) -> String {
+    let mut s = format!(
+        "test frames are sequences: {frames} frames per target (im_id 0–{} in time order), one static scene, moving camera",
+        frames.saturating_sub(1)
+    );
+    let absent = mode.absent_frames(frames);
+    if !absent.is_empty() {
+        s.push_str(&format!(
+            "; the target is absent from frames {}–{} (and from their ground truth)",
+            absent.start,
+            absent.end - 1
+        ));
+    }
+    s
 }
 
 /// A text histogram of visib_fract in 0.1 bins, with the shares that matter for the protocol.

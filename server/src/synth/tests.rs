@@ -1,7 +1,8 @@
 //! End-to-end checks of the generator ("Done when" of the scene-generator issue): projected
 //! ground truth lands in the rendered masks, rendered depth equals ray-cast depth of the posed
 //! models, output bytes do not depend on the thread count, and the evaluation scores ground
-//! truth 1.0 and known perturbations as computed by hand.
+//! truth 1.0 and known perturbations as computed by hand; test sequences move their camera
+//! smoothly over one static layout, and `removed` takes the target out of the middle third.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,10 +11,12 @@ use crate::dataset::csv::{read_results, write_results};
 use crate::dataset::{Dataset, PoseEstimate};
 use crate::eval::report::{mean_add_01d, per_object};
 use crate::eval::{evaluate, EvalOptions};
-use crate::math::{Iso3, Vec3};
-use crate::synth::camera::{HEIGHT, WIDTH};
+use crate::math::{Iso3, Point3, Vec3};
+use crate::synth::camera::{eye_in_world, HEIGHT, WIDTH};
 use crate::synth::render::ray_cast_depth;
-use crate::synth::{generate, SynthConfig, World};
+use crate::synth::scene::Layout;
+use crate::synth::sequence::removed_frames;
+use crate::synth::{generate, Sequence, SynthConfig, World};
 
 fn small_config(seed: u64, objects: usize) -> SynthConfig {
     SynthConfig {
@@ -318,4 +321,164 @@ fn ground_truth_scores_one_on_real_ycbv() {
     assert_eq!(res.len(), est.len()); // no visib_fract in this set: every instance counts
     let (mean, _) = mean_add_01d(&per_object(&ds, &res));
     assert_eq!(mean, 1.0);
+}
+
+/// A digest of every file under `root`: relative path, length and bytes, in path order.
+fn tree_digest(root: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    for (path, bytes) in read_tree(root) {
+        h.update(path.to_string_lossy().as_bytes());
+        h.update([0u8]);
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+    format!("{:x}", h.finalize())
+}
+
+/// The bytes of a dataset without `--sequence` are pinned (on the platform whose libm they were
+/// taken on), so sequence work cannot change the default output.
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+#[test]
+fn output_without_sequence_is_unchanged() {
+    let dir = tmp("pinned");
+    generate(&small_config(5, 2), &dir, &|_, _| {}).unwrap();
+    assert_eq!(tree_digest(&dir), PINNED_DIGEST);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+const PINNED_DIGEST: &str = "f941092e00d921addc5094cc7bffe519d43a54b920c3ec2942cc106760608d7e";
+
+#[test]
+fn sequence_cameras_move_smoothly_around_a_target_in_view() {
+    let cfg = small_config(7, 2);
+    let world = World::build(&cfg).unwrap();
+    let k = world.intrinsics;
+    for t in 0..world.targets {
+        let frames = world.sequence(cfg.seed, t, 30, Sequence::Static);
+        assert_eq!(frames.len(), 30);
+        let target_in_world = frames[0].0.placements[0].world_from_object * Point3::origin();
+        for (i, pair) in frames.windows(2).enumerate() {
+            let (a, b) = (&pair[0].1, &pair[1].1);
+            let step_mm = (eye_in_world(a) - eye_in_world(b)).norm();
+            let step_deg = a.rotation.angle_to(&b.rotation).to_degrees();
+            assert!(
+                (2.0..30.0).contains(&step_mm),
+                "target {t} frame {i}: step {step_mm} mm"
+            );
+            assert!(step_deg < 5.0, "target {t} frame {i}: turn {step_deg}°");
+        }
+        for (i, (_, cam)) in frames.iter().enumerate() {
+            let (u, v) = k.project(&(cam * target_in_world)).expect("in front");
+            assert!(
+                (0.0..WIDTH as f64).contains(&u) && (0.0..HEIGHT as f64).contains(&v),
+                "target {t} frame {i} projects to ({u}, {v})"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_sequence_keeps_one_layout_and_removed_takes_only_the_target_away() {
+    let cfg = small_config(7, 2);
+    let world = World::build(&cfg).unwrap();
+    let poses = |l: &Layout| -> Vec<(usize, Iso3)> {
+        l.placements
+            .iter()
+            .map(|p| (p.model, p.world_from_object))
+            .collect()
+    };
+    for t in 0..world.targets {
+        let drawn = poses(&world.test_frame(cfg.seed, t, 0).0);
+        let still = world.sequence(cfg.seed, t, 12, Sequence::Static);
+        assert!(still.iter().all(|(l, _)| poses(l) == drawn));
+        let removed = world.sequence(cfg.seed, t, 12, Sequence::Removed);
+        for (i, ((l, cam), (_, still_cam))) in removed.iter().zip(&still).enumerate() {
+            assert_eq!(cam, still_cam, "frame {i}: same camera path");
+            let expected = if (4..8).contains(&i) {
+                &drawn[1..]
+            } else {
+                &drawn[..]
+            };
+            assert_eq!(poses(l), expected, "target {t} frame {i}");
+        }
+    }
+    assert_eq!(removed_frames(30), 10..20);
+    assert_eq!(removed_frames(31), 10..20);
+    assert_eq!(removed_frames(3), 1..2);
+}
+
+#[test]
+fn a_removed_sequence_drops_the_target_from_the_middle_third_of_the_ground_truth() {
+    let cfg = SynthConfig {
+        seed: 3,
+        objects: 1,
+        refs: 4,
+        tests: 6,
+        distractors: 3,
+        sequence: Some(Sequence::Removed),
+        ..Default::default()
+    };
+    let dir = tmp("removed");
+    let summary = generate(&cfg, &dir, &|_, _| {}).unwrap();
+    assert_eq!(summary.test_target_visib.len(), 4);
+    let ds = Dataset::open(&dir).unwrap();
+    let scene = ds.scene("test", 1).unwrap();
+    assert_eq!(scene.image_ids(), (0..6).collect::<Vec<u32>>());
+    let world_poses = |im: u32| -> Vec<(u32, Iso3)> {
+        let world_from_camera = scene
+            .camera(im)
+            .unwrap()
+            .camera_from_world
+            .unwrap()
+            .inverse();
+        scene
+            .gt_of(im)
+            .iter()
+            .map(|g| (g.obj_id, world_from_camera * g.camera_from_object))
+            .collect()
+    };
+    let first = world_poses(0);
+    assert_eq!(first[0].0, 1);
+    for im in 0..6u32 {
+        let gts = scene.gt_of(im);
+        let absent = (2..4).contains(&im);
+        assert_eq!(gts.iter().any(|g| g.obj_id == 1), !absent, "frame {im}");
+        let expected = if absent { &first[1..] } else { &first[..] };
+        let got = world_poses(im);
+        assert_eq!(got.len(), expected.len(), "frame {im}");
+        for ((id, pose), (want_id, want)) in got.iter().zip(expected) {
+            assert_eq!(id, want_id);
+            assert!((pose.translation.vector - want.translation.vector).norm() < 1e-2);
+        }
+        // One mask per listed instance, none beyond.
+        let n = gts.len();
+        assert!(scene.load_mask_visib(im, n - 1).unwrap().is_some());
+        assert!(scene.load_mask_visib(im, n).unwrap().is_none());
+    }
+    let targets: Vec<serde_json::Value> = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("test_targets_bop19.json")).unwrap(),
+    )
+    .unwrap();
+    let ims: Vec<u64> = targets
+        .iter()
+        .map(|v| v["im_id"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ims, vec![0, 1, 4, 5]);
+
+    // Evaluation: an answer in a frame without the target is ignored, the rest score as usual.
+    let mut est = gt_estimates(&ds, |_| Vec3::zeros());
+    let mut stray = est[0].clone();
+    stray.im_id = 2;
+    est.push(stray);
+    let res = evaluate(&ds, &est, &EvalOptions::default()).unwrap();
+    assert!(res.iter().all(|r| !(2..4).contains(&r.im_id)));
+    let visible = summary
+        .test_target_visib
+        .iter()
+        .filter(|&&v| v >= 0.1)
+        .count();
+    assert_eq!(res.len(), visible);
+    assert!(res.iter().all(|r| r.correct(0.1)));
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -252,3 +252,47 @@ pub fn bad_request_fields(status: &Status) -> Vec<(String, String)> {
         })
         .unwrap_or_default()
 }
+
+/// How long a refused caller should wait before trying again, as the server asked: the
+/// `google.rpc.RetryInfo` detail's delay, else the `retry-after-ms` metadata entry; `None` when
+/// the status carries neither (the caller picks its own backoff). Callers decide which codes
+/// are refusals; the sa6d server sends the hint with `RESOURCE_EXHAUSTED`.
+pub fn retry_delay(status: &Status) -> Option<Duration> {
+    use tonic_types::StatusExt;
+    status
+        .get_error_details()
+        .retry_info()
+        .and_then(|r| r.retry_delay)
+        .or_else(|| {
+            let ms = status.metadata().get("retry-after-ms")?.to_str().ok()?;
+            ms.trim().parse().ok().map(Duration::from_millis)
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tonic::Code;
+    use tonic_types::{ErrorDetails, StatusExt};
+
+    #[test]
+    fn retry_delay_prefers_retry_info_then_metadata() {
+        let mut s = Status::with_error_details(
+            Code::ResourceExhausted,
+            "overloaded",
+            ErrorDetails::with_retry_info(Some(Duration::from_millis(120))),
+        );
+        s.metadata_mut().insert("retry-after-ms", 999.into());
+        assert_eq!(retry_delay(&s), Some(Duration::from_millis(120)));
+
+        let mut s = Status::resource_exhausted("overloaded");
+        s.metadata_mut().insert("retry-after-ms", 250.into());
+        assert_eq!(retry_delay(&s), Some(Duration::from_millis(250)));
+
+        let mut s = Status::resource_exhausted("overloaded");
+        s.metadata_mut()
+            .insert("retry-after-ms", "soon".parse().unwrap());
+        assert_eq!(retry_delay(&s), None);
+        assert_eq!(retry_delay(&Status::unavailable("down")), None);
+    }
+}

@@ -1,6 +1,7 @@
 //! The parts of the `sa6d` tool that the black-box tests share: wire messages built from engine
-//! types and files, and the connection flags.
+//! types and files, the connection flags and the load driver of `sa6d load`.
 
+pub mod load;
 pub mod server_args;
 pub mod wire;
 

@@ -1,17 +1,19 @@
-//! `sa6d load`: closed-loop load test of a running server's Estimate call — N concurrent
-//! clients for a fixed time — reporting the latency histogram, throughput and errors by code.
-//! The last line is machine-readable: `throughput=<x>/s p50=<ms>ms p99=<ms>ms errors=<n>`.
+//! `sa6d load`: closed-loop load test of a running server's Estimate call (or, with `--stream`,
+//! one EstimateStream per client) — N concurrent clients for a fixed time — reporting the latency
+//! of served calls, throughput, refusals (overload, waited on as the server asks) and errors by
+//! code. The last line is machine-readable: `throughput=<x>/s p50=<ms>ms p99=<ms>ms errors=<n>
+//! refused=<share>`, with `--stream` `fps=<total>/s per_stream=<x>/s p50=… p99=… errors=…
+//! refused=…` (see `sa6d_cli::load::Report::summary_line`).
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use hdrhistogram::Histogram;
 use sa6d::dataset::Dataset;
 use sa6d::math::Intrinsics;
+use sa6d_cli::load::{self, Plan, Progress};
 use sa6d_cli::{wire, ServerArgs};
 use sa6d_client::pb;
 
@@ -26,6 +28,9 @@ pub struct Args {
     /// Concurrent clients, each sending its next request when the previous answer arrives.
     #[arg(long, default_value_t = 1)]
     concurrency: usize,
+    /// Each client sends its frames over one EstimateStream instead of unary Estimate calls.
+    #[arg(long)]
+    stream: bool,
     /// Seconds to run.
     #[arg(long, default_value_t = 10.0)]
     duration: f64,
@@ -100,128 +105,68 @@ fn synthetic_frame(size: &str) -> anyhow::Result<pb::Frame> {
     Ok(wire::frame_from_rgbd(&frame))
 }
 
-/// What one client saw.
-struct Tally {
-    latency_us: Histogram<u64>,
-    errors: BTreeMap<String, u64>,
-}
-
-fn ms(us: u64) -> f64 {
-    us as f64 / 1000.0
-}
-
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let frames = Arc::new(match &args.dataset {
         Some(root) => dataset_frames(root, &args)?,
         None => vec![synthetic_frame(&args.synthetic_size)?],
     });
-    let duration = Duration::from_secs_f64(args.duration.max(0.1));
-    let concurrency = args.concurrency.max(1);
+    let plan = Plan {
+        objects: args.objects.clone(),
+        frames,
+        concurrency: args.concurrency.max(1),
+        duration: Duration::from_secs_f64(args.duration.max(0.1)),
+        stream: args.stream,
+    };
+    println!(
+        "frames={} objects={}",
+        plan.frames.len(),
+        plan.objects.len()
+    );
     sa6d_cli::runtime()?.block_on(async move {
         let client = args.server.connect().await?;
-        let done = Arc::new(AtomicU64::new(0));
-        let failed = Arc::new(AtomicU64::new(0));
+        let progress = Arc::new(Progress::default());
+        let bar = progress_bar(plan.duration, args.quiet);
         let started = Instant::now();
-        let until = started + duration;
-        let mut tasks = Vec::new();
-        for c in 0..concurrency {
-            let (mut client, frames, objects) =
-                (client.clone(), frames.clone(), args.objects.clone());
-            let (done, failed) = (done.clone(), failed.clone());
-            tasks.push(tokio::spawn(async move {
-                let mut tally = Tally {
-                    latency_us: Histogram::new_with_bounds(1, 600_000_000, 3)
-                        .expect("static bounds"),
-                    errors: BTreeMap::new(),
-                };
-                let mut i = c;
-                while Instant::now() < until {
-                    let req = pb::EstimateRequest {
-                        object_ids: objects.clone(),
-                        frame: Some(frames[i % frames.len()].clone()),
-                        ..Default::default()
-                    };
-                    i += 1;
-                    let t0 = Instant::now();
-                    match client.estimate_with(req).await {
-                        Ok(_) => {
-                            tally
-                                .latency_us
-                                .saturating_record(t0.elapsed().as_micros() as u64);
-                            done.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(s) => {
-                            *tally.errors.entry(format!("{:?}", s.code())).or_default() += 1;
-                            failed.fetch_add(1, Ordering::Relaxed);
-                            // Back off a little on overload so the loop does not spin.
-                            if s.code() == tonic::Code::ResourceExhausted {
-                                tokio::time::sleep(Duration::from_millis(10)).await;
-                            }
-                        }
-                    }
-                }
-                tally
-            }));
-        }
-        let bar = if args.quiet {
-            indicatif::ProgressBar::hidden()
-        } else {
-            indicatif::ProgressBar::new(duration.as_millis() as u64)
-        };
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {msg}")
-                .expect("static template")
-                .progress_chars("=> "),
-        );
+        let until = started + plan.duration;
+        let load = tokio::spawn({
+            let progress = progress.clone();
+            async move { load::run(&client, plan, progress).await }
+        });
         while Instant::now() < until {
             tokio::time::sleep(Duration::from_millis(250)).await;
-            let elapsed = started.elapsed().as_secs_f64();
-            let n = done.load(Ordering::Relaxed);
-            bar.set_position((elapsed * 1000.0) as u64);
-            bar.set_message(format!(
-                "ok={n} errors={} {:.1}/s",
-                failed.load(Ordering::Relaxed),
-                n as f64 / elapsed
-            ));
+            show(&bar, &progress, started.elapsed());
         }
-        let mut latency =
-            Histogram::<u64>::new_with_bounds(1, 600_000_000, 3).expect("static bounds");
-        let mut errors: BTreeMap<String, u64> = BTreeMap::new();
-        for t in tasks {
-            let tally = t.await.context("load task")?;
-            latency.add(&tally.latency_us).context("merge histograms")?;
-            for (code, n) in tally.errors {
-                *errors.entry(code).or_default() += n;
-            }
-        }
-        let elapsed = started.elapsed().as_secs_f64();
+        let report = load.await.context("load task")??;
         bar.finish_and_clear();
-        let ok = latency.len();
-        let n_errors: u64 = errors.values().sum();
-        println!(
-            "concurrency={concurrency} duration_s={elapsed:.1} frames={} objects={}",
-            frames.len(),
-            args.objects.len()
-        );
-        println!("requests ok={ok} errors={n_errors}");
-        for (code, n) in &errors {
-            println!("  error {code}: {n}");
+        for line in report.lines() {
+            println!("{line}");
         }
-        println!(
-            "latency_ms p50={:.1} p90={:.1} p99={:.1} max={:.1} mean={:.1}",
-            ms(latency.value_at_quantile(0.5)),
-            ms(latency.value_at_quantile(0.9)),
-            ms(latency.value_at_quantile(0.99)),
-            ms(latency.max()),
-            latency.mean() / 1000.0
-        );
-        println!(
-            "throughput={:.2}/s p50={:.1}ms p99={:.1}ms errors={n_errors}",
-            ok as f64 / elapsed,
-            ms(latency.value_at_quantile(0.5)),
-            ms(latency.value_at_quantile(0.99))
-        );
         Ok(())
     })
+}
+
+fn progress_bar(duration: Duration, quiet: bool) -> indicatif::ProgressBar {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(duration.as_millis() as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {msg}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    bar
+}
+
+fn show(bar: &indicatif::ProgressBar, progress: &Progress, elapsed: Duration) {
+    let n = progress.served.load(Ordering::Relaxed);
+    bar.set_position(elapsed.as_millis() as u64);
+    bar.set_message(format!(
+        "ok={n} refused={} errors={} {:.1}/s",
+        progress.refused.load(Ordering::Relaxed),
+        progress.failed.load(Ordering::Relaxed),
+        n as f64 / elapsed.as_secs_f64()
+    ));
 }

@@ -5,6 +5,7 @@ mod api;
 mod bench;
 mod catalogue;
 mod limits;
+mod load;
 mod ndjson;
 mod persistence;
 mod tls;

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Load figures of the real SA6D engine behind `sa6d-server` on loopback, in one command:
-#   - `sa6d load` at 1, 2, 4 and 8 concurrent clients (throughput and p99), one registered object;
+#   - `sa6d load` at 1, 2, 4 and 8 concurrent clients (throughput, p99, refused share), one
+#     registered object, then `sa6d load --stream` at the same levels (one EstimateStream per
+#     client: frames per second in total and per stream, per-frame p50/p99);
 #   - resident memory (VmRSS from /proc) with 100 registered objects;
 #   - time to restart with 100 objects (process start → /ready answers 200), and RSS after it.
 # The machine load (uptime) is recorded beside every figure: a shared machine is noisy.
@@ -95,6 +97,13 @@ for n in $levels; do
     --dataset "$out/synth-$first_seed" --split test --scene 1 --frames 10 --quiet \
     >"$out/load-c$n.txt" 2>&1
   log "concurrency=$n: $(tail -n1 "$out/load-c$n.txt") | $(grep '^latency_ms' "$out/load-c$n.txt") (load before: $before; after: $(load_avg))"
+done
+for n in $levels; do
+  before=$(load_avg)
+  "$bin/sa6d" load --server "$url" --object load_obj --concurrency "$n" --duration "$duration" \
+    --dataset "$out/synth-$first_seed" --split test --scene 1 --frames 10 --quiet --stream \
+    >"$out/load-stream-c$n.txt" 2>&1
+  log "stream concurrency=$n: $(tail -n1 "$out/load-stream-c$n.txt") | $(grep '^answers' "$out/load-stream-c$n.txt") (load before: $before; after: $(load_avg))"
 done
 
 # Up to $n_objects registered objects: every target of every seed, repeated with other draws.

@@ -6,7 +6,7 @@
 //! Metres inside, like the rest of the query stage.
 
 use crate::engine::model::ObjectModel;
-use crate::engine::refine::{icp_refine, Refined, ScoringContext, Source};
+use crate::engine::refine::{icp_fine, icp_refine, Refined, ScoringContext, Source};
 use crate::engine::rpm::{local_cloud, prepare_local};
 use crate::engine::score::depth_tolerance_m;
 use crate::error::{Error, Result};
@@ -19,8 +19,9 @@ use crate::units::m_from_mm;
 /// far outside its bounding sphere under the prior are left out.
 const MOTION_SHARE: Real = 0.2;
 
-/// Smallest render-and-compare score of the refined pose that keeps the track.
-const MIN_TRACK_SCORE: f32 = 0.3;
+/// Smallest silhouette IoU of the refined pose with the pixels it explains: a look-alike
+/// neighbour fits the depth but not the outline.
+const MIN_TRACK_SILHOUETTE_IOU: f32 = 0.85;
 
 /// Smallest depth agreement of the refined pose: below it the camera sees through the posed
 /// surface (the object was taken away or moved off its prior).
@@ -33,6 +34,11 @@ const MIN_CONFIRMED_SHARE: f32 = 0.5;
 /// Largest move of the refined pose from the prior (share of d̂): ICP that slid farther has
 /// locked on to something else.
 const MAX_TRACK_STEP_SHARE: Real = 0.25;
+
+/// The observed points are downsampled this many times coarser than the registration voxel
+/// (about half as many points): enough to hold a pose that is already close, at half the ICP
+/// cost.
+const TRACK_VOXEL_FACTOR: Real = 1.5;
 
 /// A prior that still fits the frame.
 #[derive(Debug, Clone)]
@@ -100,20 +106,30 @@ fn explained_pixels(
     camera_from_object: &Iso3,
     tolerance_m: Real,
 ) -> Vec<bool> {
-    let w = frame.width() as usize;
+    let (w, h) = (frame.width(), frame.height());
     let object_from_camera = camera_from_object.inverse();
-    near.iter()
-        .enumerate()
-        .map(|(i, &n)| {
-            if !n {
-                return false;
+    let explains = |x: u32, y: u32| {
+        let z = m_from_mm(frame.depth_mm.at(x, y));
+        let p = frame.intrinsics.back_project(x as f64, y as f64, z as f64);
+        canonical.tree.nearest(&(object_from_camera * p)).1 <= tolerance_m * tolerance_m
+    };
+    // One lookup per 2×2 block of near pixels, which the whole block shares.
+    let mut out = vec![false; near.len()];
+    for y0 in (0..h).step_by(2) {
+        for x0 in (0..w).step_by(2) {
+            let block = [(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)];
+            let inside = |&(x, y): &(u32, u32)| x < w && y < h && near[(y * w + x) as usize];
+            let Some(&(x, y)) = block.iter().find(|p| inside(p)) else {
+                continue;
+            };
+            if explains(x, y) {
+                for p in block.iter().filter(|p| inside(p)) {
+                    out[(p.1 * w + p.0) as usize] = true;
+                }
             }
-            let (x, y) = ((i % w) as u32, (i / w) as u32);
-            let z = m_from_mm(frame.depth_mm.at(x, y));
-            let p = frame.intrinsics.back_project(x as f64, y as f64, z as f64);
-            canonical.tree.nearest(&(object_from_camera * p)).1 <= tolerance_m * tolerance_m
-        })
-        .collect()
+        }
+    }
+    out
 }
 
 /// Refines `prior` against the depth around the object and keeps it when the fit holds (see
@@ -131,21 +147,44 @@ pub fn track(
     let Some(near) = pixels_near(frame, &centre, radius_m + MOTION_SHARE * d) else {
         return Ok(None);
     };
-    let ready = local_cloud(frame, &near, d).and_then(|(l, _)| prepare_local(&l, params, false));
+    let coarse = PipelineParams::for_voxel(TRACK_VOXEL_FACTOR * params.voxel_m);
+    let ready = local_cloud(frame, &near, d).and_then(|(l, _)| prepare_local(&l, &coarse, false));
     let local = match ready {
         Ok(l) => l,
         Err(Error::InvalidInput { .. }) => return Ok(None),
         Err(e) => return Err(e),
     };
-    let (pose, icp_fitness) = icp_refine(&local, canonical, prior, d, params.voxel_m)?;
-    let step = (pose.translation.vector - prior.translation.vector).norm();
+    // ICP from the prior slides along the surface of a body of revolution; the fine stages
+    // alone cannot follow a large move. Both run, and the better-scoring pose is kept.
+    let (wide, fine) = rayon::join(
+        || icp_refine(&local, canonical, prior, d, params.voxel_m),
+        || icp_fine(&local, canonical, prior, params.voxel_m),
+    );
     let tolerance = depth_tolerance_m(d);
-    let mask = explained_pixels(frame, &near, canonical, &pose, tolerance);
-    let ctx = ScoringContext::new(frame, &mask, canonical, d, model.canonical.voxel_m, 8);
-    let score = ctx.score(&pose);
+    let judge = |(pose, icp_fitness): (Iso3, f64)| {
+        let mask = explained_pixels(frame, &near, canonical, &pose, tolerance);
+        let ctx = ScoringContext::new(frame, &mask, canonical, d, model.canonical.voxel_m, 8);
+        let score = ctx.score(&pose);
+        (pose, icp_fitness, mask, score)
+    };
+    let (wide, fine) = (wide?, fine?);
+    let same = (wide.0.translation.vector - fine.0.translation.vector).norm() < 0.01 * d
+        && wide.0.rotation.angle_to(&fine.0.rotation) < 1f32.to_radians();
+    let a = judge(wide);
+    let (pose, icp_fitness, mask, score) = if same {
+        a
+    } else {
+        let b = judge(fine);
+        if b.3.score > a.3.score {
+            b
+        } else {
+            a
+        }
+    };
+    let step = (pose.translation.vector - prior.translation.vector).norm();
     let rendered = (score.consistent + score.violations + score.occluded).max(1);
     let confirmed_share = score.consistent as f32 / rendered as f32;
-    let fits = score.score >= MIN_TRACK_SCORE
+    let fits = score.silhouette_iou >= MIN_TRACK_SILHOUETTE_IOU
         && score.depth_agreement >= MIN_TRACK_DEPTH_AGREEMENT
         && confirmed_share >= MIN_CONFIRMED_SHARE
         && step <= MAX_TRACK_STEP_SHARE * d;

@@ -198,6 +198,16 @@ fn stream_object<E: EvalEngine>(
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let track = est.track.in_stream(est.status, answered_before);
         let found = est.status == Presence::Found;
+        tracing::debug!(
+            obj_id,
+            scene_id = f.scene_id,
+            im_id = f.im_id,
+            present = f.present,
+            found,
+            ?track,
+            ms,
+            "stream answer"
+        );
         prior = est.camera_from_object.filter(|_| found);
         run.stream.push(StreamAnswer {
             frame: *f,

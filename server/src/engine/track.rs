@@ -21,7 +21,7 @@ const MOTION_SHARE: Real = 0.2;
 
 /// Smallest silhouette IoU of the refined pose with the pixels it explains: a look-alike
 /// neighbour fits the depth but not the outline.
-const MIN_TRACK_SILHOUETTE_IOU: f32 = 0.85;
+const MIN_TRACK_SILHOUETTE_IOU: f32 = 0.8;
 
 /// Smallest depth agreement of the refined pose: below it the camera sees through the posed
 /// surface (the object was taken away or moved off its prior).
@@ -29,7 +29,7 @@ const MIN_TRACK_DEPTH_AGREEMENT: f32 = 0.8;
 
 /// Smallest share of the posed model's rendered pixels that the observed depth confirms: below
 /// it too little of the object is seen (occluded, or out of view) to vouch for the pose.
-const MIN_CONFIRMED_SHARE: f32 = 0.5;
+const MIN_CONFIRMED_SHARE: f32 = 0.4;
 
 /// Largest move of the refined pose from the prior (share of d̂): ICP that slid farther has
 /// locked on to something else.
@@ -184,6 +184,11 @@ pub fn track(
     let step = (pose.translation.vector - prior.translation.vector).norm();
     let rendered = (score.consistent + score.violations + score.occluded).max(1);
     let confirmed_share = score.consistent as f32 / rendered as f32;
+    {
+        let q = pose.rotation;
+        let t = pose.translation.vector * 1000.0;
+        eprintln!("TRACKPOSE {} {} {} {} {} {} {}", q.i, q.j, q.k, q.w, t.x, t.y, t.z);
+    }
     let fits = score.silhouette_iou >= MIN_TRACK_SILHOUETTE_IOU
         && score.depth_agreement >= MIN_TRACK_DEPTH_AGREEMENT
         && confirmed_share >= MIN_CONFIRMED_SHARE
@@ -194,6 +199,7 @@ pub fn track(
         silhouette_iou = score.silhouette_iou,
         appearance = score.appearance,
         step_m = step,
+        confirmed_share,
         fits,
         "prior tracked"
     );
@@ -206,4 +212,64 @@ pub fn track(
         },
         mask,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::model::MODEL_VERSION;
+    use crate::engine::rpm::registration_params;
+    use crate::engine::testutil::{canonical, frozen_state, pose, scene};
+    use crate::math::Vec3;
+
+    fn model() -> ObjectModel {
+        let d = 0.15;
+        ObjectModel {
+            version: MODEL_VERSION,
+            diameter_m: d,
+            canonical: canonical(registration_params(d, 0).voxel_m),
+            references: Vec::new(),
+            embedding_dim: 2,
+            descriptor_dim: 1,
+            adapted: frozen_state(),
+            canonical_index: Default::default(),
+        }
+    }
+
+    fn tracked(model: &ObjectModel, frame: &RgbdFrame, prior: &Iso3) -> Option<Tracked> {
+        let canonical = model.canonical_index().unwrap();
+        let params = registration_params(model.diameter_m, 0);
+        track(model, frame, &canonical, &params, prior).unwrap()
+    }
+
+    #[test]
+    fn a_prior_one_frame_off_is_followed_to_the_true_pose() {
+        let m = model();
+        let truth = pose(0.3, 0.5, 0.1);
+        let (frame, visible) = scene(&truth);
+        // The previous frame's pose: 12 mm and 3° away, as a moving camera gives.
+        let step = Iso3::new(Vec3::new(0.008, -0.006, 0.007), Vec3::new(0.0, 0.05, 0.02));
+        let prior = step * truth;
+        let t = tracked(&m, &frame, &prior).expect("the prior still fits");
+        let p = t.refined.camera_from_object;
+        assert!((p.translation.vector - truth.translation.vector).norm() < 0.003);
+        assert!(p.rotation.angle_to(&truth.rotation) < 1.5f32.to_radians());
+        let both = t.mask.iter().zip(&visible).filter(|(a, b)| **a && **b).count();
+        let shown = visible.iter().filter(|&&v| v).count();
+        assert!(both as f32 > 0.8 * shown as f32, "mask covers {both} of {shown}");
+    }
+
+    #[test]
+    fn a_prior_where_the_object_no_longer_is_is_dropped() {
+        let m = model();
+        let truth = pose(0.3, 0.5, 0.1);
+        // The object was taken away: the frame is the wall alone.
+        let (empty, _) = scene(&Iso3::translation(0.0, 0.0, -5.0));
+        assert!(tracked(&m, &empty, &truth).is_none());
+        // The object moved by half its size: the prior's window sees it no more.
+        let (moved, _) = scene(&(Iso3::translation(0.2, 0.0, 0.0) * truth));
+        assert!(tracked(&m, &moved, &truth).is_none());
+        // Behind the camera.
+        assert!(tracked(&m, &moved, &Iso3::translation(0.0, 0.0, -1.0)).is_none());
+    }
 }

@@ -465,6 +465,9 @@ pub struct ProtocolRun {
     pub absent: Vec<AbsentAnswer>,
     /// Every answer of a streamed run, in stream order ([`ObjectPlan::sequence`]).
     pub stream: Vec<StreamAnswer>,
+    /// Streamed runs in process: the full pipeline's answers to the same frames without a
+    /// prior, asked right after each streamed one (the side-by-side baseline).
+    pub unstreamed: Vec<PoseEstimate>,
 }
 
 /// One answer of a streamed run.
@@ -480,6 +483,9 @@ pub struct StreamAnswer {
     pub track: Track,
     /// Engine wall time, ms.
     pub ms: f64,
+    /// The same frame's full-pipeline answer without a prior: found, and its wall time (ms);
+    /// `None` where no baseline was asked (through a server).
+    pub unstreamed: Option<(bool, f64)>,
 }
 
 /// The answer to a query for an object the frame does not show.

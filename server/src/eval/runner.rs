@@ -165,7 +165,8 @@ fn run_object<E: EvalEngine>(
 
 /// Plays `object`'s sequence as a stream: the previous frame's found pose (same scene) is the
 /// next frame's prior, as `EstimateStream` does; answers of frames that show the object become
-/// result rows, every answer a [`StreamAnswer`].
+/// result rows, every answer a [`StreamAnswer`]. Each frame is also answered without a prior
+/// (the full pipeline), side by side, for the baseline figures.
 #[allow(clippy::too_many_arguments)]
 fn stream_object<E: EvalEngine>(
     ds: &Dataset,
@@ -198,6 +199,20 @@ fn stream_object<E: EvalEngine>(
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let track = est.track.in_stream(est.status, answered_before);
         let found = est.status == Presence::Found;
+        let t = Instant::now();
+        let base = engine.estimate(model, &frame, &plan.estimate, cancel)?;
+        let base_ms = t.elapsed().as_secs_f64() * 1e3;
+        let base_found = base.status == Presence::Found;
+        if let (true, Some(pose)) = (base_found && f.present, base.camera_from_object) {
+            run.unstreamed.push(PoseEstimate {
+                scene_id: f.scene_id,
+                im_id: f.im_id,
+                obj_id,
+                score: base.confidence as f64,
+                camera_from_object: pose,
+                time_s: base_ms / 1e3,
+            });
+        }
         tracing::debug!(
             obj_id,
             scene_id = f.scene_id,
@@ -206,6 +221,7 @@ fn stream_object<E: EvalEngine>(
             found,
             ?track,
             ms,
+            confidence = est.confidence,
             "stream answer"
         );
         prior = est.camera_from_object.filter(|_| found);
@@ -215,6 +231,7 @@ fn stream_object<E: EvalEngine>(
             found,
             track,
             ms,
+            unstreamed: Some((base_found, base_ms)),
         });
         if !f.present {
             continue;

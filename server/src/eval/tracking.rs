@@ -77,9 +77,71 @@ fn delays(d: &[Option<usize>]) -> String {
     )
 }
 
-/// The report's lines for `sa6d eval --stream`; `results` scores the frames that show the
-/// object.
-pub fn tracking_report(results: &[TargetResult], stream: &[StreamAnswer]) -> String {
+/// ADD-0.1d over the frames of `stream` that show the object, from `results`.
+fn accuracy(results: &[TargetResult], stream: &[StreamAnswer]) -> f64 {
+    let right: HashMap<(u32, u32, u32), bool> = results
+        .iter()
+        .map(|r| ((r.scene_id, r.im_id, r.obj_id), r.correct(0.1)))
+        .collect();
+    let shown: Vec<&StreamAnswer> = stream.iter().filter(|a| a.frame.present).collect();
+    let ok = shown
+        .iter()
+        .filter(|a| {
+            right
+                .get(&(a.frame.scene_id, a.frame.im_id, a.obj_id))
+                .copied()
+                .unwrap_or(false)
+        })
+        .count();
+    ok as f64 / shown.len().max(1) as f64
+}
+
+/// The side-by-side line: the stream against the full pipeline on every frame
+/// (`unstreamed` scores the latter); `None` without a baseline.
+fn baseline_line(
+    results: &[TargetResult],
+    unstreamed: &[TargetResult],
+    stream: &[StreamAnswer],
+) -> Option<String> {
+    let base: Vec<(bool, f64)> = stream.iter().filter_map(|a| a.unstreamed).collect();
+    if base.len() != stream.len() || stream.is_empty() {
+        return None;
+    }
+    let ms: Vec<f64> = stream.iter().map(|a| a.ms).collect();
+    let base_ms: Vec<f64> = base.iter().map(|b| b.1).collect();
+    let absent: Vec<bool> = stream
+        .iter()
+        .zip(&base)
+        .filter(|(a, _)| !a.frame.present)
+        .map(|(_, b)| !b.0)
+        .collect();
+    let absent_line = if absent.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "; frames without the object answered NOT_PRESENT {:.1} % (full pipeline)",
+            100.0 * absent.iter().filter(|&&n| n).count() as f64 / absent.len() as f64
+        )
+    };
+    Some(format!(
+        "- side by side on the same frames: ADD-0.1d stream {:.3}, full pipeline on every frame {:.3}; latency stream p50 {:.1} / p99 {:.1} ms, full pipeline p50 {:.1} / p99 {:.1} ms{absent_line}",
+        accuracy(results, stream),
+        accuracy(unstreamed, stream),
+        quantile(&ms, 0.5),
+        quantile(&ms, 0.99),
+        quantile(&base_ms, 0.5),
+        quantile(&base_ms, 0.99),
+    ))
+}
+
+/// The report's lines for `sa6d eval --stream`; `results` scores the streamed answers to the
+/// frames that show the object, `unstreamed` the full pipeline's answers to the same frames
+/// (empty without a baseline).
+pub fn tracking_report(
+    results: &[TargetResult],
+    unstreamed: &[TargetResult],
+    stream: &[StreamAnswer],
+) -> String {
     let right: HashMap<(u32, u32, u32), bool> = results
         .iter()
         .map(|r| ((r.scene_id, r.im_id, r.obj_id), r.correct(0.1)))
@@ -135,6 +197,7 @@ pub fn tracking_report(results: &[TargetResult], stream: &[StreamAnswer]) -> Str
             100.0 * said as f64 / absent.len() as f64
         ));
     }
+    lines.extend(baseline_line(results, unstreamed, stream));
     let r = reinit(stream);
     lines.push(format!(
         "- object taken away → LOST / NOT_PRESENT: {}",
@@ -160,6 +223,7 @@ mod tests {
             found,
             track: if found { Track::Tracking } else { Track::Lost },
             ms: 10.0,
+            unstreamed: None,
         }
     }
 
@@ -182,7 +246,7 @@ mod tests {
         assert_eq!(r.to_found, vec![Some(1)]);
         let never = [answer(0, true, true), answer(1, false, true)];
         assert_eq!(reinit(&never).to_lost, vec![None]);
-        let text = tracking_report(&[], &stream);
+        let text = tracking_report(&[], &[], &stream);
         assert!(text.contains("2 of 3 answered NOT_PRESENT"), "{text}");
         assert!(text.contains("at most 1 frames late"), "{text}");
     }

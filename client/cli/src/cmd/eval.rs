@@ -125,7 +125,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(run) = run.as_ref().filter(|r| !r.stream.is_empty()) {
         println!();
-        println!("{}", tracking_report(&results, &run.stream));
+        let unstreamed = run.scored_on(evaluate(&ds, &run.unstreamed, &opts)?);
+        println!("{}", tracking_report(&results, &unstreamed, &run.stream));
     }
     Ok(())
 }

@@ -122,6 +122,7 @@ mod tests {
             winner: None,
             timings: Vec::new(),
             candidates,
+            track: crate::engine::contract::Track::Unspecified,
         }
     }
 

@@ -197,7 +197,7 @@ pub fn track(
         fits,
         "prior tracked"
     );
-    Ok(fits.then(|| Tracked {
+    Ok(fits.then_some(Tracked {
         refined: Refined {
             camera_from_object: pose,
             source: Source::Prior,

@@ -1,42 +1,30 @@
 //! `sa6d eval --server URL`: the evaluation plan (`sa6d::eval::protocol::plan`, the one the
 //! in-process runner executes) run through the wire. Per planned object: CreateObject →
 //! AddReferences (the dataset's image files as they are) → Register → one Estimate per query, in
-//! the plan's order. The estimates feed the same report, so both modes print the same table and
-//! last line; only the latencies differ (here they are round trips).
+//! the plan's order, or with `--stream` one `EstimateStream` per scene of the object's sequence.
+//! The answers feed the same report, so both modes print the same table and last line; only the
+//! latencies differ (here they are client-side round trips).
 //!
 //! Engine settings belong to the server; the plan sets what the protocol owns: references, seed,
 //! adaptation cap, queries, presence mode.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context};
 use sa6d::dataset::{Dataset, PoseEstimate, Scene};
 use sa6d::engine::contract::SymmetryKind;
-use sa6d::eval::protocol::{ObjectPlan, ObjectRun, Plan, ProtocolRun, View};
-use sa6d_cli::wire;
-use sa6d_client::{pb, Client, ConnectOptions};
+use sa6d::eval::protocol::{
+    ObjectPlan, ObjectRun, Plan, ProtocolRun, SequenceFrame, StreamAnswer, View,
+};
+use sa6d_client::{pb, Client};
+use tokio_stream::wrappers::ReceiverStream;
 
-use crate::cmd::eval_pipeline::print_figures;
+use crate::wire;
 
 /// Server-side object ids are `<ID_PREFIX><obj_id, 6 digits>`; existing ones are replaced and
 /// every evaluated object is deleted at the end.
 const ID_PREFIX: &str = "eval_";
-
-/// Deadline of each call (registration included).
-const CALL_TIMEOUT: Duration = Duration::from_secs(300);
-
-/// Where and how to connect: the server's URL from `--server`, the API key and CA certificate
-/// from `SA6D_API_KEY` and `SA6D_CA_CERT` (as for the other service commands).
-fn connect_options(url: &str) -> ConnectOptions {
-    ConnectOptions {
-        url: url.to_string(),
-        api_key: std::env::var("SA6D_API_KEY").ok().filter(|k| !k.is_empty()),
-        ca_cert: std::env::var_os("SA6D_CA_CERT").map(PathBuf::from),
-        timeout: Some(CALL_TIMEOUT),
-    }
-}
 
 /// A dataset image as a wire frame: the files' bytes, not re-encoded.
 fn frame_of(scene: &Scene, im_id: u32) -> anyhow::Result<pb::Frame> {
@@ -130,29 +118,28 @@ pub fn reference_frames(
     Ok(refs)
 }
 
-/// Registers one planned object and runs its queries; appends to `run`.
-async fn run_object(
+/// Creates, fills and registers one planned object as `id`: its figures before any query.
+async fn register_object(
     ds: &Dataset,
     plan: &Plan,
     p: &ObjectPlan,
+    id: &str,
     client: &mut Client,
-    run: &mut ProtocolRun,
 ) -> anyhow::Result<ObjectRun> {
-    let id = format!("{ID_PREFIX}{:06}", p.obj_id);
-    delete_if_present(client, &id).await?;
+    delete_if_present(client, id).await?;
     client
-        .create_object(&id, &format!("eval object {}", p.obj_id))
+        .create_object(id, &format!("eval object {}", p.obj_id))
         .await
         .with_context(|| format!("creating {id}"))?;
     let refs = reference_frames(ds, &p.ref_split, p.obj_id, &p.references)?;
     client
-        .add_references(&id, refs)
+        .add_references(id, refs)
         .await
         .with_context(|| format!("adding references to {id}"))?;
     let t0 = Instant::now();
     let object = client
         .register_with(pb::RegisterRequest {
-            object_id: id.clone(),
+            object_id: id.to_string(),
             max_adaptation_iterations: Some(plan.register.max_adaptation_iterations),
             seed: Some(plan.register.seed),
             loss_stop: Some(plan.register.loss_stop),
@@ -160,7 +147,7 @@ async fn run_object(
         .await
         .with_context(|| format!("registering {id}"))?;
     let register_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let mut obj = ObjectRun {
+    Ok(ObjectRun {
         obj_id: p.obj_id,
         references: p.references.iter().map(|r| (r.scene_id, r.im_id)).collect(),
         register_ms,
@@ -181,17 +168,77 @@ async fn run_object(
                 pb::SymmetryKind::Discrete => SymmetryKind::Discrete,
             }),
         symmetric_in_dataset: ds.model_info(p.obj_id).is_ok_and(|i| i.is_symmetric()),
-    };
-    let min_confidence = plan.estimate.min_confidence;
+    })
+}
+
+/// The request for `id` in image `im` of scene `s`, with the plan's presence threshold and no
+/// prior (a stream's server carries the previous answer's pose).
+fn request(
+    ds: &Dataset,
+    plan: &Plan,
+    id: &str,
+    s: u32,
+    im: u32,
+) -> anyhow::Result<pb::EstimateRequest> {
+    Ok(pb::EstimateRequest {
+        object_ids: vec![id.to_string()],
+        frame: Some(frame_of(&ds.scene(&plan.test_split, s)?, im)?),
+        min_confidence: plan.estimate.min_confidence,
+        ..Default::default()
+    })
+}
+
+/// Records the answer to a query (a frame that shows the object) that took `ms`: latency,
+/// stage times and a result row when it was found, as the in-process runner does.
+fn record_query(
+    run: &mut ProtocolRun,
+    obj: &mut ObjectRun,
+    (s, im): (u32, u32),
+    est: &pb::ObjectEstimate,
+    ms: f64,
+) {
+    run.latencies_ms.push(ms);
+    run.queried.push((s, im, obj.obj_id));
+    for st in &est.stage_timings {
+        run.stage_ms
+            .entry(stage_key(&st.stage))
+            .or_default()
+            .push(st.ms);
+    }
+    obj.queries += 1;
+    match found_pose(est) {
+        Some(pose) => run.estimates.push(PoseEstimate {
+            scene_id: s,
+            im_id: im,
+            obj_id: obj.obj_id,
+            score: est.confidence as f64,
+            camera_from_object: pose,
+            time_s: ms / 1e3,
+        }),
+        None => obj.not_present += 1,
+    }
+}
+
+/// The pose of a FOUND answer.
+fn found_pose(est: &pb::ObjectEstimate) -> Option<sa6d::math::Iso3> {
+    (est.status == pb::Presence::Found as i32)
+        .then(|| est.camera_from_object.as_ref().and_then(wire::pose_from_pb))
+        .flatten()
+}
+
+/// One unary Estimate per planned query.
+async fn query_unary(
+    ds: &Dataset,
+    plan: &Plan,
+    p: &ObjectPlan,
+    id: &str,
+    client: &mut Client,
+    run: &mut ProtocolRun,
+    obj: &mut ObjectRun,
+) -> anyhow::Result<()> {
     for q in &p.queries {
         let (s, im) = (q.scene_id, q.im_id);
-        let frame = frame_of(&ds.scene(&plan.test_split, s)?, im)?;
-        let req = pb::EstimateRequest {
-            object_ids: vec![id.clone()],
-            frame: Some(frame),
-            min_confidence,
-            ..Default::default()
-        };
+        let req = request(ds, plan, id, s, im)?;
         let t = Instant::now();
         let resp = client
             .estimate_with(req)
@@ -199,55 +246,127 @@ async fn run_object(
             .with_context(|| format!("estimating {id} in scene {s} image {im}"))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         let est = resp.estimates.first().context("server sent no estimate")?;
-        run.latencies_ms.push(ms);
-        run.queried.push((s, im, p.obj_id));
-        for st in &est.stage_timings {
-            run.stage_ms
-                .entry(stage_key(&st.stage))
-                .or_default()
-                .push(st.ms);
+        record_query(run, obj, (s, im), est, ms);
+    }
+    Ok(())
+}
+
+/// Plays the object's sequence through the server: one `EstimateStream` per scene (so the
+/// prior starts afresh in each, as in process), each frame sent when the previous answer has
+/// come, the server carrying the prior. Every answer becomes a [`StreamAnswer`] whose `ms` is
+/// the client-side round trip; frames that show the object are also recorded as queries.
+async fn query_stream(
+    ds: &Dataset,
+    plan: &Plan,
+    p: &ObjectPlan,
+    id: &str,
+    client: &mut Client,
+    run: &mut ProtocolRun,
+    obj: &mut ObjectRun,
+) -> anyhow::Result<()> {
+    for scene in p.sequence.chunk_by(|a, b| a.scene_id == b.scene_id) {
+        let s = scene[0].scene_id;
+        let (tx, rx) = tokio::sync::mpsc::channel(1);
+        let mut answers = client
+            .raw()
+            .estimate_stream(ReceiverStream::new(rx))
+            .await
+            .with_context(|| format!("opening a stream for {id} in scene {s}"))?
+            .into_inner();
+        for f in scene {
+            let req = request(ds, plan, id, f.scene_id, f.im_id)?;
+            let t = Instant::now();
+            tx.send(req)
+                .await
+                .context("the request stream closed early")?;
+            let resp = answers
+                .message()
+                .await
+                .with_context(|| format!("streaming {id}: scene {s} image {}", f.im_id))?
+                .with_context(|| format!("the server ended the stream of {id} in scene {s}"))?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            let est = resp.estimates.first().context("server sent no estimate")?;
+            record_stream_answer(run, obj, *f, est, ms);
         }
-        obj.queries += 1;
-        let pose = (est.status == pb::Presence::Found as i32)
-            .then(|| est.camera_from_object.as_ref().and_then(wire::pose_from_pb))
-            .flatten();
-        match pose {
-            Some(pose) => run.estimates.push(PoseEstimate {
-                scene_id: s,
-                im_id: im,
-                obj_id: p.obj_id,
-                score: est.confidence as f64,
-                camera_from_object: pose,
-                time_s: ms / 1e3,
-            }),
-            None => obj.not_present += 1,
-        }
+        // Closing the request side ends the stream; the server then closes its side.
+        drop(tx);
+        while answers.message().await?.is_some() {}
+    }
+    Ok(())
+}
+
+/// Records one streamed answer that took `ms`.
+fn record_stream_answer(
+    run: &mut ProtocolRun,
+    obj: &mut ObjectRun,
+    frame: SequenceFrame,
+    est: &pb::ObjectEstimate,
+    ms: f64,
+) {
+    let found = est.status == pb::Presence::Found as i32;
+    let track = wire::track_from_pb(est.track);
+    tracing::debug!(
+        obj_id = obj.obj_id,
+        scene_id = frame.scene_id,
+        im_id = frame.im_id,
+        present = frame.present,
+        found,
+        ?track,
+        ms,
+        "stream answer"
+    );
+    run.stream.push(StreamAnswer {
+        frame,
+        obj_id: obj.obj_id,
+        found,
+        track,
+        ms,
+    });
+    if frame.present {
+        record_query(run, obj, (frame.scene_id, frame.im_id), est, ms);
+    }
+}
+
+/// Registers one planned object, asks its queries (or plays its sequence) and deletes it;
+/// appends the answers to `run`.
+async fn run_object(
+    ds: &Dataset,
+    plan: &Plan,
+    p: &ObjectPlan,
+    client: &mut Client,
+    run: &mut ProtocolRun,
+) -> anyhow::Result<ObjectRun> {
+    let id = format!("{ID_PREFIX}{:06}", p.obj_id);
+    let mut obj = register_object(ds, plan, p, &id, client).await?;
+    if plan.stream {
+        query_stream(ds, plan, p, &id, client, run, &mut obj).await?;
+    } else {
+        query_unary(ds, plan, p, &id, client, run, &mut obj).await?;
     }
     delete_if_present(client, &id).await?;
     Ok(obj)
 }
 
-/// Runs `plan` through the server at `url`, prints the same figures as the in-process runner
-/// and returns the run.
-pub fn run(ds: &Dataset, plan: &Plan, url: &str) -> anyhow::Result<ProtocolRun> {
+/// Runs `plan` through the server behind `client`; `progress` hears about each object as it
+/// finishes. Plans the wire cannot carry (ground-truth masks, absent-object queries) are refused.
+pub async fn run_plan(
+    client: &mut Client,
+    ds: &Dataset,
+    plan: &Plan,
+    progress: &mut dyn FnMut(&ObjectRun),
+) -> anyhow::Result<ProtocolRun> {
     if plan.gt_masks {
         bail!("--gt-masks runs in process only: the wire has no way to hand over a mask");
     }
     if plan.detect_presence {
         bail!("--detect-presence runs in process only");
     }
-    println!("## pipeline through {url}\n");
     let mut run = ProtocolRun::default();
-    sa6d_cli::runtime()?.block_on(async {
-        let mut client = Client::connect(connect_options(url)).await?;
-        for p in &plan.objects {
-            let o = run_object(ds, plan, p, &mut client, &mut run).await?;
-            eprintln!("{}", o.summary());
-            run.objects.push(o);
-        }
-        anyhow::Ok(())
-    })?;
-    print_figures(&run);
+    for p in &plan.objects {
+        let o = run_object(ds, plan, p, client, &mut run).await?;
+        progress(&o);
+        run.objects.push(o);
+    }
     Ok(run)
 }
 

@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
+use sa6d::engine::contract::Track;
 use sa6d::frame::RgbdFrame;
 use sa6d::math::{Intrinsics, Iso3};
 use sa6d_proto::v1 as pb;
@@ -35,6 +36,16 @@ pub fn pose_from_pb(p: &pb::Pose) -> Option<Iso3> {
     let r: [f64; 9] = p.rotation.as_slice().try_into().ok()?;
     let t: [f64; 3] = p.translation_mm.as_slice().try_into().ok()?;
     sa6d::engine::contract::pose_from_rotation_matrix("pose", &r, &t).ok()
+}
+
+/// An answer's track state read back (an unknown value as `Unspecified`, as prost decodes it).
+pub fn track_from_pb(track: i32) -> Track {
+    match pb::TrackState::try_from(track).unwrap_or_default() {
+        pb::TrackState::Unspecified => Track::Unspecified,
+        pb::TrackState::Tracking => Track::Tracking,
+        pb::TrackState::Redetected => Track::Redetected,
+        pb::TrackState::Lost => Track::Lost,
+    }
 }
 
 /// A frame from image files as they are (PNG/JPEG colour, 16-bit PNG depth): no re-encoding.
@@ -102,5 +113,18 @@ mod tests {
         let back = pose_from_pb(&pose(&p)).unwrap();
         assert!((back.translation.vector - p.translation.vector).norm() < 1e-4);
         assert!(back.rotation.angle_to(&p.rotation) < 1e-5);
+    }
+
+    #[test]
+    fn track_states_read_back() {
+        for (wire, track) in [
+            (pb::TrackState::Unspecified, Track::Unspecified),
+            (pb::TrackState::Tracking, Track::Tracking),
+            (pb::TrackState::Redetected, Track::Redetected),
+            (pb::TrackState::Lost, Track::Lost),
+        ] {
+            assert_eq!(track_from_pb(wire as i32), track);
+        }
+        assert_eq!(track_from_pb(99), Track::Unspecified);
     }
 }

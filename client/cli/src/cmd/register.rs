@@ -55,8 +55,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let ds = Dataset::open(&args.dataset)
         .with_context(|| format!("opening {}", args.dataset.display()))?;
     let (ref_split, views) = chosen_views(&ds, &args.split, &args.references, args.object)?;
-    let references =
-        crate::cmd::eval_remote::reference_frames(&ds, &ref_split, args.object, &views)?;
+    let references = sa6d_cli::eval_remote::reference_frames(&ds, &ref_split, args.object, &views)?;
     let id = args
         .id
         .clone()

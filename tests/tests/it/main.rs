@@ -4,6 +4,7 @@
 mod api;
 mod bench;
 mod catalogue;
+mod eval_remote;
 mod limits;
 mod load;
 mod ndjson;

@@ -115,14 +115,19 @@ impl Tally {
     }
 }
 
-/// The label an answer is counted under in the report: its presence (`FOUND`, `NOT_PRESENT`).
-/// The one place to add more of the answer (e.g. a track state) to the breakdown.
+/// The label an answer is counted under in the report: its presence (`FOUND`, `NOT_PRESENT`),
+/// and after a slash how a stream reached it when it says so (`FOUND/TRACKING`,
+/// `NOT_PRESENT/LOST`). The one place to add more of the answer to the breakdown.
 pub fn answer_label(estimate: &pb::ObjectEstimate) -> String {
     let presence = pb::Presence::try_from(estimate.status).unwrap_or_default();
-    presence
-        .as_str_name()
-        .trim_start_matches("PRESENCE_")
-        .to_string()
+    let presence = presence.as_str_name().trim_start_matches("PRESENCE_");
+    match pb::TrackState::try_from(estimate.track).unwrap_or_default() {
+        pb::TrackState::Unspecified => presence.to_string(),
+        track => format!(
+            "{presence}/{}",
+            track.as_str_name().trim_start_matches("TRACK_STATE_")
+        ),
+    }
 }
 
 /// The wait after each refusal: the server's hint, else an exponential step from
@@ -466,11 +471,26 @@ mod tests {
     }
 
     #[test]
-    fn answers_are_labelled_by_presence() {
+    fn answers_are_labelled_by_presence_and_track() {
+        let label = |status: pb::Presence, track: pb::TrackState| {
+            answer_label(&pb::ObjectEstimate {
+                status: status as i32,
+                track: track as i32,
+                ..Default::default()
+            })
+        };
+        use pb::{Presence as P, TrackState as T};
+        assert_eq!(label(P::NotPresent, T::Unspecified), "NOT_PRESENT");
+        assert_eq!(label(P::Found, T::Unspecified), "FOUND");
+        assert_eq!(label(P::Found, T::Tracking), "FOUND/TRACKING");
+        assert_eq!(label(P::Found, T::Redetected), "FOUND/REDETECTED");
+        assert_eq!(label(P::NotPresent, T::Lost), "NOT_PRESENT/LOST");
+        // An unknown track value reads as unspecified (prost's default).
         let e = pb::ObjectEstimate {
-            status: pb::Presence::NotPresent as i32,
+            status: P::Found as i32,
+            track: 42,
             ..Default::default()
         };
-        assert_eq!(answer_label(&e), "NOT_PRESENT");
+        assert_eq!(answer_label(&e), "FOUND");
     }
 }

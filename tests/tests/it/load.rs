@@ -42,7 +42,14 @@ async fn load_stream_answers_frames_on_every_stream() {
     assert!(r.served() >= 10, "{lines}");
     assert!(r.served_per_client.iter().all(|&n| n > 0), "{lines}");
     assert_eq!((r.refused, r.error_count()), (0, 0), "{lines}");
-    assert_eq!(r.answers.get("FOUND"), Some(&r.served()), "{lines}");
+    // Each stream's first answer had no prior; the test double never tracks, so every later
+    // one is labelled a re-detection.
+    assert_eq!(r.answers.get("FOUND"), Some(&2), "{lines}");
+    assert_eq!(
+        r.answers.get("FOUND/REDETECTED"),
+        Some(&(r.served() - 2)),
+        "{lines}"
+    );
     assert!(r.summary_line().starts_with("fps="), "{lines}");
     // Every frame went through EstimateStream, none through unary Estimate.
     let metrics = h.service.metrics().encode();

@@ -321,6 +321,7 @@ fn record_stream_answer(
         found,
         track,
         ms,
+        unstreamed: None,
     });
     if frame.present {
         record_query(run, obj, (frame.scene_id, frame.im_id), est, ms);

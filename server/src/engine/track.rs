@@ -184,11 +184,6 @@ pub fn track(
     let step = (pose.translation.vector - prior.translation.vector).norm();
     let rendered = (score.consistent + score.violations + score.occluded).max(1);
     let confirmed_share = score.consistent as f32 / rendered as f32;
-    {
-        let q = pose.rotation;
-        let t = pose.translation.vector * 1000.0;
-        eprintln!("TRACKPOSE {} {} {} {} {} {} {}", q.i, q.j, q.k, q.w, t.x, t.y, t.z);
-    }
     let fits = score.silhouette_iou >= MIN_TRACK_SILHOUETTE_IOU
         && score.depth_agreement >= MIN_TRACK_DEPTH_AGREEMENT
         && confirmed_share >= MIN_CONFIRMED_SHARE

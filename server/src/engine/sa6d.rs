@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{
     CancelFlag, Estimate, EstimateOptions, MaskRle, PoseEngine, Presence, ReferenceFrame,
-    RegisterOptions, RegisterReport, SymmetryKind, SymmetryReport, Track, PRESENCE_TEST_OFF,
+    RegisterOptions, RegisterReport, SymmetryKind, SymmetryReport, PRESENCE_TEST_OFF,
 };
 use crate::engine::crops::roi_for_pose;
 use crate::engine::many::{query_many, ObjectQuery};
@@ -180,46 +180,12 @@ impl Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
         let out = self.query_detailed_with_mask(model, frame, target_mask, options, cancel)?;
-        to_estimate(model, frame, out, options.min_confidence.is_none())
+        to_estimate(model, frame, out)
     }
 }
 
-/// Under the engine's own presence test, a found answer less confident than this is answered
-/// `NotPresent` (`Lost` when a prior was given): the segment matched r* but no pose explains
-/// the frame well enough to vouch for it.
-const MIN_FOUND_CONFIDENCE: f32 = 0.2;
-
-/// The contract's answer (mm, RLE mask, ROI, confidence) from a query outcome in metres;
-/// `own_presence_test` when the caller left the presence threshold to the engine.
-fn to_estimate(
-    model: &ObjectModel,
-    frame: &RgbdFrame,
-    out: QueryOutcome,
-    own_presence_test: bool,
-) -> Result<Estimate> {
-    let estimate = answer(model, frame, out)?;
-    if !own_presence_test
-        || estimate.status != Presence::Found
-        || estimate.confidence >= MIN_FOUND_CONFIDENCE
-    {
-        return Ok(estimate);
-    }
-    let track = match estimate.track {
-        Track::Unspecified => Track::Unspecified,
-        _ => Track::Lost,
-    };
-    Ok(Estimate {
-        status: Presence::NotPresent,
-        camera_from_object: None,
-        mask: None,
-        roi: None,
-        track,
-        ..estimate
-    })
-}
-
-/// [`to_estimate`] before the confidence floor.
-fn answer(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Result<Estimate> {
+/// The contract's answer (mm, RLE mask, ROI, confidence) from a query outcome in metres.
+fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Result<Estimate> {
     let (w, h) = (frame.width(), frame.height());
     let mask = out
         .mask
@@ -312,7 +278,7 @@ impl PoseEngine for Sa6dEngine {
         cancel: &CancelFlag,
     ) -> Result<Estimate> {
         let out = self.query_detailed(model, frame, options, cancel)?;
-        to_estimate(model, frame, out, options.min_confidence.is_none())
+        to_estimate(model, frame, out)
     }
 
     fn estimate_many(
@@ -331,8 +297,7 @@ impl PoseEngine for Sa6dEngine {
         models
             .iter()
             .zip(outs)
-            .zip(options)
-            .map(|((m, out), o)| to_estimate(m, frame, out, o.min_confidence.is_none()))
+            .map(|(m, out)| to_estimate(m, frame, out))
             .collect()
     }
 

@@ -249,9 +249,17 @@ mod tests {
         let p = t.refined.camera_from_object;
         assert!((p.translation.vector - truth.translation.vector).norm() < 0.003);
         assert!(p.rotation.angle_to(&truth.rotation) < 1.5f32.to_radians());
-        let both = t.mask.iter().zip(&visible).filter(|(a, b)| **a && **b).count();
+        let both = t
+            .mask
+            .iter()
+            .zip(&visible)
+            .filter(|(a, b)| **a && **b)
+            .count();
         let shown = visible.iter().filter(|&&v| v).count();
-        assert!(both as f32 > 0.8 * shown as f32, "mask covers {both} of {shown}");
+        assert!(
+            both as f32 > 0.8 * shown as f32,
+            "mask covers {both} of {shown}"
+        );
     }
 
     #[test]

@@ -80,7 +80,7 @@ async fn a_streamed_plan_runs_through_estimate_stream_frame_by_frame() {
         "{:?}",
         run.objects[0]
     );
-    let report = tracking_report(&[], &run.stream);
+    let report = tracking_report(&[], &[], &run.stream);
     assert!(
         report.starts_with(&format!("## stream: {} frames", sequence.len())),
         "{report}"

@@ -193,18 +193,54 @@ async fn real_engine_gives_the_same_pose_over_grpc_and_http() {
         let stages: Vec<&str> = g.stage_timings.iter().map(|s| s.stage.as_str()).collect();
         assert!(stages.contains(&"segment"), "{stages:?}");
     }
-    // References sent as PNG over gRPC and as JSON over HTTP made the same model.
+    // Two objects of one request may not claim the same pixels: the two registrations of one
+    // object cannot both be answered by the same segment.
+    let shared = |m: &pb::Mask| -> Vec<bool> {
+        let mut out = Vec::new();
+        for (i, &r) in m.runs.iter().enumerate() {
+            out.extend(std::iter::repeat_n(i % 2 == 1, r as usize));
+        }
+        out
+    };
+    let masks: Vec<Vec<bool>> = grpc
+        .estimates
+        .iter()
+        .filter_map(|e| e.mask.as_ref().map(shared))
+        .collect();
+    if let [a, b] = &masks[..] {
+        let both = a.iter().zip(b).filter(|(x, y)| **x && **y).count();
+        let smaller = a
+            .iter()
+            .filter(|&&x| x)
+            .count()
+            .min(b.iter().filter(|&&x| x).count());
+        assert!(
+            2 * both <= smaller,
+            "{both} of {smaller} pixels claimed twice"
+        );
+    }
+    // References sent as PNG over gRPC and as JSON over HTTP made the same model: asked alone,
+    // each finds the same pose.
+    let mut alone = Vec::new();
+    for id in ["over_grpc", "over_http"] {
+        let r = c
+            .estimate_with(pb::EstimateRequest {
+                object_ids: vec![id.into()],
+                frame: Some(query.clone()),
+                min_confidence: Some(-1.0),
+                ..Default::default()
+            })
+            .await
+            .expect("estimate of one object");
+        alone.push(r.estimates[0].camera_from_object.clone().unwrap());
+    }
     assert_same_pose(
-        grpc.estimates[0].camera_from_object.as_ref().unwrap(),
-        grpc.estimates[1].camera_from_object.as_ref().unwrap(),
+        &alone[0],
+        &alone[1],
         "object registered over gRPC vs over HTTP",
     );
     // A sanity bound, not an accuracy goal: the estimate lies near the object.
-    let t = &grpc.estimates[0]
-        .camera_from_object
-        .as_ref()
-        .unwrap()
-        .translation_mm;
+    let t = &alone[0].translation_mm;
     let err = ((t[0] - truth.translation.x as f64).powi(2)
         + (t[1] - truth.translation.y as f64).powi(2)
         + (t[2] - truth.translation.z as f64).powi(2))

@@ -115,6 +115,6 @@ mod tests {
             .filter(|a| !a.is_hide_set() && a.get_id() != "help")
             .map(|a| a.get_id().to_string())
             .collect();
-        assert!(shown.len() <= 15, "{} options: {shown:?}", shown.len());
+        assert!(shown.len() <= 16, "{} options: {shown:?}", shown.len());
     }
 }

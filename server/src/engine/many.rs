@@ -1,12 +1,13 @@
 //! One request for several objects in one frame: priors are tracked first, the frame's
 //! segmentation and features are computed once for the objects that need the full pipeline,
 //! the objects are handled in parallel, and two answers that claim the same pixels are settled:
-//! the better fit keeps them and the other object is decided again without them.
+//! the more confident keeps them and the other object is decided again without them.
 
 use std::time::Instant;
 
 use rayon::prelude::*;
 
+use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{CancelFlag, StageTiming};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
@@ -93,7 +94,12 @@ pub fn query_many(
             None => full(&s, o, analysis.as_ref(), None),
         })
         .collect::<Result<_>>()?;
-    let losers = overlap_losers(&outs);
+    let fits: Vec<f32> = objects
+        .iter()
+        .zip(&outs)
+        .map(|(o, out)| answer_confidence(o.model, out))
+        .collect();
+    let losers = overlap_losers(&outs, &fits);
     if losers.is_empty() {
         return Ok(outs);
     }
@@ -175,9 +181,17 @@ fn overlapping(a: &[bool], b: &[bool]) -> bool {
     smaller > 0 && both as f32 > OVERLAP_SHARE * smaller as f32
 }
 
-/// The answers that lose a pixel dispute to a better fit, each with the union of the winners'
-/// masks it must avoid.
-fn overlap_losers(outs: &[QueryOutcome]) -> Vec<(usize, Vec<bool>)> {
+/// The confidence the contract will report for `out` ([`pose_confidence`]): it weighs the
+/// segment's match and the pose's margin beside the fit, so a wrong answer that happens to fit
+/// a neighbour's pixels does not take them from that neighbour's right one.
+fn answer_confidence(model: &ObjectModel, out: &QueryOutcome) -> f32 {
+    confidence_cues(out, &model.canonical.points_in_object, model.diameter_m)
+        .map_or(0.0, |c| pose_confidence(&c))
+}
+
+/// The answers that lose a pixel dispute to a more confident one (`fits`, one per answer),
+/// each with the union of the winners' masks it must avoid.
+fn overlap_losers(outs: &[QueryOutcome], fits: &[f32]) -> Vec<(usize, Vec<bool>)> {
     let mut losers: Vec<(usize, Vec<bool>)> = Vec::new();
     for i in 0..outs.len() {
         for j in i + 1..outs.len() {
@@ -187,7 +201,7 @@ fn overlap_losers(outs: &[QueryOutcome]) -> Vec<(usize, Vec<bool>)> {
             if !overlapping(a, b) {
                 continue;
             }
-            let (winner, loser) = if outs[i].pose_score >= outs[j].pose_score {
+            let (winner, loser) = if fits[i] >= fits[j] {
                 (i, j)
             } else {
                 (j, i)
@@ -226,12 +240,12 @@ mod tests {
     }
 
     #[test]
-    fn the_worse_fit_of_two_answers_on_the_same_pixels_is_decided_again() {
+    fn the_less_confident_of_two_answers_on_the_same_pixels_is_decided_again() {
         let a = vec![true, true, true, false, false, false];
         let b = vec![false, true, true, true, false, false];
         let c = vec![false, false, false, false, true, true];
         let outs = [outcome(a.clone(), 0.5), outcome(b, 0.8), outcome(c, 0.1)];
-        let losers = overlap_losers(&outs);
+        let losers = overlap_losers(&outs, &[0.5, 0.8, 0.1]);
         assert_eq!(
             losers,
             vec![(0, vec![false, true, true, true, false, false])]
@@ -243,7 +257,7 @@ mod tests {
             mask: None,
             ..outcome(Vec::new(), 0.9)
         };
-        assert!(overlap_losers(&[none, outcome(a, 0.1)]).is_empty());
+        assert!(overlap_losers(&[none, outcome(a, 0.1)], &[0.9, 0.1]).is_empty());
     }
 
     #[test]

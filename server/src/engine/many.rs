@@ -201,11 +201,7 @@ fn overlap_losers(outs: &[QueryOutcome], fits: &[f32]) -> Vec<(usize, Vec<bool>)
             if !overlapping(a, b) {
                 continue;
             }
-            let (winner, loser) = if fits[i] >= fits[j] {
-                (i, j)
-            } else {
-                (j, i)
-            };
+            let (winner, loser) = if fits[i] >= fits[j] { (i, j) } else { (j, i) };
             let winner_mask = outs[winner].mask.as_deref().unwrap_or_default();
             match losers.iter_mut().find(|(k, _)| *k == loser) {
                 Some((_, excluded)) => {

@@ -520,33 +520,6 @@ fn mostly_inside(mask: &[bool], excluded: &[bool]) -> bool {
     2 * inside > all
 }
 
-/// Runs one query; see the module docs and [`QueryInputs`].
-///
-/// With a prior (and no given mask) the prior is tracked first ([`track`]): while it fits, the
-/// answer skips segmentation, retrieval and global registration. Otherwise identification's
-/// close candidates are each taken through the pose stages (global registration, initial
-/// poses, ICP) and the one whose pose best explains the frame wins the polish: the pose stage,
-/// not the segment's look alone, decides which pixels are the object.
-pub fn query(
-    model: &ObjectModel,
-    frame: &RgbdFrame,
-    segmentor: &dyn Segmentor,
-    nets: &dyn Networks,
-    config: &QueryConfig,
-    inputs: &QueryInputs<'_>,
-    cancel: &CancelFlag,
-) -> Result<QueryOutcome> {
-    if let Some(prior) = inputs.prior.filter(|_| inputs.given_mask.is_none()) {
-        if let Some(tracked) = track_prior(model, frame, config, prior)? {
-            return Ok(tracked);
-        }
-        cancel.check("tracking")?;
-        let out = detect(model, frame, segmentor, nets, config, inputs, cancel)?;
-        return Ok(redetected(out));
-    }
-    detect(model, frame, segmentor, nets, config, inputs, cancel)
-}
-
 /// The tracked answer when `prior` still fits the frame ([`track`]); `None` when it does not,
 /// or when the configuration is an ablation (they measure the full pipeline's stages).
 pub fn track_prior(
@@ -590,8 +563,12 @@ pub fn redetected(mut out: QueryOutcome) -> QueryOutcome {
     out
 }
 
-/// The full pipeline of [`query`], without tracking: identification's shortlist judged by pose
-/// (the prior, when given, among every candidate's hypotheses), the winner polished.
+/// Runs one query without tracking (see the module docs and [`QueryInputs`]; tracking and
+/// several objects are [`crate::engine::many`]'s): identification's close candidates are each
+/// taken through the pose stages (global registration, initial poses, ICP; the prior, when
+/// given, among every candidate's hypotheses) and the one whose pose best explains the frame
+/// wins the polish: the pose stage, not the segment's look alone, decides which pixels are the
+/// object.
 pub fn detect(
     model: &ObjectModel,
     frame: &RgbdFrame,

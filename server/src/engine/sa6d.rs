@@ -15,7 +15,7 @@ use crate::engine::crops::roi_for_pose;
 use crate::engine::many::{query_many, ObjectQuery};
 use crate::engine::model::{ObjectModel, MODEL_VERSION};
 use crate::engine::nets::Networks;
-use crate::engine::query::{query, QueryConfig, QueryInputs, QueryOutcome};
+use crate::engine::query::{detect, QueryConfig, QueryInputs, QueryOutcome};
 use crate::engine::register::{register, RefInput};
 use crate::error::Result;
 use crate::frame::RgbdFrame;
@@ -158,7 +158,7 @@ impl Sa6dEngine {
             given_mask: Some(target_mask),
             ..QueryInputs::default()
         };
-        query(
+        detect(
             model,
             frame,
             self.segmentor.as_ref(),

@@ -221,7 +221,7 @@ pub enum Track {
     Tracking,
     /// The prior no longer fit; the full pipeline found the object again.
     Redetected,
-    /// The prior no longer fit and the full pipeline found no confident answer: `NotPresent`.
+    /// The prior no longer fit and the full pipeline found nothing: `NotPresent`.
     Lost,
 }
 

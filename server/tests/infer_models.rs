@@ -295,3 +295,30 @@ fn first_rgb(dir: &Path) -> Option<PathBuf> {
     }
     None
 }
+
+#[test]
+fn segment_affinity_model_is_the_trained_one_and_matches_its_golden_rows() {
+    let Some(inference) = inference() else { return };
+    let record: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(infer::models_dir().join("segment_affinity.json")).unwrap(),
+    )
+    .unwrap();
+    // The bytes built into the binary are the ones the training command recorded.
+    use sha2::Digest;
+    let sha = format!("{:x}", sha2::Sha256::digest(infer::SEGMENT_AFFINITY_ONNX));
+    assert_eq!(sha, record["sha256"].as_str().unwrap());
+    assert!(infer::SEGMENT_AFFINITY_ONNX.len() <= 5 << 20, "model over 5 MB");
+    let rows: Vec<Vec<f32>> = serde_json::from_value(record["golden"]["pairs"].clone()).unwrap();
+    let want: Vec<f64> = serde_json::from_value(record["golden"]["same"].clone()).unwrap();
+    assert!(rows.len() >= 4, "too few golden rows");
+    let flat: Vec<f32> = rows.concat();
+    let scorer = inference.pair_scorer().expect("the ONNX backend carries the pair model");
+    let got = scorer.same_object(&flat).unwrap();
+    assert_eq!(got.len(), want.len());
+    for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!((*g as f64 - w).abs() < 1e-4, "row {k}: {g} vs golden {w}");
+    }
+    // A ragged input is refused by name, not run.
+    let err = scorer.same_object(&flat[..flat.len() - 1]).unwrap_err();
+    assert!(err.to_string().contains("pairs"), "{err}");
+}

@@ -27,6 +27,8 @@ enum Command {
     EvalCurve(cmd::eval_curve::Args),
     /// Evaluate the segmentor and the self-adaptation (target identification).
     EvalSeg(cmd::eval_seg::Args),
+    /// Training rows of the learned segmentor's pair model from BOP datasets with masks.
+    SegmentPairs(cmd::segment_pairs::Args),
     /// Register two point clouds (global + ICP) and print target_from_source.
     Align(cmd::align::Args),
     /// Micro- and macro-benchmarks (inference, registration vs Open3D).
@@ -54,6 +56,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(a) => cmd::eval::run(a),
         Command::EvalCurve(a) => cmd::eval_curve::run(a),
         Command::EvalSeg(a) => cmd::eval_seg::run(a),
+        Command::SegmentPairs(a) => cmd::segment_pairs::run(a),
         Command::Align(a) => cmd::align::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Register(a) => cmd::register::run(a),

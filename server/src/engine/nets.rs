@@ -32,6 +32,11 @@ pub trait Networks: Send + Sync {
     fn ready(&self) -> Result<()> {
         Ok(())
     }
+    /// The learned segmentor's pair model, when these networks carry one; the engine then
+    /// segments with [`LearnedSegmentor`](crate::vision::segment::LearnedSegmentor).
+    fn pair_scorer(&self) -> Option<std::sync::Arc<dyn crate::vision::segment::PairScorer>> {
+        None
+    }
 }
 
 /// Cosine of two unit vectors.
@@ -64,6 +69,10 @@ impl Networks for crate::infer::Inference {
                 descriptor: k.descriptor.to_vec(),
             })
             .collect())
+    }
+
+    fn pair_scorer(&self) -> Option<std::sync::Arc<dyn crate::vision::segment::PairScorer>> {
+        crate::infer::Inference::pair_scorer(self)
     }
 
     fn ready(&self) -> Result<()> {

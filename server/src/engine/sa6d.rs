@@ -21,7 +21,7 @@ use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::math::Iso3;
 use crate::vision::adapt::AdaptConfig;
-use crate::vision::segment::{GeometricSegmentor, Segmentor, SegmentorConfig};
+use crate::vision::segment::{GeometricSegmentor, LearnedSegmentor, Segmentor, SegmentorConfig};
 
 use crate::units::mm_from_m;
 pub use crate::units::{pose_m_to_mm, pose_mm_to_m};
@@ -59,19 +59,31 @@ impl Default for EngineConfig {
     }
 }
 
+/// The segmentor of an engine over `nets`: the learned one where the networks carry its pair
+/// model (ONNX Runtime), else the geometric one.
+pub fn default_segmentor(nets: &dyn Networks, config: &SegmentorConfig) -> Arc<dyn Segmentor> {
+    match nets.pair_scorer() {
+        Some(scorer) => Arc::new(LearnedSegmentor::new(scorer, config.clone())),
+        None => Arc::new(GeometricSegmentor::new(config.clone())),
+    }
+}
+
 /// The SA6D pipeline: segmentor, networks and settings; stateless per object (`&self`).
 pub struct Sa6dEngine {
     nets: Arc<dyn Networks>,
     segmentor: Arc<dyn Segmentor>,
+    /// The geometric rules, for `--ablation rule-segmentor`.
+    rules: Arc<dyn Segmentor>,
     config: EngineConfig,
 }
 
 impl Sa6dEngine {
-    /// An engine over the given networks with the geometric segmentor.
+    /// An engine over the given networks with [`default_segmentor`].
     pub fn new(nets: Arc<dyn Networks>, config: EngineConfig) -> Self {
         Self {
+            segmentor: default_segmentor(nets.as_ref(), &config.segment),
+            rules: Arc::new(GeometricSegmentor::new(config.segment.clone())),
             nets,
-            segmentor: Arc::new(GeometricSegmentor::new(config.segment.clone())),
             config,
         }
     }
@@ -85,6 +97,16 @@ impl Sa6dEngine {
     /// The settings.
     pub fn config(&self) -> &EngineConfig {
         &self.config
+    }
+
+    /// The segmentor queries and registrations use: the engine's, or the rules under
+    /// `--ablation rule-segmentor`.
+    fn active_segmentor(&self) -> &dyn Segmentor {
+        if self.config.query.ablation == crate::engine::query::Ablation::RuleSegmentor {
+            self.rules.as_ref()
+        } else {
+            self.segmentor.as_ref()
+        }
     }
 
     /// The query in metres with every refined hypothesis: what `estimate` answers from, kept
@@ -127,7 +149,7 @@ impl Sa6dEngine {
         query_many(
             &objects,
             frame,
-            self.segmentor.as_ref(),
+            self.active_segmentor(),
             self.nets.as_ref(),
             cancel,
         )
@@ -161,7 +183,7 @@ impl Sa6dEngine {
         detect(
             model,
             frame,
-            self.segmentor.as_ref(),
+            self.active_segmentor(),
             self.nets.as_ref(),
             &self.config.query,
             &inputs,
@@ -252,7 +274,7 @@ impl PoseEngine for Sa6dEngine {
         adapt.seed = options.seed;
         let reg = register(
             &inputs,
-            self.segmentor.as_ref(),
+            self.active_segmentor(),
             self.nets.as_ref(),
             &adapt,
             self.config.roll_steps,

@@ -5,6 +5,7 @@
 //! calling thread until the inference thread answers, and fail fast with `Overloaded` when its
 //! queue is full.
 
+mod affinity;
 mod backend;
 mod config;
 mod embed;
@@ -18,6 +19,7 @@ mod fake;
 #[cfg(test)]
 mod tests;
 
+pub use affinity::{OrtPairScorer, SEGMENT_AFFINITY_ONNX};
 pub use backend::{
     Backend, Tensor, XfeatOutput, DESCRIPTOR_DIM, EMBEDDING_DIM, EMBED_INPUT_SIDE,
     KEYPOINT_CHANNELS, XFEAT_MULTIPLE, XFEAT_STRIDE,

@@ -223,6 +223,11 @@ impl Inference {
         let warm: WarmUp<OrtBackend> = Box::new(warm_up);
         let inference =
             Inference::spawn(move || OrtBackend::new(&cfg), warm, config.queue_capacity)?;
-        Ok(inference.with_embed_batch(config.embed_batch))
+        // The backend loaded the library on its thread; the pair model shares the environment.
+        let env = environment(&config.onnxruntime_library())?;
+        let scorer = super::affinity::OrtPairScorer::new(&env)?;
+        Ok(inference
+            .with_embed_batch(config.embed_batch)
+            .with_pair_scorer(std::sync::Arc::new(scorer)))
     }
 }

@@ -44,6 +44,8 @@ struct Shared {
 pub struct Inference {
     queue: SyncSender<Command>,
     shared: Arc<Shared>,
+    /// The learned segmentor's pair model, when the backend has one (ONNX Runtime).
+    pair_scorer: Option<Arc<dyn crate::vision::segment::PairScorer>>,
     /// Crops per EfficientNet run in `embed_crops`.
     embed_batch: usize,
 }
@@ -125,8 +127,20 @@ impl Inference {
         Ok(Self {
             queue,
             shared,
+            pair_scorer: None,
             embed_batch: super::config::MAX_EMBED_BATCH,
         })
+    }
+
+    /// Adds the learned segmentor's pair model ([`Inference::pair_scorer`]).
+    pub fn with_pair_scorer(mut self, scorer: Arc<dyn crate::vision::segment::PairScorer>) -> Self {
+        self.pair_scorer = Some(scorer);
+        self
+    }
+
+    /// The learned segmentor's pair model, when the backend provides one.
+    pub fn pair_scorer(&self) -> Option<Arc<dyn crate::vision::segment::PairScorer>> {
+        self.pair_scorer.clone()
     }
 
     /// Sets the crops per EfficientNet run used by `embed_crops` (clamped to 1..=32).

@@ -117,7 +117,7 @@ pub fn run(
 
 /// The inference set-up from the environment (`SA6D_CACHE_DIR`, `SA6D_INFER_THREADS`, …), so
 /// that `sa6d eval` keeps its flags to the protocol.
-fn infer_from_env() -> anyhow::Result<InferConfig> {
+pub(crate) fn infer_from_env() -> anyhow::Result<InferConfig> {
     #[derive(clap::Parser)]
     struct FromEnv {
         #[command(flatten)]

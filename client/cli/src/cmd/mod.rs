@@ -14,4 +14,5 @@ pub mod eval_seg;
 pub mod load;
 pub mod objects;
 pub mod register;
+pub mod segment_pairs;
 pub mod synth;

@@ -27,8 +27,8 @@ pub(super) struct HalfRes {
     /// Colour-edge strength: max ΔE between opposite neighbours.
     pub colour_edge: Vec<f32>,
     /// Half-resolution intrinsics.
-    fx: f32,
-    fy: f32,
+    pub fx: f32,
+    pub fy: f32,
     cx: f32,
     cy: f32,
 }

@@ -12,13 +12,16 @@
 //! [`Segmentation::band_px`], kept out of [`Segmentation::geometry_mask`]), and upsamples the
 //! labels to full resolution with a depth-guided choice at boundaries.
 
+pub mod affinity;
 mod band;
 mod border;
 mod grow;
 mod join;
+pub mod learned;
 mod merge;
 mod plane;
 
+pub use learned::{LearnedSegmentor, PairScorer};
 pub use plane::Plane;
 
 use crate::error::{Error, Result};
@@ -456,24 +459,38 @@ impl Segmentor for GeometricSegmentor {
         join::join_enclosed(&half, &mut labels_half, &self.config);
         // Fragments that only the fill created stay as they are; a second merge drops slivers.
         merge::merge_small(&half, &mut labels_half, &self.config);
-        // Band pixels go back last, so every decision above (and every segment's geometry)
-        // is the same as with re-claim off; they only add to the final segments.
-        let band_half = match &plane {
-            Some(p) => band::reclaim_band(&half, p, &mut labels_half, &mut role, &self.config),
-            None => Vec::new(),
-        };
-        let (labels, band_px) = merge::upsample(frame, &half, &labels_half, &band_half);
-        let plane_mm = plane.map(|p| p.plane);
-        let mut seg =
-            Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?
-                .with_band_px(band_px)?;
-        seg.set_metric_areas(&frame.intrinsics);
-        tracing::trace!(segments = seg.segments.len(), "segmented frame");
-        Ok(seg)
+        finish(frame, &half, plane, labels_half, &mut role, &self.config)
     }
+}
+
+/// The steps after grouping that every segmentor shares: support-band pixels go back to the
+/// segment they continue (last, so every grouping decision is the same as with re-claim off),
+/// labels go to full resolution, statistics and metric areas are filled in.
+fn finish(
+    frame: &RgbdFrame,
+    half: &grow::HalfRes,
+    plane: Option<plane::SupportPlane>,
+    mut labels_half: Vec<u32>,
+    role: &mut [grow::Role],
+    config: &SegmentorConfig,
+) -> Result<Segmentation> {
+    let band_half = match &plane {
+        Some(p) => band::reclaim_band(half, p, &mut labels_half, role, config),
+        None => Vec::new(),
+    };
+    let (labels, band_px) = merge::upsample(frame, half, &labels_half, &band_half);
+    let plane_mm = plane.map(|p| p.plane);
+    let (w, h) = (frame.width(), frame.height());
+    let mut seg = Segmentation::from_labels(w, h, labels, Some(&frame.depth_mm.data), plane_mm)?
+        .with_band_px(band_px)?;
+    seg.set_metric_areas(&frame.intrinsics);
+    tracing::trace!(segments = seg.segments.len(), "segmented frame");
+    Ok(seg)
 }
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_learned;
 #[cfg(test)]
 mod tests_parts;

@@ -19,7 +19,7 @@ fn intrinsics() -> Intrinsics {
 }
 
 /// Builds a frame from per-pixel depth (mm) and colour closures, with seeded depth noise.
-fn frame_from(
+pub(super) fn frame_from(
     depth: impl Fn(u32, u32) -> f32,
     colour: impl Fn(u32, u32) -> [u8; 3],
     noise_mm: f32,
@@ -45,7 +45,7 @@ fn frame_from(
 }
 
 /// Depth of a table plane tilted away from the camera (the far edge at the top of the image).
-fn table_z(_u: u32, v: u32) -> f32 {
+pub(super) fn table_z(_u: u32, v: u32) -> f32 {
     // Rays through row v meet the plane 0.4·y + z = 1000 mm: z = 1000 / (1 + 0.4 (v − cy) / fy).
     1000.0 / (1.0 + 0.4 * (v as f32 - H as f32 / 2.0) / 240.0)
 }
@@ -54,7 +54,7 @@ fn iou(seg: &Segmentation, truth: &[bool]) -> f64 {
     seg.best_iou(truth).unwrap().1
 }
 
-fn region(x0: u32, x1: u32, y0: u32, y1: u32) -> Vec<bool> {
+pub(super) fn region(x0: u32, x1: u32, y0: u32, y1: u32) -> Vec<bool> {
     (0..H)
         .flat_map(|v| (0..W).map(move |u| u >= x0 && u < x1 && v >= y0 && v < y1))
         .collect()

@@ -2,7 +2,7 @@
 //! (and with deliberately wrong positives), adaptation cost and segmentation latency, on any BOP
 //! dataset with visible masks.
 
-mod load;
+pub(crate) mod load;
 mod report;
 
 use super::engine_config::EngineConfigArgs;
@@ -72,6 +72,8 @@ pub struct Args {
 pub(crate) struct Processed {
     pub scene_id: u32,
     pub seg: Segmentation,
+    /// The geometric rules' segmentation, when the engine's segmentor is another one.
+    pub baseline_seg: Option<Segmentation>,
     pub features: FeatureGrid,
     pub gt: Vec<load::GtInstance>,
     pub intrinsics: sa6d::math::Intrinsics,
@@ -110,7 +112,14 @@ pub fn run(args: Args) -> Result<()> {
     let single_split =
         args.ref_split == args.test_split || !args.dataset.join(&args.ref_split).is_dir();
     let config = args.engine.load()?;
-    let segmentor = GeometricSegmentor::new(config.segment.clone());
+    // The engine's segmentor, and the geometric rules beside it as the baseline row.
+    let nets = sa6d::infer::Inference::start(&super::eval_pipeline::infer_from_env()?)
+        .context("starting the inference thread")?;
+    let segmentor = sa6d::engine::sa6d::default_segmentor(&nets, &config.segment);
+    let baseline = nets
+        .pair_scorer()
+        .map(|_| GeometricSegmentor::new(config.segment.clone()));
+    let mut baseline_ms = Vec::new();
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
     let mut seg_cpu_ms = Vec::new();
@@ -129,12 +138,22 @@ pub fn run(args: Args) -> Result<()> {
             let t2 = Instant::now();
             feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
             seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
+            let baseline_seg = match &baseline {
+                Some(b) => {
+                    let t3 = Instant::now();
+                    let s = b.segment(&f.frame)?;
+                    baseline_ms.push(t3.elapsed().as_secs_f64() * 1e3);
+                    Some(s)
+                }
+                None => None,
+            };
             if let Some(d) = &args.dump {
                 report::dump_labels(d, &f, &seg)?;
             }
             out.push(Processed {
                 scene_id,
                 seg,
+                baseline_seg,
                 features,
                 gt: f.gt,
                 intrinsics: f.frame.intrinsics,
@@ -158,19 +177,9 @@ pub fn run(args: Args) -> Result<()> {
     };
 
     // Segmentation: best IoU of every scored GT instance of the test frames.
-    let mut ious = Vec::new();
-    let mut per_obj: std::collections::BTreeMap<u32, Vec<f64>> = Default::default();
-    for p in &test {
-        for (k, g) in p.gt.iter().enumerate() {
-            if p.visible(k, args.min_visib) {
-                let iou = p.seg.best_iou(&g.mask_visib)?.1;
-                ious.push(iou);
-                per_obj.entry(g.obj_id).or_default().push(iou);
-            }
-        }
-    }
+    let (ious, per_obj) = best_ious(&test, |p| &p.seg, args.min_visib)?;
     let seg_mean = mean(&ious);
-    let share07 = ious.iter().filter(|&&v| v >= 0.7).count() as f64 / ious.len().max(1) as f64;
+    let share07 = share_at_least(&ious, 0.7);
     println!(
         "dataset: {} (test split `{}`, {} frames)",
         args.dataset.display(),
@@ -191,11 +200,21 @@ pub fn run(args: Args) -> Result<()> {
         seg_mean,
         share07
     );
-    let per: Vec<String> = per_obj
-        .iter()
-        .map(|(o, v)| format!("{o}:{:.2}", mean(v)))
-        .collect();
-    println!("  best-IoU per object id: {}", per.join(" "));
+    println!("  best-IoU per object id: {}", per_object(&per_obj));
+    if baseline.is_some() {
+        let (b_ious, b_per) = best_ious(
+            &test,
+            |p| p.baseline_seg.as_ref().unwrap_or(&p.seg),
+            args.min_visib,
+        )?;
+        println!(
+            "segmentation, geometric rules (baseline, same frames): best-IoU mean {:.3}, share >= 0.7: {:.3}, p50 {:.1} ms",
+            mean(&b_ious),
+            share_at_least(&b_ious, 0.7),
+            pct(&baseline_ms, 0.5)
+        );
+        println!("  best-IoU per object id: {}", per_object(&b_per));
+    }
     println!(
         "segmentation latency per frame: mean {:.1} ms, p50 {:.1} ms, p95 {:.1} ms (features {:.1} ms mean; {} threads{})",
         mean(&seg_ms),
@@ -249,6 +268,40 @@ pub fn run(args: Args) -> Result<()> {
         ident.wrong.rate()
     );
     Ok(())
+}
+
+type PerObject = std::collections::BTreeMap<u32, Vec<f64>>;
+
+/// Best IoU of every scored GT instance of `frames` under the segmentation `seg_of` gives.
+fn best_ious<'a>(
+    frames: &'a [Processed],
+    seg_of: impl Fn(&'a Processed) -> &'a Segmentation,
+    min_visib: f64,
+) -> Result<(Vec<f64>, PerObject)> {
+    let mut ious = Vec::new();
+    let mut per_obj = PerObject::new();
+    for p in frames {
+        for (k, g) in p.gt.iter().enumerate() {
+            if p.visible(k, min_visib) {
+                let iou = seg_of(p).best_iou(&g.mask_visib)?.1;
+                ious.push(iou);
+                per_obj.entry(g.obj_id).or_default().push(iou);
+            }
+        }
+    }
+    Ok((ious, per_obj))
+}
+
+fn share_at_least(v: &[f64], t: f64) -> f64 {
+    v.iter().filter(|&&x| x >= t).count() as f64 / v.len().max(1) as f64
+}
+
+fn per_object(per_obj: &PerObject) -> String {
+    let per: Vec<String> = per_obj
+        .iter()
+        .map(|(o, v)| format!("{o}:{:.2}", mean(v)))
+        .collect();
+    per.join(" ")
 }
 
 /// CPU time of the whole process so far, ms: on a shared machine it measures the work done

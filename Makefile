@@ -7,7 +7,7 @@
 CACHE_DIR ?= $(if $(SA6D_CACHE_DIR),$(SA6D_CACHE_DIR),$(CURDIR)/.cache)
 export SA6D_CACHE_DIR := $(CACHE_DIR)
 
-.PHONY: setup test-deps demo test lint
+.PHONY: setup test-deps demo test lint train-segmentor
 
 setup:
 	@bash models/setup.sh
@@ -26,3 +26,9 @@ test: setup test-deps
 
 lint:
 	cargo clippy --workspace --all-targets -- -D warnings
+
+# Re-trains the learned segmentor's pair model (models/segment_affinity.onnx and .json) from
+# generated scenes; prints its data size, training time and held-out figures.
+train-segmentor: setup
+	cargo build --release -p sa6d-cli
+	$(CACHE_DIR)/venv/bin/python3 models/train_segmentor.py --work $(CACHE_DIR)/train_segmentor

@@ -5,11 +5,17 @@
 1. Generates the training scenes with `sa6d synth` (procedural objects only, seeds below, the
    number of clutter objects varied per seed) and the training rows with `sa6d segment-pairs`
    (the over-segmentation's adjacent pairs, labelled by the ground-truth instance masks, through
-   every merge round the ground truth would take, colour shifted against depth by up to 2 px).
-2. Holds out the last seed's rows, trains a two-layer perceptron (weighted cross-entropy, Adam,
-   fixed seed) and prints the held-out figures.
-3. Folds the input standardisation into the first layer and writes `models/segment_affinity.onnx`
-   and `models/segment_affinity.json` (recipe, figures and golden rows for the Rust test).
+   every merge round the ground truth would take, each frame with a random draw of real-camera
+   artefacts: colour shifted against depth, depth lost at edges, disparity quantisation, smooth
+   depth noise, colour gain, gamma and blur).
+2. Holds out the last seed's rows and trains an ensemble of two-layer perceptrons (weighted
+   cross-entropy, Adam, fixed seeds; the answer is their mean probability) on the inputs clipped
+   to the training rows' 0.5-99.5 percentile range, so that a real frame's feature outside what
+   generated scenes showed is read as the nearest value seen, not extrapolated. Prints the
+   held-out figures.
+3. Writes `models/segment_affinity.onnx` (clip, standardisation folded into the first layer, the
+   members side by side as one wider network) and `models/segment_affinity.json` (recipe,
+   figures and golden rows for the Rust test).
 
 The same command on any machine writes the same bytes: every random choice is seeded, and the
 arithmetic is float64 numpy on one thread until the final float32 rounding.
@@ -25,15 +31,21 @@ import subprocess
 import sys
 import time
 
-import numpy as np
+# One BLAS thread: a multi-threaded matrix product may sum in another order on another machine.
+os.environ["OPENBLAS_NUM_THREADS"] = "1"
+os.environ["OMP_NUM_THREADS"] = "1"
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from onnx_graph import GraphBuilder, save, tensor_info  # noqa: E402
 
-FEATURES = 24
+FEATURES = 26
 SEEDS = list(range(22201, 22213))
 HELD_OUT = 1
 HIDDEN = 32
+ENSEMBLE = 5
+CLIP_PERCENTILES = (0.5, 99.5)
 EPOCHS = 60
 BATCH = 512
 LEARNING_RATE = 3e-3
@@ -51,7 +63,7 @@ def make_rows(sa6d: str, work: str, seeds: list[int], name: str) -> dict:
     for k, seed in enumerate(seeds):
         out = os.path.join(work, f"scenes_{seed}")
         if not os.path.isfile(os.path.join(out, "synth_info.json")):
-            run([sa6d, "synth", "--out", out, "--seed", str(seed), "--objects", "6", "--refs", "8",
+            run([sa6d, "synth", "--out", out, "--seed", str(seed), "--objects", "8", "--refs", "6",
                  "--tests", "20", "--distractors", str(4 + k % 6)])
         datasets.append(out)
     out = os.path.join(work, name)
@@ -109,8 +121,8 @@ def auroc(score: np.ndarray, y: np.ndarray) -> float:
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def train(x, y, w):
-    rng = np.random.default_rng(TRAIN_SEED)
+def train(x, y, w, seed):
+    rng = np.random.default_rng(seed)
     p = init(rng)
     m = [np.zeros_like(a) for a in p]
     v = [np.zeros_like(a) for a in p]
@@ -131,8 +143,12 @@ def train(x, y, w):
     return p
 
 
-def figures(p, x, y, w) -> dict:
-    prob = sigmoid(forward(p, x)[2])
+def predict(members, x) -> np.ndarray:
+    return np.mean([sigmoid(forward(p, x)[2]) for p in members], axis=0)
+
+
+def figures(members, x, y, w) -> dict:
+    prob = predict(members, x)
     pred = prob >= 0.5
     truth = y > 0.5
     return {
@@ -145,20 +161,38 @@ def figures(p, x, y, w) -> dict:
     }
 
 
-def export(p, mean, std, path: str) -> str:
+def block_diagonal(blocks: list[np.ndarray]) -> np.ndarray:
+    rows = sum(b.shape[0] for b in blocks)
+    cols = sum(b.shape[1] for b in blocks)
+    out = np.zeros((rows, cols))
+    r = c = 0
+    for b in blocks:
+        out[r:r + b.shape[0], c:c + b.shape[1]] = b
+        r, c = r + b.shape[0], c + b.shape[1]
+    return out
+
+
+def export(members, lo, hi, mean, std, path: str) -> str:
     # Standardisation folded into the first layer: ((x - mean) / std) W1 + b1 = x W1' + b1'.
-    w1 = p[0] / std[:, None]
-    b1 = p[1] - (mean / std) @ p[0]
+    w1 = np.concatenate([p[0] / std[:, None] for p in members], axis=1)
+    b1 = np.concatenate([p[1] - (mean / std) @ p[0] for p in members])
+    w2 = block_diagonal([p[2] for p in members])
+    b2 = np.concatenate([p[3] for p in members])
+    w3 = block_diagonal([p[4] for p in members])
+    b3 = np.concatenate([p[5] for p in members])
     g = GraphBuilder("segment_affinity")
-    h = g.op("MatMul", ["pairs", g.const("fc1.weight", w1.astype(np.float32))])
+    h = g.op("Max", ["pairs", g.const("clip.low", lo.astype(np.float32))])
+    h = g.op("Min", [h, g.const("clip.high", hi.astype(np.float32))])
+    h = g.op("MatMul", [h, g.const("fc1.weight", w1.astype(np.float32))])
     h = g.op("Add", [h, g.const("fc1.bias", b1.astype(np.float32))])
     h = g.op("Relu", [h])
-    h = g.op("MatMul", [h, g.const("fc2.weight", p[2].astype(np.float32))])
-    h = g.op("Add", [h, g.const("fc2.bias", p[3].astype(np.float32))])
+    h = g.op("MatMul", [h, g.const("fc2.weight", w2.astype(np.float32))])
+    h = g.op("Add", [h, g.const("fc2.bias", b2.astype(np.float32))])
     h = g.op("Relu", [h])
-    h = g.op("MatMul", [h, g.const("fc3.weight", p[4].astype(np.float32))])
-    h = g.op("Add", [h, g.const("fc3.bias", p[5].astype(np.float32))])
-    g.op("Sigmoid", [h], output="same")
+    h = g.op("MatMul", [h, g.const("fc3.weight", w3.astype(np.float32))])
+    h = g.op("Add", [h, g.const("fc3.bias", b3.astype(np.float32))])
+    h = g.op("Sigmoid", [h])
+    g.op("ReduceMean", [h], output="same", axes=[1], keepdims=1)
     model = g.model(
         [tensor_info("pairs", ["n", FEATURES])],
         [tensor_info("same", ["n", 1])],
@@ -178,18 +212,23 @@ def main() -> None:
     fit = make_rows(args.sa6d, args.work, SEEDS[:-HELD_OUT], "rows_train")
     held = make_rows(args.sa6d, args.work, SEEDS[-HELD_OUT:], "rows_held_out")
     t_data = time.time() - t0
-    mean = fit["x"].mean(0)
-    std = fit["x"].std(0) + 1e-6
+    lo, hi = (np.percentile(fit["x"], q, axis=0) for q in CLIP_PERCENTILES)
+    x_fit = np.clip(fit["x"], lo, hi)
+    mean = x_fit.mean(0)
+    std = x_fit.std(0) + 1e-6
+
+    def prepare(x):
+        return (np.clip(x, lo, hi) - mean) / std
+
     t1 = time.time()
-    p = train((fit["x"] - mean) / std, fit["y"], fit["w"])
+    members = [train(prepare(fit["x"]), fit["y"], fit["w"], TRAIN_SEED + k) for k in range(ENSEMBLE)]
     t_train = time.time() - t1
-    std_params = p
-    fig_fit = figures(std_params, (fit["x"] - mean) / std, fit["y"], fit["w"])
-    fig_held = figures(std_params, (held["x"] - mean) / std, held["y"], held["w"])
+    fig_fit = figures(members, prepare(fit["x"]), fit["y"], fit["w"])
+    fig_held = figures(members, prepare(held["x"]), held["y"], held["w"])
     onnx_path = os.path.join(args.out, "segment_affinity.onnx")
-    sha = export(p, mean, std, onnx_path)
+    sha = export(members, lo, hi, mean, std, onnx_path)
     golden_x = held["x"][:: max(1, len(held["y"]) // 8)][:8]
-    golden_y = sigmoid(forward(p, (golden_x - mean) / std)[2])
+    golden_y = predict(members, prepare(golden_x))
     data_bytes = sum(
         os.path.getsize(os.path.join(args.work, d, f))
         for d in ("rows_train", "rows_held_out")
@@ -199,8 +238,10 @@ def main() -> None:
         "command": "python3 models/train_segmentor.py",
         "seeds": SEEDS,
         "held_out_seeds": SEEDS[-HELD_OUT:],
-        "recipe": "sa6d synth --objects 6 --refs 8 --tests 20 --distractors 4..9; sa6d segment-pairs",
+        "recipe": "sa6d synth --objects 8 --refs 6 --tests 20 --distractors 4..9; sa6d segment-pairs",
         "mlp": [FEATURES, HIDDEN, HIDDEN, 1],
+        "ensemble": ENSEMBLE,
+        "clip_percentiles": list(CLIP_PERCENTILES),
         "epochs": EPOCHS,
         "train_seed": TRAIN_SEED,
         "sha256": sha,

@@ -13,7 +13,7 @@ use crate::vision::segment::affinity::PAIR_FEATURES;
 use crate::vision::segment::PairScorer;
 use crate::{Error, Result};
 
-/// `models/segment_affinity.onnx`: pair rows in (`pairs`, n × 24), probabilities out (`same`).
+/// `models/segment_affinity.onnx`: pair rows in (`pairs`, n × 26), probabilities out (`same`).
 pub static SEGMENT_AFFINITY_ONNX: &[u8] = include_bytes!("../../../models/segment_affinity.onnx");
 
 /// [`PairScorer`] over the built-in model, one session shared behind a lock (a run takes

@@ -6,12 +6,12 @@
 
 use super::border::for_each_border_pair;
 use super::grow::HalfRes;
-use super::join::delta_e;
+use super::join::{delta_e, hollowness};
 use super::Plane;
 use std::collections::HashMap;
 
 /// Numbers per pair row; the model's input width.
-pub const PAIR_FEATURES: usize = 24;
+pub const PAIR_FEATURES: usize = 26;
 
 /// Depth step (relative to z) below which a border pixel pair counts as continuous.
 const CONTINUOUS_REL: f32 = 0.04;
@@ -130,6 +130,10 @@ pub(super) fn pair_features(
     plane: Option<&Plane>,
 ) -> (Vec<(u32, u32)>, Vec<f32>) {
     let regions = region_sums(half, labels, n, plane);
+    let hollow: Vec<f32> = hollowness(half, labels, n)
+        .into_iter()
+        .map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 })
+        .collect();
     let mut borders: HashMap<(u32, u32), Border> = HashMap::new();
     let mut perimeter = vec![0u32; n + 1];
     for_each_border_pair(labels, half.w, half.h, |i, j, a, b| {
@@ -170,7 +174,8 @@ pub(super) fn pair_features(
     for ((a, b), e) in &pairs {
         let (ra, rb) = (&regions[*a as usize], &regions[*b as usize]);
         let (pa, pb) = (perimeter[*a as usize], perimeter[*b as usize]);
-        rows.extend_from_slice(&pair_row(ra, rb, pa, pb, e, plane.is_some()));
+        let hollow = [hollow[*a as usize], hollow[*b as usize]];
+        rows.extend_from_slice(&pair_row(ra, rb, pa, pb, e, hollow, plane.is_some()));
     }
     (keys, rows)
 }
@@ -215,7 +220,17 @@ fn region_sums(half: &HalfRes, labels: &[u32], n: usize, plane: Option<&Plane>) 
     regions
 }
 
-fn pair_row(ra: &Region, rb: &Region, pa: u32, pb: u32, e: &Border, has_plane: bool) -> [f32; PAIR_FEATURES] {
+/// One pair's row; `hollow` is each region's hollowness (the inside of a cup seen over its rim
+/// is hollow, an outside convex or flat).
+fn pair_row(
+    ra: &Region,
+    rb: &Region,
+    pa: u32,
+    pb: u32,
+    e: &Border,
+    hollow: [f32; 2],
+    has_plane: bool,
+) -> [f32; PAIR_FEATURES] {
     let len = e.length.max(1) as f32;
     let with_depth = e.with_depth.max(1) as f32;
     let (area_a, area_b) = (ra.area_mm2 as f32, rb.area_mm2 as f32);
@@ -264,6 +279,8 @@ fn pair_row(ra: &Region, rb: &Region, pa: u32, pb: u32, e: &Border, has_plane: b
         ra.extent_mm().max(rb.extent_mm()) / union_extent.max(1.0),
         norm(sub(ca, cb)) / 100.0,
         0.5 * (ra.lab_spread() + rb.lab_spread()) / 100.0,
+        hollow[0].max(hollow[1]),
+        hollow[0].min(hollow[1]),
         has_plane as u8 as f32,
     ]
 }

@@ -28,6 +28,9 @@ const OVERSEGMENT_DEPTH_STEP_REL: f32 = 0.015;
 const OVERSEGMENT_CONCAVITY: f32 = 0.08;
 /// Across colour edges both thresholds shrink by this factor (the geometric segmentor: 0.4).
 const OVERSEGMENT_APPEARANCE_FACTOR: f32 = 0.25;
+/// Fragments below this many full-resolution pixels join a neighbour before the model sees them
+/// (the geometric segmentor: 400); after the merges the usual minimum applies.
+const OVERSEGMENT_MIN_SEGMENT_PX: u32 = 100;
 /// Two regions merge when the model gives them at least this probability of being one object.
 const MERGE_PROBABILITY: f32 = 0.5;
 /// At most this many merge rounds (each region merges at most once per round).
@@ -53,6 +56,7 @@ fn oversegment_config(base: &SegmentorConfig) -> SegmentorConfig {
         depth_step_rel: OVERSEGMENT_DEPTH_STEP_REL,
         concavity: OVERSEGMENT_CONCAVITY,
         appearance_factor: OVERSEGMENT_APPEARANCE_FACTOR,
+        min_segment_px: OVERSEGMENT_MIN_SEGMENT_PX,
         ..base.clone()
     }
 }

@@ -3,11 +3,12 @@
 //! figures: regions per frame, and the best-IoU the grouping reaches when the ground truth
 //! decides every merge (the ceiling of any pair model on this over-segmentation).
 
-use super::eval_seg::load::Split;
+mod artefacts;
+
+use crate::cmd::eval_seg::load::Split;
 use anyhow::{bail, Context, Result};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use sa6d::frame::RgbdFrame;
 use sa6d::vision::segment::affinity::PAIR_FEATURES;
 use sa6d::vision::segment::learned::training_rows;
 use sa6d::vision::segment::SegmentorConfig;
@@ -20,31 +21,13 @@ pub struct Args {
     /// BOP datasets (each with `ref` and `test` splits of frames with `mask_visib`).
     #[arg(long, required = true, num_args = 1..)]
     pub dataset: Vec<PathBuf>,
-    /// Output folder: `features.f32` (rows × 24, little-endian), `same.u8`, `weight.f32`,
+    /// Output folder: `features.f32` (rows × 26, little-endian), `same.u8`, `weight.f32`,
     /// `info.json`.
     #[arg(long)]
     pub out: PathBuf,
-    /// Seed of the colour-to-depth misalignment applied to each frame (a real sensor's colour
-    /// and depth disagree by a pixel or two at edges).
+    /// Seed of the sensor artefacts drawn for each frame (see `artefacts::randomise`).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-}
-
-/// Largest colour-to-depth shift, pixels, drawn per frame.
-const MAX_MISALIGN_PX: i64 = 2;
-
-/// The frame with its colour image shifted by `(dx, dy)` pixels (edges repeated).
-fn misalign(frame: &RgbdFrame, dx: i64, dy: i64) -> Result<RgbdFrame> {
-    if dx == 0 && dy == 0 {
-        return Ok(frame.clone());
-    }
-    let (w, h) = (frame.width() as i64, frame.height() as i64);
-    let rgb = image::RgbImage::from_fn(w as u32, h as u32, |u, v| {
-        let su = (u as i64 + dx).clamp(0, w - 1) as u32;
-        let sv = (v as i64 + dy).clamp(0, h - 1) as u32;
-        *frame.rgb.get_pixel(su, sv)
-    });
-    Ok(RgbdFrame::new(rgb, frame.depth_mm.clone(), frame.intrinsics)?)
 }
 
 /// Runs the subcommand.
@@ -76,15 +59,7 @@ pub fn run(args: Args) -> Result<()> {
                         }
                     }
                 }
-                let (dx, dy) = if rng.gen_bool(0.5) {
-                    (0, 0)
-                } else {
-                    (
-                        rng.gen_range(-MAX_MISALIGN_PX..=MAX_MISALIGN_PX),
-                        rng.gen_range(-MAX_MISALIGN_PX..=MAX_MISALIGN_PX),
-                    )
-                };
-                let frame = misalign(&f.frame, dx, dy)?;
+                let frame = artefacts::randomise(&f.frame, &mut rng)?;
                 let rows = training_rows(&frame, &instance, &config)?;
                 if rows.features.len() != rows.same.len() * PAIR_FEATURES {
                     bail!("internal: feature rows do not match labels");

@@ -307,12 +307,17 @@ fn segment_affinity_model_is_the_trained_one_and_matches_its_golden_rows() {
     use sha2::Digest;
     let sha = format!("{:x}", sha2::Sha256::digest(infer::SEGMENT_AFFINITY_ONNX));
     assert_eq!(sha, record["sha256"].as_str().unwrap());
-    assert!(infer::SEGMENT_AFFINITY_ONNX.len() <= 5 << 20, "model over 5 MB");
+    assert!(
+        infer::SEGMENT_AFFINITY_ONNX.len() <= 5 << 20,
+        "model over 5 MB"
+    );
     let rows: Vec<Vec<f32>> = serde_json::from_value(record["golden"]["pairs"].clone()).unwrap();
     let want: Vec<f64> = serde_json::from_value(record["golden"]["same"].clone()).unwrap();
     assert!(rows.len() >= 4, "too few golden rows");
     let flat: Vec<f32> = rows.concat();
-    let scorer = inference.pair_scorer().expect("the ONNX backend carries the pair model");
+    let scorer = inference
+        .pair_scorer()
+        .expect("the ONNX backend carries the pair model");
     let got = scorer.same_object(&flat).unwrap();
     assert_eq!(got.len(), want.len());
     for (k, (g, w)) in got.iter().zip(&want).enumerate() {
@@ -321,4 +326,60 @@ fn segment_affinity_model_is_the_trained_one_and_matches_its_golden_rows() {
     // A ragged input is refused by name, not run.
     let err = scorer.same_object(&flat[..flat.len() - 1]).unwrap_err();
     assert!(err.to_string().contains("pairs"), "{err}");
+}
+
+#[test]
+fn the_learned_segmentor_finds_generated_objects_as_well_as_the_rules() {
+    use sa6d::dataset::Dataset;
+    use sa6d::synth::{generate, SynthConfig};
+    use sa6d::vision::segment::{GeometricSegmentor, LearnedSegmentor, Segmentor, SegmentorConfig};
+    let Some(inference) = inference() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    // A seed no training scene uses.
+    let synth = SynthConfig {
+        seed: 907,
+        objects: 4,
+        refs: 1,
+        tests: 3,
+        ..SynthConfig::default()
+    };
+    generate(&synth, dir.path(), &|_, _| {}).unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    let learned = LearnedSegmentor::new(
+        inference.pair_scorer().expect("pair model"),
+        SegmentorConfig::default(),
+    );
+    let rules = GeometricSegmentor::default();
+    let (mut sum_learned, mut sum_rules, mut n) = (0.0, 0.0, 0usize);
+    for scene_id in ds.scene_ids("test").unwrap() {
+        let scene = ds.scene("test", scene_id).unwrap();
+        for im in scene.image_ids() {
+            let view = scene.load_view(im).unwrap();
+            let (a, b) = (
+                learned.segment(&view.frame).unwrap(),
+                rules.segment(&view.frame).unwrap(),
+            );
+            for (k, g) in view.gt.iter().enumerate() {
+                let visible = g.info.as_ref().and_then(|i| i.visib_fract).unwrap_or(1.0);
+                let Some(mask) = scene.load_mask_visib(im, k).unwrap() else {
+                    continue;
+                };
+                let mask: Vec<bool> = mask.as_raw().iter().map(|&v| v > 0).collect();
+                if visible < 0.3 || !mask.iter().any(|&m| m) {
+                    continue;
+                }
+                sum_learned += a.best_iou(&mask).unwrap().1;
+                sum_rules += b.best_iou(&mask).unwrap().1;
+                n += 1;
+            }
+        }
+    }
+    let (learned_mean, rules_mean) = (sum_learned / n as f64, sum_rules / n as f64);
+    eprintln!("best-IoU over {n} instances: learned {learned_mean:.3}, rules {rules_mean:.3}");
+    assert!(n >= 20, "only {n} instances scored");
+    assert!(learned_mean > 0.8, "learned best-IoU {learned_mean:.3}");
+    assert!(
+        learned_mean > rules_mean - 0.02,
+        "{learned_mean:.3} vs rules {rules_mean:.3}"
+    );
 }

@@ -51,19 +51,13 @@ pub enum Ablation {
     /// Everything but the colour-aware refinement: no turn sweep and rotation climbs of the
     /// colour-weighted score ([`polish_top`]), so the pose is geometric ICP's.
     NoColourRefine,
-    /// Everything, with the geometric segmentor's hand-set rules instead of the learned grouping
-    /// (the baseline of the learned segmentor).
-    RuleSegmentor,
 }
 
 impl Ablation {
     /// Whether candidates are verified by pose (the shortlist and the growth): the full method
     /// and its colour ablation, not the stage ablations.
     pub fn verifies(self) -> bool {
-        matches!(
-            self,
-            Ablation::Full | Ablation::NoColourRefine | Ablation::RuleSegmentor
-        )
+        matches!(self, Ablation::Full | Ablation::NoColourRefine)
     }
 }
 
@@ -77,11 +71,10 @@ impl std::str::FromStr for Ablation {
             "no-rfm" => Ok(Self::NoRfm),
             "geometry-only" => Ok(Self::GeometryOnly),
             "no-colour-refine" => Ok(Self::NoColourRefine),
-            "rule-segmentor" => Ok(Self::RuleSegmentor),
             other => Err(Error::invalid(
                 "ablation",
                 format!(
-                    "unknown `{other}`, expected full, icp-only, no-rpm, no-rfm, geometry-only, no-colour-refine or rule-segmentor"
+                    "unknown `{other}`, expected full, icp-only, no-rpm, no-rfm, geometry-only or no-colour-refine"
                 ),
             )),
         }
@@ -802,11 +795,7 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
     let geometry_only = config.ablation == Ablation::GeometryOnly;
     let use_rpm = matches!(
         config.ablation,
-        Ablation::Full
-            | Ablation::NoColourRefine
-            | Ablation::RuleSegmentor
-            | Ablation::NoRfm
-            | Ablation::GeometryOnly
+        Ablation::Full | Ablation::NoColourRefine | Ablation::NoRfm | Ablation::GeometryOnly
     );
     let ready = local_cloud(frame, &pixels.geometry_mask, d)
         .and_then(|(l, share)| prepare_local(&l, params, use_rpm).map(|p| (l, share, p)));

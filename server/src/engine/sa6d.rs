@@ -39,8 +39,10 @@ pub struct EngineConfig {
     /// In-plane rolls of the reference crop embeddings ([`DEFAULT_ROLL_STEPS`] = every 45°).
     pub roll_steps: usize,
     /// Thresholds of the geometric segmentor (unused once [`Sa6dEngine::with_segmentor`]
-    /// replaces it).
+    /// replaces it); its plane, fragment and band settings also serve the learned one.
     pub segment: SegmentorConfig,
+    /// Which segmentor: `geometric` (default) or `learned`.
+    pub segmentor: SegmentorKind,
 }
 
 /// Default in-plane rolls of the reference crops: eight, one every 45°. Retrieval compares a
@@ -55,16 +57,36 @@ impl Default for EngineConfig {
             adapt: AdaptConfig::default(),
             roll_steps: DEFAULT_ROLL_STEPS,
             segment: SegmentorConfig::default(),
+            segmentor: SegmentorKind::default(),
         }
     }
 }
 
-/// The segmentor of an engine over `nets`: the learned one where the networks carry its pair
-/// model (ONNX Runtime), else the geometric one.
-pub fn default_segmentor(nets: &dyn Networks, config: &SegmentorConfig) -> Arc<dyn Segmentor> {
-    match nets.pair_scorer() {
-        Some(scorer) => Arc::new(LearnedSegmentor::new(scorer, config.clone())),
-        None => Arc::new(GeometricSegmentor::new(config.clone())),
+/// Which segmentor the engine uses ([`EngineConfig::segmentor`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SegmentorKind {
+    /// The hand-set geometric rules ([`GeometricSegmentor`]): the default, the better of the
+    /// two on real frames.
+    #[default]
+    Geometric,
+    /// The learned grouping ([`LearnedSegmentor`]): better on generated scenes, not yet on
+    /// real ones.
+    Learned,
+}
+
+/// The segmentor `config` names over `nets`. The learned one needs the networks' pair model
+/// (ONNX Runtime); without it (hand-made test networks) the geometric one stands in.
+pub fn segmentor_for(nets: &dyn Networks, config: &EngineConfig) -> Arc<dyn Segmentor> {
+    match (config.segmentor, nets.pair_scorer()) {
+        (SegmentorKind::Learned, Some(scorer)) => {
+            Arc::new(LearnedSegmentor::new(scorer, config.segment.clone()))
+        }
+        (SegmentorKind::Learned, None) => {
+            tracing::warn!("no pair model in these networks: the geometric segmentor stands in");
+            Arc::new(GeometricSegmentor::new(config.segment.clone()))
+        }
+        (SegmentorKind::Geometric, _) => Arc::new(GeometricSegmentor::new(config.segment.clone())),
     }
 }
 
@@ -72,17 +94,15 @@ pub fn default_segmentor(nets: &dyn Networks, config: &SegmentorConfig) -> Arc<d
 pub struct Sa6dEngine {
     nets: Arc<dyn Networks>,
     segmentor: Arc<dyn Segmentor>,
-    /// The geometric rules, for `--ablation rule-segmentor`.
-    rules: Arc<dyn Segmentor>,
     config: EngineConfig,
 }
 
 impl Sa6dEngine {
-    /// An engine over the given networks with [`default_segmentor`].
+    /// An engine over the given networks with the segmentor the settings name
+    /// ([`segmentor_for`]).
     pub fn new(nets: Arc<dyn Networks>, config: EngineConfig) -> Self {
         Self {
-            segmentor: default_segmentor(nets.as_ref(), &config.segment),
-            rules: Arc::new(GeometricSegmentor::new(config.segment.clone())),
+            segmentor: segmentor_for(nets.as_ref(), &config),
             nets,
             config,
         }
@@ -97,16 +117,6 @@ impl Sa6dEngine {
     /// The settings.
     pub fn config(&self) -> &EngineConfig {
         &self.config
-    }
-
-    /// The segmentor queries and registrations use: the engine's, or the rules under
-    /// `--ablation rule-segmentor`.
-    fn active_segmentor(&self) -> &dyn Segmentor {
-        if self.config.query.ablation == crate::engine::query::Ablation::RuleSegmentor {
-            self.rules.as_ref()
-        } else {
-            self.segmentor.as_ref()
-        }
     }
 
     /// The query in metres with every refined hypothesis: what `estimate` answers from, kept
@@ -149,7 +159,7 @@ impl Sa6dEngine {
         query_many(
             &objects,
             frame,
-            self.active_segmentor(),
+            self.segmentor.as_ref(),
             self.nets.as_ref(),
             cancel,
         )
@@ -183,7 +193,7 @@ impl Sa6dEngine {
         detect(
             model,
             frame,
-            self.active_segmentor(),
+            self.segmentor.as_ref(),
             self.nets.as_ref(),
             &self.config.query,
             &inputs,
@@ -274,7 +284,7 @@ impl PoseEngine for Sa6dEngine {
         adapt.seed = options.seed;
         let reg = register(
             &inputs,
-            self.active_segmentor(),
+            self.segmentor.as_ref(),
             self.nets.as_ref(),
             &adapt,
             self.config.roll_steps,

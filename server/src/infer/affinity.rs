@@ -48,10 +48,13 @@ impl OrtPairScorer {
 
 impl PairScorer for OrtPairScorer {
     fn same_object(&self, rows: &[f32]) -> Result<Vec<f32>> {
-        if rows.len() % PAIR_FEATURES != 0 {
+        if !rows.len().is_multiple_of(PAIR_FEATURES) {
             return Err(Error::invalid(
                 "pairs",
-                format!("has {} values, not a multiple of {PAIR_FEATURES}", rows.len()),
+                format!(
+                    "has {} values, not a multiple of {PAIR_FEATURES}",
+                    rows.len()
+                ),
             ));
         }
         let n = rows.len() / PAIR_FEATURES;
@@ -71,7 +74,10 @@ impl PairScorer for OrtPairScorer {
             .try_extract_tensor::<f32>()
             .map_err(|e| ort_error("same", e))?;
         if same.len() != n {
-            return Err(ort_error("same", format!("{} values for {n} pairs", same.len())));
+            return Err(ort_error(
+                "same",
+                format!("{} values for {n} pairs", same.len()),
+            ));
         }
         Ok(same.to_vec())
     }

@@ -132,7 +132,13 @@ pub(super) fn pair_features(
     let regions = region_sums(half, labels, n, plane);
     let hollow: Vec<f32> = hollowness(half, labels, n)
         .into_iter()
-        .map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { 0.0 })
+        .map(|v| {
+            if v.is_finite() {
+                v.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        })
         .collect();
     let mut borders: HashMap<(u32, u32), Border> = HashMap::new();
     let mut perimeter = vec![0u32; n + 1];
@@ -190,8 +196,8 @@ fn region_sums(half: &HalfRes, labels: &[u32], n: usize, plane: Option<&Plane>) 
         let r = &mut regions[l as usize];
         r.pixels += 1;
         let lab = half.lab[i];
-        for k in 0..3 {
-            r.sum_lab[k] += lab[k] as f64;
+        for (sum, v) in r.sum_lab.iter_mut().zip(lab) {
+            *sum += v as f64;
         }
         r.sum_lab2 += dot(lab, lab) as f64;
         if half.z_smooth[i] <= 0.0 {
@@ -200,11 +206,12 @@ fn region_sums(half: &HalfRes, labels: &[u32], n: usize, plane: Option<&Plane>) 
         let p = half.point(i);
         r.area_mm2 += (p[2] as f64) * (p[2] as f64) * px_area;
         r.with_depth += 1;
-        for k in 0..3 {
-            r.sum_p[k] += p[k] as f64;
-            r.min_p[k] = r.min_p[k].min(p[k]);
-            r.max_p[k] = r.max_p[k].max(p[k]);
-            r.sum_n[k] += half.normal[i][k] as f64;
+        let normal = half.normal[i];
+        for (k, &v) in p.iter().enumerate() {
+            r.sum_p[k] += v as f64;
+            r.min_p[k] = r.min_p[k].min(v);
+            r.max_p[k] = r.max_p[k].max(v);
+            r.sum_n[k] += normal[k] as f64;
         }
         if let Some(pl) = plane {
             r.heights.push(pl.signed_distance_mm(p));

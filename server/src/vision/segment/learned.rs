@@ -94,7 +94,13 @@ fn oversegment(frame: &RgbdFrame, config: &SegmentorConfig) -> Result<Over> {
 
 /// One merge round: the pairs at or above the merge probability, best first, each region
 /// merging at most once. Returns how many merges were made.
-fn merge_round(labels: &mut [u32], n: usize, pairs: &[(u32, u32)], same: &[bool], p: &[f32]) -> usize {
+fn merge_round(
+    labels: &mut [u32],
+    n: usize,
+    pairs: &[(u32, u32)],
+    same: &[bool],
+    p: &[f32],
+) -> usize {
     let mut order: Vec<usize> = (0..pairs.len()).filter(|&k| same[k]).collect();
     order.sort_by(|&x, &y| p[y].total_cmp(&p[x]).then(x.cmp(&y)));
     let mut taken = vec![false; n + 1];
@@ -187,7 +193,9 @@ pub fn training_rows(
         mut role,
     } = oversegment(frame, config)?;
     let instance: Vec<u32> = (0..half.w * half.h)
-        .map(|i| instance_full[(2 * (i / half.w)).min(fh - 1) * fw + (2 * (i % half.w)).min(fw - 1)])
+        .map(|i| {
+            instance_full[(2 * (i / half.w)).min(fh - 1) * fw + (2 * (i % half.w)).min(fw - 1)]
+        })
         .collect();
     let plane_mm = plane.as_ref().map(|p| p.plane);
     let (mut features, mut same_all, mut weight) = (Vec::new(), Vec::new(), Vec::new());

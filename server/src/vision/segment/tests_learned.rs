@@ -15,7 +15,7 @@ struct Constant {
 
 impl PairScorer for Constant {
     fn same_object(&self, rows: &[f32]) -> Result<Vec<f32>> {
-        assert_eq!(rows.len() % PAIR_FEATURES, 0, "ragged rows");
+        assert!(rows.len().is_multiple_of(PAIR_FEATURES), "ragged rows");
         assert!(rows.iter().all(|v| v.is_finite()), "non-finite feature");
         self.seen.lock().unwrap().push(rows.len() / PAIR_FEATURES);
         Ok(vec![self.p; rows.len() / PAIR_FEATURES])
@@ -60,7 +60,10 @@ fn the_pair_model_decides_which_regions_merge() {
         .segment(&f)
         .unwrap();
     let both: Vec<bool> = a.iter().zip(&b).map(|(x, y)| *x || *y).collect();
-    assert!(seg.best_iou(&both).unwrap().1 > 0.85, "everything adjacent merged");
+    assert!(
+        seg.best_iou(&both).unwrap().1 > 0.85,
+        "everything adjacent merged"
+    );
     assert!(seg.best_iou(&a).unwrap().1 < 0.6);
 }
 
@@ -85,13 +88,24 @@ fn training_rows_label_pairs_by_the_ground_truth_instances() {
     let instance: Vec<u32> = a
         .iter()
         .zip(&b)
-        .map(|(&x, &y)| if x { 1 } else if y { 2 } else { 0 })
+        .map(|(&x, &y)| {
+            if x {
+                1
+            } else if y {
+                2
+            } else {
+                0
+            }
+        })
         .collect();
     let rows = training_rows(&f, &instance, &SegmentorConfig::default()).unwrap();
     assert_eq!(rows.features.len(), rows.same.len() * PAIR_FEATURES);
     assert_eq!(rows.weight.len(), rows.same.len());
     assert!(!rows.same.is_empty(), "the two boxes are adjacent");
-    assert!(rows.same.iter().all(|&s| s == 0), "two instances: no pair is one object");
+    assert!(
+        rows.same.iter().all(|&s| s == 0),
+        "two instances: no pair is one object"
+    );
     assert!(rows.oracle.best_iou(&a).unwrap().1 > 0.85);
     assert!(rows.oracle.best_iou(&b).unwrap().1 > 0.85);
     let wrong = training_rows(&f, &instance[1..], &SegmentorConfig::default()).unwrap_err();

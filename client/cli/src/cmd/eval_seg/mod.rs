@@ -10,11 +10,12 @@ use anyhow::{bail, Context, Result};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use sa6d::engine::register::{FEATURE_CELL_PX, POSITIVE_RADIUS_PX};
+use sa6d::engine::sa6d::{segmentor_for, SegmentorKind};
 use sa6d::engine::select::{select_references, RefSelect};
 use sa6d::vision::adapt::{AdaptConfig, AdaptedState, Reference};
 use sa6d::vision::features::{colour_geometry_features, FeatureGrid};
 use sa6d::vision::identify::{identify_with, IdentifyOptions};
-use sa6d::vision::segment::{GeometricSegmentor, Segmentation, Segmentor};
+use sa6d::vision::segment::Segmentation;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -72,7 +73,7 @@ pub struct Args {
 pub(crate) struct Processed {
     pub scene_id: u32,
     pub seg: Segmentation,
-    /// The geometric rules' segmentation, when the engine's segmentor is another one.
+    /// The other segmentor's segmentation (learned beside geometric, or the reverse).
     pub baseline_seg: Option<Segmentation>,
     pub features: FeatureGrid,
     pub gt: Vec<load::GtInstance>,
@@ -112,13 +113,19 @@ pub fn run(args: Args) -> Result<()> {
     let single_split =
         args.ref_split == args.test_split || !args.dataset.join(&args.ref_split).is_dir();
     let config = args.engine.load()?;
-    // The engine's segmentor, and the geometric rules beside it as the baseline row.
+    // The segmentor the settings name, and the other one beside it on the same frames.
     let nets = sa6d::infer::Inference::start(&super::eval_pipeline::infer_from_env()?)
         .context("starting the inference thread")?;
-    let segmentor = sa6d::engine::sa6d::default_segmentor(&nets, &config.segment);
+    let segmentor = segmentor_for(&nets, &config);
+    let other_kind = match config.segmentor {
+        SegmentorKind::Geometric => SegmentorKind::Learned,
+        SegmentorKind::Learned => SegmentorKind::Geometric,
+    };
+    let mut other_config = config.clone();
+    other_config.segmentor = other_kind;
     let baseline = nets
         .pair_scorer()
-        .map(|_| GeometricSegmentor::new(config.segment.clone()));
+        .map(|_| segmentor_for(&nets, &other_config));
     let mut baseline_ms = Vec::new();
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
@@ -194,7 +201,8 @@ pub fn run(args: Args) -> Result<()> {
         println!("  (no visib_fract in scene_gt_info.json: every instance with a visible mask is scored)");
     }
     println!(
-        "segmentation: {} GT instances (visib >= {}), best-IoU mean {:.3}, share >= 0.7: {:.3}",
+        "segmentation ({}): {} GT instances (visib >= {}), best-IoU mean {:.3}, share >= 0.7: {:.3}",
+        kind_name(config.segmentor),
         ious.len(),
         args.min_visib,
         seg_mean,
@@ -208,7 +216,8 @@ pub fn run(args: Args) -> Result<()> {
             args.min_visib,
         )?;
         println!(
-            "segmentation, geometric rules (baseline, same frames): best-IoU mean {:.3}, share >= 0.7: {:.3}, p50 {:.1} ms",
+            "segmentation ({}, same frames): best-IoU mean {:.3}, share >= 0.7: {:.3}, p50 {:.1} ms",
+            kind_name(other_kind),
             mean(&b_ious),
             share_at_least(&b_ious, 0.7),
             pct(&baseline_ms, 0.5)
@@ -268,6 +277,13 @@ pub fn run(args: Args) -> Result<()> {
         ident.wrong.rate()
     );
     Ok(())
+}
+
+fn kind_name(kind: SegmentorKind) -> &'static str {
+    match kind {
+        SegmentorKind::Geometric => "geometric rules",
+        SegmentorKind::Learned => "learned grouping",
+    }
 }
 
 type PerObject = std::collections::BTreeMap<u32, Vec<f64>>;

@@ -74,7 +74,10 @@ pub fn randomise(frame: &RgbdFrame, rng: &mut ChaCha8Rng) -> Result<RgbdFrame> {
     let blur = rng.gen_bool(0.5);
     let src = &frame.rgb;
     let (wi, hi) = (w as i64, h as i64);
-    let at = |u: i64, v: i64| src.get_pixel(u.clamp(0, wi - 1) as u32, v.clamp(0, hi - 1) as u32).0;
+    let at = |u: i64, v: i64| {
+        src.get_pixel(u.clamp(0, wi - 1) as u32, v.clamp(0, hi - 1) as u32)
+            .0
+    };
     let rgb = image::RgbImage::from_fn(w as u32, h as u32, |u, v| {
         let (su, sv) = (u as i64 + dx, v as i64 + dy);
         let mut c = [0f32; 3];
@@ -91,7 +94,9 @@ pub fn randomise(frame: &RgbdFrame, rng: &mut ChaCha8Rng) -> Result<RgbdFrame> {
             let p = at(su, sv);
             c = p.map(|x| x as f32);
         }
-        image::Rgb(c.map(|x| (255.0 * (gain * x / 255.0).clamp(0.0, 1.0).powf(gamma)).round() as u8))
+        image::Rgb(
+            c.map(|x| (255.0 * (gain * x / 255.0).clamp(0.0, 1.0).powf(gamma)).round() as u8),
+        )
     });
     Ok(RgbdFrame::new(rgb, depth, frame.intrinsics)?)
 }

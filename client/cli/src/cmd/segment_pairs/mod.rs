@@ -34,7 +34,8 @@ pub struct Args {
 pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let mut features = std::io::BufWriter::new(std::fs::File::create(args.out.join("features.f32"))?);
+    let mut features =
+        std::io::BufWriter::new(std::fs::File::create(args.out.join("features.f32"))?);
     let mut same = Vec::new();
     let mut weight = Vec::new();
     let config = SegmentorConfig::default();
@@ -48,9 +49,9 @@ pub fn run(args: Args) -> Result<()> {
             }
             let split = Split::open(&ds, split_name)?;
             for (scene_id, im_id) in split.frames() {
-                let f = split
-                    .load(scene_id, im_id)
-                    .with_context(|| format!("{} {split_name} {scene_id}/{im_id}", dataset.display()))?;
+                let f = split.load(scene_id, im_id).with_context(|| {
+                    format!("{} {split_name} {scene_id}/{im_id}", dataset.display())
+                })?;
                 let mut instance = vec![0u32; f.frame.width() as usize * f.frame.height() as usize];
                 for (k, g) in f.gt.iter().enumerate() {
                     for (slot, &m) in instance.iter_mut().zip(&g.mask_visib) {
@@ -95,7 +96,10 @@ pub fn run(args: Args) -> Result<()> {
         "oracle_best_iou_mean": mean_iou,
         "oracle_segments_per_frame": regions as f64 / frames.max(1) as f64,
     });
-    std::fs::write(args.out.join("info.json"), serde_json::to_string_pretty(&info)?)?;
+    std::fs::write(
+        args.out.join("info.json"),
+        serde_json::to_string_pretty(&info)?,
+    )?;
     println!(
         "segment-pairs: {frames} frames, {} pairs ({positives} same-object), oracle grouping best-IoU mean {mean_iou:.3} over {} instances",
         same.len(),

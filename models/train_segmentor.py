@@ -3,7 +3,7 @@
     python3 models/train_segmentor.py [--sa6d target/release/sa6d] [--work DIR]
 
 1. Generates the training scenes with `sa6d synth` (procedural objects only, seeds below, the
-   number of clutter objects varied per seed) and the training rows with `sa6d segment-pairs`
+   number of clutter objects varied per seed, a third of them stacked on others) and the training rows with `sa6d segment-pairs`
    (the over-segmentation's adjacent pairs, labelled by the ground-truth instance masks, through
    every merge round the ground truth would take, each frame with a random draw of real-camera
    artefacts: colour shifted against depth, depth lost at edges, disparity quantisation, smooth
@@ -42,6 +42,8 @@ from onnx_graph import GraphBuilder, save, tensor_info  # noqa: E402
 
 FEATURES = 26
 SEEDS = list(range(22201, 22213))
+# Share of clutter objects put on top of another (cans on boxes, boxes on boxes).
+STACK_SHARE = 0.35
 HELD_OUT = 1
 HIDDEN = 32
 ENSEMBLE = 5
@@ -64,7 +66,7 @@ def make_rows(sa6d: str, work: str, seeds: list[int], name: str) -> dict:
         out = os.path.join(work, f"scenes_{seed}")
         if not os.path.isfile(os.path.join(out, "synth_info.json")):
             run([sa6d, "synth", "--out", out, "--seed", str(seed), "--objects", "8", "--refs", "6",
-                 "--tests", "20", "--distractors", str(4 + k % 6)])
+                 "--tests", "20", "--distractors", str(4 + k % 6), "--stack-share", str(STACK_SHARE)])
         datasets.append(out)
     out = os.path.join(work, name)
     run([sa6d, "segment-pairs", "--dataset", *datasets, "--out", out, "--seed", str(seeds[0])])
@@ -238,7 +240,7 @@ def main() -> None:
         "command": "python3 models/train_segmentor.py",
         "seeds": SEEDS,
         "held_out_seeds": SEEDS[-HELD_OUT:],
-        "recipe": "sa6d synth --objects 8 --refs 6 --tests 20 --distractors 4..9; sa6d segment-pairs",
+        "recipe": f"sa6d synth --objects 8 --refs 6 --tests 20 --distractors 4..9 --stack-share {STACK_SHARE}; sa6d segment-pairs",
         "mlp": [FEATURES, HIDDEN, HIDDEN, 1],
         "ensemble": ENSEMBLE,
         "clip_percentiles": list(CLIP_PERCENTILES),

@@ -24,7 +24,7 @@ use crate::synth::noise::{noisy_depth, noisy_rgb, quantise, SensorNoise};
 use crate::synth::objects::{build, Family, DISTRACTOR_CYCLE, TARGET_CYCLE};
 use crate::synth::render::{render_clean, table_mesh, CleanView};
 use crate::synth::scene::{
-    aim_point, random_light, rest_infos, ring_point, try_place, Layout, RestInfo,
+    aim_point, random_light, rest_infos, ring_point, try_place, try_stack, Layout, RestInfo,
 };
 use crate::synth::sequence::Sequence;
 use crate::synth::textures;
@@ -56,6 +56,9 @@ pub struct SynthConfig {
     pub noise: bool,
     /// Test frames of each target as one sequence (`None`: each frame its own layout).
     pub sequence: Option<Sequence>,
+    /// Share of the clutter objects (not targets' occluders) put on top of a flat-topped
+    /// object instead of the table (0: none, and the same bytes as before stacking existed).
+    pub stack_share: f64,
 }
 
 impl Default for SynthConfig {
@@ -71,6 +74,7 @@ impl Default for SynthConfig {
             depth_scale_mm: 0.1,
             noise: true,
             sequence: None,
+            stack_share: 0.0,
         }
     }
 }
@@ -128,6 +132,8 @@ pub struct World {
     pub tables: Vec<Mesh>,
     /// Camera intrinsics of the dataset.
     pub intrinsics: Intrinsics,
+    /// [`SynthConfig::stack_share`].
+    pub stack_share: f64,
 }
 
 fn family_kind(f: Family) -> ObjectKind {
@@ -210,7 +216,14 @@ impl World {
             targets,
             tables,
             intrinsics,
+            stack_share: cfg.stack_share,
         })
+    }
+
+    /// Whether the next clutter object goes on top of another; draws nothing when stacking is
+    /// off, so that such datasets keep their bytes.
+    fn stacks(&self, rng: &mut ChaCha8Rng) -> bool {
+        self.stack_share > 0.0 && rng.gen_bool(self.stack_share.min(1.0))
     }
 
     pub(crate) fn height_of(&self, p: &crate::synth::scene::Placement) -> f32 {
@@ -229,6 +242,9 @@ impl World {
         pool.shuffle(&mut rng);
         let n_others = rng.gen_range(3..=6).min(pool.len());
         for &m in &pool[..n_others] {
+            if self.stacks(&mut rng) && try_stack(&mut rng, m, &self.rests[m], &mut placed, 20) {
+                continue;
+            }
             try_place(&mut rng, m, &self.rests[m], 0.6, &mut placed, 60, |r, _| {
                 ring_point(r, (100.0, 260.0))
             });
@@ -340,6 +356,9 @@ impl World {
             );
         }
         for &m in &pool[n_occ..n_occ + n_more] {
+            if self.stacks(&mut rng) && try_stack(&mut rng, m, &self.rests[m], &mut placed, 20) {
+                continue;
+            }
             try_place(&mut rng, m, &self.rests[m], 0.6, &mut placed, 40, |r, _| {
                 ring_point(r, (100.0, 380.0))
             });

@@ -19,11 +19,21 @@ pub struct RestInfo {
     pub rotation: UnitQuaternion<Real>,
     /// Lowest z of the object after `rotation` (mm); lifting by −min_z puts it on the table.
     pub min_z: f32,
+    /// Highest z of the object after `rotation` (mm).
+    pub max_z: f32,
+    /// Whether the top is a flat face another object can rest on: vertices within
+    /// [`FLAT_TOP_MM`] of the top span at least [`FLAT_TOP_SPAN`] of the footprint both ways.
+    pub flat_top: bool,
     /// Footprint box in the rest frame: centre (x, y), half sizes (x, y), mm.
     pub centre: [f32; 2],
     /// Half sizes of the footprint box, mm.
     pub half: [f32; 2],
 }
+
+/// How close to the top (mm) a vertex lies to belong to a flat top.
+pub const FLAT_TOP_MM: f32 = 2.0;
+/// Share of the footprint, along each axis, that a flat top's vertices span.
+pub const FLAT_TOP_SPAN: f32 = 0.6;
 
 /// Footprints of every rest of a model.
 pub fn rest_infos(model: &ObjectModel) -> Vec<RestInfo> {
@@ -38,9 +48,20 @@ pub fn rest_infos(model: &ObjectModel) -> Vec<RestInfo> {
                 lo = lo.inf(&r);
                 hi = hi.sup(&r);
             }
+            let (mut top_lo, mut top_hi) = ([Real::MAX; 2], [Real::MIN; 2]);
+            for p in model.parts.iter().flat_map(|m| &m.positions) {
+                let r = rot * p.coords;
+                if r.z >= hi.z - FLAT_TOP_MM {
+                    top_lo = [top_lo[0].min(r.x), top_lo[1].min(r.y)];
+                    top_hi = [top_hi[0].max(r.x), top_hi[1].max(r.y)];
+                }
+            }
+            let span = |k: usize, size: Real| (top_hi[k] - top_lo[k]) >= FLAT_TOP_SPAN * size;
             RestInfo {
                 rotation: *rot,
                 min_z: lo.z,
+                max_z: hi.z,
+                flat_top: span(0, hi.x - lo.x) && span(1, hi.y - lo.y),
                 centre: [(lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0],
                 half: [(hi.x - lo.x) / 2.0, (hi.y - lo.y) / 2.0],
             }
@@ -92,6 +113,10 @@ pub struct Placement {
     pub world_from_object: Iso3,
     /// Its footprint on the table.
     pub footprint: Footprint,
+    /// World height of its top, mm.
+    pub top_mm: f32,
+    /// Whether another object can rest on its top ([`RestInfo::flat_top`]).
+    pub flat_top: bool,
 }
 
 /// Lighting of a scene (world frame).
@@ -168,6 +193,69 @@ pub fn try_place(
             model,
             world_from_object: Iso3::from_parts(Vec3::new(xy[0], xy[1], -rest.min_z).into(), rot),
             footprint: fp,
+            top_mm: rest.max_z - rest.min_z,
+            flat_top: rest.flat_top,
+        });
+        return true;
+    }
+    false
+}
+
+/// Tries to put `model` on top of a placed object with a flat top (clutter on clutter: a can
+/// lying on a box), its centre over the support's top, its footprint clear of every other
+/// object's. Returns false when no support exists or every try collided.
+pub fn try_stack(
+    rng: &mut ChaCha8Rng,
+    model: usize,
+    rests: &[RestInfo],
+    placed: &mut Vec<Placement>,
+    tries: usize,
+) -> bool {
+    let supports: Vec<usize> = (0..placed.len()).filter(|&k| placed[k].flat_top).collect();
+    if supports.is_empty() {
+        return false;
+    }
+    for _ in 0..tries {
+        let s = supports[rng.gen_range(0..supports.len())];
+        let rest = &rests[rng.gen_range(0..rests.len())];
+        let support = placed[s].footprint;
+        let (sc, ss) = (support.yaw.cos(), support.yaw.sin());
+        let (ox, oy) = (
+            rng.gen_range(-0.5f32..0.5) * support.half[0],
+            rng.gen_range(-0.5f32..0.5) * support.half[1],
+        );
+        let xy = [
+            support.centre[0] + sc * ox - ss * oy,
+            support.centre[1] + ss * ox + sc * oy,
+        ];
+        let yaw: f32 = rng.gen_range(0.0..std::f32::consts::TAU);
+        let (c, sn) = (yaw.cos(), yaw.sin());
+        let fp = Footprint {
+            centre: [
+                xy[0] + c * rest.centre[0] - sn * rest.centre[1],
+                xy[1] + sn * rest.centre[0] + c * rest.centre[1],
+            ],
+            half: rest.half,
+            yaw,
+        };
+        let clear = placed
+            .iter()
+            .enumerate()
+            .all(|(k, p)| k == s || !p.footprint.overlaps(&fp, MARGIN_MM));
+        if !clear {
+            continue;
+        }
+        let base = placed[s].top_mm;
+        let rot = UnitQuaternion::from_axis_angle(&Vec3::z_axis(), yaw) * rest.rotation;
+        placed.push(Placement {
+            model,
+            world_from_object: Iso3::from_parts(
+                Vec3::new(xy[0], xy[1], base - rest.min_z).into(),
+                rot,
+            ),
+            footprint: fp,
+            top_mm: base + rest.max_z - rest.min_z,
+            flat_top: rest.flat_top,
         });
         return true;
     }
@@ -190,6 +278,39 @@ pub fn aim_point(p: &Placement, height_mm: f32) -> Point3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn flat_rest(half: f32, height: f32) -> RestInfo {
+        RestInfo {
+            rotation: UnitQuaternion::identity(),
+            min_z: -height / 2.0,
+            max_z: height / 2.0,
+            flat_top: true,
+            centre: [0.0, 0.0],
+            half: [half, half],
+        }
+    }
+
+    #[test]
+    fn stacked_objects_rest_on_a_flat_top_and_clear_the_others() {
+        let mut rng = rand::SeedableRng::seed_from_u64(3);
+        let mut placed = Vec::new();
+        let (box_rest, cube_rest) = (flat_rest(80.0, 60.0), flat_rest(20.0, 30.0));
+        assert!(try_place(&mut rng, 0, &[box_rest], 1.0, &mut placed, 1, |_, _| [0.0, 0.0]));
+        assert!(try_stack(&mut rng, 1, &[cube_rest], &mut placed, 20));
+        let top = &placed[1];
+        assert!((top.world_from_object.translation.vector.z - (60.0 + 15.0)).abs() < 1e-3);
+        assert!((top.top_mm - 90.0).abs() < 1e-3);
+        let c = top.footprint.centre;
+        assert!(c[0].abs() <= 40.0 + 1e-3 && c[1].abs() <= 40.0 + 1e-3, "{c:?}");
+        // Nothing to stand on: a round top is no support.
+        let mut round = Vec::new();
+        let ball = RestInfo {
+            flat_top: false,
+            ..flat_rest(30.0, 60.0)
+        };
+        assert!(try_place(&mut rng, 0, &[ball], 1.0, &mut round, 1, |_, _| [0.0, 0.0]));
+        assert!(!try_stack(&mut rng, 1, &[cube_rest], &mut round, 20));
+    }
 
     #[test]
     fn obb_overlap() {

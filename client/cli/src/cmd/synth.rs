@@ -45,6 +45,10 @@ pub struct Args {
     /// moving camera; `removed` also takes the target away for the middle third of the frames.
     #[arg(long, value_enum)]
     sequence: Option<Sequence>,
+    /// Share of the clutter objects put on top of a flat-topped object (a box, an upright can)
+    /// instead of the table: clutter on clutter (0 to 1).
+    #[arg(long, default_value_t = 0.0)]
+    stack_share: f64,
     /// Also write a contact sheet PNG (two reference and two test frames: RGB, depth, masks).
     #[arg(long)]
     contact_sheet: Option<PathBuf>,
@@ -52,6 +56,9 @@ pub struct Args {
 
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if !(0.0..=1.0).contains(&args.stack_share) {
+        anyhow::bail!("--stack-share must be within [0, 1], got {}", args.stack_share);
+    }
     let cfg = SynthConfig {
         seed: args.seed,
         objects: args.objects,
@@ -63,6 +70,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         depth_scale_mm: args.depth_scale,
         noise: !args.no_noise,
         sequence: args.sequence,
+        stack_share: args.stack_share,
     };
     let start = Instant::now();
     let bar = ProgressBar::new(0);

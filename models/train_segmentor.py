@@ -17,8 +17,8 @@
    members side by side as one wider network) and `models/segment_affinity.json` (recipe,
    figures and golden rows for the Rust test).
 
-The same command on any machine writes the same bytes: every random choice is seeded, and the
-arithmetic is float64 numpy on one thread until the final float32 rounding.
+Every random choice is seeded (scenes, artefacts, initialisation, batches), and the arithmetic is
+float64 numpy on one BLAS thread until the final float32 rounding.
 """
 
 from __future__ import annotations

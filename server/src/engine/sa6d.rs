@@ -66,12 +66,12 @@ impl Default for EngineConfig {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SegmentorKind {
-    /// The hand-set geometric rules ([`GeometricSegmentor`]): the default, the better of the
-    /// two on real frames.
+    /// The hand-set geometric rules ([`GeometricSegmentor`]): the default while the learned
+    /// grouping's poses on real frames trail theirs.
     #[default]
     Geometric,
-    /// The learned grouping ([`LearnedSegmentor`]): better on generated scenes, not yet on
-    /// real ones.
+    /// The learned grouping ([`LearnedSegmentor`]): better segments on generated and real
+    /// frames, better poses on generated ones.
     Learned,
 }
 

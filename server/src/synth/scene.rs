@@ -295,20 +295,39 @@ mod tests {
         let mut rng = rand::SeedableRng::seed_from_u64(3);
         let mut placed = Vec::new();
         let (box_rest, cube_rest) = (flat_rest(80.0, 60.0), flat_rest(20.0, 30.0));
-        assert!(try_place(&mut rng, 0, &[box_rest], 1.0, &mut placed, 1, |_, _| [0.0, 0.0]));
+        assert!(try_place(
+            &mut rng,
+            0,
+            &[box_rest],
+            1.0,
+            &mut placed,
+            1,
+            |_, _| [0.0, 0.0]
+        ));
         assert!(try_stack(&mut rng, 1, &[cube_rest], &mut placed, 20));
         let top = &placed[1];
         assert!((top.world_from_object.translation.vector.z - (60.0 + 15.0)).abs() < 1e-3);
         assert!((top.top_mm - 90.0).abs() < 1e-3);
         let c = top.footprint.centre;
-        assert!(c[0].abs() <= 40.0 + 1e-3 && c[1].abs() <= 40.0 + 1e-3, "{c:?}");
+        assert!(
+            c[0].abs() <= 40.0 + 1e-3 && c[1].abs() <= 40.0 + 1e-3,
+            "{c:?}"
+        );
         // Nothing to stand on: a round top is no support.
         let mut round = Vec::new();
         let ball = RestInfo {
             flat_top: false,
             ..flat_rest(30.0, 60.0)
         };
-        assert!(try_place(&mut rng, 0, &[ball], 1.0, &mut round, 1, |_, _| [0.0, 0.0]));
+        assert!(try_place(
+            &mut rng,
+            0,
+            &[ball],
+            1.0,
+            &mut round,
+            1,
+            |_, _| [0.0, 0.0]
+        ));
         assert!(!try_stack(&mut rng, 1, &[cube_rest], &mut round, 20));
     }
 

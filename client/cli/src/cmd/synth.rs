@@ -57,7 +57,10 @@ pub struct Args {
 /// Runs the subcommand.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if !(0.0..=1.0).contains(&args.stack_share) {
-        anyhow::bail!("--stack-share must be within [0, 1], got {}", args.stack_share);
+        anyhow::bail!(
+            "--stack-share must be within [0, 1], got {}",
+            args.stack_share
+        );
     }
     let cfg = SynthConfig {
         seed: args.seed,

@@ -1,4 +1,4 @@
-//! The learned segmentor's pair model on ONNX Runtime. The model is small (a few kilobytes) and
+//! The learned segmentor's pair model on ONNX Runtime. The model is small (125 kB) and
 //! trained by the project (`models/train_segmentor.py`), so it is committed and built into the
 //! binary rather than installed by set-up.
 

@@ -130,57 +130,59 @@ pub fn run(args: Args) -> Result<()> {
     let mut seg_ms = Vec::new();
     let mut feat_ms = Vec::new();
     let mut seg_cpu_ms = Vec::new();
-    let mut process = |split: &load::Split, ids: &[(u32, u32)]| -> Result<Vec<Processed>> {
-        let mut out = Vec::new();
-        for &(scene_id, im_id) in ids {
-            let f = split
-                .load(scene_id, im_id)
-                .with_context(|| format!("frame {scene_id}/{im_id}"))?;
-            let t0 = Instant::now();
-            let features = colour_geometry_features(&f.frame, FEATURE_CELL_PX)?;
-            let t1 = Instant::now();
-            let c1 = process_cpu_ms();
-            let seg = segmentor.segment(&f.frame)?;
-            seg_cpu_ms.push(process_cpu_ms() - c1);
-            let t2 = Instant::now();
-            feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
-            seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
-            let baseline_seg = match &baseline {
-                Some(b) => {
-                    let t3 = Instant::now();
-                    let s = b.segment(&f.frame)?;
-                    baseline_ms.push(t3.elapsed().as_secs_f64() * 1e3);
-                    Some(s)
+    // `beside`: also segment with the other segmentor (the test frames only).
+    let mut process =
+        |split: &load::Split, ids: &[(u32, u32)], beside: bool| -> Result<Vec<Processed>> {
+            let mut out = Vec::new();
+            for &(scene_id, im_id) in ids {
+                let f = split
+                    .load(scene_id, im_id)
+                    .with_context(|| format!("frame {scene_id}/{im_id}"))?;
+                let t0 = Instant::now();
+                let features = colour_geometry_features(&f.frame, FEATURE_CELL_PX)?;
+                let t1 = Instant::now();
+                let c1 = process_cpu_ms();
+                let seg = segmentor.segment(&f.frame)?;
+                seg_cpu_ms.push(process_cpu_ms() - c1);
+                let t2 = Instant::now();
+                feat_ms.push((t1 - t0).as_secs_f64() * 1e3);
+                seg_ms.push((t2 - t1).as_secs_f64() * 1e3);
+                let baseline_seg = match baseline.as_ref().filter(|_| beside) {
+                    Some(b) => {
+                        let t3 = Instant::now();
+                        let s = b.segment(&f.frame)?;
+                        baseline_ms.push(t3.elapsed().as_secs_f64() * 1e3);
+                        Some(s)
+                    }
+                    None => None,
+                };
+                if let Some(d) = &args.dump {
+                    report::dump_labels(d, &f, &seg)?;
                 }
-                None => None,
-            };
-            if let Some(d) = &args.dump {
-                report::dump_labels(d, &f, &seg)?;
+                out.push(Processed {
+                    scene_id,
+                    seg,
+                    baseline_seg,
+                    features,
+                    gt: f.gt,
+                    intrinsics: f.frame.intrinsics,
+                    depth_mm: f.frame.depth_mm,
+                });
             }
-            out.push(Processed {
-                scene_id,
-                seg,
-                baseline_seg,
-                features,
-                gt: f.gt,
-                intrinsics: f.frame.intrinsics,
-                depth_mm: f.frame.depth_mm,
-            });
-        }
-        Ok(out)
-    };
+            Ok(out)
+        };
     let mut test_ids = test_split.frames();
     if !args.scenes.is_empty() {
         test_ids.retain(|(s, _)| args.scenes.contains(s));
     }
     let test_ids = spread(test_ids, args.max_frames);
-    let test = process(&test_split, &test_ids)?;
+    let test = process(&test_split, &test_ids, true)?;
     let refs_pool_frames = if single_split || args.seg_only {
         Vec::new()
     } else {
         let ref_split = load::Split::open(&ds, &args.ref_split)?;
         let ids = ref_split.frames();
-        process(&ref_split, &ids)?
+        process(&ref_split, &ids, false)?
     };
 
     // Segmentation: best IoU of every scored GT instance of the test frames.

@@ -71,7 +71,7 @@ pub enum SegmentorKind {
     #[default]
     Geometric,
     /// The learned grouping ([`LearnedSegmentor`]): better segments on generated and real
-    /// frames, better poses on generated ones.
+    /// frames, poses at least as good on generated ones.
     Learned,
 }
 

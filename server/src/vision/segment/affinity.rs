@@ -35,6 +35,8 @@ struct Region {
     sum_lab: [f64; 3],
     sum_lab2: f64,
     heights: Vec<f32>,
+    /// Height of the lowest points above the plane ([`LOW_QUANTILE`]), mm; 0 without a plane.
+    low_mm: f32,
 }
 
 impl Region {
@@ -50,6 +52,7 @@ impl Region {
             sum_lab: [0.0; 3],
             sum_lab2: 0.0,
             heights: Vec::new(),
+            low_mm: 0.0,
         }
     }
 
@@ -220,8 +223,8 @@ fn region_sums(half: &HalfRes, labels: &[u32], n: usize, plane: Option<&Plane>) 
     for r in &mut regions {
         if !r.heights.is_empty() {
             let k = (r.heights.len() as f32 * LOW_QUANTILE) as usize;
-            let low = *r.heights.select_nth_unstable_by(k, f32::total_cmp).1;
-            r.heights = vec![low];
+            r.low_mm = *r.heights.select_nth_unstable_by(k, f32::total_cmp).1;
+            r.heights = Vec::new();
         }
     }
     regions
@@ -247,8 +250,7 @@ fn pair_row(
     let (na, nb) = (ra.mean_normal(), rb.mean_normal());
     let (ca, cb) = (ra.centroid(), rb.centroid());
     let towards = unit(sub(ca, cb));
-    let low = |r: &Region| r.heights.first().copied().unwrap_or(0.0);
-    let (low_a, low_b) = (low(ra), low(rb));
+    let (low_a, low_b) = (ra.low_mm, rb.low_mm);
     let union_min = [0, 1, 2].map(|k| ra.min_p[k].min(rb.min_p[k]));
     let union_max = [0, 1, 2].map(|k| ra.max_p[k].max(rb.max_p[k]));
     let union_extent = if ra.with_depth > 0 && rb.with_depth > 0 {

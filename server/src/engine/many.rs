@@ -14,6 +14,7 @@ use crate::engine::nets::Networks;
 use crate::engine::query::{
     detect, redetected, track_prior, FrameAnalysis, QueryConfig, QueryInputs, QueryOutcome,
 };
+use crate::engine::track::claimed_pixels;
 use crate::error::Result;
 use crate::frame::RgbdFrame;
 use crate::math::Iso3;
@@ -94,12 +95,22 @@ pub fn query_many(
             None => full(&s, o, analysis.as_ref(), None),
         })
         .collect::<Result<_>>()?;
-    let fits: Vec<f32> = objects
+    if outs
         .iter()
+        .filter(|o| o.camera_from_object.is_some())
+        .count()
+        < 2
+    {
+        return Ok(outs);
+    }
+    let (fits, claims): (Vec<f32>, Vec<Option<Vec<bool>>>) = objects
+        .par_iter()
         .zip(&outs)
-        .map(|(o, out)| answer_confidence(o.model, out))
-        .collect();
-    let losers = overlap_losers(&outs, &fits);
+        .map(|(o, out)| Ok((answer_confidence(o.model, out), claim(o.model, frame, out)?)))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .unzip();
+    let losers = overlap_losers(&claims, &fits);
     if losers.is_empty() {
         return Ok(outs);
     }
@@ -189,20 +200,30 @@ fn answer_confidence(model: &ObjectModel, out: &QueryOutcome) -> f32 {
         .map_or(0.0, |c| pose_confidence(&c))
 }
 
-/// The answers that lose a pixel dispute to a more confident one (`fits`, one per answer),
-/// each with the union of the winners' masks it must avoid.
-fn overlap_losers(outs: &[QueryOutcome], fits: &[f32]) -> Vec<(usize, Vec<bool>)> {
+/// The pixels `out`'s pose explains ([`claimed_pixels`]); `None` when it found nothing.
+fn claim(model: &ObjectModel, frame: &RgbdFrame, out: &QueryOutcome) -> Result<Option<Vec<bool>>> {
+    let Some(pose) = &out.camera_from_object else {
+        return Ok(None);
+    };
+    let canonical = model.canonical_index()?;
+    Ok(claimed_pixels(model, frame, &canonical, pose))
+}
+
+/// The answers that lose a pixel dispute to a more confident one (`claims` and `fits`, one
+/// per answer), each with the union of the winners' claims it must avoid.
+fn overlap_losers(claims: &[Option<Vec<bool>>], fits: &[f32]) -> Vec<(usize, Vec<bool>)> {
     let mut losers: Vec<(usize, Vec<bool>)> = Vec::new();
-    for i in 0..outs.len() {
-        for j in i + 1..outs.len() {
-            let (Some(a), Some(b)) = (&outs[i].mask, &outs[j].mask) else {
+    for i in 0..claims.len() {
+        for j in i + 1..claims.len() {
+            let (Some(a), Some(b)) = (&claims[i], &claims[j]) else {
                 continue;
             };
             if !overlapping(a, b) {
                 continue;
             }
             let (winner, loser) = if fits[i] >= fits[j] { (i, j) } else { (j, i) };
-            let winner_mask = outs[winner].mask.as_deref().unwrap_or_default();
+            tracing::debug!(winner, loser, "two answers claim the same pixels");
+            let winner_mask = claims[winner].as_deref().unwrap_or_default();
             match losers.iter_mut().find(|(k, _)| *k == loser) {
                 Some((_, excluded)) => {
                     for (e, &w) in excluded.iter_mut().zip(winner_mask) {
@@ -219,29 +240,14 @@ fn overlap_losers(outs: &[QueryOutcome], fits: &[f32]) -> Vec<(usize, Vec<bool>)
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::contract::Track;
-
-    fn outcome(mask: Vec<bool>, pose_score: f32) -> QueryOutcome {
-        QueryOutcome {
-            camera_from_object: Some(Iso3::identity()),
-            segment_confidence: 1.0,
-            conf_seg: 0.0,
-            pose_score,
-            mask: Some(mask),
-            winner: None,
-            timings: Vec::new(),
-            candidates: Vec::new(),
-            track: Track::Unspecified,
-        }
-    }
 
     #[test]
     fn the_less_confident_of_two_answers_on_the_same_pixels_is_decided_again() {
         let a = vec![true, true, true, false, false, false];
         let b = vec![false, true, true, true, false, false];
         let c = vec![false, false, false, false, true, true];
-        let outs = [outcome(a.clone(), 0.5), outcome(b, 0.8), outcome(c, 0.1)];
-        let losers = overlap_losers(&outs, &[0.5, 0.8, 0.1]);
+        let claims = [Some(a.clone()), Some(b), Some(c)];
+        let losers = overlap_losers(&claims, &[0.5, 0.8, 0.1]);
         assert_eq!(
             losers,
             vec![(0, vec![false, true, true, true, false, false])]
@@ -249,11 +255,7 @@ mod tests {
         // Touching is not claiming: one shared pixel of three is under half.
         let d = vec![false, false, true, true, true, false];
         assert!(!overlapping(&a, &d));
-        let none = QueryOutcome {
-            mask: None,
-            ..outcome(Vec::new(), 0.9)
-        };
-        assert!(overlap_losers(&[none, outcome(a, 0.1)], &[0.9, 0.1]).is_empty());
+        assert!(overlap_losers(&[None, Some(a)], &[0.9, 0.1]).is_empty());
     }
 
     #[test]

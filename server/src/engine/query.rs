@@ -224,8 +224,38 @@ const VERIFY_MAX_CANDIDATES: usize = 3;
 /// Default of [`QueryConfig::verify_segment_weight`].
 const VERIFY_SEGMENT_WEIGHT: f32 = 0.5;
 
-/// Refined poses of a candidate that seed the judgement of its grown version.
+/// Refined poses of a candidate that seed the judgement of its grown version, or of a later
+/// candidate that repeats it.
 const GROWN_STARTS: usize = 3;
+
+/// A candidate whose geometry pixels overlap a judged one's by at least this IoU repeats it:
+/// region proposal and retrieval on nearly the same pixels find the same poses again, so it is
+/// judged from the judged one's best poses alone.
+const REPEAT_IOU: f32 = 0.8;
+
+/// IoU of two masks of one frame (0 when both are empty).
+fn mask_iou(a: &[bool], b: &[bool]) -> f32 {
+    let (mut both, mut either) = (0usize, 0usize);
+    for (&x, &y) in a.iter().zip(b) {
+        both += (x && y) as usize;
+        either += (x || y) as usize;
+    }
+    if either == 0 {
+        0.0
+    } else {
+        both as f32 / either as f32
+    }
+}
+
+/// `priors` followed by the [`GROWN_STARTS`] best of `refined`, as hypotheses.
+fn top_poses(refined: &[Refined], priors: &[Hypothesis]) -> Vec<Hypothesis> {
+    let mut hypotheses = priors.to_vec();
+    hypotheses.extend(refined.iter().take(GROWN_STARTS).map(|r| Hypothesis {
+        camera_from_object: r.camera_from_object,
+        source: r.source,
+    }));
+    hypotheses
+}
 
 /// Smallest share of a candidate's depth pixels within one diameter of their median: below it
 /// the candidate is larger than the object can be.
@@ -421,6 +451,9 @@ struct Verifier<'a> {
     config: &'a QueryConfig,
     /// Hypotheses every candidate starts from besides its own (the caller's prior).
     priors: &'a [Hypothesis],
+    /// When set, the candidate repeats a judged one: it starts from these poses alone, without
+    /// region proposal or the appearance routes.
+    seeds: Option<&'a [Hypothesis]>,
     canonical: &'a PreparedCloud,
     params: &'a PipelineParams,
 }
@@ -646,6 +679,7 @@ pub fn detect(
         nets,
         config,
         priors: &priors,
+        seeds: None,
         canonical: &canonical,
         params: &params,
     };
@@ -655,7 +689,15 @@ pub fn detect(
             break;
         }
         cancel.check("verification")?;
-        if let Some(j) = judge(&verifier, pixels, &mut clock)? {
+        let repeated = judged
+            .iter()
+            .find(|j| mask_iou(&j.pixels.geometry_mask, &pixels.geometry_mask) >= REPEAT_IOU);
+        let seeds = repeated.map(|j| top_poses(&j.refined, priors.as_slice()));
+        let v = Verifier {
+            seeds: seeds.as_deref(),
+            ..verifier
+        };
+        if let Some(j) = judge(&v, pixels, &mut clock)? {
             judged.push(j);
         }
     }
@@ -755,11 +797,7 @@ fn grow(v: &Verifier<'_>, seg: &Segmentation, best: Judged, clock: &mut Clock) -
         },
         seg,
     );
-    let mut hypotheses = priors.to_vec();
-    hypotheses.extend(best.refined.iter().take(GROWN_STARTS).map(|r| Hypothesis {
-        camera_from_object: r.camera_from_object,
-        source: r.source,
-    }));
+    let hypotheses = top_poses(&best.refined, priors);
     let seeded = Verifier {
         priors: &hypotheses,
         ..*v
@@ -788,15 +826,17 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
         nets,
         config,
         priors,
+        seeds,
         canonical,
         params,
     } = *v;
     let d = model.diameter_m;
     let geometry_only = config.ablation == Ablation::GeometryOnly;
-    let use_rpm = matches!(
-        config.ablation,
-        Ablation::Full | Ablation::NoColourRefine | Ablation::NoRfm | Ablation::GeometryOnly
-    );
+    let use_rpm = seeds.is_none()
+        && matches!(
+            config.ablation,
+            Ablation::Full | Ablation::NoColourRefine | Ablation::NoRfm | Ablation::GeometryOnly
+        );
     let ready = local_cloud(frame, &pixels.geometry_mask, d)
         .and_then(|(l, share)| prepare_local(&l, params, use_rpm).map(|p| (l, share, p)));
     let (local, kept_share, prepared) = match ready {
@@ -858,7 +898,9 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
         8,
     );
 
-    if config.ablation == Ablation::IcpOnly {
+    if let Some(seeds) = seeds {
+        hypotheses.extend_from_slice(seeds);
+    } else if config.ablation == Ablation::IcpOnly {
         let r0 = &model.references[0];
         let v_ref =
             virtual_from_camera(&Point3::from(r0.camera_from_object.translation.vector), 0.0)?;
@@ -922,7 +964,9 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
             }
         }
     }
-    hypotheses.extend_from_slice(priors);
+    if seeds.is_none() {
+        hypotheses.extend_from_slice(priors);
+    }
     clock.lap("initial_pose");
     let icp = config.ablation != Ablation::NoRfm;
     let refined = refine_all(&hypotheses, &prepared, &ctx, icp, params.voxel_m)?;
@@ -1043,5 +1087,33 @@ mod tests {
             .map(|h| h.reference)
             .collect();
         assert_eq!(all, vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn a_candidate_that_adds_a_sliver_repeats_the_judged_one() {
+        let judged: Vec<bool> = (0..100).map(|i| i < 50).collect();
+        let with_sliver: Vec<bool> = (0..100).map(|i| i < 55).collect();
+        let neighbour: Vec<bool> = (0..100).map(|i| (40..90).contains(&i)).collect();
+        assert!(mask_iou(&judged, &with_sliver) >= REPEAT_IOU);
+        assert!(mask_iou(&judged, &neighbour) < REPEAT_IOU);
+        assert_eq!(mask_iou(&[false; 4], &[false; 4]), 0.0);
+        // The repeat starts from the caller's prior and the judged candidate's best poses.
+        let at = |x: f32, source| Refined {
+            camera_from_object: Iso3::translation(x, 0.0, 0.5),
+            source,
+            score: Default::default(),
+            icp_fitness: 0.0,
+        };
+        let refined: Vec<Refined> = (0..5).map(|i| at(i as f32, Source::Rpm)).collect();
+        let prior = Hypothesis {
+            camera_from_object: Iso3::translation(9.0, 0.0, 0.5),
+            source: Source::Prior,
+        };
+        let seeds = top_poses(&refined, &[prior]);
+        let xs: Vec<f32> = seeds
+            .iter()
+            .map(|h| h.camera_from_object.translation.x)
+            .collect();
+        assert_eq!(xs, vec![9.0, 0.0, 1.0, 2.0]);
     }
 }

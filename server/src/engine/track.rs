@@ -132,6 +132,32 @@ fn explained_pixels(
     out
 }
 
+/// The frame pixels the canonical cloud posed at `camera_from_object` explains: observed
+/// points within the depth tolerance of its surface. What an answer claims of the frame, so two
+/// objects of one request are compared on the pixels their poses explain, not on their segments
+/// (a segment can hold a neighbour that the pose does not fit).
+pub fn claimed_pixels(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+) -> Option<Vec<bool>> {
+    let (centre_in_object, radius_m) = bounding_sphere(&canonical.cloud.points);
+    let tolerance = depth_tolerance_m(model.diameter_m);
+    let near = pixels_near(
+        frame,
+        &(camera_from_object * centre_in_object),
+        radius_m + tolerance,
+    )?;
+    Some(explained_pixels(
+        frame,
+        &near,
+        canonical,
+        camera_from_object,
+        tolerance,
+    ))
+}
+
 /// Refines `prior` against the depth around the object and keeps it when the fit holds (see
 /// the constants above); `None` when the prior no longer fits the frame.
 pub fn track(
@@ -274,5 +300,27 @@ mod tests {
         assert!(tracked(&m, &moved, &truth).is_none());
         // Behind the camera.
         assert!(tracked(&m, &moved, &Iso3::translation(0.0, 0.0, -1.0)).is_none());
+    }
+
+    #[test]
+    fn a_pose_claims_the_pixels_it_explains_and_not_its_neighbours() {
+        let m = model();
+        let canonical = m.canonical_index().unwrap();
+        let truth = pose(0.3, 0.5, 0.1);
+        let (frame, visible) = scene(&truth);
+        let covered = |claim: &[bool]| {
+            let both = claim
+                .iter()
+                .zip(&visible)
+                .filter(|(a, b)| **a && **b)
+                .count();
+            both as f32 / visible.iter().filter(|&&v| v).count() as f32
+        };
+        let right = claimed_pixels(&m, &frame, &canonical, &truth).unwrap();
+        assert!(covered(&right) > 0.8, "{}", covered(&right));
+        // The same object posed beside the true one: it sits on the wall, not on the object.
+        let beside = Iso3::translation(0.2, 0.0, 0.0) * truth;
+        let wrong = claimed_pixels(&m, &frame, &canonical, &beside).unwrap_or_default();
+        assert!(covered(&wrong) < 0.05, "{}", covered(&wrong));
     }
 }

@@ -7,7 +7,7 @@
 CACHE_DIR ?= $(if $(SA6D_CACHE_DIR),$(SA6D_CACHE_DIR),$(CURDIR)/.cache)
 export SA6D_CACHE_DIR := $(CACHE_DIR)
 
-.PHONY: setup test-deps demo test lint train-segmentor
+.PHONY: setup test-deps demo test lint train-segmentor train-confidence
 
 setup:
 	@bash models/setup.sh
@@ -32,3 +32,9 @@ lint:
 train-segmentor: setup
 	cargo build --release -p sa6d-cli
 	$(CACHE_DIR)/venv/bin/python3 models/train_segmentor.py --work $(CACHE_DIR)/train_segmentor
+
+# Fits the answer confidence on generated scenes with present and absent objects; prints the
+# held-out figures and the constants engine/confidence.rs carries.
+train-confidence: setup
+	cargo build --release -p sa6d-cli
+	$(CACHE_DIR)/venv/bin/python3 models/train_confidence.py --work $(CACHE_DIR)/train_confidence

@@ -278,6 +278,7 @@ impl PoseEngine for CentroidTestEngine {
                 roi: None,
                 stage_timings: timings(t1.elapsed().as_secs_f64() * 1000.0),
                 track: Track::Unspecified,
+                cues: None,
             });
         }
         let c = centroid(&ps);
@@ -307,6 +308,7 @@ impl PoseEngine for CentroidTestEngine {
             roi: Some(roi),
             stage_timings: timings(t1.elapsed().as_secs_f64() * 1000.0),
             track: Track::Unspecified,
+            cues: None,
         })
     }
 

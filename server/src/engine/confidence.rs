@@ -32,6 +32,43 @@ pub struct ConfidenceCues {
     pub rival_score: f32,
     /// Share of the refined hypotheses that ended at the winner's pose.
     pub support: f32,
+    /// Share of the winner's rendered pixels that the observed depth confirms.
+    pub confirmed_share: f32,
+    /// Share of the winner's rendered pixels hidden by something in front.
+    pub occluded_share: f32,
+}
+
+/// Names of [`ConfidenceCues::row`]'s columns, in order: the header of the evaluation's
+/// `answers.csv`, from which the confidence model is trained.
+pub const CUE_COLUMNS: [&str; 10] = [
+    "segment_cosine",
+    "conf_seg",
+    "pose_score",
+    "depth_agreement",
+    "silhouette_iou",
+    "appearance",
+    "rival_score",
+    "support",
+    "confirmed_share",
+    "occluded_share",
+];
+
+impl ConfidenceCues {
+    /// The cues as one row, in [`CUE_COLUMNS`] order.
+    pub fn row(&self) -> [f32; 10] {
+        [
+            self.segment_cosine,
+            self.conf_seg,
+            self.pose_score,
+            self.depth_agreement,
+            self.silhouette_iou,
+            self.appearance,
+            self.rival_score,
+            self.support,
+            self.confirmed_share,
+            self.occluded_share,
+        ]
+    }
 }
 
 /// Mean distance (m) between `points` moved by `a` and by `b`.
@@ -64,6 +101,8 @@ pub fn confidence_cues(
             rival_score = rival_score.max(c.score.score);
         }
     }
+    let w = &winner.score;
+    let rendered = (w.consistent + w.violations + w.occluded).max(1) as f32;
     Some(ConfidenceCues {
         segment_cosine: out.segment_confidence,
         conf_seg: out.conf_seg,
@@ -73,20 +112,34 @@ pub fn confidence_cues(
         appearance: winner.score.appearance,
         rival_score,
         support: same as f32 / out.candidates.len() as f32,
+        confirmed_share: winner.score.consistent as f32 / rendered,
+        occluded_share: winner.score.occluded as f32 / rendered,
     })
 }
 
-/// The reported confidence, in [0, 1]: the geometric mean of how well the segment matched r*
-/// and how well the pose explains the frame, times how far the winner's score stands above the
-/// best clearly different pose (its margin), under a square root to keep the spread.
-///
-/// The form is chosen to rank answers (a correct pose above a wrong one), not to be a
-/// calibrated probability: the margin is what separates a right pose from a look-alike that
-/// explains the frame almost as well.
+/// Weights of the cues ([`CUE_COLUMNS`] order) in [`pose_confidence`]'s logistic regression,
+/// fitted by `models/train_confidence.py` on generated scenes (`models/answer_confidence.json`).
+const CONFIDENCE_WEIGHTS: [f32; 10] = [
+    3.71165, 0.0087778, -0.0646235, 4.52847, 5.74907, 4.78105, -6.27235, 2.02354, 0.764399, 1.46635,
+];
+
+/// The bias of [`pose_confidence`]'s logistic regression.
+const CONFIDENCE_BIAS: f32 = -13.1596;
+
+/// Below this confidence a found answer is reported not present, when the engine's own
+/// presence test applies: the level that keeps 95 % of the training scenes' present answers.
+pub const MIN_FOUND_CONFIDENCE: f32 = 0.04385;
+
+/// The reported confidence, in (0, 1): the probability that the pose is right (ADD-0.1d), from
+/// a logistic regression on the cues trained on generated scenes where the object was present
+/// and where it was not, so a wrong answer on a look-alike reads low as well as a poor fit.
 pub fn pose_confidence(cues: &ConfidenceCues) -> f32 {
-    let agreement = (cues.segment_cosine.max(0.0) * cues.pose_score.max(0.0)).sqrt();
-    let margin = (cues.pose_score - cues.rival_score).clamp(0.0, 1.0);
-    (agreement * margin).sqrt()
+    let z = cues
+        .row()
+        .iter()
+        .zip(CONFIDENCE_WEIGHTS)
+        .fold(CONFIDENCE_BIAS, |z, (c, w)| z + c * w);
+    1.0 / (1.0 + (-z).exp())
 }
 
 #[cfg(test)]
@@ -144,8 +197,52 @@ mod tests {
         let amb = confidence_cues(&ambiguous, &points, d).unwrap();
         assert_eq!(amb.rival_score, 0.75);
         assert!((amb.support - 2.0 / 3.0).abs() < 1e-6);
-        assert!(pose_confidence(&amb) < 0.5 * pose_confidence(&cues));
+        assert!(pose_confidence(&amb) < pose_confidence(&cues));
         assert!(pose_confidence(&cues) <= 1.0);
         assert!(confidence_cues(&outcome(Vec::new()), &points, d).is_none());
+    }
+
+    /// The constants are the ones `models/train_confidence.py` fitted, and give its outputs.
+    #[test]
+    fn the_confidence_is_the_trained_regression() {
+        let record: serde_json::Value =
+            serde_json::from_str(include_str!("../../../models/answer_confidence.json")).unwrap();
+        let floats = |v: &serde_json::Value| -> Vec<f32> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap() as f32)
+                .collect()
+        };
+        let close = |a: f32, b: f32, tol: f32| (a - b).abs() <= tol * b.abs().max(1.0);
+        for (k, w) in floats(&record["weights"]).iter().enumerate() {
+            assert!(close(CONFIDENCE_WEIGHTS[k], *w, 1e-4), "weight {k}");
+        }
+        assert!(close(
+            CONFIDENCE_BIAS,
+            record["bias"].as_f64().unwrap() as f32,
+            1e-4
+        ));
+        let floor = record["min_found_confidence"].as_f64().unwrap() as f32;
+        assert!(close(MIN_FOUND_CONFIDENCE, floor, 1e-3));
+        let golden = &record["golden"];
+        let want = floats(&golden["confidence"]);
+        for (row, want) in golden["cues"].as_array().unwrap().iter().zip(want) {
+            let c = floats(row);
+            let cues = ConfidenceCues {
+                segment_cosine: c[0],
+                conf_seg: c[1],
+                pose_score: c[2],
+                depth_agreement: c[3],
+                silhouette_iou: c[4],
+                appearance: c[5],
+                rival_score: c[6],
+                support: c[7],
+                confirmed_share: c[8],
+                occluded_share: c[9],
+            };
+            assert_eq!(cues.row().to_vec(), c);
+            assert!((pose_confidence(&cues) - want).abs() < 1e-3, "{c:?}");
+        }
     }
 }

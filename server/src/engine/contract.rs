@@ -13,6 +13,7 @@ use std::sync::Arc;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use crate::engine::confidence::ConfidenceCues;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::math::{Iso3, Mat3, Real, Vec3};
@@ -194,7 +195,8 @@ pub const PRESENCE_TEST_OFF: f32 = -1.0;
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EstimateOptions {
     /// Presence threshold on the target segment's score against r* (cosine, −1..1): below it the
-    /// answer is `NotPresent`; [`PRESENCE_TEST_OFF`] never says so; `None` uses the engine's own.
+    /// answer is `NotPresent`; [`PRESENCE_TEST_OFF`] never says so; `None` uses the engine's own
+    /// (its segment threshold, then a floor on the found answer's confidence).
     pub min_confidence: Option<f32>,
     /// A pose expected to be close (e.g. the previous frame's in a stream); the engine may start
     /// from it but must check it against the frame rather than trust it.
@@ -334,8 +336,8 @@ pub struct Estimate {
     pub status: Presence,
     /// Pose (translation mm); `Some` exactly when `status` is `Found`.
     pub camera_from_object: Option<Iso3>,
-    /// Found: how sure the pose is, in [0, 1] (`engine::confidence::pose_confidence`); not
-    /// present: the best segment's score against r*.
+    /// Found: the probability that the pose is right, in (0, 1)
+    /// (`engine::confidence::pose_confidence`); not present: the best segment's score against r*.
     pub confidence: f32,
     /// Best over second-best segment score.
     pub conf_seg: f32,
@@ -347,6 +349,9 @@ pub struct Estimate {
     pub stage_timings: Vec<StageTiming>,
     /// Whether a prior was followed ([`Track::Unspecified`] without one).
     pub track: Track,
+    /// Found: the cues `confidence` was computed from; the evaluation records them, so the
+    /// confidence can be trained and checked on generated scenes.
+    pub cues: Option<ConfidenceCues>,
 }
 
 /// Set by the service when the client goes away or the deadline passes; checked by the engine

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use crate::engine::confidence::{confidence_cues, pose_confidence};
+use crate::engine::confidence::{confidence_cues, pose_confidence, MIN_FOUND_CONFIDENCE};
 use crate::engine::contract::{CancelFlag, StageTiming};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
@@ -166,10 +166,32 @@ fn full(
     if let Some(a) = analysis {
         add_stage(&mut out.timings, "segment", a.ms);
     }
+    if o.config.min_confidence.is_none() {
+        let confidence = answer_confidence(o.model, &out);
+        out = confidence_floor(out, confidence);
+    }
     if o.prior.is_some() {
         out = redetected(out);
     }
     Ok(out)
+}
+
+/// The engine's own presence test asks the pose too: a found answer whose `confidence` is
+/// below [`MIN_FOUND_CONFIDENCE`] is more often a look-alike than the object, and becomes "not
+/// present" (its pose, pixels and candidates dropped, its timings kept).
+fn confidence_floor(out: QueryOutcome, confidence: f32) -> QueryOutcome {
+    if out.camera_from_object.is_none() || confidence >= MIN_FOUND_CONFIDENCE {
+        return out;
+    }
+    tracing::debug!(confidence, "answer below the found confidence: not present");
+    QueryOutcome {
+        camera_from_object: None,
+        pose_score: 0.0,
+        mask: None,
+        winner: None,
+        candidates: Vec::new(),
+        ..out
+    }
 }
 
 /// Adds `ms` to `stage` (first in the list when new: the shared work ran first).
@@ -256,6 +278,32 @@ mod tests {
         let d = vec![false, false, true, true, true, false];
         assert!(!overlapping(&a, &d));
         assert!(overlap_losers(&[None, Some(a)], &[0.9, 0.1]).is_empty());
+    }
+
+    #[test]
+    fn an_answer_below_the_found_confidence_is_not_present() {
+        let found = QueryOutcome {
+            camera_from_object: Some(Iso3::identity()),
+            segment_confidence: 0.9,
+            conf_seg: 1.2,
+            pose_score: 0.4,
+            mask: Some(vec![true; 4]),
+            winner: None,
+            timings: vec![StageTiming {
+                stage: "rpm",
+                ms: 2.0,
+            }],
+            candidates: Vec::new(),
+            track: Default::default(),
+        };
+        let kept = confidence_floor(found.clone(), MIN_FOUND_CONFIDENCE);
+        assert!(kept.camera_from_object.is_some() && kept.mask.is_some());
+        let dropped = confidence_floor(found, 0.5 * MIN_FOUND_CONFIDENCE);
+        assert!(dropped.camera_from_object.is_none() && dropped.mask.is_none());
+        assert_eq!(
+            (dropped.segment_confidence, dropped.timings.len()),
+            (0.9, 1)
+        );
     }
 
     #[test]

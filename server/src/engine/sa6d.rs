@@ -225,17 +225,20 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
         .map(|m| MaskRle::from_bitmap(w, h, m))
         .transpose()?;
     Ok(match out.camera_from_object {
-        Some(pose_m) => Estimate {
-            status: Presence::Found,
-            camera_from_object: Some(pose_m_to_mm(&pose_m)),
-            confidence: confidence_cues(&out, &model.canonical.points_in_object, model.diameter_m)
-                .map_or(0.0, |c| pose_confidence(&c)),
-            conf_seg: out.conf_seg,
-            mask,
-            roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
-            stage_timings: out.timings,
-            track: out.track,
-        },
+        Some(pose_m) => {
+            let cues = confidence_cues(&out, &model.canonical.points_in_object, model.diameter_m);
+            Estimate {
+                status: Presence::Found,
+                camera_from_object: Some(pose_m_to_mm(&pose_m)),
+                confidence: cues.as_ref().map_or(0.0, pose_confidence),
+                conf_seg: out.conf_seg,
+                mask,
+                roi: roi_for_pose(&frame.intrinsics, &pose_m, model.diameter_m),
+                stage_timings: out.timings,
+                track: out.track,
+                cues,
+            }
+        }
         None => Estimate {
             status: Presence::NotPresent,
             camera_from_object: None,
@@ -245,6 +248,7 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
             roi: None,
             stage_timings: out.timings,
             track: out.track,
+            cues: None,
         },
     })
 }

@@ -100,6 +100,7 @@ mod tests {
             obj_id: 1,
             found,
             confidence,
+            cues: None,
         }
     }
 

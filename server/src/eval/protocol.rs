@@ -13,6 +13,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use crate::dataset::{Dataset, GtInstance, PoseEstimate};
+use crate::engine::confidence::ConfidenceCues;
 use crate::engine::contract::{EstimateOptions, RegisterOptions, SymmetryKind, Track};
 use crate::engine::select::{select_references, RefSelect};
 use crate::error::{Error, Result};
@@ -463,6 +464,9 @@ pub struct ProtocolRun {
     pub stage_ms: BTreeMap<&'static str, Vec<f64>>,
     /// The answers to the queries for absent objects ([`ObjectPlan::absent`]).
     pub absent: Vec<AbsentAnswer>,
+    /// The confidence cues of each found answer to a query that shows the object, by
+    /// `(scene, image, object)`: with [`Self::absent`]'s, the rows the confidence is trained on.
+    pub cues: Vec<((u32, u32, u32), ConfidenceCues)>,
     /// Every answer of a streamed run, in stream order ([`ObjectPlan::sequence`]).
     pub stream: Vec<StreamAnswer>,
     /// Streamed runs in process: the full pipeline's answers to the same frames without a
@@ -497,6 +501,8 @@ pub struct AbsentAnswer {
     pub found: bool,
     /// The answer's confidence (0 when not found).
     pub confidence: f32,
+    /// The found answer's confidence cues.
+    pub cues: Option<ConfidenceCues>,
 }
 
 impl ProtocolRun {

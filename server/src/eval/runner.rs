@@ -138,6 +138,9 @@ fn run_object<E: EvalEngine>(
             run.stage_ms.entry(st.stage).or_default().push(st.ms);
         }
         obj.queries += 1;
+        if let Some(c) = est.cues {
+            run.cues.push(((s, im, obj_id), c));
+        }
         match (est.status, est.camera_from_object) {
             (Presence::Found, Some(pose)) => run.estimates.push(PoseEstimate {
                 scene_id: s,
@@ -158,6 +161,7 @@ fn run_object<E: EvalEngine>(
             obj_id,
             found,
             confidence: if found { est.confidence } else { 0.0 },
+            cues: est.cues,
         });
     }
     Ok(obj)
@@ -242,6 +246,9 @@ fn stream_object<E: EvalEngine>(
             run.stage_ms.entry(st.stage).or_default().push(st.ms);
         }
         obj.queries += 1;
+        if let Some(c) = est.cues {
+            run.cues.push(((f.scene_id, f.im_id, obj_id), c));
+        }
         match (est.status, est.camera_from_object) {
             (Presence::Found, Some(pose)) => run.estimates.push(PoseEstimate {
                 scene_id: f.scene_id,

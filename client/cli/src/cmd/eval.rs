@@ -9,14 +9,17 @@
 //! `--out DIR` keeps the run's `results.csv` and overlay pictures. The last line printed is
 //! always `mean ADD-0.1d = <x> (<n> targets)`.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
 use sa6d::dataset::{csv::read_results, Dataset, PoseEstimate};
+use sa6d::engine::confidence::{ConfidenceCues, CUE_COLUMNS};
 use sa6d::engine::Ablation;
 use sa6d::eval::confidence::confidence_report;
 use sa6d::eval::overlay::{box_corners, overlay, OverlaySpec};
 use sa6d::eval::presence::presence_report;
+use sa6d::eval::protocol::ProtocolRun;
 use sa6d::eval::report::{markdown_table, mean_line, object_kinds, per_object};
 use sa6d::eval::stability::flip_report;
 use sa6d::eval::tracking::tracking_report;
@@ -116,6 +119,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &dir.join("overlays"),
         )?;
     }
+    if let (Some(dir), Some(run)) = (&args.out, &run) {
+        write_answers(&results, run, &dir.join("answers.csv"))?;
+    }
     print_report(&ds, &results, &format!("{title} ({})", args.split));
     if let Some(run) = run.as_ref().filter(|r| !r.absent.is_empty()) {
         println!();
@@ -128,6 +134,45 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let unstreamed = run.scored_on(evaluate(&ds, &run.unstreamed, &opts)?);
         println!("{}", tracking_report(&results, &unstreamed, &run.stream));
     }
+    Ok(())
+}
+
+/// Writes one row per found answer: the frame and object, whether the frame shows it (absent
+/// queries are rows with `present` 0), whether the answer is right at ADD-0.1d, and its
+/// confidence cues ([`CUE_COLUMNS`]). `models/train_confidence.py` trains the confidence on it.
+fn write_answers(results: &[TargetResult], run: &ProtocolRun, path: &Path) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut csv = format!(
+        "scene_id,im_id,obj_id,present,correct,{}\n",
+        CUE_COLUMNS.join(",")
+    );
+    let cues: HashMap<(u32, u32, u32), &ConfidenceCues> =
+        run.cues.iter().map(|(k, c)| (*k, c)).collect();
+    let mut row = |key: (u32, u32, u32), present: bool, correct: bool, c: &ConfidenceCues| {
+        let values: Vec<String> = c.row().iter().map(|v| format!("{v:.6}")).collect();
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{}",
+            key.0,
+            key.1,
+            key.2,
+            present as u8,
+            correct as u8,
+            values.join(",")
+        );
+    };
+    for r in results {
+        if let Some(c) = cues.get(&(r.scene_id, r.im_id, r.obj_id)) {
+            row((r.scene_id, r.im_id, r.obj_id), true, r.correct(0.1), c);
+        }
+    }
+    for a in &run.absent {
+        if let Some(c) = &a.cues {
+            row((0, 0, a.obj_id), false, false, c);
+        }
+    }
+    std::fs::write(path, csv).with_context(|| format!("writing {}", path.display()))?;
+    println!("answers: {}", path.display());
     Ok(())
 }
 

@@ -8,11 +8,12 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::engine::confidence::{confidence_cues, pose_confidence, MIN_FOUND_CONFIDENCE};
-use crate::engine::contract::{CancelFlag, StageTiming};
+use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
 use crate::engine::query::{
-    detect, redetected, track_prior, FrameAnalysis, QueryConfig, QueryInputs, QueryOutcome,
+    detect, mostly_inside, redetected, track_prior, FrameAnalysis, QueryConfig, QueryInputs,
+    QueryOutcome,
 };
 use crate::engine::track::claimed_pixels;
 use crate::error::Result;
@@ -110,7 +111,10 @@ pub fn query_many(
         .collect::<Result<Vec<_>>>()?
         .into_iter()
         .unzip();
-    let losers = overlap_losers(&claims, &fits);
+    let losers: Vec<(usize, Vec<bool>)> = overlap_losers(&claims, &fits)
+        .into_iter()
+        .filter(|(i, excluded)| decided_again_differs(&outs[*i], excluded))
+        .collect();
     if losers.is_empty() {
         return Ok(outs);
     }
@@ -139,6 +143,18 @@ pub fn query_many(
         outs[i] = out;
     }
     Ok(outs)
+}
+
+/// Whether deciding `out` again without `excluded` pixels can change it. The full pipeline
+/// leaves out only candidates mostly inside them: when its winner is not one of those, the
+/// same winner would be judged best again, at the full cost of a query. A tracked answer never
+/// went through the pipeline, so it is always decided again.
+fn decided_again_differs(out: &QueryOutcome, excluded: &[bool]) -> bool {
+    out.track == Track::Tracking
+        || out
+            .mask
+            .as_deref()
+            .is_none_or(|m| mostly_inside(m, excluded))
 }
 
 /// The full pipeline for one object, on the shared analysis, without `excluded` pixels.
@@ -214,9 +230,10 @@ fn overlapping(a: &[bool], b: &[bool]) -> bool {
     smaller > 0 && both as f32 > OVERLAP_SHARE * smaller as f32
 }
 
-/// The confidence the contract will report for `out` ([`pose_confidence`]): it weighs the
-/// segment's match and the pose's margin beside the fit, so a wrong answer that happens to fit
-/// a neighbour's pixels does not take them from that neighbour's right one.
+/// The confidence the contract will report for `out` ([`pose_confidence`]): the probability
+/// that the pose is right, which reads the segment's match and the pose's margin beside the
+/// fit, so a wrong answer that happens to fit a neighbour's pixels does not take them from that
+/// neighbour's right one.
 fn answer_confidence(model: &ObjectModel, out: &QueryOutcome) -> f32 {
     confidence_cues(out, &model.canonical.points_in_object, model.diameter_m)
         .map_or(0.0, |c| pose_confidence(&c))
@@ -304,6 +321,28 @@ mod tests {
             (dropped.segment_confidence, dropped.timings.len()),
             (0.9, 1)
         );
+    }
+
+    #[test]
+    fn a_loser_whose_own_pixels_stay_is_not_decided_again() {
+        let answer = |mask: Vec<bool>, track| QueryOutcome {
+            camera_from_object: Some(Iso3::identity()),
+            segment_confidence: 0.9,
+            conf_seg: 1.0,
+            pose_score: 0.5,
+            mask: Some(mask),
+            winner: None,
+            timings: Vec::new(),
+            candidates: Vec::new(),
+            track,
+        };
+        let excluded = vec![true, true, false, false];
+        let own = answer(vec![false, true, true, true], Track::Unspecified);
+        assert!(!decided_again_differs(&own, &excluded));
+        let inside = answer(vec![true, true, true, false], Track::Unspecified);
+        assert!(decided_again_differs(&inside, &excluded));
+        let tracked = answer(vec![false, true, true, true], Track::Tracking);
+        assert!(decided_again_differs(&tracked, &excluded));
     }
 
     #[test]

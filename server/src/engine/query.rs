@@ -542,7 +542,7 @@ fn shortlist<'a>(
 }
 
 /// A candidate's pixels lie mostly (more than half of them) inside `excluded`.
-fn mostly_inside(mask: &[bool], excluded: &[bool]) -> bool {
+pub(crate) fn mostly_inside(mask: &[bool], excluded: &[bool]) -> bool {
     let (mut inside, mut all) = (0usize, 0usize);
     for (&m, &e) in mask.iter().zip(excluded) {
         if m {

@@ -4,8 +4,8 @@
 
 1. Generates the training scenes with `sa6d synth` (seeds and meshes below, six procedural
    objects each, two of them with clutter stacked on flat tops) and answers every test frame with
-   `sa6d eval --detect-presence --out`, which also asks for each object on as many frames that do
-   not show it. Its `answers.csv` holds one row per found answer: whether the frame shows the
+   `sa6d eval --detect-presence --out` (found-confidence floor off), which also asks for each
+   object on as many frames that do not show it. Its `answers.csv` holds one row per found answer: whether the frame shows the
    object, whether the pose is right at ADD-0.1d, and the answer's confidence cues.
 2. Holds out the last seed and fits a logistic regression of "right" (absent objects count as
    wrong) on the cues, standardised, with an L2 penalty, by Newton steps. Prints, for the rule
@@ -66,8 +66,12 @@ def answers(sa6d: str, work: str, meshes: str, seed: int, mesh: list[str], stack
     out = os.path.join(work, f"eval_{seed}")
     path = os.path.join(out, "answers.csv")
     if not os.path.isfile(path):
-        run([sa6d, "eval", "--dataset", scenes, "--refs", "20", "--detect-presence", "--out",
-             out], out + ".log")
+        # Without the found-confidence floor: the rows are what the floor is set from.
+        config = os.path.join(work, "no_floor.json")
+        with open(config, "w") as f:
+            json.dump({"query": {"min_found_confidence": 0.0}}, f)
+        run([sa6d, "eval", "--dataset", scenes, "--refs", "20", "--detect-presence",
+             "--engine-config", config, "--out", out], out + ".log")
     return read(path)
 
 

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use crate::engine::confidence::{confidence_cues, pose_confidence, MIN_FOUND_CONFIDENCE};
+use crate::engine::confidence::{confidence_cues, pose_confidence};
 use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
@@ -184,7 +184,7 @@ fn full(
     }
     if o.config.min_confidence.is_none() {
         let confidence = answer_confidence(o.model, &out);
-        out = confidence_floor(out, confidence);
+        out = confidence_floor(out, confidence, o.config.min_found_confidence);
     }
     if o.prior.is_some() {
         out = redetected(out);
@@ -193,10 +193,10 @@ fn full(
 }
 
 /// The engine's own presence test asks the pose too: a found answer whose `confidence` is
-/// below [`MIN_FOUND_CONFIDENCE`] is more often a look-alike than the object, and becomes "not
-/// present" (its pose, pixels and candidates dropped, its timings kept).
-fn confidence_floor(out: QueryOutcome, confidence: f32) -> QueryOutcome {
-    if out.camera_from_object.is_none() || confidence >= MIN_FOUND_CONFIDENCE {
+/// below `floor` ([`crate::engine::confidence::MIN_FOUND_CONFIDENCE`] by default) is more often a look-alike than the
+/// object, and becomes "not present" (its pose, pixels and candidates dropped, its timings kept).
+fn confidence_floor(out: QueryOutcome, confidence: f32, floor: f32) -> QueryOutcome {
+    if out.camera_from_object.is_none() || confidence >= floor {
         return out;
     }
     tracing::debug!(confidence, "answer below the found confidence: not present");
@@ -279,6 +279,7 @@ fn overlap_losers(claims: &[Option<Vec<bool>>], fits: &[f32]) -> Vec<(usize, Vec
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::confidence::MIN_FOUND_CONFIDENCE;
 
     #[test]
     fn the_less_confident_of_two_answers_on_the_same_pixels_is_decided_again() {
@@ -313,9 +314,13 @@ mod tests {
             candidates: Vec::new(),
             track: Default::default(),
         };
-        let kept = confidence_floor(found.clone(), MIN_FOUND_CONFIDENCE);
+        let floor = MIN_FOUND_CONFIDENCE;
+        let kept = confidence_floor(found.clone(), floor, floor);
         assert!(kept.camera_from_object.is_some() && kept.mask.is_some());
-        let dropped = confidence_floor(found, 0.5 * MIN_FOUND_CONFIDENCE);
+        assert!(confidence_floor(found.clone(), 0.0, 0.0)
+            .camera_from_object
+            .is_some());
+        let dropped = confidence_floor(found, 0.5 * floor, floor);
         assert!(dropped.camera_from_object.is_none() && dropped.mask.is_none());
         assert_eq!(
             (dropped.segment_confidence, dropped.timings.len()),

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::engine::confidence::MIN_FOUND_CONFIDENCE;
 use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::crops::virtual_from_camera;
 use crate::engine::initial_pose::{
@@ -116,6 +117,9 @@ pub struct QueryConfig {
     pub(crate) verify_max_candidates: usize,
     /// Weight of the segment's score beside the pose score in a candidate's fit.
     pub(crate) verify_segment_weight: f32,
+    /// Under the engine's own presence test, a found answer below this confidence is not
+    /// present (0: off, as `models/train_confidence.py` collects its rows).
+    pub(crate) min_found_confidence: f32,
 }
 
 impl Default for QueryConfig {
@@ -134,6 +138,7 @@ impl Default for QueryConfig {
             verify_margin: VERIFY_MARGIN,
             verify_max_candidates: VERIFY_MAX_CANDIDATES,
             verify_segment_weight: VERIFY_SEGMENT_WEIGHT,
+            min_found_confidence: MIN_FOUND_CONFIDENCE,
         }
     }
 }

@@ -48,6 +48,12 @@ impl EngineConfig {
         int("query.keypoint_references", q.keypoint_references, 0, 64)?;
         int("query.polish_top", q.polish_top, 0, 64)?;
         real("query.verify_margin", q.verify_margin, 0.0, 2.0)?;
+        real(
+            "query.min_found_confidence",
+            q.min_found_confidence,
+            0.0,
+            1.0,
+        )?;
         int(
             "query.verify_max_candidates",
             q.verify_max_candidates,

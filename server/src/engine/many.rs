@@ -1,7 +1,8 @@
 //! One request for several objects in one frame: priors are tracked first, the frame's
 //! segmentation and features are computed once for the objects that need the full pipeline,
-//! the objects are handled in parallel, and two answers that claim the same pixels are settled:
-//! the more confident keeps them and the other object is decided again without them.
+//! the objects are handled in parallel, and two answers that claim the same pixels (those their
+//! poses explain) are settled: the more confident keeps them and the other object is decided
+//! again without them, when its own segment lies mostly inside them.
 
 use std::time::Instant;
 

@@ -6,7 +6,8 @@
 //!   drawn references, query its test frames;
 //! - the same plan through a running server (`--server URL`, `eval_remote.rs`).
 //!
-//! `--out DIR` keeps the run's `results.csv` and overlay pictures. The last line printed is
+//! `--out DIR` keeps the run's `results.csv`, `answers.csv` (confidence cues) and overlay
+//! pictures. The last line printed is
 //! always `mean ADD-0.1d = <x> (<n> targets)`.
 
 use std::collections::HashMap;
@@ -59,8 +60,8 @@ pub struct Args {
     /// `SA6D_CA_CERT`. Engine settings are then the server's.
     #[arg(long)]
     server: Option<String>,
-    /// Write `results.csv` (pipeline modes) and overlay pictures (ground truth green, estimate
-    /// red) into this folder.
+    /// Write `results.csv` and `answers.csv` (pipeline modes) and overlay pictures (ground truth
+    /// green, estimate red) into this folder.
     #[arg(long)]
     out: Option<PathBuf>,
 }
@@ -138,7 +139,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 /// Writes one row per found answer: the frame and object, whether the frame shows it (absent
-/// queries are rows with `present` 0), whether the answer is right at ADD-0.1d, and its
+/// queries are rows with `present` 0, scene and image 0), whether the answer is right at ADD-0.1d, and its
 /// confidence cues ([`CUE_COLUMNS`]). `models/train_confidence.py` trains the confidence on it.
 fn write_answers(results: &[TargetResult], run: &ProtocolRun, path: &Path) -> anyhow::Result<()> {
     use std::fmt::Write as _;

@@ -39,16 +39,25 @@ fn neighbours(pose: &Iso3, centre: &Point3, rot_deg: Real) -> [Iso3; 6] {
 pub fn climb_rotation(ctx: &ScoringContext<'_>, start: &Refined, centre: &Point3) -> Refined {
     let mut best = *start;
     for rot_deg in STEPS_DEG {
+        // The neighbour that undoes the last move is the pose it came from: already beaten.
+        let mut undo: Option<usize> = None;
         for _ in 0..MOVES_PER_STEP {
-            let poses = neighbours(&best.camera_from_object, centre, rot_deg);
-            let winner = poses
+            let (moves, poses): (Vec<usize>, Vec<Iso3>) =
+                neighbours(&best.camera_from_object, centre, rot_deg)
+                    .into_iter()
+                    .enumerate()
+                    .filter(|(k, _)| Some(*k) != undo)
+                    .unzip();
+            let winner = moves
                 .into_iter()
-                .zip(ctx.score_all(&poses))
-                .max_by(|a, b| a.1.score.total_cmp(&b.1.score));
+                .zip(poses.iter().zip(ctx.score_all(&poses)))
+                .max_by(|a, b| a.1 .1.score.total_cmp(&b.1 .1.score));
             match winner {
-                Some((pose, score)) if score.score > best.score.score => {
-                    best.camera_from_object = pose;
+                Some((k, (pose, score))) if score.score > best.score.score => {
+                    best.camera_from_object = *pose;
                     best.score = score;
+                    // Neighbours come in (+, −) pairs per axis.
+                    undo = Some(k ^ 1);
                 }
                 _ => break,
             }

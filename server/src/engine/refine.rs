@@ -138,6 +138,11 @@ impl<'a> ScoringContext<'a> {
 /// Source stride of the coarse ICP stages of [`icp_refine`]: every second local point brings the
 /// pose into the fine basin as well as every point does, in about 0.7× the time.
 const COARSE_STRIDE: usize = 2;
+/// A stage stops once an update turns less than this (radians) and moves less than
+/// [`SETTLED_TRANSLATION_M`]: such a step moves the posed cloud by hundredths of a millimetre.
+const SETTLED_ROTATION_RAD: f64 = 1e-4;
+/// See [`SETTLED_ROTATION_RAD`]; metres.
+const SETTLED_TRANSLATION_M: f64 = 1e-5;
 /// A stage keeps every local point when striding would leave fewer than this many.
 const MIN_STRIDED: usize = 64;
 
@@ -150,15 +155,28 @@ pub fn icp_refine(
     diameter_m: Real,
     voxel_m: Real,
 ) -> Result<(Iso3, f64)> {
-    // The two coarse stages only have to bring the pose into the fine basin: every second
-    // local point is enough for that; the last stage (and its fitness) uses all of them.
-    // Iterations 10 / 10 / 8: each stage converges within them from a start in its basin.
-    let stages = [
+    let (coarse, _) = icp_stages(
+        local,
+        canonical,
+        camera_from_object,
+        &coarse_stages(diameter_m, voxel_m),
+    )?;
+    icp_stages(local, canonical, &coarse, &fine_stage(voxel_m))
+}
+
+/// The coarse stages of [`icp_refine`]: they only have to bring the pose into the fine basin,
+/// and every second local point is enough for that. Iterations 10 / 10: each stage converges
+/// within them from a start in its basin.
+fn coarse_stages(diameter_m: Real, voxel_m: Real) -> [(Real, usize, usize); 2] {
+    [
         (0.12 * diameter_m, 10, COARSE_STRIDE),
         (2.0 * voxel_m, 10, COARSE_STRIDE),
-        (voxel_m, 8, 1),
-    ];
-    icp_stages(local, canonical, camera_from_object, &stages)
+    ]
+}
+
+/// The last stage of [`icp_refine`], on every local point; its fitness is the refined one.
+fn fine_stage(voxel_m: Real) -> [(Real, usize, usize); 1] {
+    [(voxel_m, 8, 1)]
 }
 
 /// ICP at the fine distances only (two voxels, then one): settles a pose that is already
@@ -198,6 +216,8 @@ fn icp_stages(
             max_correspondence_m: dist,
             max_iterations: iters,
             kernel: RobustKernel::Tukey(dist as f64),
+            min_rotation_rad: SETTLED_ROTATION_RAD,
+            min_translation_m: SETTLED_TRANSLATION_M,
             ..Default::default()
         };
         let source: &[Point3] = if stride > 1 && local.cloud.points.len() >= MIN_STRIDED * stride {
@@ -221,9 +241,31 @@ fn icp_stages(
     Ok((object_from_camera.inverse(), fitness))
 }
 
+/// The first of every group of poses within 1 % of d̂ and 2° of an earlier one, as
+/// (hypothesis index, pose, fitness), in the input's order (as one at a time would judge them).
+fn distinct(
+    poses: impl IntoIterator<Item = (usize, Iso3, f64)>,
+    diameter_m: Real,
+) -> Vec<(usize, Iso3, f64)> {
+    let mut kept: Vec<(usize, Iso3, f64)> = Vec::new();
+    for (i, pose, fitness) in poses {
+        let duplicate = kept.iter().any(|(_, o, _)| {
+            let dt = (o.translation.vector - pose.translation.vector).norm();
+            let dr = o.rotation.angle_to(&pose.rotation);
+            dt < 0.01 * diameter_m && dr < 2f32.to_radians()
+        });
+        if !duplicate {
+            kept.push((i, pose, fitness));
+        }
+    }
+    kept
+}
+
 /// Refines (when `icp`) and scores every hypothesis; returns them best first. Hypotheses that
-/// converge within `merge` of an earlier one are dropped, so the list stays short. The ICP runs
-/// and the scoring each go over all cores; the result does not depend on the thread count.
+/// converge within 1 % of d̂ and 2° of an earlier one are dropped, so the list stays short:
+/// once after the coarse ICP stages (a duplicate there ends in the same fine basin, so it
+/// skips the fine stage) and again after the fine one. The ICP runs and the scoring each go
+/// over all cores; the result does not depend on the thread count.
 pub fn refine_all(
     hypotheses: &[Hypothesis],
     local: &PreparedCloud,
@@ -231,37 +273,36 @@ pub fn refine_all(
     icp: bool,
     voxel_m: Real,
 ) -> Result<Vec<Refined>> {
-    let converged: Vec<(Iso3, f64)> = if icp {
-        hypotheses
+    let d = ctx.diameter_m;
+    let kept = if icp {
+        let coarse: Vec<(Iso3, f64)> = hypotheses
             .par_iter()
             .map(|h| {
-                icp_refine(
-                    local,
-                    ctx.canonical,
-                    &h.camera_from_object,
-                    ctx.diameter_m,
-                    voxel_m,
-                )
+                let stages = coarse_stages(d, voxel_m);
+                icp_stages(local, ctx.canonical, &h.camera_from_object, &stages)
             })
-            .collect::<Result<_>>()?
+            .collect::<Result<_>>()?;
+        let starts = distinct(
+            coarse.into_iter().enumerate().map(|(i, (p, f))| (i, p, f)),
+            d,
+        );
+        let fine: Vec<(usize, Iso3, f64)> = starts
+            .par_iter()
+            .map(|&(i, pose, _)| {
+                icp_stages(local, ctx.canonical, &pose, &fine_stage(voxel_m))
+                    .map(|(p, f)| (i, p, f))
+            })
+            .collect::<Result<_>>()?;
+        distinct(fine, d)
     } else {
-        hypotheses
-            .iter()
-            .map(|h| (h.camera_from_object, 0.0))
-            .collect()
+        distinct(
+            hypotheses
+                .iter()
+                .enumerate()
+                .map(|(i, h)| (i, h.camera_from_object, 0.0)),
+            d,
+        )
     };
-    // Duplicates are judged in the hypotheses' order, as one at a time would.
-    let mut kept: Vec<(usize, Iso3, f64)> = Vec::with_capacity(hypotheses.len());
-    for (i, &(pose, icp_fitness)) in converged.iter().enumerate() {
-        let duplicate = kept.iter().any(|(_, o, _)| {
-            let dt = (o.translation.vector - pose.translation.vector).norm();
-            let dr = o.rotation.angle_to(&pose.rotation);
-            dt < 0.01 * ctx.diameter_m && dr < 2f32.to_radians()
-        });
-        if !duplicate {
-            kept.push((i, pose, icp_fitness));
-        }
-    }
     let poses: Vec<Iso3> = kept.iter().map(|k| k.1).collect();
     let scores = ctx.score_all(&poses);
     let mut out: Vec<Refined> = kept

@@ -111,7 +111,11 @@ fn explained_pixels(
     let explains = |x: u32, y: u32| {
         let z = m_from_mm(frame.depth_mm.at(x, y));
         let p = frame.intrinsics.back_project(x as f64, y as f64, z as f64);
-        canonical.tree.nearest(&(object_from_camera * p)).1 <= tolerance_m * tolerance_m
+        let max_d2 = tolerance_m * tolerance_m;
+        canonical
+            .tree
+            .nearest_within(&(object_from_camera * p), max_d2, None)
+            .is_some()
     };
     // One lookup per 2×2 block of near pixels, which the whole block shares.
     let mut out = vec![false; near.len()];

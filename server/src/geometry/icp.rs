@@ -5,14 +5,14 @@ use nalgebra::{Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3, Vector
 use rayon::prelude::*;
 
 use super::cloud::check_points;
-use super::kabsch::{check_transform, evaluate, Fitness};
+use super::kabsch::{check_transform, evaluate_with_guesses, Fitness};
 use super::kdtree::KdTree;
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3, Vec3};
 
 /// Source points per parallel work item (fixed, so sums do not depend on the thread count).
 const CHUNK: usize = 256;
-/// Marks a source point without a previous neighbour.
+/// Marks a source point without a previous neighbour (as `evaluate_with_guesses` reads it).
 const NO_GUESS: u32 = u32::MAX;
 
 /// One chunk's normal equations, pair count, inlier count and sum of squared distances.
@@ -216,7 +216,13 @@ pub fn icp_point_to_plane(
         fitness,
         inlier_rmse_m,
         ..
-    } = evaluate(source, target_tree, &t, params.max_correspondence_m);
+    } = evaluate_with_guesses(
+        source,
+        Some(&last_nn),
+        target_tree,
+        &t,
+        params.max_correspondence_m,
+    );
     Ok(IcpResult {
         target_from_source: t,
         fitness,

@@ -87,15 +87,39 @@ pub fn evaluate(
     target_from_source: &Iso3,
     max_distance_m: f32,
 ) -> Fitness {
+    evaluate_with_guesses(
+        source,
+        None,
+        target_tree,
+        target_from_source,
+        max_distance_m,
+    )
+}
+
+/// [`evaluate`] with a guessed neighbour per source point (`u32::MAX`: none), e.g. ICP's last
+/// correspondences: the same figures, found faster.
+pub fn evaluate_with_guesses(
+    source: &[Point3],
+    guesses: Option<&[u32]>,
+    target_tree: &KdTree,
+    target_from_source: &Iso3,
+    max_distance_m: f32,
+) -> Fitness {
+    const CHUNK: usize = 512;
     let max2 = max_distance_m * max_distance_m;
     let partial: Vec<(usize, f64)> = source
-        .par_chunks(512)
-        .map(|chunk| {
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
             let mut n = 0usize;
             let mut s = 0f64;
-            for p in chunk {
-                let (_, d2) = target_tree.nearest(&(target_from_source * p));
-                if d2 <= max2 {
+            for (k, p) in chunk.iter().enumerate() {
+                let guess = guesses
+                    .and_then(|g| g.get(c * CHUNK + k))
+                    .and_then(|&g| (g != u32::MAX).then_some(g as usize));
+                if let Some((_, d2)) =
+                    target_tree.nearest_within(&(target_from_source * p), max2, guess)
+                {
                     n += 1;
                     s += d2 as f64;
                 }

@@ -768,8 +768,8 @@ pub fn detect(
 }
 
 /// `best` grown by its pose: when the posed canonical cloud explains other segments too
-/// ([`explained_segments`]), the candidate with them is judged again from `best`'s poses (as a
-/// repeated candidate is: no region proposal, no appearance routes) and kept when it fits better.
+/// ([`explained_segments`]), the candidate with them is judged again (its poses joining the
+/// hypotheses) and kept when it fits better.
 fn grow(v: &Verifier<'_>, seg: &Segmentation, best: Judged, clock: &mut Clock) -> Result<Judged> {
     let Verifier {
         model,
@@ -804,7 +804,7 @@ fn grow(v: &Verifier<'_>, seg: &Segmentation, best: Judged, clock: &mut Clock) -
     );
     let hypotheses = top_poses(&best.refined, priors);
     let seeded = Verifier {
-        seeds: Some(&hypotheses),
+        priors: &hypotheses,
         ..*v
     };
     let grown = judge(&seeded, pixels, clock)?;

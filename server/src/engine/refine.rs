@@ -323,3 +323,33 @@ pub fn refine_all(
     });
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::Vec3;
+
+    #[test]
+    fn distinct_keeps_the_first_of_each_group_in_order() {
+        let d = 0.2;
+        let pose = |x: f32, deg: f32| {
+            Iso3::new(
+                Vec3::new(x, 0.0, 0.5),
+                Vec3::new(0.0, 0.0, deg.to_radians()),
+            )
+        };
+        // 1 mm and 1° from the first: a duplicate (within 2 mm = 1 % of d̂, and 2°); 3 mm
+        // away, or 3° turned: distinct.
+        let poses = [
+            pose(0.0, 0.0),
+            pose(0.001, 1.0),
+            pose(0.003, 0.0),
+            pose(0.0, 3.0),
+            pose(0.0031, 0.5),
+        ];
+        let kept = distinct(poses.iter().enumerate().map(|(i, p)| (i, *p, 0.0)), d);
+        let ids: Vec<usize> = kept.iter().map(|k| k.0).collect();
+        assert_eq!(ids, vec![0, 2, 3]);
+        assert!(distinct(std::iter::empty(), d).is_empty());
+    }
+}

@@ -9,6 +9,7 @@ pub mod appearance;
 pub mod confidence;
 pub mod contract;
 pub mod crops;
+pub mod cut;
 pub mod initial_pose;
 pub mod many;
 pub mod model;

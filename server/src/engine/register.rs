@@ -1,7 +1,8 @@
 //! Registration of one object from posed references (design: registration steps 1–5):
 //! segment every reference → positives/negatives → self-adaptation → target segments, made
 //! consistent across references (`geometry::fusion::segments`: split-off parts and missing
-//! positives added, fused-in neighbours cut) → fused canonical cloud and d̂ → reference crops
+//! positives added, fused-in neighbours cut) → fused canonical cloud and d̂ (beside the cloud
+//! of the targets a second segmentor cut, [`crate::engine::cut`]) → reference crops
 //! (embeddings over in-plane rolls, 3D keypoints). Fusion and the crops need only the target
 //! masks, so they run beside the second adaptation round, and the references' crops are cut and
 //! embedded side by side; each reference's crops still form one batch, so the model is the same
@@ -15,6 +16,7 @@ use rayon::prelude::*;
 
 use crate::engine::contract::CancelFlag;
 use crate::engine::crops::CropWindow;
+use crate::engine::cut::{centre_px, cut_mask, NEIGHBOUR_GROWTH};
 use crate::engine::initial_pose::{
     lift_keypoints, roll_angles, CROP_EXTENT_DIAMETERS, CROP_SIDE_PX, KEYPOINTS_PER_CROP,
 };
@@ -27,7 +29,9 @@ use crate::error::{Error, Result};
 use crate::frame::{DepthMm, RgbdFrame};
 use crate::geometry::cloud::from_rgbd;
 use crate::geometry::fusion::segments::{select_object_segments, SegmentSelection, SegmentedView};
-use crate::geometry::fusion::{extent_consistent_views, fuse_views, FusionParams, PosedView};
+use crate::geometry::fusion::{
+    extent_consistent_views, fuse_views, CanonicalCloud as FusedCloud, FusionParams, PosedView,
+};
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
 use crate::math::{Intrinsics, Iso3};
 use crate::units::mm_from_m;
@@ -263,10 +267,12 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
-/// Registers an object; see the module docs.
+/// Registers an object; see the module docs. `cut_with` segments the references a second time
+/// to cut the targets ([`crate::engine::cut`]).
 pub fn register(
     refs: &[RefInput<'_>],
     segmentor: &dyn Segmentor,
+    cut_with: Option<&dyn Segmentor>,
     nets: &dyn Networks,
     adapt_config: &AdaptConfig,
     roll_steps: usize,
@@ -277,14 +283,17 @@ pub fn register(
     }
     let mut timings = RegistrationTimings::default();
     let t0 = Instant::now();
-    let segmented: Vec<(Segmentation, FeatureGrid)> = refs
+    let (segmented, cuts): (Vec<(Segmentation, FeatureGrid)>, Vec<Option<Segmentation>>) = refs
         .par_iter()
         .map(|r| {
             let features = colour_geometry_features(r.frame, FEATURE_CELL_PX)?;
             let seg = segmentor.segment(r.frame)?;
-            Ok((seg, features))
+            let cut = cut_with.map(|c| c.segment(r.frame)).transpose()?;
+            Ok(((seg, features), cut))
         })
-        .collect::<Result<_>>()?;
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .unzip();
     let adapt_refs: Vec<Reference> = segmented
         .iter()
         .zip(refs)
@@ -324,6 +333,25 @@ pub fn register(
         .into_iter()
         .map(|m| (m.iter().filter(|x| **x).count() >= MIN_MASK_PX).then_some(m))
         .collect();
+    // The learned grouping's cut of each target; `None` where it changes no mask.
+    let cut_masks: Vec<Option<Vec<bool>>> = masks
+        .iter()
+        .zip(&cuts)
+        .zip(refs)
+        .map(|((m, cut), r)| match (m, cut) {
+            (Some(m), Some(cut)) => Some(
+                cut_mask(
+                    m,
+                    cut,
+                    centre_px(r.frame, &r.camera_from_object),
+                    MIN_MASK_PX,
+                )
+                .unwrap_or_else(|| m.clone()),
+            ),
+            (m, _) => m.clone(),
+        })
+        .collect();
+    let cut_masks = (cut_masks != masks).then_some(cut_masks);
     cancel.check("fusion")?;
     // The second adaptation needs only the selected segments; fusion and the crops need only
     // the masks: run them side by side (the crops mostly wait for the inference thread, the
@@ -342,7 +370,7 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, nets, roll_steps, cancel),
+        || fuse_and_crop(refs, &masks, cut_masks.as_deref(), nets, roll_steps, cancel),
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -379,16 +407,35 @@ type FusedAndCropped = (f32, CanonicalCloud, Vec<ReferenceView>, f64, f64);
 
 /// Registration steps 4–5 from the target masks (geometry masks: no support-band pixels):
 /// fused canonical cloud and d̂, then the reference crops (embeddings over `roll_steps`
-/// in-plane rolls, 3D keypoints).
+/// in-plane rolls, 3D keypoints). With `cut_masks`, both sets are fused and the cut one is
+/// kept when the uncut cloud is [`NEIGHBOUR_GROWTH`] times larger.
 fn fuse_and_crop(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],
+    cut_masks: Option<&[Option<Vec<bool>>]>,
     nets: &dyn Networks,
     roll_steps: usize,
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    let (diameter_m, canonical, _) = fuse_canonical(refs, masks)?;
+    let (mut fused, _) = fuse_canonical(refs, masks)?;
+    let mut masks = masks;
+    if let Some(cut) = cut_masks {
+        // A cut that leaves no usable target keeps the uncut cloud.
+        if let Ok((cut_fused, _)) = fuse_canonical(refs, cut) {
+            let used = fused.diameter_m > NEIGHBOUR_GROWTH * cut_fused.diameter_m;
+            tracing::debug!(
+                diameter_m = fused.diameter_m,
+                cut_diameter_m = cut_fused.diameter_m,
+                used,
+                "cut targets fused"
+            );
+            if used {
+                (fused, masks) = (cut_fused, cut);
+            }
+        }
+    }
+    let (diameter_m, canonical) = model_cloud(&fused)?;
     let fuse_ms = ms(t2);
     cancel.check("reference crops")?;
 
@@ -411,13 +458,12 @@ fn fuse_and_crop(
 /// Registration step 4 from the target masks (`None` = no target in that reference): the
 /// references' target clouds, less those `options` reject, fused in the object frame
 /// ([`fuse_views`], 3 mm voxels, a point kept on two views' support, clusters detached from the
-/// object's body dropped), then
-/// downsampled with normals and FPFH for registration. Hands back d̂ (m), the canonical cloud
-/// and how many references it was fused from.
+/// object's body dropped). Hands back the fused cloud (its d̂ included) and how many
+/// references it was fused from; [`model_cloud`] makes the model's cloud of it.
 pub fn fuse_canonical(
     refs: &[RefInput<'_>],
     masks: &[Option<Vec<bool>>],
-) -> Result<(f32, CanonicalCloud, usize)> {
+) -> Result<(FusedCloud, usize)> {
     if refs.len() != masks.len() {
         return Err(Error::invalid(
             "masks",
@@ -481,6 +527,12 @@ pub fn fuse_canonical(
             ..Default::default()
         },
     )?;
+    Ok((fused, views.len()))
+}
+
+/// The model's canonical cloud from a fused cloud: downsampled with normals, with FPFH for
+/// registration. Hands back d̂ (m) and the cloud.
+fn model_cloud(fused: &FusedCloud) -> Result<(f32, CanonicalCloud)> {
     let diameter_m = fused.diameter_m;
     let params = registration_params(diameter_m, 0);
     let (down, tree) = downsample_with_normals(
@@ -502,7 +554,7 @@ pub fn fuse_canonical(
         points_in_object: prepared.cloud.points,
         voxel_m: params.voxel_m,
     };
-    Ok((diameter_m, canonical, views.len()))
+    Ok((diameter_m, canonical))
 }
 
 /// One reference's crops over `rolls`, their embeddings and the first crop's keypoints lifted to

@@ -94,6 +94,9 @@ pub fn segmentor_for(nets: &dyn Networks, config: &EngineConfig) -> Arc<dyn Segm
 pub struct Sa6dEngine {
     nets: Arc<dyn Networks>,
     segmentor: Arc<dyn Segmentor>,
+    /// The learned grouping that cuts registration's targets ([`crate::engine::cut`]), when the
+    /// segmentor is the geometric one and the networks have the pair model.
+    cutter: Option<Arc<dyn Segmentor>>,
     config: EngineConfig,
 }
 
@@ -101,8 +104,15 @@ impl Sa6dEngine {
     /// An engine over the given networks with the segmentor the settings name
     /// ([`segmentor_for`]).
     pub fn new(nets: Arc<dyn Networks>, config: EngineConfig) -> Self {
+        let cutter = nets
+            .pair_scorer()
+            .filter(|_| config.segmentor == SegmentorKind::Geometric)
+            .map(|scorer| -> Arc<dyn Segmentor> {
+                Arc::new(LearnedSegmentor::new(scorer, config.segment.clone()))
+            });
         Self {
             segmentor: segmentor_for(nets.as_ref(), &config),
+            cutter,
             nets,
             config,
         }
@@ -289,6 +299,7 @@ impl PoseEngine for Sa6dEngine {
         let reg = register(
             &inputs,
             self.segmentor.as_ref(),
+            self.cutter.as_deref(),
             self.nets.as_ref(),
             &adapt,
             self.config.roll_steps,

@@ -283,17 +283,14 @@ pub fn register(
     }
     let mut timings = RegistrationTimings::default();
     let t0 = Instant::now();
-    let (segmented, cuts): (Vec<(Segmentation, FeatureGrid)>, Vec<Option<Segmentation>>) = refs
+    let segmented: Vec<(Segmentation, FeatureGrid)> = refs
         .par_iter()
         .map(|r| {
             let features = colour_geometry_features(r.frame, FEATURE_CELL_PX)?;
             let seg = segmentor.segment(r.frame)?;
-            let cut = cut_with.map(|c| c.segment(r.frame)).transpose()?;
-            Ok(((seg, features), cut))
+            Ok((seg, features))
         })
-        .collect::<Result<Vec<_>>>()?
-        .into_iter()
-        .unzip();
+        .collect::<Result<_>>()?;
     let adapt_refs: Vec<Reference> = segmented
         .iter()
         .zip(refs)
@@ -333,25 +330,6 @@ pub fn register(
         .into_iter()
         .map(|m| (m.iter().filter(|x| **x).count() >= MIN_MASK_PX).then_some(m))
         .collect();
-    // The learned grouping's cut of each target; `None` where it changes no mask.
-    let cut_masks: Vec<Option<Vec<bool>>> = masks
-        .iter()
-        .zip(&cuts)
-        .zip(refs)
-        .map(|((m, cut), r)| match (m, cut) {
-            (Some(m), Some(cut)) => Some(
-                cut_mask(
-                    m,
-                    cut,
-                    centre_px(r.frame, &r.camera_from_object),
-                    MIN_MASK_PX,
-                )
-                .unwrap_or_else(|| m.clone()),
-            ),
-            (m, _) => m.clone(),
-        })
-        .collect();
-    let cut_masks = (cut_masks != masks).then_some(cut_masks);
     cancel.check("fusion")?;
     // The second adaptation needs only the selected segments; fusion and the crops need only
     // the masks: run them side by side (the crops mostly wait for the inference thread, the
@@ -370,7 +348,10 @@ pub fn register(
             .map(|(state, _)| state);
             (state, ms(t))
         },
-        || fuse_and_crop(refs, &masks, cut_masks.as_deref(), nets, roll_steps, cancel),
+        || {
+            let cut_masks = cut_targets(refs, &masks, cut_with)?;
+            fuse_and_crop(refs, &masks, cut_masks.as_deref(), nets, roll_steps, cancel)
+        },
     );
     let (state, whole_ms) = adapted;
     let state = state?;
@@ -399,6 +380,31 @@ pub fn register(
         model,
         timings,
     })
+}
+
+/// Each target cut by `cut_with`'s segmentation of its reference ([`cut_mask`]); `None`
+/// without a cutter or where the cut changes no mask. It runs beside the second adaptation.
+fn cut_targets(
+    refs: &[RefInput<'_>],
+    masks: &[Option<Vec<bool>>],
+    cut_with: Option<&dyn Segmentor>,
+) -> Result<Option<Vec<Option<Vec<bool>>>>> {
+    let Some(cutter) = cut_with else {
+        return Ok(None);
+    };
+    let cut: Vec<Option<Vec<bool>>> = refs
+        .par_iter()
+        .zip(masks)
+        .map(|(r, m)| {
+            let Some(m) = m else { return Ok(None) };
+            let seg = cutter.segment(r.frame)?;
+            let centre = centre_px(r.frame, &r.camera_from_object);
+            Ok(Some(
+                cut_mask(m, &seg, centre, MIN_MASK_PX).unwrap_or_else(|| m.clone()),
+            ))
+        })
+        .collect::<Result<_>>()?;
+    Ok((cut != masks).then_some(cut))
 }
 
 /// What [`fuse_and_crop`] builds: d̂ (m), the canonical cloud, the reference views (their

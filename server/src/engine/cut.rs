@@ -5,29 +5,21 @@
 //! one and replaces it only when it is much smaller: the learned grouping splits thin objects
 //! that the rules keep whole, and a cut that only trims must not shrink the model.
 
-use crate::frame::RgbdFrame;
-use crate::math::{Iso3, Point3};
 use crate::vision::segment::{Segmentation, NO_SEGMENT};
 
 /// The uncut cloud's d̂ over the cut cloud's above which the uncut one took in a neighbour and
 /// the cut masks are used.
 pub const NEIGHBOUR_GROWTH: f32 = 1.25;
 
-/// The pixel the object origin projects to, when inside the frame.
-pub fn centre_px(frame: &RgbdFrame, camera_from_object: &Iso3) -> Option<(u32, u32)> {
-    let t = camera_from_object.translation.vector;
-    let (u, v) = frame.intrinsics.project(&Point3::new(t.x, t.y, t.z))?;
-    let (w, h) = (frame.width() as f64, frame.height() as f64);
-    (u >= 0.0 && v >= 0.0 && u < w && v < h).then_some((u as u32, v as u32))
-}
-
-/// `mask` cut to the one segment of `cut` that holds the object: the segment under `centre`
-/// when at least half of it lies inside `mask`, else the one with the most pixels inside it.
-/// `None` when the cut would leave fewer than `min_px` pixels (the caller keeps `mask`).
+/// `mask` cut to the one segment of `cut` that holds the object: the segment at the projected
+/// object centre `centre_px` when at least half of it lies inside `mask`, else the one with the
+/// most pixels inside it (a centre on a hole falls back to the overlap, not to the nearest
+/// segment, which may be the neighbour). `None` when the cut would leave fewer than `min_px`
+/// pixels (the caller keeps `mask`).
 pub fn cut_mask(
     mask: &[bool],
     cut: &Segmentation,
-    centre: Option<(u32, u32)>,
+    centre_px: Option<(f64, f64)>,
     min_px: usize,
 ) -> Option<Vec<bool>> {
     if mask.len() != cut.labels.len() {
@@ -41,8 +33,8 @@ pub fn cut_mask(
         inside[l] += usize::from(m);
     }
     inside[NO_SEGMENT as usize] = 0;
-    let at_centre = centre
-        .and_then(|(u, v)| cut.labels.get((v * cut.width + u) as usize).copied())
+    let at_centre = centre_px
+        .and_then(|(u, v)| cut.segment_near(u, v, 0))
         .filter(|&l| {
             let l = l as usize;
             l != NO_SEGMENT as usize && l <= n && 2 * inside[l] >= total[l]
@@ -75,7 +67,7 @@ mod tests {
     #[test]
     fn the_segment_under_the_centre_is_kept_and_the_neighbour_cut() {
         let (mask, seg) = scene();
-        let out = cut_mask(&mask, &seg, Some((1, 0)), 1).unwrap();
+        let out = cut_mask(&mask, &seg, Some((1.0, 0.0)), 1).unwrap();
         let want: Vec<bool> = (0..12).map(|i| i % 6 <= 2).collect();
         assert_eq!(out, want);
     }
@@ -87,7 +79,7 @@ mod tests {
         for (i, m) in mask.iter_mut().enumerate() {
             *m = i % 6 <= 2 || i == 3;
         }
-        let out = cut_mask(&mask, &seg, Some((5, 1)), 1).unwrap();
+        let out = cut_mask(&mask, &seg, Some((5.0, 1.0)), 1).unwrap();
         assert_eq!(out.iter().filter(|x| **x).count(), 6);
         assert!(!out[3], "the neighbour's pixel is cut");
     }
@@ -95,7 +87,7 @@ mod tests {
     #[test]
     fn too_small_a_cut_or_a_size_mismatch_keeps_the_mask() {
         let (mask, seg) = scene();
-        assert!(cut_mask(&mask, &seg, Some((1, 0)), 7).is_none());
+        assert!(cut_mask(&mask, &seg, Some((1.0, 0.0)), 7).is_none());
         assert!(cut_mask(&mask[..6], &seg, None, 1).is_none());
     }
 }

@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use crate::engine::contract::CancelFlag;
 use crate::engine::crops::CropWindow;
-use crate::engine::cut::{centre_px, cut_mask, NEIGHBOUR_GROWTH};
+use crate::engine::cut::{cut_mask, NEIGHBOUR_GROWTH};
 use crate::engine::initial_pose::{
     lift_keypoints, roll_angles, CROP_EXTENT_DIAMETERS, CROP_SIDE_PX, KEYPOINTS_PER_CROP,
 };
@@ -33,7 +33,7 @@ use crate::geometry::fusion::{
     extent_consistent_views, fuse_views, CanonicalCloud as FusedCloud, FusionParams, PosedView,
 };
 use crate::geometry::pipeline::{downsample_with_normals, with_features, NormalHint};
-use crate::math::{Intrinsics, Iso3};
+use crate::math::{Intrinsics, Iso3, Point3};
 use crate::units::mm_from_m;
 use crate::vision::adapt::{adapt, AdaptConfig, AdaptedState, Reference};
 use crate::vision::features::{colour_geometry_features, FeatureGrid};
@@ -398,10 +398,10 @@ fn cut_targets(
         .map(|(r, m)| {
             let Some(m) = m else { return Ok(None) };
             let seg = cutter.segment(r.frame)?;
-            let centre = centre_px(r.frame, &r.camera_from_object);
-            Ok(Some(
-                cut_mask(m, &seg, centre, MIN_MASK_PX).unwrap_or_else(|| m.clone()),
-            ))
+            let t = r.camera_from_object.translation.vector;
+            let centre = r.frame.intrinsics.project(&Point3::from(t));
+            let cut = cut_mask(m, &seg, centre, MIN_MASK_PX);
+            Ok(Some(cut.unwrap_or_else(|| m.clone())))
         })
         .collect::<Result<_>>()?;
     Ok((cut != masks).then_some(cut))

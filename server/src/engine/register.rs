@@ -424,11 +424,11 @@ fn fuse_and_crop(
     cancel: &CancelFlag,
 ) -> Result<FusedAndCropped> {
     let t2 = Instant::now();
-    let (mut fused, _) = fuse_canonical(refs, masks)?;
+    let mut fused = fuse_canonical(refs, masks)?;
     let mut masks = masks;
     if let Some(cut) = cut_masks {
         // A cut that leaves no usable target keeps the uncut cloud.
-        if let Ok((cut_fused, _)) = fuse_canonical(refs, cut) {
+        if let Ok(cut_fused) = fuse_canonical(refs, cut) {
             let used = fused.diameter_m > NEIGHBOUR_GROWTH * cut_fused.diameter_m;
             tracing::debug!(
                 diameter_m = fused.diameter_m,
@@ -462,14 +462,11 @@ fn fuse_and_crop(
 }
 
 /// Registration step 4 from the target masks (`None` = no target in that reference): the
-/// references' target clouds, less those `options` reject, fused in the object frame
+/// references' target clouds, less those far larger than the others', fused in the object frame
 /// ([`fuse_views`], 3 mm voxels, a point kept on two views' support, clusters detached from the
-/// object's body dropped). Hands back the fused cloud (its d̂ included) and how many
-/// references it was fused from; [`model_cloud`] makes the model's cloud of it.
-pub fn fuse_canonical(
-    refs: &[RefInput<'_>],
-    masks: &[Option<Vec<bool>>],
-) -> Result<(FusedCloud, usize)> {
+/// object's body dropped). Hands back the fused cloud, its d̂ included; [`model_cloud`] makes
+/// the model's cloud of it.
+pub fn fuse_canonical(refs: &[RefInput<'_>], masks: &[Option<Vec<bool>>]) -> Result<FusedCloud> {
     if refs.len() != masks.len() {
         return Err(Error::invalid(
             "masks",
@@ -533,7 +530,7 @@ pub fn fuse_canonical(
             ..Default::default()
         },
     )?;
-    Ok((fused, views.len()))
+    Ok(fused)
 }
 
 /// The model's canonical cloud from a fused cloud: downsampled with normals, with FPFH for

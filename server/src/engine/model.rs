@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::engine::polish::TurnAxes;
 use crate::error::{Error, Result};
 use crate::geometry::pipeline::PreparedCloud;
+use crate::geometry::symmetry::Symmetry;
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Layout version of [`ObjectModel`]; bump whenever a field changes meaning or type.
@@ -77,12 +78,13 @@ pub struct ObjectModel {
 /// It is derived data: equality ignores it, a clone starts empty (the clone's cloud may be
 /// changed), and it is rebuilt when its size no longer matches the cloud.
 ///
-/// It also holds the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]), which
-/// depend only on the canonical cloud too.
+/// It also holds the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]) and the
+/// cloud's symmetry, which depend only on the canonical cloud too.
 #[derive(Default)]
 pub struct CanonicalIndexCache(
     OnceLock<Arc<PreparedCloud>>,
     OnceLock<(usize, Option<TurnAxes>)>,
+    OnceLock<(usize, Symmetry)>,
 );
 
 impl Clone for CanonicalIndexCache {
@@ -222,15 +224,24 @@ impl ObjectModel {
     }
 
     /// How the object looks the same when turned ([`crate::geometry::symmetry::detect`] on the
-    /// canonical cloud); registration reports it.
-    pub fn symmetry(&self) -> crate::geometry::symmetry::Symmetry {
+    /// canonical cloud): registration reports it and the polish samples finer where only the
+    /// print fixes the rotation. Computed on the first call, like [`Self::turn_axes`].
+    pub fn symmetry(&self) -> Symmetry {
         let c = &self.canonical;
-        crate::geometry::symmetry::detect(
-            &c.points_in_object,
-            &c.normals_in_object,
-            Some(&c.colors),
-            c.voxel_m,
-        )
+        let n = c.points_in_object.len();
+        let compute = || {
+            crate::geometry::symmetry::detect(
+                &c.points_in_object,
+                &c.normals_in_object,
+                Some(&c.colors),
+                c.voxel_m,
+            )
+        };
+        match self.canonical_index.2.get() {
+            Some((m, symmetry)) if *m == n => *symmetry,
+            Some(_) => compute(),
+            None => self.canonical_index.2.get_or_init(|| (n, compute())).1,
+        }
     }
 
     /// The polish's turn axes of the canonical cloud (`None` when it has too few points),
@@ -315,6 +326,21 @@ mod tests {
             Some(&c.canonical.normals_in_object),
         );
         assert_eq!(c.turn_axes(), small);
+        // So is the symmetry.
+        assert_eq!(m.symmetry(), m.symmetry());
+        assert!(m.canonical_index.2.get().is_some());
+        let _ = c.symmetry();
+        c.canonical.points_in_object.truncate(40);
+        c.canonical.normals_in_object.truncate(40);
+        c.canonical.colors.truncate(40);
+        c.canonical.fpfh.truncate(40 * 33);
+        let fresh = crate::geometry::symmetry::detect(
+            &c.canonical.points_in_object,
+            &c.canonical.normals_in_object,
+            Some(&c.canonical.colors),
+            c.canonical.voxel_m,
+        );
+        assert_eq!(c.symmetry(), fresh);
         // The serialised model does not carry the index.
         let json = serde_json::to_string(&m).unwrap();
         let back: ObjectModel = serde_json::from_str(&json).unwrap();

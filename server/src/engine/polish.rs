@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use crate::engine::refine::{icp_fine, Refined, ScoringContext};
 use crate::error::Result;
 use crate::geometry::pipeline::PreparedCloud;
-use crate::geometry::symmetry::{principal_axes, revolution_axis};
+use crate::geometry::symmetry::{principal_axes, revolution_axis, SymmetryClass};
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Rotation steps of the search, degrees, coarse to fine.
@@ -158,7 +158,22 @@ fn top_turns(ctx: &ScoringContext<'_>, start: &Refined, axes: &TurnAxes, k: usiz
 /// Basins the rotation climb starts from per polished pose ([`top_turns`]).
 const CLIMB_STARTS: usize = 3;
 
-/// Polishes the first `top` refined poses (best first on input): turn sweep about `axes` (the
+/// Coarsest rendering stride of the polish for an object that only its print fixes
+/// ([`SymmetryClass::TextureFixed`]): its roll rests on print a few pixels wide, which the
+/// coarser renderings of the other stages average away.
+const PRINT_MAX_STRIDE: u32 = 2;
+
+/// The polish's coarsest rendering stride for an object of symmetry `class`: finer where the
+/// print alone decides, as elsewhere for the others.
+pub fn polish_max_stride(class: SymmetryClass, max_stride: u32) -> u32 {
+    match class {
+        SymmetryClass::TextureFixed => max_stride.min(PRINT_MAX_STRIDE),
+        _ => max_stride,
+    }
+}
+
+/// Polishes the first `top` refined poses (best first on input; every pose is scored again with
+/// `ctx`, whose rendering stride may be finer than the refinement's): turn sweep about `axes` (the
 /// canonical cloud's [`TurnAxes`]; without them only a re-sort), a rotation climb from each of
 /// the [`CLIMB_STARTS`] best turns, fine ICP of the local cloud, re-score; keeps whichever of
 /// before/after scores higher, then re-sorts.
@@ -175,6 +190,12 @@ pub fn polish_top(
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
+    // Scores from a rendering at another stride do not compare: every pose is scored at the
+    // polish's own before the polish, and the final ranking, compare them.
+    let poses: Vec<Iso3> = refined.iter().map(|r| r.camera_from_object).collect();
+    for (r, score) in refined.iter_mut().zip(ctx.score_all(&poses)) {
+        r.score = score;
+    }
     // Each of the top poses is polished on its own: all of them at once, over all cores.
     refined[..n]
         .par_iter_mut()
@@ -363,10 +384,59 @@ mod tests {
             .class
         };
         let grey = vec![[150u8, 150, 150]; canonical.cloud.points.len()];
-        use crate::geometry::symmetry::SymmetryClass;
         assert_eq!(symmetry(&grey), SymmetryClass::Continuous);
         let printed = canonical.cloud.colors.as_deref().unwrap();
         assert_eq!(symmetry(printed), SymmetryClass::TextureFixed);
+    }
+
+    /// Scores carried in from another rendering do not decide the ranking: a far-off pose that
+    /// arrives first with a high score loses to the true pose once both are scored again.
+    #[test]
+    fn the_polish_ranks_by_its_own_scores() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let (frame, mask) = printed_can_frame(&truth);
+        let prepare = |c: PointCloud| PreparedCloud {
+            tree: KdTree::new(&c.points).unwrap(),
+            features: Vec::new(),
+            cloud: c,
+        };
+        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 2);
+        let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
+        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
+        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
+            .unwrap();
+        let off = Iso3::translation(0.2, 0.0, 0.0) * truth;
+        let carried = |pose: Iso3, score: f32| Refined {
+            camera_from_object: pose,
+            source: Source::Rpm,
+            score: crate::engine::score::PoseScore {
+                score,
+                ..Default::default()
+            },
+            icp_fitness: 0.0,
+        };
+        let mut refined = vec![carried(off, 0.99), carried(truth, 0.01)];
+        polish_top(&ctx, &local, 0.004, &mut refined, 1, Some(&axes)).unwrap();
+        let miss =
+            (refined[0].camera_from_object.translation.vector - truth.translation.vector).norm();
+        assert!(miss < 0.01, "{miss} m from the truth");
+        assert_eq!(refined[1].score, ctx.score(&refined[1].camera_from_object));
+        assert!(refined[0].score.score > refined[1].score.score);
+    }
+
+    /// Only an object that its print alone fixes is polished finer than the other stages.
+    #[test]
+    fn only_printed_symmetric_objects_are_polished_finer() {
+        assert_eq!(polish_max_stride(SymmetryClass::TextureFixed, 8), 2);
+        assert_eq!(polish_max_stride(SymmetryClass::TextureFixed, 1), 1);
+        for class in [
+            SymmetryClass::None,
+            SymmetryClass::Continuous,
+            SymmetryClass::Discrete,
+        ] {
+            assert_eq!(polish_max_stride(class, 8), 8, "{class:?}");
+        }
     }
 
     /// The turning centre is the middle of the extent, not the centroid: a box missing one face

@@ -16,7 +16,7 @@ use crate::engine::initial_pose::{
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::polish::polish_top;
+use crate::engine::polish::{polish_max_stride, polish_top};
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -731,7 +731,7 @@ pub fn detect(
             &canonical,
             d,
             model.canonical.voxel_m,
-            8,
+            polish_max_stride(model.symmetry().class, 8),
         );
         polish_top(
             &ctx,

@@ -725,13 +725,14 @@ pub fn detect(
     let icp = config.ablation != Ablation::NoRfm;
     let colour_refine = !geometry_only && config.ablation != Ablation::NoColourRefine;
     if icp && config.polish_top > 0 && colour_refine {
+        let max_stride = polish_max_stride(model.symmetry().class, 8);
         let ctx = ScoringContext::new(
             frame,
             &best.pixels.geometry_mask,
             &canonical,
             d,
             model.canonical.voxel_m,
-            polish_max_stride(model.symmetry().class, 8),
+            max_stride,
         );
         polish_top(
             &ctx,
@@ -741,6 +742,18 @@ pub fn detect(
             config.polish_top,
             model.turn_axes().as_ref(),
         )?;
+        if max_stride != 8 {
+            // The confidence was fitted on scores at the refinement's stride: the answer
+            // reports those, in the polish's ranking.
+            let coarse = ScoringContext {
+                max_stride: 8,
+                ..ctx
+            };
+            let poses: Vec<Iso3> = best.refined.iter().map(|r| r.camera_from_object).collect();
+            for (r, score) in best.refined.iter_mut().zip(coarse.score_all(&poses)) {
+                r.score = score;
+            }
+        }
     }
     clock.lap("refine");
     let Some(winner) = best.refined.first() else {

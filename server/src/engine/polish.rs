@@ -190,8 +190,8 @@ pub fn polish_top(
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
         return Ok(());
     };
-    // Scores from a rendering at another stride do not compare: every pose is scored at the
-    // polish's own before the polish, and the final ranking, compare them.
+    // Scores rendered at another stride do not compare with the polish's: every pose is scored
+    // again here, so that the polish and the final ranking compare like with like.
     let poses: Vec<Iso3> = refined.iter().map(|r| r.camera_from_object).collect();
     for (r, score) in refined.iter_mut().zip(ctx.score_all(&poses)) {
         r.score = score;

@@ -220,6 +220,10 @@ impl Clock {
     }
 }
 
+/// Coarsest rendering stride of the pose scoring; the scorer renders at the canonical cloud's
+/// point spacing in pixels where that is finer.
+const SCORE_MAX_STRIDE: u32 = 8;
+
 /// Default of [`QueryConfig::verify_margin`] (identification score units: cosine to r*).
 const VERIFY_MARGIN: f32 = 0.1;
 
@@ -725,7 +729,7 @@ pub fn detect(
     let icp = config.ablation != Ablation::NoRfm;
     let colour_refine = !geometry_only && config.ablation != Ablation::NoColourRefine;
     if icp && config.polish_top > 0 && colour_refine {
-        let max_stride = polish_max_stride(model.symmetry().class, 8);
+        let max_stride = polish_max_stride(model.symmetry().class, SCORE_MAX_STRIDE);
         let ctx = ScoringContext::new(
             frame,
             &best.pixels.geometry_mask,
@@ -742,11 +746,11 @@ pub fn detect(
             config.polish_top,
             model.turn_axes().as_ref(),
         )?;
-        if max_stride != 8 {
+        if max_stride != SCORE_MAX_STRIDE {
             // The confidence was fitted on scores at the refinement's stride: the answer
             // reports those, in the polish's ranking.
             let coarse = ScoringContext {
-                max_stride: 8,
+                max_stride: SCORE_MAX_STRIDE,
                 ..ctx
             };
             let poses: Vec<Iso3> = best.refined.iter().map(|r| r.camera_from_object).collect();
@@ -913,7 +917,7 @@ fn judge(v: &Verifier<'_>, pixels: CandidatePixels, clock: &mut Clock) -> Result
         canonical,
         d,
         model.canonical.voxel_m,
-        8,
+        SCORE_MAX_STRIDE,
     );
 
     if let Some(seeds) = seeds {

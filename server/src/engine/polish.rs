@@ -306,6 +306,38 @@ mod tests {
         (frame, mask)
     }
 
+    /// What a whole polish of the printed can needs: its frame and mask under a true pose, the
+    /// coarse canonical cloud, the local cloud of the frame, the turn axes.
+    struct CanScene {
+        frame: RgbdFrame,
+        mask: Vec<bool>,
+        canonical: PreparedCloud,
+        local: PreparedCloud,
+        axes: TurnAxes,
+    }
+
+    /// The printed can seen under `truth` ([`printed_can_frame`]), made ready for [`polish_top`].
+    fn printed_can_scene(truth: &Iso3) -> CanScene {
+        let (frame, mask) = printed_can_frame(truth);
+        let prepare = |c: PointCloud| PreparedCloud {
+            tree: KdTree::new(&c.points).unwrap(),
+            features: Vec::new(),
+            cloud: c,
+        };
+        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
+        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
+        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
+            .unwrap();
+        CanScene {
+            frame,
+            mask,
+            canonical,
+            local,
+            axes,
+        }
+    }
+
     /// The sweep about the principal axes and the climb find a printed can's roll from a start
     /// turned 110° about its axis, where ICP would stay.
     #[test]
@@ -349,18 +381,14 @@ mod tests {
     #[test]
     fn polish_corrects_a_quarter_turn_of_a_printed_can() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
-        let (frame, mask) = printed_can_frame(&truth);
-        let prepare = |c: PointCloud| PreparedCloud {
-            tree: KdTree::new(&c.points).unwrap(),
-            features: Vec::new(),
-            cloud: c,
-        };
-        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let CanScene {
+            frame,
+            mask,
+            canonical,
+            local,
+            axes,
+        } = printed_can_scene(&truth);
         let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 8);
-        let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
-        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
-        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
-            .unwrap();
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 90f32.to_radians()));
         let mut refined = vec![Refined {
             camera_from_object: start_pose,
@@ -394,18 +422,14 @@ mod tests {
     #[test]
     fn the_polish_ranks_by_its_own_scores() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
-        let (frame, mask) = printed_can_frame(&truth);
-        let prepare = |c: PointCloud| PreparedCloud {
-            tree: KdTree::new(&c.points).unwrap(),
-            features: Vec::new(),
-            cloud: c,
-        };
-        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let CanScene {
+            frame,
+            mask,
+            canonical,
+            local,
+            axes,
+        } = printed_can_scene(&truth);
         let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 2);
-        let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
-        let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
-        let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
-            .unwrap();
         let off = Iso3::translation(0.2, 0.0, 0.0) * truth;
         let carried = |pose: Iso3, score: f32| Refined {
             camera_from_object: pose,

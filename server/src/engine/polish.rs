@@ -381,14 +381,8 @@ mod tests {
     #[test]
     fn polish_corrects_a_quarter_turn_of_a_printed_can() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
-        let CanScene {
-            frame,
-            mask,
-            canonical,
-            local,
-            axes,
-        } = printed_can_scene(&truth);
-        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 8);
+        let scene = printed_can_scene(&truth);
+        let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 8);
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 90f32.to_radians()));
         let mut refined = vec![Refined {
             camera_from_object: start_pose,
@@ -396,7 +390,15 @@ mod tests {
             score: ctx.score(&start_pose),
             icp_fitness: 0.0,
         }];
-        polish_top(&ctx, &local, 0.004, &mut refined, 1, Some(&axes)).unwrap();
+        polish_top(
+            &ctx,
+            &scene.local,
+            0.004,
+            &mut refined,
+            1,
+            Some(&scene.axes),
+        )
+        .unwrap();
         let err = refined[0]
             .camera_from_object
             .rotation
@@ -404,16 +406,16 @@ mod tests {
         assert!(err < 5f32.to_radians(), "{} deg", err.to_degrees());
         let symmetry = |colors: &[[u8; 3]]| {
             crate::geometry::symmetry::detect(
-                &canonical.cloud.points,
-                canonical.cloud.normals.as_deref().unwrap(),
+                &scene.canonical.cloud.points,
+                scene.canonical.cloud.normals.as_deref().unwrap(),
                 Some(colors),
                 0.004,
             )
             .class
         };
-        let grey = vec![[150u8, 150, 150]; canonical.cloud.points.len()];
+        let grey = vec![[150u8, 150, 150]; scene.canonical.cloud.points.len()];
         assert_eq!(symmetry(&grey), SymmetryClass::Continuous);
-        let printed = canonical.cloud.colors.as_deref().unwrap();
+        let printed = scene.canonical.cloud.colors.as_deref().unwrap();
         assert_eq!(symmetry(printed), SymmetryClass::TextureFixed);
     }
 
@@ -422,14 +424,8 @@ mod tests {
     #[test]
     fn the_polish_ranks_by_its_own_scores() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
-        let CanScene {
-            frame,
-            mask,
-            canonical,
-            local,
-            axes,
-        } = printed_can_scene(&truth);
-        let ctx = ScoringContext::new(&frame, &mask, &canonical, 0.12, 0.004, 2);
+        let scene = printed_can_scene(&truth);
+        let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 2);
         let off = Iso3::translation(0.2, 0.0, 0.0) * truth;
         let carried = |pose: Iso3, score: f32| Refined {
             camera_from_object: pose,
@@ -441,7 +437,15 @@ mod tests {
             icp_fitness: 0.0,
         };
         let mut refined = vec![carried(off, 0.99), carried(truth, 0.01)];
-        polish_top(&ctx, &local, 0.004, &mut refined, 1, Some(&axes)).unwrap();
+        polish_top(
+            &ctx,
+            &scene.local,
+            0.004,
+            &mut refined,
+            1,
+            Some(&scene.axes),
+        )
+        .unwrap();
         let miss =
             (refined[0].camera_from_object.translation.vector - truth.translation.vector).norm();
         assert!(miss < 0.01, "{miss} m from the truth");

@@ -33,7 +33,7 @@ os.environ["OMP_NUM_THREADS"] = "1"
 import numpy as np  # noqa: E402
 
 CUES = ["segment_cosine", "conf_seg", "pose_score", "depth_agreement", "silhouette_iou",
-        "appearance", "rival_score", "support", "confirmed_share", "occluded_share"]
+        "appearance", "rival_score", "support", "confirmed_share", "occluded_share", "turn_rival"]
 # (seed, meshes from --meshes, stacked-clutter share); the last is held out.
 SETS = [
     (24101, ["obj_000007.ply", "obj_000009.ply"], 0.0),

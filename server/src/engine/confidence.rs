@@ -36,11 +36,14 @@ pub struct ConfidenceCues {
     pub confirmed_share: f32,
     /// Share of the winner's rendered pixels hidden by something in front.
     pub occluded_share: f32,
+    /// The polish's best clearly turned basin over the winner's score
+    /// ([`QueryOutcome::turn_rival`]): near 1 when a wrong roll or flip fits almost as well.
+    pub turn_rival: f32,
 }
 
 /// Names of [`ConfidenceCues::row`]'s columns, in order: the header of the evaluation's
 /// `answers.csv`, from which the confidence model is trained.
-pub const CUE_COLUMNS: [&str; 10] = [
+pub const CUE_COLUMNS: [&str; 11] = [
     "segment_cosine",
     "conf_seg",
     "pose_score",
@@ -51,11 +54,12 @@ pub const CUE_COLUMNS: [&str; 10] = [
     "support",
     "confirmed_share",
     "occluded_share",
+    "turn_rival",
 ];
 
 impl ConfidenceCues {
     /// The cues as one row, in [`CUE_COLUMNS`] order.
-    pub fn row(&self) -> [f32; 10] {
+    pub fn row(&self) -> [f32; 11] {
         [
             self.segment_cosine,
             self.conf_seg,
@@ -67,6 +71,7 @@ impl ConfidenceCues {
             self.support,
             self.confirmed_share,
             self.occluded_share,
+            self.turn_rival,
         ]
     }
 }
@@ -114,21 +119,23 @@ pub fn confidence_cues(
         support: same as f32 / out.candidates.len() as f32,
         confirmed_share: winner.score.consistent as f32 / rendered,
         occluded_share: winner.score.occluded as f32 / rendered,
+        turn_rival: out.turn_rival,
     })
 }
 
 /// Weights of the cues ([`CUE_COLUMNS`] order) in [`pose_confidence`]'s logistic regression,
 /// fitted by `models/train_confidence.py` on generated scenes (`models/answer_confidence.json`).
-const CONFIDENCE_WEIGHTS: [f32; 10] = [
-    3.71165, 0.0087778, -0.0646235, 4.52847, 5.74907, 4.78105, -6.27235, 2.02354, 0.764399, 1.46635,
+const CONFIDENCE_WEIGHTS: [f32; 11] = [
+    2.78793, 0.00459697, 0.603312, 4.45107, 6.05422, 5.84679, -6.42787, 1.07236, 2.02245, 2.18883,
+    -1.97866,
 ];
 
 /// The bias of [`pose_confidence`]'s logistic regression.
-const CONFIDENCE_BIAS: f32 = -13.1596;
+const CONFIDENCE_BIAS: f32 = -12.6824;
 
 /// Below this confidence a found answer is reported not present, when the engine's own
 /// presence test applies: the level that keeps 95 % of the training scenes' present answers.
-pub const MIN_FOUND_CONFIDENCE: f32 = 0.04385;
+pub const MIN_FOUND_CONFIDENCE: f32 = 0.02262;
 
 /// The reported confidence, in (0, 1): the probability that the pose is right (ADD-0.1d), from
 /// a logistic regression on the cues trained on generated scenes where the object was present
@@ -176,6 +183,7 @@ mod tests {
             timings: Vec::new(),
             candidates,
             track: crate::engine::contract::Track::Unspecified,
+            turn_rival: 0.0,
         }
     }
 
@@ -240,6 +248,7 @@ mod tests {
                 support: c[7],
                 confirmed_share: c[8],
                 occluded_share: c[9],
+                turn_rival: c[10],
             };
             assert_eq!(cues.row().to_vec(), c);
             assert!((pose_confidence(&cues) - want).abs() < 1e-3, "{c:?}");

@@ -207,6 +207,7 @@ fn confidence_floor(out: QueryOutcome, confidence: f32, floor: f32) -> QueryOutc
         mask: None,
         winner: None,
         candidates: Vec::new(),
+        turn_rival: 0.0,
         ..out
     }
 }
@@ -314,6 +315,7 @@ mod tests {
             }],
             candidates: Vec::new(),
             track: Default::default(),
+            turn_rival: 0.0,
         };
         let floor = MIN_FOUND_CONFIDENCE;
         let kept = confidence_floor(found.clone(), floor, floor);
@@ -341,6 +343,7 @@ mod tests {
             timings: Vec::new(),
             candidates: Vec::new(),
             track,
+            turn_rival: 0.0,
         };
         let excluded = vec![true, true, false, false];
         let own = answer(vec![false, true, true, true], Track::Unspecified);

@@ -172,11 +172,19 @@ pub fn polish_max_stride(class: SymmetryClass, max_stride: u32) -> u32 {
     }
 }
 
+/// Two climbed basins whose rotations differ by less than this, degrees, are one answer to
+/// [`polish_top`]'s turn rival.
+const RIVAL_MIN_TURN_DEG: Real = 15.0;
+
 /// Polishes the first `top` refined poses (best first on input; every pose is scored again with
 /// `ctx`, whose rendering stride may be finer than the refinement's): turn sweep about `axes` (the
 /// canonical cloud's [`TurnAxes`]; without them only a re-sort), a rotation climb from each of
 /// the [`CLIMB_STARTS`] best turns, fine ICP of the local cloud, re-score; keeps whichever of
 /// before/after scores higher, then re-sorts.
+///
+/// Returns the turn rival of the pose ranked first: the best score of a climbed basin turned
+/// clearly away from it, over its own score (0 when it was not polished or no basin was): near
+/// 1 when a turn that the print or the shape should rule out fits almost as well.
 pub fn polish_top(
     ctx: &ScoringContext<'_>,
     local: &PreparedCloud,
@@ -184,11 +192,11 @@ pub fn polish_top(
     refined: &mut [Refined],
     top: usize,
     axes: Option<&TurnAxes>,
-) -> Result<()> {
+) -> Result<f32> {
     let n = top.min(refined.len());
     let Some(axes) = axes else {
         refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
-        return Ok(());
+        return Ok(0.0);
     };
     // Scores rendered at another stride do not compare with the polish's: every pose is scored
     // again here, so that the polish and the final ranking compare like with like.
@@ -197,32 +205,62 @@ pub fn polish_top(
         r.score = score;
     }
     // Each of the top poses is polished on its own: all of them at once, over all cores.
-    refined[..n]
+    let rivals: Vec<f32> = refined[..n]
         .par_iter_mut()
-        .try_for_each(|r| -> Result<()> {
-            let climbed = top_turns(ctx, r, axes, CLIMB_STARTS)
+        .map(|r| -> Result<f32> {
+            let climbed: Vec<Refined> = top_turns(ctx, r, axes, CLIMB_STARTS)
                 .iter()
                 .map(|t| climb_rotation(ctx, t, &axes.centre))
+                .collect();
+            let Some(best) = climbed
+                .iter()
+                .copied()
                 .max_by(|a, b| a.score.score.total_cmp(&b.score.score))
-                .unwrap_or(*r);
-            if climbed.camera_from_object == r.camera_from_object {
-                return Ok(());
+            else {
+                return Ok(0.0);
+            };
+            let apart = RIVAL_MIN_TURN_DEG.to_radians();
+            let rival = climbed
+                .iter()
+                .filter(|c| {
+                    c.camera_from_object
+                        .rotation
+                        .angle_to(&best.camera_from_object.rotation)
+                        > apart
+                })
+                .map(|c| c.score.score)
+                .fold(0.0f32, f32::max);
+            let top_score = best.score.score.max(r.score.score);
+            if best.camera_from_object != r.camera_from_object {
+                let (pose, icp_fitness) =
+                    icp_fine(local, ctx.canonical, &best.camera_from_object, voxel_m)?;
+                let score = ctx.score(&pose);
+                if score.score > r.score.score {
+                    *r = Refined {
+                        camera_from_object: pose,
+                        source: r.source,
+                        score,
+                        icp_fitness,
+                    };
+                }
             }
-            let (pose, icp_fitness) =
-                icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
-            let score = ctx.score(&pose);
-            if score.score > r.score.score {
-                *r = Refined {
-                    camera_from_object: pose,
-                    source: r.source,
-                    score,
-                    icp_fitness,
-                };
-            }
-            Ok(())
-        })?;
-    refined.sort_by(|a, b| b.score.score.total_cmp(&a.score.score));
-    Ok(())
+            Ok(if top_score > 0.0 {
+                rival / top_score
+            } else {
+                0.0
+            })
+        })
+        .collect::<Result<_>>()?;
+    let mut ranked: Vec<(Refined, f32)> = refined
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (*r, rivals.get(i).copied().unwrap_or(0.0)))
+        .collect();
+    ranked.sort_by(|a, b| b.0.score.score.total_cmp(&a.0.score.score));
+    for (slot, (r, _)) in refined.iter_mut().zip(&ranked) {
+        *slot = *r;
+    }
+    Ok(ranked.first().map_or(0.0, |(_, rival)| *rival))
 }
 
 #[cfg(test)]
@@ -451,6 +489,39 @@ mod tests {
         assert!(miss < 0.01, "{miss} m from the truth");
         assert_eq!(refined[1].score, ctx.score(&refined[1].camera_from_object));
         assert!(refined[0].score.score > refined[1].score.score);
+    }
+
+    /// The turn rival says how close a clearly turned pose comes: far below 1 for a printed can
+    /// whose print shows, near 1 for the same can unpainted, whose rolls all fit alike.
+    #[test]
+    fn the_turn_rival_is_high_only_where_nothing_tells_the_roll() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let mut scene = printed_can_scene(&truth);
+        let rival_of = |scene: &CanScene| {
+            let ctx =
+                ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 2);
+            let mut refined = vec![Refined {
+                camera_from_object: truth,
+                source: Source::Rpm,
+                score: ctx.score(&truth),
+                icp_fitness: 0.0,
+            }];
+            polish_top(
+                &ctx,
+                &scene.local,
+                0.004,
+                &mut refined,
+                1,
+                Some(&scene.axes),
+            )
+            .unwrap()
+        };
+        let printed = rival_of(&scene);
+        let n = scene.canonical.cloud.points.len();
+        scene.canonical.cloud.colors = Some(vec![[150u8, 150, 150]; n]);
+        let plain = rival_of(&scene);
+        assert!(printed < 0.85, "printed {printed}");
+        assert!(plain > 0.95 && plain <= 1.0, "plain {plain}");
     }
 
     /// Only an object that its print alone fixes is polished finer than the other stages.

@@ -28,6 +28,7 @@ use crate::engine::verify::explained_segments;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
+use crate::geometry::symmetry::SymmetryClass;
 use crate::math::{Iso3, Point3};
 use crate::vision::features::{colour_geometry_features, FeatureGrid};
 use crate::vision::identify::{identify_with, Candidate, IdentifyOptions};
@@ -164,6 +165,9 @@ pub struct QueryOutcome {
     pub candidates: Vec<Refined>,
     /// Whether a prior was followed ([`Track::Unspecified`] without one).
     pub track: Track,
+    /// The polish's turn rival of the answer ([`polish_top`]; 0 without a polish, and for an
+    /// object whose turns look alike): a confidence cue.
+    pub turn_rival: f32,
 }
 
 /// Per-frame work that every object of one request shares: the segmentation and the features
@@ -593,6 +597,7 @@ pub fn track_prior(
         timings: clock.timings,
         candidates: vec![t.refined],
         track: Track::Tracking,
+        turn_rival: 0.0,
     }))
 }
 
@@ -653,6 +658,7 @@ pub fn detect(
             timings: clock.timings,
             candidates: Vec::new(),
             track: Track::Unspecified,
+            turn_rival: 0.0,
         }
     };
     if shortlist.is_empty() {
@@ -728,8 +734,10 @@ pub fn detect(
     cancel.check("refinement")?;
     let icp = config.ablation != Ablation::NoRfm;
     let colour_refine = !geometry_only && config.ablation != Ablation::NoColourRefine;
+    let mut turn_rival = 0.0;
     if icp && config.polish_top > 0 && colour_refine {
-        let max_stride = polish_max_stride(model.symmetry().class, SCORE_MAX_STRIDE);
+        let symmetry = model.symmetry().class;
+        let max_stride = polish_max_stride(symmetry, SCORE_MAX_STRIDE);
         let ctx = ScoringContext::new(
             frame,
             &best.pixels.geometry_mask,
@@ -738,7 +746,7 @@ pub fn detect(
             model.canonical.voxel_m,
             max_stride,
         );
-        polish_top(
+        let rival = polish_top(
             &ctx,
             &best.prepared,
             params.voxel_m,
@@ -746,6 +754,13 @@ pub fn detect(
             config.polish_top,
             model.turn_axes().as_ref(),
         )?;
+        // A turn of an object that looks the same turned is the same answer, not a rival.
+        if !matches!(
+            symmetry,
+            SymmetryClass::Continuous | SymmetryClass::Discrete
+        ) {
+            turn_rival = rival;
+        }
         if max_stride != SCORE_MAX_STRIDE {
             // The confidence was fitted on scores at the refinement's stride: the answer
             // reports those, in the polish's ranking.
@@ -781,6 +796,7 @@ pub fn detect(
         timings: clock.timings,
         candidates: best.refined,
         track: Track::Unspecified,
+        turn_rival,
     })
 }
 

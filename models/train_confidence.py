@@ -10,11 +10,12 @@
 2. Holds out the last seed and fits a logistic regression of "right" (absent objects count as
    wrong) on the cues, standardised, with an L2 penalty, by Newton steps. Prints, for the rule
    the engine had before (`pose_confidence`'s formula) and the fit, on the held-out seed: AUROC
-   over the present answers, and the share of absent answers below the threshold that keeps 95 %
-   of the present answers.
+   over the present answers, and, at the threshold that keeps 95 % of the right answers, the
+   shares of absent answers below it and of present answers kept.
 3. Refits on every seed and prints the weights on the raw cues (standardisation folded in), the
    confidence below which a found answer is reported not present (the one that keeps 95 % of
-   the present answers) and golden rows, to paste into `server/src/engine/confidence.rs`; writes
+   the right answers: a wrong pose of a present object is better reported not present too) and
+   golden rows, to paste into `server/src/engine/confidence.rs`; writes
    the same, with the recipe and figures, to `models/answer_confidence.json`.
 """
 
@@ -44,7 +45,7 @@ SETS = [
     (24106, ["obj_000009.ply", "obj_000014.ply"], 0.35),
 ]
 L2 = 1.0
-KEEP_PRESENT = 0.95
+KEEP_RIGHT = 0.95
 
 
 def run(cmd: list[str], log: str) -> None:
@@ -121,11 +122,11 @@ def auroc(score, y) -> float:
 
 
 def figures(score, present, correct) -> dict:
-    threshold = np.quantile(score[present], 1 - KEEP_PRESENT)
+    threshold = np.quantile(score[present & correct], 1 - KEEP_RIGHT)
     return {
         "auroc_present": round(auroc(score[present], correct[present]), 4),
         "absent_below_threshold": round(float((score[~present] < threshold).mean()), 4),
-        "right_kept": round(float((score[present & correct] >= threshold).mean()), 4),
+        "present_kept": round(float((score[present] >= threshold).mean()), 4),
     }
 
 
@@ -146,7 +147,7 @@ def main() -> None:
     held = {"rule": figures(rule(hx), hp, hc), "fit": figures(predict(raw, bias, hx), hp, hc)}
     ax, ap_, ac = stack(data)
     raw, bias = fit(ax, (ap_ & ac).astype(np.float64))
-    threshold = float(np.quantile(predict(raw, bias, ax[ap_]), 1 - KEEP_PRESENT))
+    threshold = float(np.quantile(predict(raw, bias, ax[ap_ & ac]), 1 - KEEP_RIGHT))
     golden = ax[:: max(1, len(ax) // 6)][:6]
     record = {
         "recipe": {"sets": SETS, "l2": L2, "cues": CUES},
@@ -163,7 +164,7 @@ def main() -> None:
           f"{int((~ap_).sum())} absent")
     print(f"held out (seed {SETS[-1][0]}): {json.dumps(held)}")
     print("weights:", ", ".join(f"{c} {w:+.5f}" for c, w in zip(CUES, raw)), f"bias {bias:+.5f}")
-    print(f"min found confidence (keeps {KEEP_PRESENT:.0%} of present answers): {threshold:.4f}")
+    print(f"min found confidence (keeps {KEEP_RIGHT:.0%} of right answers): {threshold:.4f}")
 
 
 if __name__ == "__main__":

@@ -134,8 +134,9 @@ const CONFIDENCE_WEIGHTS: [f32; 11] = [
 const CONFIDENCE_BIAS: f32 = -12.6824;
 
 /// Below this confidence a found answer is reported not present, when the engine's own
-/// presence test applies: the level that keeps 95 % of the training scenes' present answers.
-pub const MIN_FOUND_CONFIDENCE: f32 = 0.02262;
+/// presence test applies: the level that keeps 95 % of the training scenes' right answers (a
+/// pose more likely wrong than not is no better for a robot than no pose).
+pub const MIN_FOUND_CONFIDENCE: f32 = 0.2971;
 
 /// The reported confidence, in (0, 1): the probability that the pose is right (ADD-0.1d), from
 /// a logistic regression on the cues trained on generated scenes where the object was present

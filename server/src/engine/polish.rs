@@ -207,49 +207,7 @@ pub fn polish_top(
     // Each of the top poses is polished on its own: all of them at once, over all cores.
     let rivals: Vec<f32> = refined[..n]
         .par_iter_mut()
-        .map(|r| -> Result<f32> {
-            let climbed: Vec<Refined> = top_turns(ctx, r, axes, CLIMB_STARTS)
-                .iter()
-                .map(|t| climb_rotation(ctx, t, &axes.centre))
-                .collect();
-            let Some(best) = climbed
-                .iter()
-                .copied()
-                .max_by(|a, b| a.score.score.total_cmp(&b.score.score))
-            else {
-                return Ok(0.0);
-            };
-            let apart = RIVAL_MIN_TURN_DEG.to_radians();
-            let rival = climbed
-                .iter()
-                .filter(|c| {
-                    c.camera_from_object
-                        .rotation
-                        .angle_to(&best.camera_from_object.rotation)
-                        > apart
-                })
-                .map(|c| c.score.score)
-                .fold(0.0f32, f32::max);
-            let top_score = best.score.score.max(r.score.score);
-            if best.camera_from_object != r.camera_from_object {
-                let (pose, icp_fitness) =
-                    icp_fine(local, ctx.canonical, &best.camera_from_object, voxel_m)?;
-                let score = ctx.score(&pose);
-                if score.score > r.score.score {
-                    *r = Refined {
-                        camera_from_object: pose,
-                        source: r.source,
-                        score,
-                        icp_fitness,
-                    };
-                }
-            }
-            Ok(if top_score > 0.0 {
-                rival / top_score
-            } else {
-                0.0
-            })
-        })
+        .map(|r| polish_one(ctx, local, voxel_m, r, axes))
         .collect::<Result<_>>()?;
     let mut ranked: Vec<(Refined, f32)> = refined
         .iter()
@@ -261,6 +219,57 @@ pub fn polish_top(
         *slot = *r;
     }
     Ok(ranked.first().map_or(0.0, |(_, rival)| *rival))
+}
+
+/// Polishes one pose in place (see [`polish_top`]) and returns its turn rival.
+fn polish_one(
+    ctx: &ScoringContext<'_>,
+    local: &PreparedCloud,
+    voxel_m: Real,
+    r: &mut Refined,
+    axes: &TurnAxes,
+) -> Result<f32> {
+    let climbed: Vec<Refined> = top_turns(ctx, r, axes, CLIMB_STARTS)
+        .iter()
+        .map(|t| climb_rotation(ctx, t, &axes.centre))
+        .collect();
+    let Some(best) = climbed
+        .iter()
+        .copied()
+        .max_by(|a, b| a.score.score.total_cmp(&b.score.score))
+    else {
+        return Ok(0.0);
+    };
+    let apart = RIVAL_MIN_TURN_DEG.to_radians();
+    let rival = climbed
+        .iter()
+        .filter(|c| {
+            c.camera_from_object
+                .rotation
+                .angle_to(&best.camera_from_object.rotation)
+                > apart
+        })
+        .map(|c| c.score.score)
+        .fold(0.0f32, f32::max);
+    let top_score = best.score.score.max(r.score.score);
+    if best.camera_from_object != r.camera_from_object {
+        let (pose, icp_fitness) =
+            icp_fine(local, ctx.canonical, &best.camera_from_object, voxel_m)?;
+        let score = ctx.score(&pose);
+        if score.score > r.score.score {
+            *r = Refined {
+                camera_from_object: pose,
+                source: r.source,
+                score,
+                icp_fitness,
+            };
+        }
+    }
+    Ok(if top_score > 0.0 {
+        rival / top_score
+    } else {
+        0.0
+    })
 }
 
 #[cfg(test)]

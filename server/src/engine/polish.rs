@@ -363,6 +363,30 @@ mod tests {
         axes: TurnAxes,
     }
 
+    impl CanScene {
+        /// [`polish_top`] of one pose starting at `start`, scored at strides up to `max_stride`:
+        /// the polished pose and its turn rival.
+        fn polish_from(&self, start: &Iso3, max_stride: u32) -> (Refined, f32) {
+            let ctx = ScoringContext::new(
+                &self.frame,
+                &self.mask,
+                &self.canonical,
+                0.12,
+                0.004,
+                max_stride,
+            );
+            let mut refined = vec![Refined {
+                camera_from_object: *start,
+                source: Source::Rpm,
+                score: ctx.score(start),
+                icp_fitness: 0.0,
+            }];
+            let rival =
+                polish_top(&ctx, &self.local, 0.004, &mut refined, 1, Some(&self.axes)).unwrap();
+            (refined[0], rival)
+        }
+    }
+
     /// The printed can seen under `truth` ([`printed_can_frame`]), made ready for [`polish_top`].
     fn printed_can_scene(truth: &Iso3) -> CanScene {
         let (frame, mask) = printed_can_frame(truth);
@@ -429,24 +453,9 @@ mod tests {
     fn polish_corrects_a_quarter_turn_of_a_printed_can() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
         let scene = printed_can_scene(&truth);
-        let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 8);
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 90f32.to_radians()));
-        let mut refined = vec![Refined {
-            camera_from_object: start_pose,
-            source: Source::Rpm,
-            score: ctx.score(&start_pose),
-            icp_fitness: 0.0,
-        }];
-        polish_top(
-            &ctx,
-            &scene.local,
-            0.004,
-            &mut refined,
-            1,
-            Some(&scene.axes),
-        )
-        .unwrap();
-        let err = refined[0]
+        let (polished, _) = scene.polish_from(&start_pose, 8);
+        let err = polished
             .camera_from_object
             .rotation
             .angle_to(&truth.rotation);
@@ -506,29 +515,10 @@ mod tests {
     fn the_turn_rival_is_high_only_where_nothing_tells_the_roll() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
         let mut scene = printed_can_scene(&truth);
-        let rival_of = |scene: &CanScene| {
-            let ctx =
-                ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 2);
-            let mut refined = vec![Refined {
-                camera_from_object: truth,
-                source: Source::Rpm,
-                score: ctx.score(&truth),
-                icp_fitness: 0.0,
-            }];
-            polish_top(
-                &ctx,
-                &scene.local,
-                0.004,
-                &mut refined,
-                1,
-                Some(&scene.axes),
-            )
-            .unwrap()
-        };
-        let printed = rival_of(&scene);
+        let printed = scene.polish_from(&truth, 2).1;
         let n = scene.canonical.cloud.points.len();
         scene.canonical.cloud.colors = Some(vec![[150u8, 150, 150]; n]);
-        let plain = rival_of(&scene);
+        let plain = scene.polish_from(&truth, 2).1;
         assert!(printed < 0.85, "printed {printed}");
         assert!(plain > 0.95 && plain <= 1.0, "plain {plain}");
     }

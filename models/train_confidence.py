@@ -4,7 +4,8 @@
 
 1. Generates the training scenes with `sa6d synth` (seeds and meshes below, six procedural
    objects each, two of them with clutter stacked on flat tops) and answers every test frame with
-   `sa6d eval --detect-presence --out` (found-confidence floor off), which also asks for each
+   `sa6d eval --detect-presence --out` (found-confidence floor off: every query gets its pose),
+   which also asks for each
    object on as many frames that do not show it. Its `answers.csv` holds one row per found answer: whether the frame shows the
    object, whether the pose is right at ADD-0.1d, and the answer's confidence cues.
 2. Holds out the last seed and fits a logistic regression of "right" (absent objects count as
@@ -15,7 +16,9 @@
 3. Refits on every seed and prints the weights on the raw cues (standardisation folded in), the
    confidence below which a found answer is reported not present (the one that keeps 95 % of
    the right answers: a wrong pose of a present object is better reported not present too) and
-   golden rows, to paste into `server/src/engine/confidence.rs`; writes
+   golden rows, to paste into `server/src/engine/confidence.rs`. The floor is set on the answers
+   whose segment reached the object's presence threshold; below it an answer needs
+   `BELOW_THRESHOLD_FLOOR` (a pose more likely right than wrong). Writes
    the same, with the recipe and figures, to `models/answer_confidence.json`.
 """
 
@@ -34,7 +37,8 @@ os.environ["OMP_NUM_THREADS"] = "1"
 import numpy as np  # noqa: E402
 
 CUES = ["segment_cosine", "conf_seg", "pose_score", "depth_agreement", "silhouette_iou",
-        "appearance", "rival_score", "support", "confirmed_share", "occluded_share", "turn_rival"]
+        "appearance", "rival_score", "support", "confirmed_share", "occluded_share", "turn_rival",
+        "segment_margin"]
 # (seed, meshes from --meshes, stacked-clutter share); the last is held out.
 SETS = [
     (24101, ["obj_000007.ply", "obj_000009.ply"], 0.0),
@@ -46,6 +50,10 @@ SETS = [
 ]
 L2 = 1.0
 KEEP_RIGHT = 0.95
+# The found-confidence floor of an answer whose segment scored below the object's presence
+# threshold (segment_margin < 0), as `engine::confidence` applies it.
+BELOW_THRESHOLD_FLOOR = 0.5
+MARGIN = CUES.index("segment_margin")
 
 
 def run(cmd: list[str], log: str) -> None:
@@ -121,12 +129,22 @@ def auroc(score, y) -> float:
     return float(wins / (len(pos) * len(neg)))
 
 
-def figures(score, present, correct) -> dict:
-    threshold = np.quantile(score[present & correct], 1 - KEEP_RIGHT)
+def floor_of(score, x, right) -> float:
+    """The floor that keeps KEEP_RIGHT of the right answers whose segment passed its threshold."""
+    return float(np.quantile(score[right & (x[:, MARGIN] >= 0)], 1 - KEEP_RIGHT))
+
+
+def kept(score, x, floor) -> np.ndarray:
+    """Answers the engine reports found: `floor`, or the stricter one below the threshold."""
+    return np.where(x[:, MARGIN] < 0, score >= max(floor, BELOW_THRESHOLD_FLOOR), score >= floor)
+
+
+def figures(score, x, present, correct) -> dict:
+    found = kept(score, x, floor_of(score, x, present & correct))
     return {
         "auroc_present": round(auroc(score[present], correct[present]), 4),
-        "absent_below_threshold": round(float((score[~present] < threshold).mean()), 4),
-        "present_kept": round(float((score[present] >= threshold).mean()), 4),
+        "absent_below_threshold": round(float((~found[~present]).mean()), 4),
+        "present_kept": round(float(found[present].mean()), 4),
     }
 
 
@@ -144,13 +162,14 @@ def main() -> None:
     x, present, correct = stack(data[:-1])
     hx, hp, hc = data[-1]
     raw, bias = fit(x, (present & correct).astype(np.float64))
-    held = {"rule": figures(rule(hx), hp, hc), "fit": figures(predict(raw, bias, hx), hp, hc)}
+    held = {"rule": figures(rule(hx), hx, hp, hc), "fit": figures(predict(raw, bias, hx), hx, hp, hc)}
     ax, ap_, ac = stack(data)
     raw, bias = fit(ax, (ap_ & ac).astype(np.float64))
-    threshold = float(np.quantile(predict(raw, bias, ax[ap_ & ac]), 1 - KEEP_RIGHT))
+    threshold = floor_of(predict(raw, bias, ax), ax, ap_ & ac)
     golden = ax[:: max(1, len(ax) // 6)][:6]
     record = {
-        "recipe": {"sets": SETS, "l2": L2, "cues": CUES},
+        "recipe": {"sets": SETS, "l2": L2, "cues": CUES,
+                   "below_threshold_floor": BELOW_THRESHOLD_FLOOR},
         "rows": {"fit": int(len(x)), "held_out": int(len(hx)), "all": int(len(ax))},
         "held_out": held,
         "weights": raw.tolist(),
@@ -164,7 +183,8 @@ def main() -> None:
           f"{int((~ap_).sum())} absent")
     print(f"held out (seed {SETS[-1][0]}): {json.dumps(held)}")
     print("weights:", ", ".join(f"{c} {w:+.5f}" for c, w in zip(CUES, raw)), f"bias {bias:+.5f}")
-    print(f"min found confidence (keeps {KEEP_RIGHT:.0%} of right answers): {threshold:.4f}")
+    print(f"min found confidence (keeps {KEEP_RIGHT:.0%} of the right answers whose segment "
+          f"passed its threshold): {threshold:.4f}; below the threshold: {BELOW_THRESHOLD_FLOOR}")
 
 
 if __name__ == "__main__":

@@ -39,11 +39,14 @@ pub struct ConfidenceCues {
     /// The polish's best clearly turned basin over the winner's score
     /// ([`QueryOutcome::turn_rival`]): near 1 when a wrong roll or flip fits almost as well.
     pub turn_rival: f32,
+    /// The segment's score above the object's own presence threshold (set at registration
+    /// from its references): the segment cue on a scale shared by every object.
+    pub segment_margin: f32,
 }
 
 /// Names of [`ConfidenceCues::row`]'s columns, in order: the header of the evaluation's
 /// `answers.csv`, from which the confidence model is trained.
-pub const CUE_COLUMNS: [&str; 11] = [
+pub const CUE_COLUMNS: [&str; 12] = [
     "segment_cosine",
     "conf_seg",
     "pose_score",
@@ -55,11 +58,12 @@ pub const CUE_COLUMNS: [&str; 11] = [
     "confirmed_share",
     "occluded_share",
     "turn_rival",
+    "segment_margin",
 ];
 
 impl ConfidenceCues {
     /// The cues as one row, in [`CUE_COLUMNS`] order.
-    pub fn row(&self) -> [f32; 11] {
+    pub fn row(&self) -> [f32; 12] {
         [
             self.segment_cosine,
             self.conf_seg,
@@ -72,6 +76,7 @@ impl ConfidenceCues {
             self.confirmed_share,
             self.occluded_share,
             self.turn_rival,
+            self.segment_margin,
         ]
     }
 }
@@ -86,11 +91,13 @@ fn mean_point_distance_m(points: &[Point3], a: &Iso3, b: &Iso3) -> f32 {
 }
 
 /// Cues of `out`, comparing its candidates on `points_in_object` (the canonical cloud) with
-/// object diameter `diameter_m`; `None` when the query has no pose.
+/// object diameter `diameter_m`, its segment score against the object's `present_threshold`;
+/// `None` when the query has no pose.
 pub fn confidence_cues(
     out: &QueryOutcome,
     points_in_object: &[Point3],
     diameter_m: f32,
+    present_threshold: f32,
 ) -> Option<ConfidenceCues> {
     let winner = out.candidates.first()?;
     let stride = (points_in_object.len() / COMPARE_POINTS).max(1);
@@ -120,23 +127,39 @@ pub fn confidence_cues(
         confirmed_share: winner.score.consistent as f32 / rendered,
         occluded_share: winner.score.occluded as f32 / rendered,
         turn_rival: out.turn_rival,
+        segment_margin: out.segment_confidence - present_threshold,
     })
 }
 
 /// Weights of the cues ([`CUE_COLUMNS`] order) in [`pose_confidence`]'s logistic regression,
 /// fitted by `models/train_confidence.py` on generated scenes (`models/answer_confidence.json`).
-const CONFIDENCE_WEIGHTS: [f32; 11] = [
-    2.78793, 0.00459697, 0.603312, 4.45107, 6.05422, 5.84679, -6.42787, 1.07236, 2.02245, 2.18883,
-    -1.97866,
+const CONFIDENCE_WEIGHTS: [f32; 12] = [
+    0.585848, 0.00366791, -1.26288, 5.48898, 7.23845, 6.70324, -5.92927, 1.15267, 0.862516,
+    1.58451, -2.0862, 2.64754,
 ];
 
 /// The bias of [`pose_confidence`]'s logistic regression.
-const CONFIDENCE_BIAS: f32 = -12.6824;
+const CONFIDENCE_BIAS: f32 = -12.5105;
 
 /// Below this confidence a found answer is reported not present, when the engine's own
-/// presence test applies: the level that keeps 95 % of the training scenes' right answers (a
-/// pose more likely wrong than not is no better for a robot than no pose).
-pub const MIN_FOUND_CONFIDENCE: f32 = 0.2971;
+/// presence test applies: the level that keeps 95 % of the training scenes' right answers whose
+/// segment reached the object's presence threshold (a pose more likely wrong than not is no
+/// better for a robot than no pose).
+pub const MIN_FOUND_CONFIDENCE: f32 = 0.3047;
+
+/// The floor instead of [`MIN_FOUND_CONFIDENCE`] for an answer whose segment scored below the
+/// object's presence threshold: found only when the pose is more likely right than wrong.
+pub const MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD: f32 = 0.5;
+
+/// The found-confidence floor of an answer with `cues` under `floor` (the configured
+/// [`MIN_FOUND_CONFIDENCE`]; 0 turns both off): stricter when its segment is below the threshold.
+pub fn found_floor(cues: &ConfidenceCues, floor: f32) -> f32 {
+    if floor > 0.0 && cues.segment_margin < 0.0 {
+        floor.max(MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD)
+    } else {
+        floor
+    }
+}
 
 /// The reported confidence, in (0, 1): the probability that the pose is right (ADD-0.1d), from
 /// a logistic regression on the cues trained on generated scenes where the object was present
@@ -196,19 +219,41 @@ mod tests {
             .collect();
         let d = 0.2;
         let alone = outcome(vec![refined(0.8, 0.0), refined(0.7, 0.01)]);
-        let cues = confidence_cues(&alone, &points, d).unwrap();
+        let cues = confidence_cues(&alone, &points, d, 0.5).unwrap();
         assert_eq!((cues.rival_score, cues.support), (0.0, 1.0));
         let ambiguous = outcome(vec![
             refined(0.8, 0.0),
             refined(0.7, 0.01),
             refined(0.75, std::f32::consts::PI),
         ]);
-        let amb = confidence_cues(&ambiguous, &points, d).unwrap();
+        let amb = confidence_cues(&ambiguous, &points, d, 0.5).unwrap();
         assert_eq!(amb.rival_score, 0.75);
         assert!((amb.support - 2.0 / 3.0).abs() < 1e-6);
         assert!(pose_confidence(&amb) < pose_confidence(&cues));
         assert!(pose_confidence(&cues) <= 1.0);
-        assert!(confidence_cues(&outcome(Vec::new()), &points, d).is_none());
+        assert!(confidence_cues(&outcome(Vec::new()), &points, d, 0.5).is_none());
+    }
+
+    #[test]
+    fn a_segment_below_its_threshold_needs_a_pose_more_likely_right_than_wrong() {
+        let above = ConfidenceCues {
+            segment_margin: 0.01,
+            ..ConfidenceCues::default()
+        };
+        let below = ConfidenceCues {
+            segment_margin: -0.01,
+            ..ConfidenceCues::default()
+        };
+        assert_eq!(
+            found_floor(&above, MIN_FOUND_CONFIDENCE),
+            MIN_FOUND_CONFIDENCE
+        );
+        assert_eq!(
+            found_floor(&below, MIN_FOUND_CONFIDENCE),
+            MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD
+        );
+        // A floor turned off (as the training rows are collected) stays off.
+        assert_eq!(found_floor(&below, 0.0), 0.0);
     }
 
     /// The constants are the ones `models/train_confidence.py` fitted, and give its outputs.
@@ -234,6 +279,8 @@ mod tests {
         ));
         let floor = record["min_found_confidence"].as_f64().unwrap() as f32;
         assert!(close(MIN_FOUND_CONFIDENCE, floor, 1e-3));
+        let below = record["recipe"]["below_threshold_floor"].as_f64().unwrap() as f32;
+        assert_eq!(MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD, below);
         let golden = &record["golden"];
         let want = floats(&golden["confidence"]);
         for (row, want) in golden["cues"].as_array().unwrap().iter().zip(want) {
@@ -250,6 +297,7 @@ mod tests {
                 confirmed_share: c[8],
                 occluded_share: c[9],
                 turn_rival: c[10],
+                segment_margin: c[11],
             };
             assert_eq!(cues.row().to_vec(), c);
             assert!((pose_confidence(&cues) - want).abs() < 1e-3, "{c:?}");

@@ -196,7 +196,7 @@ pub const PRESENCE_TEST_OFF: f32 = -1.0;
 pub struct EstimateOptions {
     /// Presence threshold on the target segment's score against r* (cosine, −1..1): below it the
     /// answer is `NotPresent`; [`PRESENCE_TEST_OFF`] never says so; `None` uses the engine's own
-    /// (its segment threshold, then a floor on the found answer's confidence).
+    /// (a floor on the found answer's confidence, which reads the segment's score too).
     pub min_confidence: Option<f32>,
     /// A pose expected to be close (e.g. the previous frame's in a stream); the engine may start
     /// from it but must check it against the frame rather than trust it.

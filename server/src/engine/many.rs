@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use crate::engine::confidence::{confidence_cues, pose_confidence};
+use crate::engine::confidence::{confidence_cues, found_floor, pose_confidence, ConfidenceCues};
 use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
@@ -184,8 +184,12 @@ fn full(
         add_stage(&mut out.timings, "segment", a.ms);
     }
     if o.config.min_confidence.is_none() {
-        let confidence = answer_confidence(o.model, &out);
-        out = confidence_floor(out, confidence, o.config.min_found_confidence);
+        let cues = answer_cues(o.model, &out);
+        let confidence = cues.as_ref().map_or(0.0, pose_confidence);
+        let floor = cues.as_ref().map_or(o.config.min_found_confidence, |c| {
+            found_floor(c, o.config.min_found_confidence)
+        });
+        out = confidence_floor(out, confidence, floor);
     }
     if o.prior.is_some() {
         out = redetected(out);
@@ -193,9 +197,9 @@ fn full(
     Ok(out)
 }
 
-/// The engine's own presence test asks the pose too: a found answer whose `confidence` is
-/// below `floor` ([`crate::engine::confidence::MIN_FOUND_CONFIDENCE`] by default) is more often a look-alike than the
-/// object, and becomes "not present" (its pose, pixels and candidates dropped, its timings kept).
+/// The engine's own presence test is the pose's: a found answer whose `confidence` is below
+/// `floor` ([`found_floor`]) is more often a look-alike or a wrong pose than the object, and
+/// becomes "not present" (its pose, pixels and candidates dropped, its timings kept).
 fn confidence_floor(out: QueryOutcome, confidence: f32, floor: f32) -> QueryOutcome {
     if out.camera_from_object.is_none() || confidence >= floor {
         return out;
@@ -237,8 +241,17 @@ fn overlapping(a: &[bool], b: &[bool]) -> bool {
 /// fit, so a wrong answer that happens to fit a neighbour's pixels does not take them from that
 /// neighbour's right one.
 fn answer_confidence(model: &ObjectModel, out: &QueryOutcome) -> f32 {
-    confidence_cues(out, &model.canonical.points_in_object, model.diameter_m)
-        .map_or(0.0, |c| pose_confidence(&c))
+    answer_cues(model, out).map_or(0.0, |c| pose_confidence(&c))
+}
+
+/// The confidence cues of `out` against `model`; `None` when it found nothing.
+fn answer_cues(model: &ObjectModel, out: &QueryOutcome) -> Option<ConfidenceCues> {
+    confidence_cues(
+        out,
+        &model.canonical.points_in_object,
+        model.diameter_m,
+        model.adapted.present_threshold,
+    )
 }
 
 /// The pixels `out`'s pose explains ([`claimed_pixels`]); `None` when it found nothing.

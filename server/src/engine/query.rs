@@ -94,7 +94,7 @@ pub struct QueryConfig {
     pub(crate) retrieval_hypotheses: usize,
     /// Retrieved references matched by keypoints.
     pub(crate) keypoint_references: usize,
-    /// Segment threshold override (else the adapted state's own).
+    /// Segment threshold; `None`: no segment threshold, the answer's confidence floor decides.
     pub min_confidence: Option<f32>,
     /// Refined poses whose score is climbed by [`crate::engine::polish`] (0 turns it off).
     pub(crate) polish_top: usize,
@@ -527,14 +527,15 @@ fn shortlist<'a>(
         ));
     };
     let seg = &analysis.segmentation;
+    // Under the engine's own presence test the segment's score does not decide: the finished
+    // answer's confidence does (its floor, `min_found_confidence`), which reads the segment's
+    // margin over the object's threshold beside how well the pose explains the frame.
+    let thr = config.min_confidence.unwrap_or(f32::MIN);
     let options = IdentifyOptions {
-        threshold: config.min_confidence,
+        threshold: Some(thr),
         ..config.identify
     };
     let id = identify_with(&model.adapted, seg, &analysis.features, &options)?;
-    let thr = config
-        .min_confidence
-        .unwrap_or(model.adapted.present_threshold);
     let max = if config.ablation.verifies() {
         config.verify_max_candidates
     } else {
@@ -664,7 +665,7 @@ pub fn detect(
     if shortlist.is_empty() {
         return Ok(not_found(
             clock,
-            "no segment reached the presence threshold",
+            "no segment reached the presence threshold, or the frame has none",
         ));
     }
     cancel.check("region proposal")?;

@@ -236,7 +236,12 @@ fn to_estimate(model: &ObjectModel, frame: &RgbdFrame, out: QueryOutcome) -> Res
         .transpose()?;
     Ok(match out.camera_from_object {
         Some(pose_m) => {
-            let cues = confidence_cues(&out, &model.canonical.points_in_object, model.diameter_m);
+            let cues = confidence_cues(
+                &out,
+                &model.canonical.points_in_object,
+                model.diameter_m,
+                model.adapted.present_threshold,
+            );
             Estimate {
                 status: Presence::Found,
                 camera_from_object: Some(pose_m_to_mm(&pose_m)),

@@ -3,7 +3,7 @@
 //! engine's own decisions on frames that show the object and frames that do not, and how many
 //! absent queries one confidence threshold rejects while it keeps 95 % of present answers.
 
-use crate::eval::protocol::AbsentAnswer;
+use crate::eval::protocol::{quantile, AbsentAnswer};
 use crate::eval::score::TargetResult;
 
 /// Share of present answers the reported confidence threshold keeps.
@@ -25,6 +25,8 @@ pub struct PresenceReport {
     pub threshold: Option<f64>,
     /// Absent queries not answered, or answered below `threshold`.
     pub absent_rejected_at_threshold: usize,
+    /// Latency of the absent queries, ms: p50 and p99 (0 without any).
+    pub absent_latency_ms: (f64, f64),
 }
 
 /// Builds the report from the present targets' results and the absent answers.
@@ -46,6 +48,10 @@ pub fn presence_report(results: &[TargetResult], absent: &[AbsentAnswer]) -> Pre
         absent_rejected: absent.iter().filter(|a| !a.found).count(),
         threshold,
         absent_rejected_at_threshold: threshold.map_or(0, rejected_at),
+        absent_latency_ms: {
+            let ms: Vec<f64> = absent.iter().map(|a| a.ms).collect();
+            (quantile(&ms, 0.5), quantile(&ms, 0.99))
+        },
     }
 }
 
@@ -54,11 +60,13 @@ impl PresenceReport {
     pub fn lines(&self) -> Vec<String> {
         let pct = |a: usize, n: usize| 100.0 * a as f64 / n.max(1) as f64;
         let mut out = vec![format!(
-            "presence, the engine's decision: FOUND on {:.1} % of {} present queries, NOT_PRESENT on {:.1} % of {} absent ones",
+            "presence, the engine's decision: FOUND on {:.1} % of {} present queries, NOT_PRESENT on {:.1} % of {} absent ones (absent query latency p50 {:.0} ms, p99 {:.0} ms)",
             pct(self.present_found, self.present),
             self.present,
             pct(self.absent_rejected, self.absent),
-            self.absent
+            self.absent,
+            self.absent_latency_ms.0,
+            self.absent_latency_ms.1
         )];
         out.push(match self.threshold {
             Some(t) => format!(
@@ -101,6 +109,7 @@ mod tests {
             found,
             confidence,
             cues: None,
+            ms: if found { 100.0 } else { 20.0 },
         }
     }
 
@@ -118,6 +127,7 @@ mod tests {
         // absent query is below it.
         assert!((r.threshold.unwrap() - 0.05).abs() < 1e-9);
         assert_eq!(r.absent_rejected_at_threshold, 1);
+        assert_eq!(r.absent_latency_ms, (100.0, 100.0));
         // With two present queries unanswered, no threshold keeps 95 %.
         results[0].score = None;
         assert_eq!(presence_report(&results, &answers).threshold, None);

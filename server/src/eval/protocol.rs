@@ -503,6 +503,8 @@ pub struct AbsentAnswer {
     pub confidence: f32,
     /// The found answer's confidence cues.
     pub cues: Option<ConfidenceCues>,
+    /// Wall time of the query, ms.
+    pub ms: f64,
 }
 
 impl ProtocolRun {

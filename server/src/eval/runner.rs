@@ -155,6 +155,7 @@ fn run_object<E: EvalEngine>(
     }
     for &(s, im) in &object.absent {
         let frame = ds.scene(&plan.test_split, s)?.load_frame(im)?;
+        let t = Instant::now();
         let est = engine.estimate(&model, &frame, &plan.estimate, cancel)?;
         let found = est.status == Presence::Found;
         run.absent.push(AbsentAnswer {
@@ -162,6 +163,7 @@ fn run_object<E: EvalEngine>(
             found,
             confidence: if found { est.confidence } else { 0.0 },
             cues: est.cues,
+            ms: t.elapsed().as_secs_f64() * 1e3,
         });
     }
     Ok(obj)

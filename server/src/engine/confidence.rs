@@ -149,7 +149,7 @@ pub const MIN_FOUND_CONFIDENCE: f32 = 0.3047;
 
 /// The floor instead of [`MIN_FOUND_CONFIDENCE`] for an answer whose segment scored below the
 /// object's presence threshold: found only when the pose is more likely right than wrong.
-pub const MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD: f32 = 0.5;
+const MIN_FOUND_CONFIDENCE_BELOW_THRESHOLD: f32 = 0.5;
 
 /// The found-confidence floor of an answer with `cues` under `floor` (the configured
 /// [`MIN_FOUND_CONFIDENCE`]; 0 turns both off): stricter when its segment is below the threshold.

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::engine::polish::TurnAxes;
 use crate::error::{Error, Result};
+use crate::geometry::colored_icp::{colour_field, ColourField};
 use crate::geometry::pipeline::PreparedCloud;
 use crate::geometry::symmetry::Symmetry;
 use crate::math::{Iso3, Point3, Real, Vec3};
@@ -78,13 +79,14 @@ pub struct ObjectModel {
 /// It is derived data: equality ignores it, a clone starts empty (the clone's cloud may be
 /// changed), and it is rebuilt when its size no longer matches the cloud.
 ///
-/// It also holds the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]) and the
+/// It also holds the canonical cloud's colour field for coloured ICP, the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]) and the
 /// cloud's symmetry, which depend only on the canonical cloud too.
 #[derive(Default)]
 pub struct CanonicalIndexCache(
     OnceLock<Arc<PreparedCloud>>,
     OnceLock<(usize, Option<TurnAxes>)>,
     OnceLock<(usize, Symmetry)>,
+    OnceLock<Arc<ColourField>>,
 );
 
 impl Clone for CanonicalIndexCache {
@@ -223,6 +225,27 @@ impl ObjectModel {
         Ok(index)
     }
 
+    /// The canonical cloud's colour field ([`colour_field`]) for coloured ICP, built on the
+    /// first call and then shared, like [`Self::canonical_index`].
+    pub fn colour_field(&self) -> Result<Arc<ColourField>> {
+        let n = self.canonical.points_in_object.len();
+        if let Some(field) = self.canonical_index.3.get().filter(|f| f.values.len() == n) {
+            return Ok(Arc::clone(field));
+        }
+        let index = self.canonical_index()?;
+        let c = &self.canonical;
+        let field = Arc::new(colour_field(
+            &c.points_in_object,
+            &c.normals_in_object,
+            &c.colors,
+            &index.tree,
+        )?);
+        if self.canonical_index.3.set(Arc::clone(&field)).is_err() {
+            tracing::trace!("colour field built concurrently");
+        }
+        Ok(field)
+    }
+
     /// How the object looks the same when turned ([`crate::geometry::symmetry::detect`] on the
     /// canonical cloud): registration reports it and the polish samples finer where only the
     /// print fixes the rotation. Computed on the first call, like [`Self::turn_axes`].
@@ -298,6 +321,9 @@ mod tests {
         let a = m.canonical_index().unwrap();
         let b = m.canonical_index().unwrap();
         assert!(Arc::ptr_eq(&a, &b), "the second query must reuse the index");
+        let (f, g) = (m.colour_field().unwrap(), m.colour_field().unwrap());
+        assert!(Arc::ptr_eq(&f, &g), "the colour field is built once");
+        assert_eq!(f.values.len(), m.canonical.points_in_object.len());
         assert_eq!(a.cloud.len(), m.canonical.points_in_object.len());
         assert_eq!(a.features.len(), a.cloud.len());
         // A clone is equal but starts without an index, so changing its cloud is safe.

@@ -9,8 +9,9 @@
 
 use rayon::prelude::*;
 
-use crate::engine::refine::{icp_fine, Refined, ScoringContext};
+use crate::engine::refine::{icp_fine, icp_fine_coloured, Refined, ScoringContext};
 use crate::error::Result;
+use crate::geometry::colored_icp::ColourField;
 use crate::geometry::pipeline::PreparedCloud;
 use crate::geometry::symmetry::{principal_axes, revolution_axis, SymmetryClass};
 use crate::math::{Iso3, Point3, Real, Vec3};
@@ -272,6 +273,42 @@ fn polish_one(
     })
 }
 
+/// Share of the polished answer's geometric fit (depth agreement × silhouette IoU) that the
+/// coloured ICP's pose must keep: the print may only move the pose where the shape leaves it
+/// free, which changes the geometric fit by the rendering's noise, not more.
+const MIN_KEPT_GEOMETRY: f32 = 0.95;
+
+/// The last step of an object that only its print fixes: coloured ICP
+/// ([`icp_fine_coloured`], on the canonical cloud's colour `field`) settles the answer's turn
+/// between the polish's rotation steps, where the rendered score is too coarse to tell; the
+/// pose is kept unless it fits the geometry clearly worse. Scores and fitness follow the pose.
+pub fn settle_by_colour(
+    ctx: &ScoringContext<'_>,
+    local: &PreparedCloud,
+    field: &ColourField,
+    voxel_m: Real,
+    answer: &mut Refined,
+) -> Result<()> {
+    let (pose, icp_fitness) = icp_fine_coloured(
+        local,
+        ctx.canonical,
+        field,
+        &answer.camera_from_object,
+        voxel_m,
+    )?;
+    let score = ctx.score(&pose);
+    let geometry = |s: &crate::engine::score::PoseScore| s.depth_agreement * s.silhouette_iou;
+    if geometry(&score) >= MIN_KEPT_GEOMETRY * geometry(&answer.score) {
+        *answer = Refined {
+            camera_from_object: pose,
+            score,
+            icp_fitness,
+            ..*answer
+        };
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -473,6 +510,34 @@ mod tests {
         assert_eq!(symmetry(&grey), SymmetryClass::Continuous);
         let printed = scene.canonical.cloud.colors.as_deref().unwrap();
         assert_eq!(symmetry(printed), SymmetryClass::TextureFixed);
+    }
+
+    /// Coloured ICP settles a printed can's roll left between the polish's steps (8° off), and
+    /// the answer carries the settled pose's score.
+    #[test]
+    fn settling_by_colour_fixes_a_small_roll_of_a_printed_can() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
+        let scene = printed_can_scene(&truth);
+        let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.12, 0.004, 2);
+        let c = &scene.canonical;
+        let field = crate::geometry::colored_icp::colour_field(
+            &c.cloud.points,
+            c.cloud.normals.as_deref().unwrap(),
+            c.cloud.colors.as_deref().unwrap(),
+            &c.tree,
+        )
+        .unwrap();
+        let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 8f32.to_radians()));
+        let mut answer = Refined {
+            camera_from_object: start_pose,
+            source: Source::Rpm,
+            score: ctx.score(&start_pose),
+            icp_fitness: 0.0,
+        };
+        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer).unwrap();
+        let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
+        assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
+        assert_eq!(answer.score, ctx.score(&answer.camera_from_object));
     }
 
     /// Scores carried in from another rendering do not decide the ranking: a far-off pose that

@@ -16,7 +16,7 @@ use crate::engine::initial_pose::{
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::polish::{polish_max_stride, polish_top};
+use crate::engine::polish::{polish_max_stride, polish_top, settle_by_colour};
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -755,6 +755,12 @@ pub fn detect(
             config.polish_top,
             model.turn_axes().as_ref(),
         )?;
+        if symmetry == SymmetryClass::TextureFixed {
+            if let Some(first) = best.refined.first_mut() {
+                let field = model.colour_field()?;
+                settle_by_colour(&ctx, &best.prepared, &field, params.voxel_m, first)?;
+            }
+        }
         // A turn of an object that looks the same turned is the same answer, not a rival.
         if !matches!(
             symmetry,

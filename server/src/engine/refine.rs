@@ -8,6 +8,7 @@ use crate::engine::score::{
 };
 use crate::error::Result;
 use crate::frame::RgbdFrame;
+use crate::geometry::colored_icp::{icp_coloured, ColourField, ColouredIcpParams};
 use crate::geometry::icp::{icp_point_to_plane, IcpParams, RobustKernel};
 use crate::geometry::pipeline::PreparedCloud;
 use crate::math::{Iso3, Point3, Real};
@@ -193,6 +194,59 @@ pub fn icp_fine(
         camera_from_object,
         &[(2.0 * voxel_m, 8, 1), (voxel_m, 6, 1)],
     )
+}
+
+/// Weight of the geometric term of [`icp_fine_coloured`] (the paper's λ, as Open3D sets it).
+const COLOURED_GEOMETRIC_SHARE: f64 = 0.968;
+/// Chromaticity residual beyond which [`icp_fine_coloured`]'s photometric term grows linearly.
+const COLOURED_CHROMA_HUBER: f64 = 0.05;
+
+/// [`icp_fine`] with the photometric term of coloured ICP on the canonical cloud's
+/// [`ColourField`]: the same two fine stages, so a pose that the print pins where the shape
+/// does not (a printed can's roll) settles where the print agrees.
+pub fn icp_fine_coloured(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    field: &ColourField,
+    camera_from_object: &Iso3,
+    voxel_m: Real,
+) -> Result<(Iso3, f64)> {
+    let normals = canonical
+        .cloud
+        .normals
+        .as_deref()
+        .ok_or_else(|| crate::Error::invalid("canonical.normals", "missing"))?;
+    let colors = local
+        .cloud
+        .colors
+        .as_deref()
+        .ok_or_else(|| crate::Error::invalid("local.colors", "missing"))?;
+    let mut object_from_camera = camera_from_object.inverse();
+    let mut fitness = 0.0;
+    for (dist, iters) in [(2.0 * voxel_m, 8), (voxel_m, 6)] {
+        let params = ColouredIcpParams {
+            max_correspondence_m: dist,
+            max_iterations: iters,
+            geometric_share: COLOURED_GEOMETRIC_SHARE,
+            geometric_kernel: RobustKernel::Tukey(dist as f64),
+            colour_kernel: RobustKernel::Huber(COLOURED_CHROMA_HUBER),
+            min_rotation_rad: SETTLED_ROTATION_RAD,
+            min_translation_m: SETTLED_TRANSLATION_M,
+        };
+        let r = icp_coloured(
+            &local.cloud.points,
+            colors,
+            &canonical.cloud.points,
+            normals,
+            field,
+            &canonical.tree,
+            &object_from_camera,
+            &params,
+        )?;
+        object_from_camera = r.target_from_source;
+        fitness = r.fitness;
+    }
+    Ok((object_from_camera.inverse(), fitness))
 }
 
 /// Runs ICP stages of (correspondence distance, iterations, source stride) in order: a stride

@@ -31,7 +31,7 @@ pub enum RobustKernel {
 
 impl RobustKernel {
     #[inline]
-    fn weight(&self, r: f64) -> f64 {
+    pub(crate) fn weight(&self, r: f64) -> f64 {
         match *self {
             RobustKernel::L2 => 1.0,
             RobustKernel::Huber(k) => {
@@ -232,7 +232,7 @@ pub fn icp_point_to_plane(
 }
 
 /// The symmetric 6×6 matrix whose lower triangle is `lower` (row by row).
-fn symmetric_from_lower(lower: &[f64; 21]) -> Matrix6<f64> {
+pub(crate) fn symmetric_from_lower(lower: &[f64; 21]) -> Matrix6<f64> {
     let mut m = Matrix6::<f64>::zeros();
     let mut k = 0;
     for row in 0..6 {

@@ -4,6 +4,7 @@
 //! `target_from_source`: `point_in_target = target_from_source * point_in_source`.
 
 pub mod cloud;
+pub mod colored_icp;
 pub mod fgr;
 pub mod fpfh;
 pub mod fusion;

@@ -278,10 +278,11 @@ fn polish_one(
 /// free, which changes the geometric fit by the rendering's noise, not more.
 const MIN_KEPT_GEOMETRY: f32 = 0.95;
 
-/// The last step of an object that only its print fixes: coloured ICP
-/// ([`icp_fine_coloured`], on the canonical cloud's colour `field`) settles the answer's turn
-/// between the polish's rotation steps, where the rendered score is too coarse to tell; the
-/// pose is kept unless it fits the geometry clearly worse. Scores and fitness follow the pose.
+/// The polish's last step: coloured ICP ([`icp_fine_coloured`], on the canonical cloud's colour
+/// `field`) settles what the geometry leaves free (a printed can's roll, left between the
+/// rotation climb's steps, where the rendered score is too coarse to tell), and is plain fine
+/// ICP where the geometry pins every direction. The pose is kept unless it fits the geometry
+/// clearly worse; scores and fitness follow the pose.
 pub fn settle_by_colour(
     ctx: &ScoringContext<'_>,
     local: &PreparedCloud,

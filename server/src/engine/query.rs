@@ -755,7 +755,9 @@ pub fn detect(
             config.polish_top,
             model.turn_axes().as_ref(),
         )?;
-        if symmetry == SymmetryClass::TextureFixed {
+        // A symmetric object's free turn is not a fact the print holds (`Continuous`,
+        // `Discrete`); elsewhere the geometry's curvature says where the colour may act.
+        if matches!(symmetry, SymmetryClass::TextureFixed | SymmetryClass::None) {
             if let Some(first) = best.refined.first_mut() {
                 let field = model.colour_field()?;
                 settle_by_colour(&ctx, &best.prepared, &field, params.voxel_m, first)?;

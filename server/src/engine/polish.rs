@@ -86,6 +86,8 @@ pub struct TurnAxes {
     pub lines: [(Point3, Vec3); 3],
     /// Centre of the rotation climb (the middle of the cloud's extent).
     pub centre: Point3,
+    /// The fitted axis of revolution (point, unit direction), when the normals describe one.
+    pub revolution: Option<(Point3, Vec3)>,
 }
 
 /// Largest angle between a principal axis and the axis of revolution for the latter to take
@@ -97,7 +99,8 @@ impl TurnAxes {
     pub fn of_cloud(points: &[Point3], normals: Option<&[Vec3]>) -> Option<Self> {
         let (centre, axes) = principal_axes(points)?;
         let mut lines = axes.map(|a| (centre, a));
-        if let Some((point, dir)) = normals.and_then(|n| revolution_axis(points, n)) {
+        let revolution = normals.and_then(|n| revolution_axis(points, n));
+        if let Some((point, dir)) = revolution {
             let (k, cos) = (0..3)
                 .map(|k| (k, axes[k].dot(&dir).abs()))
                 .max_by(|a, b| a.1.total_cmp(&b.1))?;
@@ -105,7 +108,11 @@ impl TurnAxes {
                 lines[k] = (point, dir);
             }
         }
-        Some(Self { lines, centre })
+        Some(Self {
+            lines,
+            centre,
+            revolution,
+        })
     }
 }
 
@@ -289,26 +296,53 @@ pub fn settle_by_colour(
     field: &ColourField,
     voxel_m: Real,
     answer: &mut Refined,
+    roll_axis: Option<(Point3, Vec3)>,
 ) -> Result<()> {
-    let (pose, icp_fitness) = icp_fine_coloured(
-        local,
-        ctx.canonical,
-        field,
-        &answer.camera_from_object,
-        voxel_m,
-    )?;
-    let score = ctx.score(&pose);
-    let geometry = |s: &crate::engine::score::PoseScore| s.depth_agreement * s.silhouette_iou;
-    if geometry(&score) >= MIN_KEPT_GEOMETRY * geometry(&answer.score) {
-        *answer = Refined {
-            camera_from_object: pose,
-            score,
-            icp_fitness,
-            ..*answer
-        };
+    let mut starts = vec![answer.camera_from_object];
+    if let Some((point, dir)) = roll_axis {
+        starts.extend((1..ROLL_STARTS).map(|k| {
+            let angle = k as Real * std::f32::consts::TAU / ROLL_STARTS as Real;
+            turned(&answer.camera_from_object, &point, &dir, angle)
+        }));
     }
+    let settled: Vec<(Iso3, f64, f64)> = starts
+        .par_iter()
+        .map(|start| icp_fine_coloured(local, ctx.canonical, field, start, voxel_m))
+        .collect::<Result<_>>()?;
+    let poses: Vec<Iso3> = settled.iter().map(|s| s.0).collect();
+    let scores = ctx.score_all(&poses);
+    let geometry = |s: &crate::engine::score::PoseScore| s.depth_agreement * s.silhouette_iou;
+    let floor = MIN_KEPT_GEOMETRY * geometry(&answer.score);
+    if geometry(&scores[0]) < floor {
+        return Ok(());
+    }
+    // The answer settled, unless another roll's print agrees clearly better.
+    let mut pick = 0;
+    for k in 1..settled.len() {
+        if geometry(&scores[k]) >= floor
+            && settled[k].2 < ROLL_SWITCH_COST_SHARE * settled[0].2
+            && settled[k].2 < settled[pick].2
+        {
+            pick = k;
+        }
+    }
+    let (pose, icp_fitness, _) = settled[pick];
+    *answer = Refined {
+        camera_from_object: pose,
+        score: scores[pick],
+        icp_fitness,
+        ..*answer
+    };
     Ok(())
 }
+
+/// Another roll replaces the settled answer only when its colour cost is below this share of
+/// the answer's: between rolls that are equally right the cost varies by about a tenth.
+const ROLL_SWITCH_COST_SHARE: f64 = 0.8;
+
+/// Starts of [`settle_by_colour`] about an axis of revolution: 30° apart, within the basin of
+/// coloured ICP of the nearest.
+const ROLL_STARTS: usize = 12;
 
 #[cfg(test)]
 mod tests {
@@ -535,7 +569,7 @@ mod tests {
             score: ctx.score(&start_pose),
             icp_fitness: 0.0,
         };
-        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer).unwrap();
+        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, None).unwrap();
         let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
         assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
         assert_eq!(answer.score, ctx.score(&answer.camera_from_object));

@@ -760,7 +760,19 @@ pub fn detect(
         if matches!(symmetry, SymmetryClass::TextureFixed | SymmetryClass::None) {
             if let Some(first) = best.refined.first_mut() {
                 let field = model.colour_field()?;
-                settle_by_colour(&ctx, &best.prepared, &field, params.voxel_m, first)?;
+                // A printed surface of revolution may have any roll: coloured ICP starts
+                // from several.
+                let roll_axis = (symmetry == SymmetryClass::TextureFixed)
+                    .then(|| model.turn_axes().and_then(|a| a.revolution))
+                    .flatten();
+                settle_by_colour(
+                    &ctx,
+                    &best.prepared,
+                    &field,
+                    params.voxel_m,
+                    first,
+                    roll_axis,
+                )?;
             }
         }
         // A turn of an object that looks the same turned is the same answer, not a rival.

@@ -210,7 +210,7 @@ pub fn icp_fine_coloured(
     field: &ColourField,
     camera_from_object: &Iso3,
     voxel_m: Real,
-) -> Result<(Iso3, f64)> {
+) -> Result<(Iso3, f64, f64)> {
     let normals = canonical
         .cloud
         .normals
@@ -222,7 +222,7 @@ pub fn icp_fine_coloured(
         .as_deref()
         .ok_or_else(|| crate::Error::invalid("local.colors", "missing"))?;
     let mut object_from_camera = camera_from_object.inverse();
-    let mut fitness = 0.0;
+    let (mut fitness, mut colour_cost) = (0.0, f64::INFINITY);
     for (dist, iters) in [(2.0 * voxel_m, 8), (voxel_m, 6)] {
         let params = ColouredIcpParams {
             max_correspondence_m: dist,
@@ -243,10 +243,11 @@ pub fn icp_fine_coloured(
             &object_from_camera,
             &params,
         )?;
-        object_from_camera = r.target_from_source;
-        fitness = r.fitness;
+        object_from_camera = r.icp.target_from_source;
+        fitness = r.icp.fitness;
+        colour_cost = r.colour_cost;
     }
-    Ok((object_from_camera.inverse(), fitness))
+    Ok((object_from_camera.inverse(), fitness, colour_cost))
 }
 
 /// Runs ICP stages of (correspondence distance, iterations, source stride) in order: a stride

@@ -28,6 +28,8 @@ const GRADIENT_NEIGHBOURS: usize = 12;
 const MIN_GRADIENT_NEIGHBOURS: usize = 4;
 /// Source points per parallel work item (fixed, so sums do not depend on the thread count).
 const CHUNK: usize = 256;
+/// Largest squared chromaticity residual a pair adds to the colour cost.
+const COLOUR_COST_CAP: f64 = 0.01;
 /// Marks a source point without a previous neighbour.
 const NO_GUESS: u32 = u32::MAX;
 
@@ -169,6 +171,9 @@ struct Sums {
     colour: [f64; 21],
     colour_b: Vector6<f64>,
     pairs: usize,
+    /// Sum of the truncated squared chromaticity residuals, and their count.
+    colour_cost: f64,
+    colour_pairs: usize,
 }
 
 impl Sums {
@@ -179,6 +184,8 @@ impl Sums {
             colour: [0.0; 21],
             colour_b: Vector6::zeros(),
             pairs: 0,
+            colour_cost: 0.0,
+            colour_pairs: 0,
         }
     }
 
@@ -192,6 +199,8 @@ impl Sums {
         self.geometric_b += o.geometric_b;
         self.colour_b += o.colour_b;
         self.pairs += o.pairs;
+        self.colour_cost += o.colour_cost;
+        self.colour_pairs += o.colour_pairs;
     }
 }
 
@@ -248,6 +257,16 @@ fn update(s: &Sums, lever_m: f64, max_step_m: f64) -> Option<Vector6<f64>> {
     Some(scaling * step)
 }
 
+/// What coloured ICP ends with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColouredIcpResult {
+    /// The refined transform and its geometric fit.
+    pub icp: IcpResult,
+    /// Mean truncated squared chromaticity residual of the last iteration's pairs (infinite
+    /// without any): how well the print agrees where the pose ended.
+    pub colour_cost: f64,
+}
+
 /// Refines `init` (`target_from_source`) by coloured ICP: `source` with its colours against a
 /// target with normals and a [`ColourField`]. Source points too dark for a chromaticity take
 /// part in the geometric term only.
@@ -261,7 +280,7 @@ pub fn icp_coloured(
     target_tree: &KdTree,
     init: &Iso3,
     params: &ColouredIcpParams,
-) -> Result<IcpResult> {
+) -> Result<ColouredIcpResult> {
     check_points(source, "source")?;
     check_points(target, "target")?;
     check_transform(init, "init")?;
@@ -306,6 +325,7 @@ pub fn icp_coloured(
     let mut t = *init;
     let mut iterations = 0;
     let mut last_nn = vec![NO_GUESS; source.len()];
+    let mut colour_cost = f64::INFINITY;
     for _ in 0..params.max_iterations {
         iterations += 1;
         let m = t;
@@ -342,6 +362,8 @@ pub fn icp_coloured(
                     for ch in 0..CHANNELS {
                         let g = field.gradients[j][ch].cast::<f64>();
                         let rc = tv[ch] as f64 + g.dot(&(foot - pt)) - sv[ch] as f64;
+                        sums.colour_cost += rc.powi(2).min(COLOUR_COST_CAP);
+                        sums.colour_pairs += 1;
                         let w = params.colour_kernel.weight(rc);
                         if w <= 0.0 {
                             continue;
@@ -357,6 +379,9 @@ pub fn icp_coloured(
         let mut sums = Sums::zero();
         for p in &partial {
             sums.add(p);
+        }
+        if sums.colour_pairs > 0 {
+            colour_cost = sums.colour_cost / sums.colour_pairs as f64;
         }
         if sums.pairs < 6 {
             break;
@@ -389,11 +414,14 @@ pub fn icp_coloured(
         &t,
         params.max_correspondence_m,
     );
-    Ok(IcpResult {
-        target_from_source: t,
-        fitness,
-        inlier_rmse_m,
-        iterations,
+    Ok(ColouredIcpResult {
+        icp: IcpResult {
+            target_from_source: t,
+            fitness,
+            inlier_rmse_m,
+            iterations,
+        },
+        colour_cost,
     })
 }
 
@@ -478,7 +506,7 @@ mod tests {
                 .angle_to(&truth.rotation)
                 .to_degrees()
         };
-        (roll(&coloured), roll(&geometric))
+        (roll(&coloured.icp), roll(&geometric))
     }
 
     /// The print corrects a roll that geometry leaves where it started, under other light.

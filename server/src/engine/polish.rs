@@ -548,7 +548,8 @@ mod tests {
     }
 
     /// Coloured ICP settles a printed can's roll left between the polish's steps (8° off), and
-    /// the answer carries the settled pose's score.
+    /// the answer carries the settled pose's score; started from rolls about the can's axis, it
+    /// corrects a roll of 100°.
     #[test]
     fn settling_by_colour_fixes_a_small_roll_of_a_printed_can() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.45), Vec3::new(1.2, 0.3, 0.0));
@@ -573,6 +574,18 @@ mod tests {
         let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
         assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
         assert_eq!(answer.score, ctx.score(&answer.camera_from_object));
+        // A roll far outside one ICP's reach comes back from the starts about the can's axis.
+        let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 100f32.to_radians()));
+        let mut answer = Refined {
+            camera_from_object: start_pose,
+            score: ctx.score(&start_pose),
+            ..answer
+        };
+        let axis = scene.axes.revolution;
+        assert!(axis.is_some_and(|(_, dir)| dir.z.abs() > 0.99), "{axis:?}");
+        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis).unwrap();
+        let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
+        assert!(err < 2f32.to_radians(), "from 100°: {} deg", err.to_degrees());
     }
 
     /// Scores carried in from another rendering do not decide the ranking: a far-off pose that

@@ -313,13 +313,23 @@ pub fn settle_by_colour(
     let scores = ctx.score_all(&poses);
     let geometry = |s: &crate::engine::score::PoseScore| s.depth_agreement * s.silhouette_iou;
     let floor = MIN_KEPT_GEOMETRY * geometry(&answer.score);
-    if geometry(&scores[0]) < floor {
+    let points = &ctx.canonical.cloud.points;
+    let centre = Point3::from(
+        points.iter().fold(Vec3::zeros(), |a, p| a + p.coords) / points.len().max(1) as Real,
+    );
+    let centre_at = |pose: &Iso3| pose * centre;
+    let reach = MAX_SETTLE_MOVE_VOXELS * voxel_m;
+    let kept = |k: usize| {
+        geometry(&scores[k]) >= floor
+            && (centre_at(&settled[k].0) - centre_at(&answer.camera_from_object)).norm() <= reach
+    };
+    if !kept(0) {
         return Ok(());
     }
     // The answer settled, unless another roll's print agrees clearly better.
     let mut pick = 0;
     for k in 1..settled.len() {
-        if geometry(&scores[k]) >= floor
+        if kept(k)
             && settled[k].2 < ROLL_SWITCH_COST_SHARE * settled[0].2
             && settled[k].2 < settled[pick].2
         {
@@ -335,6 +345,11 @@ pub fn settle_by_colour(
     };
     Ok(())
 }
+
+/// Farthest the object's centre may move in [`settle_by_colour`], in canonical voxels (the
+/// first stage's correspondence distance): a pose that went farther has left the answer's
+/// basin, which a settle only refines.
+const MAX_SETTLE_MOVE_VOXELS: Real = 2.0;
 
 /// Another roll replaces the settled answer only when its colour cost is below this share of
 /// the answer's: between rolls that are equally right the cost varies by about a tenth.
@@ -585,7 +600,11 @@ mod tests {
         assert!(axis.is_some_and(|(_, dir)| dir.z.abs() > 0.99), "{axis:?}");
         settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis).unwrap();
         let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
-        assert!(err < 2f32.to_radians(), "from 100°: {} deg", err.to_degrees());
+        assert!(
+            err < 2f32.to_radians(),
+            "from 100°: {} deg",
+            err.to_degrees()
+        );
     }
 
     /// Scores carried in from another rendering do not decide the ranking: a far-off pose that

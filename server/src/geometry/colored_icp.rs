@@ -8,11 +8,11 @@
 //! canonical cloud and the query, and would otherwise pull the pose toward matching light
 //! instead of print.
 
-use nalgebra::{Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Vector3, Vector6};
 use rayon::prelude::*;
 
 use super::cloud::check_points;
-use super::icp::{symmetric_from_lower, IcpResult, RobustKernel};
+use super::icp::{settled, symmetric_from_lower, update_from_twist, IcpResult, RobustKernel};
 use super::kabsch::{check_transform, evaluate_with_guesses, Fitness};
 use super::kdtree::KdTree;
 use crate::error::{Error, Result};
@@ -389,17 +389,8 @@ pub fn icp_coloured(
         let Some(xi) = update(&sums, lever_m, 0.5 * params.max_correspondence_m as f64) else {
             break;
         };
-        let omega = Vector3::new(xi[0], xi[1], xi[2]);
-        let v = Vector3::new(xi[3], xi[4], xi[5]);
-        let dr = Rotation3::new(omega);
-        // x ↦ R (x − c) + c + v: the turn is about the centroid.
-        let moved = centre - dr * centre + v;
-        let delta = Iso3::from_parts(
-            Translation3::new(moved.x as f32, moved.y as f32, moved.z as f32),
-            UnitQuaternion::from_rotation_matrix(&dr.cast::<f32>()),
-        );
-        t = delta * t;
-        if omega.norm() < params.min_rotation_rad && v.norm() < params.min_translation_m {
+        t = update_from_twist(&xi, &centre) * t;
+        if settled(&xi, params.min_rotation_rad, params.min_translation_m) {
             break;
         }
     }

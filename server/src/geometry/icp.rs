@@ -200,15 +200,8 @@ pub fn icp_point_to_plane(
         let Some(xi) = a.cholesky().map(|c| c.solve(&b)) else {
             break;
         };
-        let omega = Vector3::new(xi[0], xi[1], xi[2]);
-        let v = Vector3::new(xi[3], xi[4], xi[5]);
-        let dr = Rotation3::new(omega);
-        let delta = Iso3::from_parts(
-            Translation3::new(v.x as f32, v.y as f32, v.z as f32),
-            UnitQuaternion::from_rotation_matrix(&dr.cast::<f32>()),
-        );
-        t = delta * t;
-        if omega.norm() < params.min_rotation_rad && v.norm() < params.min_translation_m {
+        t = update_from_twist(&xi, &Vector3::zeros()) * t;
+        if settled(&xi, params.min_rotation_rad, params.min_translation_m) {
             break;
         }
     }
@@ -229,6 +222,25 @@ pub fn icp_point_to_plane(
         inlier_rmse_m,
         iterations,
     })
+}
+
+/// The rigid update of a solved twist `xi` = (ω, v) whose turn is about `centre`:
+/// `x ↦ R(ω) (x − centre) + centre + v`.
+pub(crate) fn update_from_twist(xi: &Vector6<f64>, centre: &Vector3<f64>) -> Iso3 {
+    let omega = Vector3::new(xi[0], xi[1], xi[2]);
+    let v = Vector3::new(xi[3], xi[4], xi[5]);
+    let dr = Rotation3::new(omega);
+    let moved = centre - dr * centre + v;
+    Iso3::from_parts(
+        Translation3::new(moved.x as f32, moved.y as f32, moved.z as f32),
+        UnitQuaternion::from_rotation_matrix(&dr.cast::<f32>()),
+    )
+}
+
+/// Whether a twist turns less than `min_rotation_rad` and moves less than `min_translation_m`.
+pub(crate) fn settled(xi: &Vector6<f64>, min_rotation_rad: f64, min_translation_m: f64) -> bool {
+    xi.fixed_rows::<3>(0).norm() < min_rotation_rad
+        && xi.fixed_rows::<3>(3).norm() < min_translation_m
 }
 
 /// The symmetric 6×6 matrix whose lower triangle is `lower` (row by row).

@@ -79,8 +79,9 @@ pub struct ObjectModel {
 /// It is derived data: equality ignores it, a clone starts empty (the clone's cloud may be
 /// changed), and it is rebuilt when its size no longer matches the cloud.
 ///
-/// It also holds the canonical cloud's colour field for coloured ICP, the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]) and the
-/// cloud's symmetry, which depend only on the canonical cloud too.
+/// It also holds the polish's turn axes ([`crate::engine::polish::TurnAxes::of_cloud`]), the
+/// cloud's symmetry and its colour field for coloured ICP, which depend only on the canonical
+/// cloud too.
 #[derive(Default)]
 pub struct CanonicalIndexCache(
     OnceLock<Arc<PreparedCloud>>,

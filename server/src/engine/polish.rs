@@ -289,7 +289,8 @@ const MIN_KEPT_GEOMETRY: f32 = 0.95;
 /// `field`) settles what the geometry leaves free (a printed can's roll, left between the
 /// rotation climb's steps, where the rendered score is too coarse to tell), and is plain fine
 /// ICP where the geometry pins every direction. The pose is kept unless it fits the geometry
-/// clearly worse; scores and fitness follow the pose.
+/// clearly worse; scores and fitness follow the pose. A local cloud without colours is left as
+/// it is.
 pub fn settle_by_colour(
     ctx: &ScoringContext<'_>,
     local: &PreparedCloud,
@@ -298,6 +299,9 @@ pub fn settle_by_colour(
     answer: &mut Refined,
     roll_axis: Option<(Point3, Vec3)>,
 ) -> Result<()> {
+    if local.cloud.colors.is_none() {
+        return Ok(());
+    }
     let mut starts = vec![answer.camera_from_object];
     if let Some((point, dir)) = roll_axis {
         starts.extend((1..ROLL_STARTS).map(|k| {
@@ -346,8 +350,8 @@ pub fn settle_by_colour(
     Ok(())
 }
 
-/// Farthest the object's centre may move in [`settle_by_colour`], in canonical voxels (the
-/// first stage's correspondence distance): a pose that went farther has left the answer's
+/// Farthest the object's centre may move in [`settle_by_colour`], in voxels of the local cloud
+/// (its first stage's correspondence distance): a pose that went farther has left the answer's
 /// basin, which a settle only refines.
 const MAX_SETTLE_MOVE_VOXELS: Real = 2.0;
 

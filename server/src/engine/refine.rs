@@ -188,13 +188,13 @@ pub fn icp_fine(
     camera_from_object: &Iso3,
     voxel_m: Real,
 ) -> Result<(Iso3, f64)> {
-    icp_stages(
-        local,
-        canonical,
-        camera_from_object,
-        &[(2.0 * voxel_m, 8, 1), (voxel_m, 6, 1)],
-    )
+    let stages = FINE_STAGES.map(|(voxels, iters)| (voxels * voxel_m, iters, 1));
+    icp_stages(local, canonical, camera_from_object, &stages)
 }
+
+/// The stages of [`icp_fine`] and [`icp_fine_coloured`]: (correspondence distance in voxels,
+/// iterations).
+const FINE_STAGES: [(Real, usize); 2] = [(2.0, 8), (1.0, 6)];
 
 /// Weight of the geometric term of [`icp_fine_coloured`] (the paper's λ, as Open3D sets it).
 const COLOURED_GEOMETRIC_SHARE: f64 = 0.968;
@@ -223,7 +223,8 @@ pub fn icp_fine_coloured(
         .ok_or_else(|| crate::Error::invalid("local.colors", "missing"))?;
     let mut object_from_camera = camera_from_object.inverse();
     let (mut fitness, mut colour_cost) = (0.0, f64::INFINITY);
-    for (dist, iters) in [(2.0 * voxel_m, 8), (voxel_m, 6)] {
+    for (voxels, iters) in FINE_STAGES {
+        let dist = voxels * voxel_m;
         let params = ColouredIcpParams {
             max_correspondence_m: dist,
             max_iterations: iters,

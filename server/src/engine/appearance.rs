@@ -3,6 +3,8 @@
 //! and the combined score that weights geometry by it. Kept apart from the depth/silhouette
 //! scorer in [`crate::engine::score`], which feeds it pixel pairs as it renders.
 
+use crate::geometry::colored_icp::chromaticity;
+
 /// Colours of what is compared: the rendered points' colours and the observed image.
 #[derive(Clone, Copy)]
 pub struct Appearance<'a> {
@@ -58,19 +60,6 @@ struct ChromaSums {
     aa: [f64; 2],
     bb: [f64; 2],
     ab: [f64; 2],
-}
-
-/// Brightness (r + g + b) below which a pixel's chromaticity is too noisy to count.
-const MIN_CHROMA_BRIGHTNESS: u32 = 60;
-
-/// Red and green shares of a colour's brightness, `None` when too dark to tell.
-#[inline]
-fn chromaticity(c: [u8; 3]) -> Option<[f64; 2]> {
-    let sum = c[0] as u32 + c[1] as u32 + c[2] as u32;
-    (sum >= MIN_CHROMA_BRIGHTNESS).then(|| {
-        let s = sum as f64;
-        [c[0] as f64 / s, c[1] as f64 / s]
-    })
 }
 
 impl ColourSums {

@@ -33,14 +33,21 @@ const COLOUR_COST_CAP: f64 = 0.01;
 /// Marks a source point without a previous neighbour.
 const NO_GUESS: u32 = u32::MAX;
 
-/// Chromaticity of a colour, `None` when it is too dark to tell.
+/// Red and green shares of a colour's brightness, `None` when it is too dark to tell; shared
+/// with the rendered score's colour agreement ([`crate::engine::appearance`]).
 #[inline]
-pub fn chromaticity(c: [u8; 3]) -> Option<[f32; CHANNELS]> {
+pub fn chromaticity(c: [u8; 3]) -> Option<[f64; CHANNELS]> {
     let sum = c[0] as u32 + c[1] as u32 + c[2] as u32;
     (sum >= MIN_BRIGHTNESS).then(|| {
-        let s = sum as f32;
-        [c[0] as f32 / s, c[1] as f32 / s]
+        let s = sum as f64;
+        [c[0] as f64 / s, c[1] as f64 / s]
     })
+}
+
+/// [`chromaticity`] in the storage precision of the field and the source points.
+#[inline]
+fn chromaticity_f32(c: [u8; 3]) -> Option<[f32; CHANNELS]> {
+    chromaticity(c).map(|v| v.map(|x| x as f32))
 }
 
 /// A target cloud's colour as a field over its surface: per point, its chromaticity (`None`
@@ -69,7 +76,8 @@ pub fn colour_field(
             "need one normal and one colour per point and a tree over the points",
         ));
     }
-    let values: Vec<Option<[f32; CHANNELS]>> = colors.iter().map(|&c| chromaticity(c)).collect();
+    let values: Vec<Option<[f32; CHANNELS]>> =
+        colors.iter().map(|&c| chromaticity_f32(c)).collect();
     let gradients = points
         .par_iter()
         .zip(normals.par_iter())
@@ -307,7 +315,7 @@ pub fn icp_coloured(
         return Err(Error::invalid("geometric_share", "must be in (0, 1]"));
     }
     let source_values: Vec<Option<[f32; CHANNELS]>> =
-        source_colors.iter().map(|&c| chromaticity(c)).collect();
+        source_colors.iter().map(|&c| chromaticity_f32(c)).collect();
     // Turns are about the target's centroid, so that they and moves separate.
     let centre = target
         .iter()

@@ -79,6 +79,7 @@ fn stage_key(name: &str) -> &'static str {
         "rpm" => "rpm",
         "initial_pose" => "initial_pose",
         "refine" => "refine",
+        "polish" => "polish",
         other => Box::leak(other.to_owned().into_boxed_str()),
     }
 }

@@ -323,7 +323,7 @@ pub struct Roi {
 /// Wall time of one pipeline stage; the name is static so metric labels stay bounded.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StageTiming {
-    /// Stage name, e.g. `"segment"`, `"rpm"`, `"initial_pose"`, `"refine"`.
+    /// Stage name, e.g. `"segment"`, `"rpm"`, `"initial_pose"`, `"refine"`, `"polish"`.
     pub stage: &'static str,
     /// Milliseconds spent in it.
     pub ms: f64,

@@ -795,7 +795,7 @@ pub fn detect(
             }
         }
     }
-    clock.lap("refine");
+    clock.lap("polish");
     let Some(winner) = best.refined.first() else {
         return Ok(not_found(clock, "every pose hypothesis failed refinement"));
     };

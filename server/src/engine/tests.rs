@@ -105,7 +105,10 @@ fn registers_round_trips_and_estimates() {
     let (_, t_m) = pose_error(&found, &truth);
     assert!(t_m < 0.15, "{t_m} m");
     let stages: Vec<&str> = est.stage_timings.iter().map(|s| s.stage).collect();
-    assert_eq!(stages, ["segment", "rpm", "initial_pose", "refine"]);
+    assert_eq!(
+        stages,
+        ["segment", "rpm", "initial_pose", "refine", "polish"]
+    );
     assert!(est.mask.is_some() && est.roi.is_some());
 
     // A known mask replaces segmentation; a wrong-sized one is an error naming the field.

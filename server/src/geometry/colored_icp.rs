@@ -12,8 +12,10 @@ use nalgebra::{Vector3, Vector6};
 use rayon::prelude::*;
 
 use super::cloud::check_points;
-use super::icp::{settled, symmetric_from_lower, update_from_twist, IcpResult, RobustKernel};
-use super::kabsch::{check_transform, evaluate_with_guesses, Fitness};
+use super::icp::{
+    finished, settled, symmetric_from_lower, update_from_twist, IcpResult, RobustKernel,
+};
+use super::kabsch::check_transform;
 use super::kdtree::KdTree;
 use crate::error::{Error, Result};
 use crate::math::{Iso3, Point3, Vec3};
@@ -402,24 +404,15 @@ pub fn icp_coloured(
             break;
         }
     }
-    let Fitness {
-        fitness,
-        inlier_rmse_m,
-        ..
-    } = evaluate_with_guesses(
-        source,
-        Some(&last_nn),
-        target_tree,
-        &t,
-        params.max_correspondence_m,
-    );
     Ok(ColouredIcpResult {
-        icp: IcpResult {
-            target_from_source: t,
-            fitness,
-            inlier_rmse_m,
+        icp: finished(
+            source,
+            &last_nn,
+            target_tree,
+            &t,
+            params.max_correspondence_m,
             iterations,
-        },
+        ),
         colour_cost,
     })
 }

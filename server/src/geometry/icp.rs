@@ -205,23 +205,37 @@ pub fn icp_point_to_plane(
             break;
         }
     }
+    Ok(finished(
+        source,
+        &last_nn,
+        target_tree,
+        &t,
+        params.max_correspondence_m,
+        iterations,
+    ))
+}
+
+/// The result at the last transform `t`: fitness and RMSE of its pairs within
+/// `max_correspondence_m`, searched from each source point's last neighbour in `last_nn`.
+pub(crate) fn finished(
+    source: &[Point3],
+    last_nn: &[u32],
+    target_tree: &KdTree,
+    t: &Iso3,
+    max_correspondence_m: f32,
+    iterations: usize,
+) -> IcpResult {
     let Fitness {
         fitness,
         inlier_rmse_m,
         ..
-    } = evaluate_with_guesses(
-        source,
-        Some(&last_nn),
-        target_tree,
-        &t,
-        params.max_correspondence_m,
-    );
-    Ok(IcpResult {
-        target_from_source: t,
+    } = evaluate_with_guesses(source, Some(last_nn), target_tree, t, max_correspondence_m);
+    IcpResult {
+        target_from_source: *t,
         fitness,
         inlier_rmse_m,
         iterations,
-    })
+    }
 }
 
 /// The rigid update of a solved twist `xi` = (ω, v) whose turn is about `centre`:

@@ -10,6 +10,7 @@ pub mod confidence;
 pub mod contract;
 pub mod crops;
 pub mod cut;
+pub mod finish;
 pub mod initial_pose;
 pub mod many;
 pub mod model;

@@ -16,7 +16,7 @@ use crate::engine::initial_pose::{
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::polish::{polish_max_stride, polish_top, settle_by_colour};
+use crate::engine::finish::{finish, SCORE_MAX_STRIDE};
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -28,7 +28,6 @@ use crate::engine::verify::explained_segments;
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
-use crate::geometry::symmetry::SymmetryClass;
 use crate::math::{Iso3, Point3};
 use crate::vision::features::{colour_geometry_features, FeatureGrid};
 use crate::vision::identify::{identify_with, Candidate, IdentifyOptions};
@@ -223,10 +222,6 @@ impl Clock {
         }
     }
 }
-
-/// Coarsest rendering stride of the pose scoring; the scorer renders at the canonical cloud's
-/// point spacing in pixels where that is finer.
-const SCORE_MAX_STRIDE: u32 = 8;
 
 /// Default of [`QueryConfig::verify_margin`] (identification score units: cosine to r*).
 const VERIFY_MARGIN: f32 = 0.1;
@@ -737,63 +732,22 @@ pub fn detect(
     let colour_refine = !geometry_only && config.ablation != Ablation::NoColourRefine;
     let mut turn_rival = 0.0;
     if icp && config.polish_top > 0 && colour_refine {
-        let symmetry = model.symmetry().class;
-        let max_stride = polish_max_stride(symmetry, SCORE_MAX_STRIDE);
         let ctx = ScoringContext::new(
             frame,
             &best.pixels.geometry_mask,
             &canonical,
             d,
             model.canonical.voxel_m,
-            max_stride,
+            SCORE_MAX_STRIDE,
         );
-        let rival = polish_top(
+        turn_rival = finish(
+            model,
             &ctx,
             &best.prepared,
             params.voxel_m,
             &mut best.refined,
             config.polish_top,
-            model.turn_axes().as_ref(),
         )?;
-        // A symmetric object's free turn is not a fact the print holds (`Continuous`,
-        // `Discrete`); elsewhere the geometry's curvature says where the colour may act.
-        if matches!(symmetry, SymmetryClass::TextureFixed | SymmetryClass::None) {
-            if let Some(first) = best.refined.first_mut() {
-                let field = model.colour_field()?;
-                // A printed surface of revolution may have any roll: coloured ICP starts
-                // from several.
-                let roll_axis = (symmetry == SymmetryClass::TextureFixed)
-                    .then(|| model.turn_axes().and_then(|a| a.revolution))
-                    .flatten();
-                settle_by_colour(
-                    &ctx,
-                    &best.prepared,
-                    &field,
-                    params.voxel_m,
-                    first,
-                    roll_axis,
-                )?;
-            }
-        }
-        // A turn of an object that looks the same turned is the same answer, not a rival.
-        if !matches!(
-            symmetry,
-            SymmetryClass::Continuous | SymmetryClass::Discrete
-        ) {
-            turn_rival = rival;
-        }
-        if max_stride != SCORE_MAX_STRIDE {
-            // The confidence was fitted on scores at the refinement's stride: the answer
-            // reports those, in the polish's ranking.
-            let coarse = ScoringContext {
-                max_stride: SCORE_MAX_STRIDE,
-                ..ctx
-            };
-            let poses: Vec<Iso3> = best.refined.iter().map(|r| r.camera_from_object).collect();
-            for (r, score) in best.refined.iter_mut().zip(coarse.score_all(&poses)) {
-                r.score = score;
-            }
-        }
     }
     clock.lap("polish");
     let Some(winner) = best.refined.first() else {

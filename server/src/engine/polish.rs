@@ -13,7 +13,9 @@ use crate::engine::refine::{icp_fine, icp_fine_coloured, Refined, ScoringContext
 use crate::error::Result;
 use crate::geometry::colored_icp::ColourField;
 use crate::geometry::pipeline::PreparedCloud;
-use crate::geometry::symmetry::{principal_axes, revolution_axis, SymmetryClass};
+use crate::geometry::symmetry::{
+    extent_centre, face_axes, principal_axes, revolution_axis, SymmetryClass,
+};
 use crate::math::{Iso3, Point3, Real, Vec3};
 
 /// Rotation steps of the search, degrees, coarse to fine.
@@ -75,8 +77,8 @@ fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
 }
 
 /// The turn axes of the sweep: lines (a point and a unit direction, object frame) about which
-/// a shape most likely looks the same when turned. The cloud's principal axes through the
-/// middle of its extent, except that the one closest to a fitted axis of revolution (see
+/// a shape most likely looks the same when turned. A box's face normals ([`face_axes`]), else
+/// the cloud's principal axes, through the middle of its extent, except that the one closest to a fitted axis of revolution (see
 /// [`revolution_axis`]) gives way to it: a mug's handle pulls the principal axes and their
 /// centre off the body's axis, so turns about them move the body and lose to the wrong roll,
 /// while turns about the body's own axis keep it in place and let the handle decide.
@@ -97,7 +99,11 @@ const REVOLUTION_AXIS_MATCH_DEG: Real = 30.0;
 impl TurnAxes {
     /// The sweep axes of a canonical cloud (points and, when known, normals).
     pub fn of_cloud(points: &[Point3], normals: Option<&[Vec3]>) -> Option<Self> {
-        let (centre, axes) = principal_axes(points)?;
+        let faces = normals.and_then(face_axes);
+        let (centre, axes) = match faces {
+            Some(f) => (extent_centre(points, &f), f),
+            None => principal_axes(points)?,
+        };
         let mut lines = axes.map(|a| (centre, a));
         let revolution = normals.and_then(|n| revolution_axis(points, n));
         if let Some((point, dir)) = revolution {
@@ -227,6 +233,41 @@ pub fn polish_top(
         *slot = *r;
     }
     Ok(ranked.first().map_or(0.0, |(_, rival)| *rival))
+}
+
+/// The tracker's polish of a prior that is already close: its turns about `axes` are scored
+/// ([`top_turns`]), and only when one scores higher than the prior itself (a near-cube a
+/// quarter turn off, a roll that the print rules out) do the climb and fine ICP of
+/// [`polish_top`] run from it. Cheap while the prior holds, as on nearly every tracked frame.
+/// `r`'s score must come from `ctx`.
+pub fn polish_turns(
+    ctx: &ScoringContext<'_>,
+    local: &PreparedCloud,
+    voxel_m: Real,
+    r: &mut Refined,
+    axes: Option<&TurnAxes>,
+) -> Result<()> {
+    let Some(axes) = axes else {
+        return Ok(());
+    };
+    let Some(best) = top_turns(ctx, r, axes, 1).into_iter().next() else {
+        return Ok(());
+    };
+    if best.camera_from_object == r.camera_from_object {
+        return Ok(());
+    }
+    let climbed = climb_rotation(ctx, &best, &axes.centre);
+    let (pose, icp_fitness) = icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
+    let score = ctx.score(&pose);
+    if score.score > r.score.score {
+        *r = Refined {
+            camera_from_object: pose,
+            source: r.source,
+            score,
+            icp_fitness,
+        };
+    }
+    Ok(())
 }
 
 /// Polishes one pose in place (see [`polish_top`]) and returns its turn rival.
@@ -402,16 +443,42 @@ mod tests {
         }
     }
 
+    /// A near-cube (94 × 89 × 90 mm) with each face printed in its own colour: its shape
+    /// barely tells its quarter turns apart, its print does.
+    fn printed_cube(step: Real) -> PointCloud {
+        const FACES: [[u8; 3]; 6] = [
+            [210, 40, 40],
+            [40, 180, 60],
+            [40, 70, 210],
+            [220, 200, 40],
+            [200, 60, 200],
+            [230, 230, 230],
+        ];
+        let half = Vec3::new(0.047, 0.0446, 0.0449);
+        let (points, normals, colors) =
+            crate::geometry::symmetry::tests::cuboid(half, step, |f, _| FACES[f]);
+        PointCloud {
+            points,
+            normals: Some(normals),
+            colors: Some(colors),
+        }
+    }
+
     /// A frame of the fine printed can under `truth` (320×240, shaded left to right as the
     /// references never were) and the can's mask.
     fn printed_can_frame(truth: &Iso3) -> (RgbdFrame, Vec<bool>) {
+        printed_frame(&printed_can(0.035, 0.05, 0.0015), truth)
+    }
+
+    /// A frame of the printed cloud `fine` under `truth`, shaded as in [`printed_can_frame`],
+    /// and its mask.
+    fn printed_frame(fine: &PointCloud, truth: &Iso3) -> (RgbdFrame, Vec<bool>) {
         let k = Intrinsics {
             fx: 300.0,
             fy: 300.0,
             cx: 159.5,
             cy: 119.5,
         };
-        let fine = printed_can(0.035, 0.05, 0.0015);
         let r = render_depth(
             &fine.points,
             fine.normals.as_deref(),
@@ -480,13 +547,23 @@ mod tests {
 
     /// The printed can seen under `truth` ([`printed_can_frame`]), made ready for [`polish_top`].
     fn printed_can_scene(truth: &Iso3) -> CanScene {
-        let (frame, mask) = printed_can_frame(truth);
+        printed_scene(
+            &printed_can(0.035, 0.05, 0.0015),
+            printed_can(0.035, 0.05, 0.004),
+            truth,
+        )
+    }
+
+    /// The printed cloud `fine` seen under `truth` ([`printed_frame`]), with `coarse` (the same
+    /// object at a 4 mm step) as the canonical cloud.
+    fn printed_scene(fine: &PointCloud, coarse: PointCloud, truth: &Iso3) -> CanScene {
+        let (frame, mask) = printed_frame(fine, truth);
         let prepare = |c: PointCloud| PreparedCloud {
             tree: KdTree::new(&c.points).unwrap(),
             features: Vec::new(),
             cloud: c,
         };
-        let canonical = prepare(printed_can(0.035, 0.05, 0.004));
+        let canonical = prepare(coarse);
         let raw = crate::geometry::cloud::from_rgbd(&frame, Some(&mask)).unwrap();
         let local = prepare(crate::geometry::cloud::voxel_downsample(&raw, 0.004).unwrap());
         let axes = TurnAxes::of_cloud(&canonical.cloud.points, canonical.cloud.normals.as_deref())
@@ -535,6 +612,32 @@ mod tests {
             .angle_to(&truth.rotation);
         assert!(err < 8f32.to_radians(), "{} deg", err.to_degrees());
         assert!(climbed.score.score > start.score.score + 0.1, "{climbed:?}");
+    }
+
+    /// The tracker's polish: a printed near-cube a quarter turn off comes back (its principal
+    /// axes, its second moments all alike, point anywhere; its faces do not), and a pose that is
+    /// already right is left exactly as it was.
+    #[test]
+    fn tracked_polish_turns_a_near_cube_back_and_keeps_a_right_pose() {
+        let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(0.6, 0.4, 0.2));
+        let scene = printed_scene(&printed_cube(0.0015), printed_cube(0.004), &truth);
+        let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.16, 0.004, 8);
+        let start = |pose: Iso3| Refined {
+            camera_from_object: pose,
+            source: Source::Prior,
+            score: ctx.score(&pose),
+            icp_fitness: 0.0,
+        };
+        for axis in [Vec3::z(), Vec3::y()] {
+            let mut r = start(truth * Iso3::rotation(axis * 90f32.to_radians()));
+            polish_turns(&ctx, &scene.local, 0.004, &mut r, Some(&scene.axes)).unwrap();
+            let err = r.camera_from_object.rotation.angle_to(&truth.rotation);
+            assert!(err < 5f32.to_radians(), "{axis:?}: {} deg", err.to_degrees());
+        }
+        let mut right = start(truth);
+        let before = right;
+        polish_turns(&ctx, &scene.local, 0.004, &mut right, Some(&scene.axes)).unwrap();
+        assert_eq!(right, before);
     }
 
     /// The whole polish: a printed can's pose turned 90° about its axis comes back (the turn

@@ -16,7 +16,7 @@ use crate::engine::initial_pose::{
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::finish::{finish, SCORE_MAX_STRIDE};
+use crate::engine::finish::{finish, Polish, SCORE_MAX_STRIDE};
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{
@@ -580,7 +580,12 @@ pub fn track_prior(
     model.validate()?;
     let canonical = model.canonical_index()?;
     let params = registration_params(model.diameter_m, 0);
-    let tracked = track(model, frame, &canonical, &params, prior)?;
+    // The ablation without the print's refinement tracks on geometry alone, as it detects.
+    let polish_top = match config.ablation {
+        Ablation::NoColourRefine => 0,
+        _ => config.polish_top,
+    };
+    let tracked = track(model, frame, &canonical, &params, prior, polish_top)?;
     clock.lap("track");
     Ok(tracked.map(|t| QueryOutcome {
         camera_from_object: Some(t.refined.camera_from_object),
@@ -746,7 +751,7 @@ pub fn detect(
             &best.prepared,
             params.voxel_m,
             &mut best.refined,
-            config.polish_top,
+            Polish::Detected(config.polish_top),
         )?;
     }
     clock.lap("polish");

@@ -5,10 +5,11 @@
 //!
 //! Metres inside, like the rest of the query stage.
 
+use crate::engine::finish::{finish, Polish, SCORE_MAX_STRIDE};
 use crate::engine::model::ObjectModel;
 use crate::engine::refine::{icp_fine, icp_refine, Refined, ScoringContext, Source};
 use crate::engine::rpm::{local_cloud, prepare_local};
-use crate::engine::score::depth_tolerance_m;
+use crate::engine::score::{depth_tolerance_m, PoseScore};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
@@ -162,14 +163,58 @@ pub fn claimed_pixels(
     ))
 }
 
-/// Refines `prior` against the depth around the object and keeps it when the fit holds (see
-/// the constants above); `None` when the prior no longer fits the frame.
+/// A pose the tracker judged: the pose, its fine ICP fitness, the pixels it explains, its score.
+type Judged = (Iso3, f64, Vec<bool>, PoseScore);
+
+/// `judged` after the answer's last step ([`finish`]): the polish and the colour settle turn a
+/// prior that the geometry still fits but the print does not (a quarter turn, a drifted roll)
+/// back to where the print agrees; the pixels and the score follow a pose that moved.
+fn finished(
+    model: &ObjectModel,
+    frame: &RgbdFrame,
+    near: &[bool],
+    canonical: &PreparedCloud,
+    local: &PreparedCloud,
+    params: &PipelineParams,
+    judged: Judged,
+) -> Result<Judged> {
+    let (pose, icp_fitness, mask, score) = judged;
+    let d = model.diameter_m;
+    let voxel = model.canonical.voxel_m;
+    let mut refined = [Refined {
+        camera_from_object: pose,
+        source: Source::Prior,
+        score,
+        icp_fitness,
+    }];
+    let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
+    finish(model, &ctx, local, params.voxel_m, &mut refined, Polish::Tracked)?;
+    let [r] = refined;
+    let p = r.camera_from_object;
+    if same_pose(&p, &pose, d) {
+        return Ok((p, r.icp_fitness, mask, r.score));
+    }
+    let mask = explained_pixels(frame, near, canonical, &p, depth_tolerance_m(d));
+    let score = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE).score(&p);
+    Ok((p, r.icp_fitness, mask, score))
+}
+
+/// Two poses within 1 % of d̂ and 1° of each other: one answer for the tracker.
+fn same_pose(a: &Iso3, b: &Iso3, diameter_m: Real) -> bool {
+    (a.translation.vector - b.translation.vector).norm() < 0.01 * diameter_m
+        && a.rotation.angle_to(&b.rotation) < 1f32.to_radians()
+}
+
+/// Refines `prior` against the depth around the object, finishes it like a detected answer
+/// when `polish_top` is not 0 ([`finish`]), and keeps it when the fit holds (see the constants
+/// above); `None` when the prior no longer fits the frame.
 pub fn track(
     model: &ObjectModel,
     frame: &RgbdFrame,
     canonical: &PreparedCloud,
     params: &PipelineParams,
     prior: &Iso3,
+    polish_top: usize,
 ) -> Result<Option<Tracked>> {
     let d = model.diameter_m;
     let (centre_in_object, radius_m) = bounding_sphere(&canonical.cloud.points);
@@ -193,13 +238,19 @@ pub fn track(
     let tolerance = depth_tolerance_m(d);
     let judge = |(pose, icp_fitness): (Iso3, f64)| {
         let mask = explained_pixels(frame, &near, canonical, &pose, tolerance);
-        let ctx = ScoringContext::new(frame, &mask, canonical, d, model.canonical.voxel_m, 8);
+        let ctx = ScoringContext::new(
+            frame,
+            &mask,
+            canonical,
+            d,
+            model.canonical.voxel_m,
+            SCORE_MAX_STRIDE,
+        );
         let score = ctx.score(&pose);
         (pose, icp_fitness, mask, score)
     };
     let (wide, fine) = (wide?, fine?);
-    let same = (wide.0.translation.vector - fine.0.translation.vector).norm() < 0.01 * d
-        && wide.0.rotation.angle_to(&fine.0.rotation) < 1f32.to_radians();
+    let same = same_pose(&wide.0, &fine.0, d);
     let a = judge(wide);
     let (pose, icp_fitness, mask, score) = if same {
         a
@@ -210,6 +261,11 @@ pub fn track(
         } else {
             a
         }
+    };
+    let (pose, icp_fitness, mask, score) = if polish_top > 0 {
+        finished(model, frame, &near, canonical, &local, params, (pose, icp_fitness, mask, score))?
+    } else {
+        (pose, icp_fitness, mask, score)
     };
     let step = (pose.translation.vector - prior.translation.vector).norm();
     let rendered = (score.consistent + score.violations + score.occluded).max(1);
@@ -264,7 +320,7 @@ mod tests {
     fn tracked(model: &ObjectModel, frame: &RgbdFrame, prior: &Iso3) -> Option<Tracked> {
         let canonical = model.canonical_index().unwrap();
         let params = registration_params(model.diameter_m, 0);
-        track(model, frame, &canonical, &params, prior).unwrap()
+        track(model, frame, &canonical, &params, prior, 1).unwrap()
     }
 
     #[test]

@@ -22,15 +22,82 @@ pub fn principal_axes(points: &[Point3]) -> Option<(Point3, [Vec3; 3])> {
     }
     let eig = (cov / n).symmetric_eigen();
     let axes = [0, 1, 2].map(|i| eig.eigenvectors.column(i).into_owned());
+    Some((extent_centre(points, &axes), axes))
+}
+
+/// The middle of a cloud's extent along each of three orthonormal `axes` (2nd to 98th
+/// percentile), object frame; see [`principal_axes`].
+pub fn extent_centre(points: &[Point3], axes: &[Vec3; 3]) -> Point3 {
+    let n = points.len().max(1) as Real;
+    let c = points.iter().fold(Vec3::zeros(), |a, p| a + p.coords) / n;
     let mut centre = c;
-    for axis in &axes {
+    if points.is_empty() {
+        return Point3::from(centre);
+    }
+    for axis in axes {
         let mut t: Vec<Real> = points.iter().map(|p| (p.coords - c).dot(axis)).collect();
         t.sort_by(|a, b| a.total_cmp(b));
         let lo = t[(t.len() - 1) / 50];
         let hi = t[t.len() - 1 - (t.len() - 1) / 50];
         centre += axis * (0.5 * (lo + hi));
     }
-    Some((Point3::from(centre), axes))
+    Point3::from(centre)
+}
+
+/// Normals within this angle (degrees) of a face direction lie on that face.
+const FACE_CONE_DEG: Real = 10.0;
+/// Smallest share of the normals on the six faces of the found axes for a cloud to count as
+/// a box: nearly all of a box's normals are there, about a third of a capped cylinder's.
+const MIN_FACE_SHARE: Real = 0.6;
+/// Face directions tried: the normals, thinned to about this many.
+const FACE_CANDIDATES: usize = 256;
+
+/// The three orthogonal face normals of a box-like cloud (unit, object frame): the direction
+/// most normals share, then the most shared one across it. A near-cube's principal axes are
+/// any directions (its second moments are all alike), so turns about them do not map its
+/// faces onto each other; its face normals do. `None` unless most normals lie on those faces.
+pub fn face_axes(normals: &[Vec3]) -> Option<[Vec3; 3]> {
+    if normals.len() < 10 {
+        return None;
+    }
+    let (cos, sin) = (
+        FACE_CONE_DEG.to_radians().cos(),
+        FACE_CONE_DEG.to_radians().sin(),
+    );
+    let step = (normals.len() / FACE_CANDIDATES).max(1);
+    let candidates: Vec<Vec3> = normals.iter().step_by(step).copied().collect();
+    let support = |u: &Vec3| normals.iter().filter(|n| n.dot(u).abs() >= cos).count();
+    let most_shared = |across: Option<&Vec3>| {
+        candidates
+            .iter()
+            .filter(|u| across.is_none_or(|a| u.dot(a).abs() <= sin))
+            .max_by_key(|u| support(u))
+            .map(|u| face_mean(normals, u, cos))
+    };
+    let first = most_shared(None)?;
+    let second = most_shared(Some(&first))?;
+    let second = (second - first * first.dot(&second)).try_normalize(1e-6)?;
+    let axes = [first, second, first.cross(&second)];
+    let on_faces = normals
+        .iter()
+        .filter(|n| axes.iter().any(|a| n.dot(a).abs() >= cos))
+        .count();
+    (on_faces as Real >= MIN_FACE_SHARE * normals.len() as Real).then_some(axes)
+}
+
+/// The mean of the normals within the cone of `u` (either sense, turned to `u`'s), unit.
+fn face_mean(normals: &[Vec3], u: &Vec3, cos: Real) -> Vec3 {
+    let sum = normals.iter().fold(Vec3::zeros(), |acc, n| {
+        let d = n.dot(u);
+        if d >= cos {
+            acc + n
+        } else if d <= -cos {
+            acc - n
+        } else {
+            acc
+        }
+    });
+    sum.try_normalize(1e-6).unwrap_or(*u)
 }
 
 /// Side-wall normals whose component across the axis is shorter than this are caps (ignored).
@@ -425,6 +492,59 @@ pub(crate) mod tests {
             }
         }
         (p, n, c)
+    }
+
+    /// The surface of a box centred at the origin with half-extents `half` along x, y, z
+    /// (point step), each point coloured by `paint(face index 0..6, point)`.
+    pub(crate) fn cuboid(
+        half: Vec3,
+        step: Real,
+        paint: impl Fn(usize, &Point3) -> [u8; 3],
+    ) -> (Vec<Point3>, Vec<Vec3>, Vec<[u8; 3]>) {
+        let (mut p, mut n, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        for axis in 0..3 {
+            let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+            for (k, sign) in [-1.0, 1.0].into_iter().enumerate() {
+                let mut a = -half[u];
+                while a <= half[u] {
+                    let mut b = -half[v];
+                    while b <= half[v] {
+                        let mut q = Vec3::zeros();
+                        q[axis] = sign * half[axis];
+                        q[u] = a;
+                        q[v] = b;
+                        let point = Point3::from(q);
+                        c.push(paint(2 * axis + k, &point));
+                        p.push(point);
+                        n.push(Vec3::ith(axis, sign));
+                        b += step;
+                    }
+                    a += step;
+                }
+            }
+        }
+        (p, n, c)
+    }
+
+    /// A near-cube's face normals are its turn axes whatever its second moments say, as are a
+    /// long box's; a capped cylinder has no faces to speak of.
+    #[test]
+    fn face_axes_of_boxes_and_not_of_cylinders() {
+        let grey = |_: usize, _: &Point3| [128u8; 3];
+        for half in [Vec3::new(0.047, 0.0446, 0.0449), Vec3::new(0.08, 0.03, 0.02)] {
+            let (_, n, _) = cuboid(half, 0.003, grey);
+            // Turned away from the object frame's axes, so that nothing is found by accident.
+            let turn = crate::math::Iso3::rotation(Vec3::new(0.3, -0.5, 0.2));
+            let n: Vec<Vec3> = n.iter().map(|v| turn * v).collect();
+            let axes = face_axes(&n).expect("a box has faces");
+            for k in 0..3 {
+                let face = turn * Vec3::ith(k, 1.0);
+                let best = axes.iter().map(|a| a.dot(&face).abs()).fold(0.0, Real::max);
+                assert!(best > 0.999, "{half:?}: face {k} off the axes {axes:?}");
+            }
+        }
+        let (_, n, _) = cylinder(0.035, 0.05, 0.003, |_, _, _| [128; 3]);
+        assert_eq!(face_axes(&n), None);
     }
 
     /// A printed can has a texture-fixed roll about its axis; the same can unpainted is

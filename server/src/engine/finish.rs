@@ -68,7 +68,8 @@ pub fn finish(
             let roll_axis = (symmetry == SymmetryClass::TextureFixed)
                 .then(|| axes.and_then(|a| a.revolution))
                 .flatten();
-            settle_by_colour(&ctx, local, &field, voxel_m, first, roll_axis)?;
+            let screen = polish == Polish::Tracked;
+            settle_by_colour(&ctx, local, &field, voxel_m, first, roll_axis, screen)?;
         }
     }
     if max_stride != SCORE_MAX_STRIDE {

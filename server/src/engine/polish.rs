@@ -9,7 +9,9 @@
 
 use rayon::prelude::*;
 
-use crate::engine::refine::{icp_fine, icp_fine_coloured, Refined, ScoringContext};
+use crate::engine::refine::{
+    colour_cost_at, icp_fine, icp_fine_coloured, Refined, ScoringContext,
+};
 use crate::error::Result;
 use crate::geometry::colored_icp::ColourField;
 use crate::geometry::pipeline::PreparedCloud;
@@ -331,7 +333,8 @@ const MIN_KEPT_GEOMETRY: f32 = 0.95;
 /// rotation climb's steps, where the rendered score is too coarse to tell), and is plain fine
 /// ICP where the geometry pins every direction. The pose is kept unless it fits the geometry
 /// clearly worse; scores and fitness follow the pose. A local cloud without colours is left as
-/// it is.
+/// it is. With `screen`, the other rolls are only settled when their print agrees better before
+/// ICP ([`screened_starts`]): for a tracked prior, whose roll nearly always holds.
 pub fn settle_by_colour(
     ctx: &ScoringContext<'_>,
     local: &PreparedCloud,
@@ -339,6 +342,7 @@ pub fn settle_by_colour(
     voxel_m: Real,
     answer: &mut Refined,
     roll_axis: Option<(Point3, Vec3)>,
+    screen: bool,
 ) -> Result<()> {
     if local.cloud.colors.is_none() {
         return Ok(());
@@ -349,6 +353,9 @@ pub fn settle_by_colour(
             let angle = k as Real * std::f32::consts::TAU / ROLL_STARTS as Real;
             turned(&answer.camera_from_object, &point, &dir, angle)
         }));
+    }
+    if screen && starts.len() > 1 {
+        starts = screened_starts(ctx, local, field, voxel_m, &starts)?;
     }
     let settled: Vec<(Iso3, f64, f64)> = starts
         .par_iter()
@@ -389,6 +396,27 @@ pub fn settle_by_colour(
         ..*answer
     };
     Ok(())
+}
+
+/// The starts of a screened [`settle_by_colour`]: the answer's, and the other roll whose
+/// print agrees best before any ICP ([`colour_cost_at`]) when it agrees better than the
+/// answer does: a prior whose roll holds settles from itself alone, at a twelfth of the cost.
+fn screened_starts(
+    ctx: &ScoringContext<'_>,
+    local: &PreparedCloud,
+    field: &ColourField,
+    voxel_m: Real,
+    starts: &[Iso3],
+) -> Result<Vec<Iso3>> {
+    let costs: Vec<f64> = starts
+        .par_iter()
+        .map(|s| colour_cost_at(local, ctx.canonical, field, s, voxel_m))
+        .collect::<Result<_>>()?;
+    let best = (1..starts.len()).min_by(|&a, &b| costs[a].total_cmp(&costs[b]));
+    Ok(match best {
+        Some(k) if costs[k] < costs[0] => vec![starts[0], starts[k]],
+        _ => vec![starts[0]],
+    })
 }
 
 /// Farthest the object's centre may move in [`settle_by_colour`], in voxels of the local cloud
@@ -620,7 +648,21 @@ mod tests {
     #[test]
     fn tracked_polish_turns_a_near_cube_back_and_keeps_a_right_pose() {
         let truth = Iso3::new(Vec3::new(0.0, 0.0, 0.5), Vec3::new(0.6, 0.4, 0.2));
-        let scene = printed_scene(&printed_cube(0.0015), printed_cube(0.004), &truth);
+        // The canonical cloud misses a quarter of one face, as a fused one misses what no
+        // reference saw: its principal axes then leave the faces.
+        let full = printed_cube(0.004);
+        let seen: Vec<usize> = (0..full.points.len())
+            .filter(|&i| {
+                let p = full.points[i];
+                !(p.z < -0.044 && p.x > 0.0 && p.y > 0.0)
+            })
+            .collect();
+        let canonical = PointCloud {
+            points: seen.iter().map(|&i| full.points[i]).collect(),
+            normals: full.normals.as_ref().map(|n| seen.iter().map(|&i| n[i]).collect()),
+            colors: full.colors.as_ref().map(|c| seen.iter().map(|&i| c[i]).collect()),
+        };
+        let scene = printed_scene(&printed_cube(0.0015), canonical, &truth);
         let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.16, 0.004, 8);
         let start = |pose: Iso3| Refined {
             camera_from_object: pose,
@@ -692,7 +734,7 @@ mod tests {
             score: ctx.score(&start_pose),
             icp_fitness: 0.0,
         };
-        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, None).unwrap();
+        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, None, false).unwrap();
         let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
         assert!(err < 2f32.to_radians(), "{} deg", err.to_degrees());
         assert_eq!(answer.score, ctx.score(&answer.camera_from_object));
@@ -705,13 +747,29 @@ mod tests {
         };
         let axis = scene.axes.revolution;
         assert!(axis.is_some_and(|(_, dir)| dir.z.abs() > 0.99), "{axis:?}");
-        settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis).unwrap();
-        let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
-        assert!(
-            err < 2f32.to_radians(),
-            "from 100°: {} deg",
-            err.to_degrees()
-        );
+        // Screened (the tracker's settle) as well as from every start.
+        for screen in [false, true] {
+            let mut answer = answer;
+            settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis, screen)
+                .unwrap();
+            let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
+            assert!(
+                err < 2f32.to_radians(),
+                "from 100°, screened {screen}: {} deg",
+                err.to_degrees()
+            );
+        }
+        // A roll that holds is the screen's only start: no other roll's print agrees better.
+        let right = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 3f32.to_radians()));
+        let (point, dir) = axis.unwrap();
+        let starts: Vec<Iso3> = std::iter::once(right)
+            .chain((1..ROLL_STARTS).map(|k| {
+                let angle = k as Real * std::f32::consts::TAU / ROLL_STARTS as Real;
+                turned(&right, &point, &dir, angle)
+            }))
+            .collect();
+        let kept = screened_starts(&ctx, &scene.local, &field, 0.004, &starts).unwrap();
+        assert_eq!(kept, vec![right], "{} starts kept", kept.len());
     }
 
     /// Scores carried in from another rendering do not decide the ranking: a far-off pose that

@@ -201,6 +201,19 @@ const COLOURED_GEOMETRIC_SHARE: f64 = 0.968;
 /// Chromaticity residual beyond which [`icp_fine_coloured`]'s photometric term grows linearly.
 const COLOURED_CHROMA_HUBER: f64 = 0.05;
 
+/// The colour cost of [`icp_fine_coloured`] at `camera_from_object` itself (one pass of its
+/// first stage's pairs, no refinement): how well the print agrees with a pose before any ICP.
+pub fn colour_cost_at(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    field: &ColourField,
+    camera_from_object: &Iso3,
+    voxel_m: Real,
+) -> Result<f64> {
+    coloured_stages(local, canonical, field, camera_from_object, voxel_m, &FINE_STAGES[..1], 1)
+        .map(|r| r.2)
+}
+
 /// [`icp_fine`] with the photometric term of coloured ICP on the canonical cloud's
 /// [`ColourField`]: the same two fine stages, so a pose that the print pins where the shape
 /// does not (a printed can's roll) settles where the print agrees.
@@ -210,6 +223,20 @@ pub fn icp_fine_coloured(
     field: &ColourField,
     camera_from_object: &Iso3,
     voxel_m: Real,
+) -> Result<(Iso3, f64, f64)> {
+    coloured_stages(local, canonical, field, camera_from_object, voxel_m, &FINE_STAGES, usize::MAX)
+}
+
+/// Coloured ICP over `stages` of (correspondence distance in voxels, iterations), each capped
+/// at `max_iterations`: the pose, the fitness and the colour cost where it ended.
+fn coloured_stages(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    field: &ColourField,
+    camera_from_object: &Iso3,
+    voxel_m: Real,
+    stages: &[(Real, usize)],
+    max_iterations: usize,
 ) -> Result<(Iso3, f64, f64)> {
     let normals = canonical
         .cloud
@@ -223,11 +250,11 @@ pub fn icp_fine_coloured(
         .ok_or_else(|| crate::Error::invalid("local.colors", "missing"))?;
     let mut object_from_camera = camera_from_object.inverse();
     let (mut fitness, mut colour_cost) = (0.0, f64::INFINITY);
-    for (voxels, iters) in FINE_STAGES {
+    for &(voxels, iters) in stages {
         let dist = voxels * voxel_m;
         let params = ColouredIcpParams {
             max_correspondence_m: dist,
-            max_iterations: iters,
+            max_iterations: iters.min(max_iterations),
             geometric_share: COLOURED_GEOMETRIC_SHARE,
             geometric_kernel: RobustKernel::Tukey(dist as f64),
             colour_kernel: RobustKernel::Huber(COLOURED_CHROMA_HUBER),

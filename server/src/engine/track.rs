@@ -12,6 +12,8 @@ use crate::engine::rpm::{local_cloud, prepare_local};
 use crate::engine::score::{depth_tolerance_m, PoseScore};
 use crate::error::{Error, Result};
 use crate::frame::RgbdFrame;
+use crate::geometry::cloud::PointCloud;
+use crate::geometry::kdtree::KdTree;
 use crate::geometry::pipeline::{PipelineParams, PreparedCloud};
 use crate::math::{Iso3, Point3, Real};
 use crate::units::m_from_mm;
@@ -188,7 +190,8 @@ fn finished(
         icp_fitness,
     }];
     let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
-    finish(model, &ctx, local, params.voxel_m, &mut refined, Polish::Tracked)?;
+    let on_object = points_on(local, canonical, &pose, depth_tolerance_m(d))?;
+    finish(model, &ctx, &on_object, params.voxel_m, &mut refined, Polish::Tracked)?;
     let [r] = refined;
     let p = r.camera_from_object;
     if same_pose(&p, &pose, d) {
@@ -197,6 +200,48 @@ fn finished(
     let mask = explained_pixels(frame, near, canonical, &p, depth_tolerance_m(d));
     let score = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE).score(&p);
     Ok((p, r.icp_fitness, mask, score))
+}
+
+/// The points of `local` (camera frame) within `tolerance_m` of the canonical cloud posed at
+/// `camera_from_object`: the object's own, without the support and neighbours that the
+/// tracking window also holds (more than half of its points), which the finish's ICPs would
+/// only pay for.
+fn points_on(
+    local: &PreparedCloud,
+    canonical: &PreparedCloud,
+    camera_from_object: &Iso3,
+    tolerance_m: Real,
+) -> Result<PreparedCloud> {
+    let object_from_camera = camera_from_object.inverse();
+    let max_d2 = tolerance_m * tolerance_m;
+    let c = &local.cloud;
+    let keep: Vec<usize> = (0..c.points.len())
+        .filter(|&i| {
+            let p = object_from_camera * c.points[i];
+            canonical.tree.nearest_within(&p, max_d2, None).is_some()
+        })
+        .collect();
+    if keep.len() < 10 {
+        return Err(Error::invalid(
+            "tracked object",
+            format!("only {} observed points on the posed model", keep.len()),
+        ));
+    }
+    let cloud = PointCloud {
+        points: subset(&c.points, &keep),
+        normals: c.normals.as_deref().map(|n| subset(n, &keep)),
+        colors: c.colors.as_deref().map(|n| subset(n, &keep)),
+    };
+    Ok(PreparedCloud {
+        tree: KdTree::new(&cloud.points)?,
+        cloud,
+        features: Vec::new(),
+    })
+}
+
+/// The items of `v` at the indices `keep`, in order.
+fn subset<T: Copy>(v: &[T], keep: &[usize]) -> Vec<T> {
+    keep.iter().map(|&i| v[i]).collect()
 }
 
 /// Two poses within 1 % of d̂ and 1° of each other: one answer for the tracker.

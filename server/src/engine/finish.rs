@@ -86,7 +86,10 @@ pub fn finish(
     }
     // A turn of an object that looks the same turned is the same answer, not a rival.
     Ok(
-        if matches!(symmetry, SymmetryClass::Continuous | SymmetryClass::Discrete) {
+        if matches!(
+            symmetry,
+            SymmetryClass::Continuous | SymmetryClass::Discrete
+        ) {
             0.0
         } else {
             rival

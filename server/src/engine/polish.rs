@@ -9,9 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::engine::refine::{
-    colour_cost_at, icp_fine, icp_fine_coloured, Refined, ScoringContext,
-};
+use crate::engine::refine::{colour_cost_at, icp_fine, icp_fine_coloured, Refined, ScoringContext};
 use crate::error::Result;
 use crate::geometry::colored_icp::ColourField;
 use crate::geometry::pipeline::PreparedCloud;
@@ -659,8 +657,14 @@ mod tests {
             .collect();
         let canonical = PointCloud {
             points: seen.iter().map(|&i| full.points[i]).collect(),
-            normals: full.normals.as_ref().map(|n| seen.iter().map(|&i| n[i]).collect()),
-            colors: full.colors.as_ref().map(|c| seen.iter().map(|&i| c[i]).collect()),
+            normals: full
+                .normals
+                .as_ref()
+                .map(|n| seen.iter().map(|&i| n[i]).collect()),
+            colors: full
+                .colors
+                .as_ref()
+                .map(|c| seen.iter().map(|&i| c[i]).collect()),
         };
         let scene = printed_scene(&printed_cube(0.0015), canonical, &truth);
         let ctx = ScoringContext::new(&scene.frame, &scene.mask, &scene.canonical, 0.16, 0.004, 8);
@@ -674,7 +678,11 @@ mod tests {
             let mut r = start(truth * Iso3::rotation(axis * 90f32.to_radians()));
             polish_turns(&ctx, &scene.local, 0.004, &mut r, Some(&scene.axes)).unwrap();
             let err = r.camera_from_object.rotation.angle_to(&truth.rotation);
-            assert!(err < 5f32.to_radians(), "{axis:?}: {} deg", err.to_degrees());
+            assert!(
+                err < 5f32.to_radians(),
+                "{axis:?}: {} deg",
+                err.to_degrees()
+            );
         }
         let mut right = start(truth);
         let before = right;
@@ -740,7 +748,7 @@ mod tests {
         assert_eq!(answer.score, ctx.score(&answer.camera_from_object));
         // A roll far outside one ICP's reach comes back from the starts about the can's axis.
         let start_pose = truth * Iso3::rotation(Vec3::new(0.0, 0.0, 100f32.to_radians()));
-        let mut answer = Refined {
+        let answer = Refined {
             camera_from_object: start_pose,
             score: ctx.score(&start_pose),
             ..answer
@@ -750,8 +758,7 @@ mod tests {
         // Screened (the tracker's settle) as well as from every start.
         for screen in [false, true] {
             let mut answer = answer;
-            settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis, screen)
-                .unwrap();
+            settle_by_colour(&ctx, &scene.local, &field, 0.004, &mut answer, axis, screen).unwrap();
             let err = answer.camera_from_object.rotation.angle_to(&truth.rotation);
             assert!(
                 err < 2f32.to_radians(),

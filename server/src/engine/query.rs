@@ -11,12 +11,12 @@ use serde::{Deserialize, Serialize};
 use crate::engine::confidence::MIN_FOUND_CONFIDENCE;
 use crate::engine::contract::{CancelFlag, StageTiming, Track};
 use crate::engine::crops::virtual_from_camera;
+use crate::engine::finish::{finish, Polish, SCORE_MAX_STRIDE};
 use crate::engine::initial_pose::{
     keypoint_pose, pose_from_retrieval, query_window, retrieve, Retrieved,
 };
 use crate::engine::model::ObjectModel;
 use crate::engine::nets::Networks;
-use crate::engine::finish::{finish, Polish, SCORE_MAX_STRIDE};
 use crate::engine::refine::{refine_all, Hypothesis, Refined, ScoringContext, Source};
 use crate::engine::register::FEATURE_CELL_PX;
 use crate::engine::rpm::{

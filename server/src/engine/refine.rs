@@ -210,8 +210,16 @@ pub fn colour_cost_at(
     camera_from_object: &Iso3,
     voxel_m: Real,
 ) -> Result<f64> {
-    coloured_stages(local, canonical, field, camera_from_object, voxel_m, &FINE_STAGES[..1], 1)
-        .map(|r| r.2)
+    coloured_stages(
+        local,
+        canonical,
+        field,
+        camera_from_object,
+        voxel_m,
+        &FINE_STAGES[..1],
+        1,
+    )
+    .map(|r| r.2)
 }
 
 /// [`icp_fine`] with the photometric term of coloured ICP on the canonical cloud's
@@ -224,7 +232,15 @@ pub fn icp_fine_coloured(
     camera_from_object: &Iso3,
     voxel_m: Real,
 ) -> Result<(Iso3, f64, f64)> {
-    coloured_stages(local, canonical, field, camera_from_object, voxel_m, &FINE_STAGES, usize::MAX)
+    coloured_stages(
+        local,
+        canonical,
+        field,
+        camera_from_object,
+        voxel_m,
+        &FINE_STAGES,
+        usize::MAX,
+    )
 }
 
 /// Coloured ICP over `stages` of (correspondence distance in voxels, iterations), each capped

@@ -191,7 +191,14 @@ fn finished(
     }];
     let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
     let on_object = points_on(local, canonical, &pose, depth_tolerance_m(d))?;
-    finish(model, &ctx, &on_object, params.voxel_m, &mut refined, Polish::Tracked)?;
+    finish(
+        model,
+        &ctx,
+        &on_object,
+        params.voxel_m,
+        &mut refined,
+        Polish::Tracked,
+    )?;
     let [r] = refined;
     let p = r.camera_from_object;
     if same_pose(&p, &pose, d) {
@@ -308,7 +315,15 @@ pub fn track(
         }
     };
     let (pose, icp_fitness, mask, score) = if polish_top > 0 {
-        finished(model, frame, &near, canonical, &local, params, (pose, icp_fitness, mask, score))?
+        finished(
+            model,
+            frame,
+            &near,
+            canonical,
+            &local,
+            params,
+            (pose, icp_fitness, mask, score),
+        )?
     } else {
         (pose, icp_fitness, mask, score)
     };

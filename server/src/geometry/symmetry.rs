@@ -531,7 +531,10 @@ pub(crate) mod tests {
     #[test]
     fn face_axes_of_boxes_and_not_of_cylinders() {
         let grey = |_: usize, _: &Point3| [128u8; 3];
-        for half in [Vec3::new(0.047, 0.0446, 0.0449), Vec3::new(0.08, 0.03, 0.02)] {
+        for half in [
+            Vec3::new(0.047, 0.0446, 0.0449),
+            Vec3::new(0.08, 0.03, 0.02),
+        ] {
             let (_, n, _) = cuboid(half, 0.003, grey);
             // Turned away from the object frame's axes, so that nothing is found by accident.
             let turn = crate::math::Iso3::rotation(Vec3::new(0.3, -0.5, 0.2));

@@ -190,7 +190,13 @@ fn finished(
         icp_fitness,
     }];
     let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
-    let on_object = points_on(local, canonical, &pose, depth_tolerance_m(d))?;
+    let on_object = match points_on(local, canonical, &pose, depth_tolerance_m(d)) {
+        Ok(points) => points,
+        // Too little of the frame lies on the posed model to finish it: the gates judge the
+        // pose as it is (and drop it).
+        Err(Error::InvalidInput { .. }) => return Ok((pose, icp_fitness, mask, score)),
+        Err(e) => return Err(e),
+    };
     finish(
         model,
         &ctx,

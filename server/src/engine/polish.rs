@@ -257,7 +257,19 @@ pub fn polish_turns(
         return Ok(());
     }
     let climbed = climb_rotation(ctx, &best, &axes.centre);
-    let (pose, icp_fitness) = icp_fine(local, ctx.canonical, &climbed.camera_from_object, voxel_m)?;
+    settle_if_better(ctx, local, voxel_m, r, &climbed.camera_from_object)
+}
+
+/// Fine ICP from `from`, and its pose in place of `r` when it then scores higher: the end of a
+/// climb, which the score found and ICP settles.
+fn settle_if_better(
+    ctx: &ScoringContext<'_>,
+    local: &PreparedCloud,
+    voxel_m: Real,
+    r: &mut Refined,
+    from: &Iso3,
+) -> Result<()> {
+    let (pose, icp_fitness) = icp_fine(local, ctx.canonical, from, voxel_m)?;
     let score = ctx.score(&pose);
     if score.score > r.score.score {
         *r = Refined {
@@ -302,17 +314,7 @@ fn polish_one(
         .fold(0.0f32, f32::max);
     let top_score = best.score.score.max(r.score.score);
     if best.camera_from_object != r.camera_from_object {
-        let (pose, icp_fitness) =
-            icp_fine(local, ctx.canonical, &best.camera_from_object, voxel_m)?;
-        let score = ctx.score(&pose);
-        if score.score > r.score.score {
-            *r = Refined {
-                camera_from_object: pose,
-                source: r.source,
-                score,
-                icp_fitness,
-            };
-        }
+        settle_if_better(ctx, local, voxel_m, r, &best.camera_from_object)?;
     }
     Ok(if top_score > 0.0 {
         rival / top_score

@@ -78,9 +78,9 @@ fn turned(pose: &Iso3, centre: &Point3, axis: &Vec3, angle_rad: Real) -> Iso3 {
 
 /// The turn axes of the sweep: lines (a point and a unit direction, object frame) about which
 /// a shape most likely looks the same when turned. A box's face normals ([`face_axes`]), else
-/// the cloud's principal axes, through the middle of its extent, except that the one closest to a fitted axis of revolution (see
-/// [`revolution_axis`]) gives way to it: a mug's handle pulls the principal axes and their
-/// centre off the body's axis, so turns about them move the body and lose to the wrong roll,
+/// the cloud's principal axes, through the middle of its extent, except that the one closest
+/// to a fitted axis of revolution (see [`revolution_axis`]) gives way to it: a mug's handle
+/// pulls the principal axes and their centre off the body's axis, so turns about them move the body and lose to the wrong roll,
 /// while turns about the body's own axis keep it in place and let the handle decide.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TurnAxes {

@@ -581,11 +581,8 @@ pub fn track_prior(
     let canonical = model.canonical_index()?;
     let params = registration_params(model.diameter_m, 0);
     // The ablation without the print's refinement tracks on geometry alone, as it detects.
-    let polish_top = match config.ablation {
-        Ablation::NoColourRefine => 0,
-        _ => config.polish_top,
-    };
-    let tracked = track(model, frame, &canonical, &params, prior, polish_top)?;
+    let finish_prior = config.polish_top > 0 && config.ablation != Ablation::NoColourRefine;
+    let tracked = track(model, frame, &canonical, &params, prior, finish_prior)?;
     clock.lap("track");
     Ok(tracked.map(|t| QueryOutcome {
         camera_from_object: Some(t.refined.camera_from_object),

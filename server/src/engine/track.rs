@@ -189,7 +189,6 @@ fn finished(
         score,
         icp_fitness,
     }];
-    let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
     let on_object = match points_on(local, canonical, &pose, depth_tolerance_m(d)) {
         Ok(points) => points,
         // Too little of the frame lies on the posed model to finish it: the gates judge the
@@ -197,6 +196,7 @@ fn finished(
         Err(Error::InvalidInput { .. }) => return Ok((pose, icp_fitness, mask, score)),
         Err(e) => return Err(e),
     };
+    let ctx = ScoringContext::new(frame, &mask, canonical, d, voxel, SCORE_MAX_STRIDE);
     finish(
         model,
         &ctx,
@@ -264,7 +264,7 @@ fn same_pose(a: &Iso3, b: &Iso3, diameter_m: Real) -> bool {
 }
 
 /// Refines `prior` against the depth around the object, finishes it like a detected answer
-/// when `polish_top` is not 0 ([`finish`]), and keeps it when the fit holds (see the constants
+/// when `finish_prior` says so ([`finish`]), and keeps it when the fit holds (see the constants
 /// above); `None` when the prior no longer fits the frame.
 pub fn track(
     model: &ObjectModel,
@@ -272,7 +272,7 @@ pub fn track(
     canonical: &PreparedCloud,
     params: &PipelineParams,
     prior: &Iso3,
-    polish_top: usize,
+    finish_prior: bool,
 ) -> Result<Option<Tracked>> {
     let d = model.diameter_m;
     let (centre_in_object, radius_m) = bounding_sphere(&canonical.cloud.points);
@@ -320,7 +320,7 @@ pub fn track(
             a
         }
     };
-    let (pose, icp_fitness, mask, score) = if polish_top > 0 {
+    let (pose, icp_fitness, mask, score) = if finish_prior {
         finished(
             model,
             frame,
@@ -386,7 +386,7 @@ mod tests {
     fn tracked(model: &ObjectModel, frame: &RgbdFrame, prior: &Iso3) -> Option<Tracked> {
         let canonical = model.canonical_index().unwrap();
         let params = registration_params(model.diameter_m, 0);
-        track(model, frame, &canonical, &params, prior, 1).unwrap()
+        track(model, frame, &canonical, &params, prior, true).unwrap()
     }
 
     #[test]
